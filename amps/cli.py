@@ -1,0 +1,135 @@
+"""The `amps` command."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from rich.console import Console
+
+from schemas.study import StudyFileError, load_study
+
+Handler = Callable[[argparse.Namespace, list[str]], int]
+
+
+def _run(args: argparse.Namespace, _rest: list[str]) -> int:
+    from amps.launcher import StudyFailed, print_table, run_study_file
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    out = Console()
+    try:
+        result = run_study_file(args.study, args.runs, verbose=args.verbose)
+    except StudyFileError as exc:
+        out.print(f"[red]error:[/] {exc}", highlight=False)
+        return 2
+    except StudyFailed as exc:
+        out.print(f"[red]study failed:[/] {exc}", highlight=False)
+        return 1
+    print_table(out, result)
+    if result.interrupted:
+        out.print(f"[yellow]interrupted: partial results in {result.run_dir}[/]")
+        return 130
+    return 0
+
+
+def _check(args: argparse.Namespace, _rest: list[str]) -> int:
+    out = Console()
+    try:
+        spec = load_study(args.study)
+    except StudyFileError as exc:
+        out.print(f"[red]error:[/] {exc}", highlight=False)
+        return 2
+    runs = spec.robot_runs()
+    out.print(f"{args.study}: valid; {len(runs)} robots:")
+    for run in runs:
+        out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({run.episodes} episodes)")
+    return 0
+
+
+def _envs(_args: argparse.Namespace, _rest: list[str]) -> int:
+    from services.sim.envs import list_environments, make_task
+
+    for env_id in list_environments():
+        task = make_task(env_id)
+        print(
+            f"{env_id:<24} {task.n_states:>5} states  {task.n_actions} actions "
+            f"({', '.join(task.action_names)})"
+        )
+    return 0
+
+
+def _protocol(args: argparse.Namespace, _rest: list[str]) -> int:
+    from schemas.reference import protocol_markdown
+
+    text = protocol_markdown()
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        args.out.write_text(text, encoding="utf-8")
+        print(f"wrote {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="amps",
+        description="Active Attention-Modified Policy Shaping: robots that learn from a busy "
+        "teacher. Run a study, or start one of its services.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run a study: sim, teacher and learners, then results")
+    p.description = (
+        "Run a study file: starts the simulator, the teacher and one learner per robot as "
+        "separate processes on a loopback Zenoh endpoint, shows progress, and writes the "
+        "results (CSV and a learning-curve PNG) into a new run folder."
+    )
+    p.add_argument("study", type=Path, help="study file (TOML), e.g. deploy/studies/demo.toml")
+    p.add_argument(
+        "--runs", type=Path, default=Path("runs"), help="where run folders go (default: runs/)"
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="services log debug messages")
+    p.set_defaults(handler=_run)
+
+    p = sub.add_parser("check", help="validate a study file and list its robots")
+    p.description = "Validate a study file and list the robots it would run."
+    p.add_argument("study", type=Path, help="study file (TOML)")
+    p.set_defaults(handler=_check)
+
+    p = sub.add_parser("envs", help="list the environments the simulator serves")
+    p.description = "List the environments the simulator serves, with their sizes."
+    p.set_defaults(handler=_envs)
+
+    p = sub.add_parser("protocol", help="print the protocol reference (Markdown)")
+    p.description = "Print the wire protocol reference, generated from the message models."
+    p.add_argument("--out", type=Path, help="write it to this file instead of stdout")
+    p.set_defaults(handler=_protocol)
+
+    services = {
+        "sim": "serve environments (the simulator service)",
+        "learner": "run one robot (the learner service)",
+        "oracle": "the headless teacher (the oracle service)",
+    }
+    for name, text in services.items():
+        p = sub.add_parser(name, help=text, add_help=False)
+        p.set_defaults(service=name)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if argv and argv[0] in ("sim", "learner", "oracle"):
+        cli = __import__(f"services.{argv[0]}.cli", fromlist=["main"])
+        result: int = cli.main(argv[1:])
+        return result
+    args = parser.parse_args(argv)
+    handler: Handler = args.handler
+    return handler(args, [])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,259 @@
+"""`amps run STUDY.toml`: a whole study on one machine, each service its own process.
+
+The launcher opens a Zenoh peer listening on a free loopback port; the sim, the oracle and one
+learner per robot connect to it (multicast scouting off). It shows a progress bar, and at the end
+(or on Ctrl-C, or when a service dies) stops every process it started, by pid, and writes the
+results into a fresh run folder.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from amps.processes import ProcessGroup, ServiceDied
+from amps.results import (
+    EPISODE_FIELDS,
+    LABEL_FIELDS,
+    SUMMARY_FIELDS,
+    Collector,
+    condition_table,
+    episode_rows,
+    label_rows,
+    plot_learning_curves,
+    summary_rows,
+    write_csv,
+)
+from schemas.messages import (
+    EpisodeSummary,
+    FeedbackLabel,
+    RobotStatus,
+    TeacherPolicy,
+    TeacherPolicyRequest,
+)
+from schemas.study import StudySpec, load_study
+from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
+
+log = logging.getLogger(__name__)
+
+STARTUP_TIMEOUT_S = 30.0
+"""How long the sim and the oracle get to come up."""
+DRAIN_TIMEOUT_S = 5.0
+"""How long to wait for a finished robot's last messages."""
+
+
+class StudyFailed(RuntimeError):
+    """The study could not run to its end; the message says why."""
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    summary: list[dict[str, object]]
+    table: list[dict[str, object]]
+    interrupted: bool = False
+
+
+def new_run_dir(base: Path, study_id: str) -> Path:
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = base / study_id / stamp
+    n = 1
+    while run_dir.exists():
+        n += 1
+        run_dir = base / study_id / f"{stamp}-{n}"
+    run_dir.mkdir(parents=True)
+    return run_dir
+
+
+def _python(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def _wait_alive(bus: Bus, procs: ProcessGroup, needed: set[str], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        procs.check()
+        missing = needed - bus.alive(timeout=0.5)
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise StudyFailed(
+                f"services not up after {timeout:.0f} s: {', '.join(sorted(missing))}"
+            )
+        time.sleep(0.1)
+
+
+class Launcher:
+    """Runs one study: start, watch, stop, write."""
+
+    def __init__(
+        self,
+        spec: StudySpec,
+        study_file: Path | None,
+        runs_dir: Path,
+        console: Console | None = None,
+        verbose: bool = False,
+    ) -> None:
+        self.spec = spec
+        self.study_file = study_file
+        self.runs_dir = runs_dir
+        self.console = console or Console(stderr=True)
+        self.verbose = verbose
+        self.collector = Collector()
+
+    def run(self) -> RunResult:
+        spec = self.spec
+        run_dir = new_run_dir(self.runs_dir, spec.study.id)
+        if self.study_file is not None:
+            shutil.copy(self.study_file, run_dir / "study.toml")
+        (run_dir / "study.json").write_text(spec.model_dump_json(indent=2), encoding="utf-8")
+        robots = spec.robot_runs()
+        endpoint = free_tcp_endpoint()
+        procs = ProcessGroup(run_dir / "logs")
+        zenoh_flags = ["--connect", endpoint]
+        interrupted = False
+        bus = Bus(ZenohOptions(listen=[endpoint]), spec.study.id, "launcher", "launcher")
+        try:
+            keys = bus.keys
+            bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
+            bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
+            bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+            procs.start("sim", _python("services.sim", "--study", spec.study.id, *zenoh_flags))
+            needed = {"sim/sim"}
+            if spec.teacher is not None:
+                procs.start(
+                    "oracle",
+                    _python(
+                        "services.oracle",
+                        "--study",
+                        spec.study.id,
+                        "--spec",
+                        spec.teacher.model_dump_json(),
+                        "--seed",
+                        str(spec.study.seed),
+                        *zenoh_flags,
+                    ),
+                )
+                needed.add(f"teacher/{spec.teacher.name}")
+            _wait_alive(bus, procs, needed, STARTUP_TIMEOUT_S)
+            spec_dir = run_dir / "robots"
+            spec_dir.mkdir()
+            for robot in robots:
+                path = spec_dir / f"{robot.robot}.json"
+                path.write_text(robot.model_dump_json(indent=2), encoding="utf-8")
+                flags = ["--spec", str(path), *zenoh_flags] + (["-v"] if self.verbose else [])
+                procs.start(f"learner-{robot.robot}", _python("services.learner", *flags))
+            self._watch(procs, [r.robot for r in robots], sum(r.episodes for r in robots))
+            self._fetch_policies(bus, [r.robot for r in robots])
+        except KeyboardInterrupt:
+            interrupted = True
+            self.console.print("[yellow]interrupted: stopping the study's processes[/]")
+        except ServiceDied as exc:
+            procs.stop_all()
+            bus.close()
+            self._write(run_dir, partial=True)
+            raise StudyFailed(str(exc)) from None
+        finally:
+            procs.stop_all()
+        bus.close()
+        summary, table = self._write(run_dir, partial=interrupted)
+        return RunResult(run_dir, summary, table, interrupted)
+
+    def _watch(self, procs: ProcessGroup, robots: list[str], total: int) -> None:
+        learners = {f"learner-{r}" for r in robots}
+        columns = (
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("episodes · {task.fields[labels]} labels"),
+            TimeElapsedColumn(),
+        )
+        with Progress(*columns, console=self.console, transient=False) as bar:
+            task = bar.add_task(self.spec.study.id, total=total, labels=0)
+            while True:
+                procs.check(allowed_to_finish=learners)
+                done = self.collector.episodes_done()
+                bar.update(task, completed=done, labels=self.collector.labels_given())
+                finished = all(procs.children[name].returncode() == 0 for name in learners)
+                if finished:
+                    break
+                time.sleep(0.1)
+            deadline = time.monotonic() + DRAIN_TIMEOUT_S
+            while self.collector.episodes_done() < total and time.monotonic() < deadline:
+                time.sleep(0.05)
+            bar.update(task, completed=self.collector.episodes_done())
+        missing = total - self.collector.episodes_done()
+        if missing:
+            log.warning("%d episode summaries did not arrive", missing)
+
+    def _fetch_policies(self, bus: Bus, robots: list[str]) -> None:
+        if self.spec.teacher is None:
+            return
+        for robot in robots:
+            key = bus.keys.teacher_policy(self.spec.teacher.name, robot)
+            try:
+                self.collector.policies[robot] = bus.request(
+                    key, TeacherPolicyRequest(robot=robot), TeacherPolicy, timeout=10.0
+                )
+            except (RemoteError, RequestTimeout) as exc:
+                log.warning("no teacher policy for %s: %s", robot, exc)
+
+    def _write(
+        self, run_dir: Path, partial: bool
+    ) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
+        rows = episode_rows(self.collector)
+        write_csv(run_dir / "episodes.csv", EPISODE_FIELDS, rows)
+        write_csv(run_dir / "labels.csv", LABEL_FIELDS, label_rows(self.collector))
+        summary = summary_rows(rows)
+        write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, summary)
+        reference = None
+        if self.collector.policies:
+            reference = next(iter(self.collector.policies.values())).expected_return
+        if rows:
+            title = f"{self.spec.study.id}: {self.spec.env.id}" + (" (partial)" if partial else "")
+            plot_learning_curves(rows, run_dir / "learning_curve.png", title, reference)
+        return summary, condition_table(summary)
+
+
+def print_table(console: Console, result: RunResult) -> None:
+    table = Table(title="Results per condition", title_justify="left")
+    for column in (
+        "condition",
+        "robots",
+        "final return",
+        "episodes to teacher's path",
+        "final agreement",
+        "labels",
+        "hazards",
+    ):
+        table.add_column(column, justify="left" if column == "condition" else "right")
+    for row in result.table:
+        agreement = row["final_agreement"]
+        table.add_row(
+            str(row["condition"]),
+            str(row["robots"]),
+            f"{row['final_return']:.1f}",
+            str(row["episodes_to_teacher_path"]),
+            "n/a" if agreement is None else f"{agreement:.0%}",
+            f"{row['labels']:.0f}",
+            f"{row['hazards']:.1f}",
+        )
+    console.print(table)
+    for name in ("episodes.csv", "summary.csv", "labels.csv", "learning_curve.png"):
+        path = result.run_dir / name
+        if path.exists():
+            console.print(f"  {name:<20} {path}")
+
+
+def run_study_file(path: Path, runs_dir: Path, verbose: bool = False) -> RunResult:
+    spec = load_study(path)
+    return Launcher(spec, path, runs_dir, verbose=verbose).run()

@@ -1,0 +1,260 @@
+"""A study's results: collected from the bus while it runs, then written to the run folder.
+
+Files written:
+- ``episodes.csv``: one row per robot and episode (return, steps, hazards, labels, agreement with
+  the teacher's policy, whether the greedy policy follows the teacher's path);
+- ``labels.csv``: every label a teacher gave, once each (by label id);
+- ``summary.csv``: one row per robot (final return, episodes to reach the teacher's path, ...);
+- ``learning_curve.png``: return per episode, mean over each condition's robots, with a band.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import threading
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from schemas.messages import EpisodeSummary, FeedbackLabel, RobotStatus, TeacherPolicy
+
+FINAL_SHARE = 0.1
+"""Final return = mean return over this last share of the episodes (at least one)."""
+
+EPISODE_FIELDS = [
+    "robot",
+    "condition",
+    "episode",
+    "return",
+    "steps",
+    "total_steps",
+    "hazards",
+    "terminated",
+    "queries",
+    "labels_positive",
+    "labels_negative",
+    "model_labels",
+    "attention_requests",
+    "agreement",
+    "on_teacher_path",
+    "wall_time_s",
+]
+LABEL_FIELDS = ["robot", "teacher", "label_id", "query_id", "state", "action", "label", "sent_at"]
+SUMMARY_FIELDS = [
+    "robot",
+    "condition",
+    "episodes",
+    "final_return",
+    "mean_return",
+    "episodes_to_teacher_path",
+    "final_agreement",
+    "labels",
+    "queries",
+    "hazards",
+    "steps",
+]
+
+
+@dataclass
+class Collector:
+    """Everything the launcher hears of a study's robots and teachers."""
+
+    episodes: dict[str, dict[int, EpisodeSummary]] = field(
+        default_factory=lambda: defaultdict(dict)
+    )
+    labels: dict[str, FeedbackLabel] = field(default_factory=dict)
+    status: dict[str, RobotStatus] = field(default_factory=dict)
+    policies: dict[str, TeacherPolicy] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_episode(self, msg: EpisodeSummary, _key: str) -> None:
+        with self._lock:
+            self.episodes[msg.robot][msg.episode] = msg
+
+    def on_label(self, msg: FeedbackLabel, _key: str) -> None:
+        with self._lock:
+            self.labels.setdefault(msg.label_id, msg)
+
+    def on_status(self, msg: RobotStatus, _key: str) -> None:
+        with self._lock:
+            self.status[msg.robot] = msg
+
+    def episodes_done(self) -> int:
+        with self._lock:
+            return sum(len(e) for e in self.episodes.values())
+
+    def labels_given(self) -> int:
+        with self._lock:
+            return sum(1 for lab in self.labels.values() if lab.label is not None)
+
+    def robot_episodes(self, robot: str) -> list[EpisodeSummary]:
+        with self._lock:
+            return [self.episodes[robot][k] for k in sorted(self.episodes[robot])]
+
+
+def _approved_sets(policy: TeacherPolicy) -> list[set[int]]:
+    return [set(actions) for actions in policy.approved]
+
+
+def agreement(greedy: list[int], policy: TeacherPolicy, approved: list[set[int]]) -> float:
+    """Share of the teacher's relevant states where the greedy action is one it approves."""
+    states = policy.relevant_states
+    if not states:
+        return 1.0
+    return sum(greedy[s] in approved[s] for s in states) / len(states)
+
+
+def on_path(greedy: list[int], policy: TeacherPolicy, approved: list[set[int]]) -> bool:
+    """Whether the greedy action is approved in every non-final state of the teacher's path."""
+    return all(greedy[s] in approved[s] for s in policy.path[:-1])
+
+
+def episodes_to_path(flags: list[bool]) -> int | None:
+    """Episodes until the greedy policy follows the teacher's path and keeps to it to the end
+    (1-based count), or None if it does not end on it."""
+    if not flags or not flags[-1]:
+        return None
+    first = len(flags)
+    while first > 0 and flags[first - 1]:
+        first -= 1
+    return first + 1
+
+
+def episode_rows(collector: Collector) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for robot in sorted(collector.episodes):
+        policy = collector.policies.get(robot)
+        approved = _approved_sets(policy) if policy else []
+        for ep in collector.robot_episodes(robot):
+            row = ep.model_dump(by_alias=True, include=set(EPISODE_FIELDS) | {"return_"})
+            row["agreement"] = row["on_teacher_path"] = ""
+            if policy is not None and ep.greedy_policy is not None:
+                row["agreement"] = round(agreement(ep.greedy_policy, policy, approved), 4)
+                row["on_teacher_path"] = on_path(ep.greedy_policy, policy, approved)
+            rows.append(row)
+    return rows
+
+
+def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        by_robot[row["robot"]].append(row)
+    out = []
+    for robot, eps in by_robot.items():
+        returns = [float(r["return"]) for r in eps]
+        tail = max(1, math.ceil(len(eps) * FINAL_SHARE))
+        flags = [r["on_teacher_path"] is True for r in eps]
+        has_policy = eps[-1]["agreement"] != ""
+        out.append(
+            {
+                "robot": robot,
+                "condition": eps[0]["condition"],
+                "episodes": len(eps),
+                "final_return": round(float(np.mean(returns[-tail:])), 3),
+                "mean_return": round(float(np.mean(returns)), 3),
+                "episodes_to_teacher_path": episodes_to_path(flags) if has_policy else "",
+                "final_agreement": eps[-1]["agreement"],
+                "labels": sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in eps),
+                "queries": sum(int(r["queries"]) for r in eps),
+                "hazards": sum(int(r["hazards"]) for r in eps),
+                "steps": sum(int(r["steps"]) for r in eps),
+            }
+        )
+    return out
+
+
+def write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def label_rows(collector: Collector) -> list[dict[str, Any]]:
+    labels = sorted(collector.labels.values(), key=lambda lab: lab.sent_at)
+    return [lab.model_dump(include=set(LABEL_FIELDS)) for lab in labels]
+
+
+def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per condition: robots, mean final return, episodes to the teacher's path, labels."""
+    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in summary:
+        groups[row["condition"]].append(row)
+    table = []
+    for condition, robots in groups.items():
+        reached = [r["episodes_to_teacher_path"] for r in robots]
+        numeric = [int(x) for x in reached if x not in ("", None)]
+        table.append(
+            {
+                "condition": condition,
+                "robots": len(robots),
+                "final_return": float(np.mean([r["final_return"] for r in robots])),
+                "episodes_to_teacher_path": _reached(numeric, len(robots))
+                if robots[0]["episodes_to_teacher_path"] != ""
+                else "n/a",
+                "final_agreement": (
+                    float(np.mean([float(r["final_agreement"]) for r in robots]))
+                    if robots[0]["final_agreement"] != ""
+                    else None
+                ),
+                "labels": float(np.mean([r["labels"] for r in robots])),
+                "hazards": float(np.mean([r["hazards"] for r in robots])),
+            }
+        )
+    return table
+
+
+def _reached(episodes: list[int], robots: int) -> str:
+    if not episodes:
+        return f"never (0/{robots})"
+    return f"{np.median(episodes):.0f} ({len(episodes)}/{robots})"
+
+
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average (shorter at the start)."""
+    if window <= 1:
+        return values
+    cumsum = np.cumsum(np.insert(values, 0, 0.0))
+    out = np.empty_like(values)
+    for i in range(len(values)):
+        lo = max(0, i + 1 - window)
+        out[i] = (cumsum[i + 1] - cumsum[lo]) / (i + 1 - lo)
+    return out
+
+
+def plot_learning_curves(
+    rows: list[dict[str, Any]], path: Path, title: str, reference: float | None = None
+) -> None:
+    """Return per episode, mean over each condition's robots, a band of ±1 std across robots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        curves[row["condition"]][row["robot"]].append(float(row["return"]))
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+    for condition, robots in sorted(curves.items()):
+        length = min(len(r) for r in robots.values())
+        data = np.array([r[:length] for r in robots.values()])
+        window = max(1, length // 25)
+        smoothed = np.array([smooth(r, window) for r in data])
+        mean, std = smoothed.mean(axis=0), smoothed.std(axis=0)
+        x = np.arange(1, length + 1)
+        (line,) = ax.plot(x, mean, label=f"{condition} ({len(robots)} robots)")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    if reference is not None:
+        ax.axhline(reference, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return (moving average)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,117 @@
+"""Key expressions of the bus, built in one place.
+
+Every key starts with ``amps/<study>/`` and then names the role that publishes (or answers)
+under it,
+so that access control can be written per role:
+
+- ``sim/<robot>/<op>``: queryables the simulator answers (describe, reset, step, render, model);
+- ``robot/<robot>/...``: what the robot's learner publishes (step events, episodes, queries,
+  attention requests and releases, status);
+- ``teacher/<teacher>/...``: what a teacher publishes (labels and grants addressed to a robot,
+  its status) and, for the oracle, its policy for evaluation;
+- ``alive/<role>/<name>``: liveliness tokens, one per running service;
+- ``errors/<service>``: rejected payloads and failures a service reports.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""Study, robot and teacher ids: they become key segments, so no '/', '*', '$', '#' or '?'."""
+
+SimOp = Literal["describe", "reset", "step", "render", "model"]
+SIM_OPS: tuple[SimOp, ...] = ("describe", "reset", "step", "render", "model")
+
+
+class InvalidIdError(ValueError):
+    """An id that cannot be used as a key segment."""
+
+
+def check_id(value: str, what: str = "id") -> str:
+    """Return `value` if it is a valid id, else raise InvalidIdError saying what is allowed."""
+    if not ID_PATTERN.match(value):
+        raise InvalidIdError(
+            f"{what} {value!r} is not valid: use 1-64 letters, digits, '_', '-' or '.', "
+            "starting with a letter or digit"
+        )
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """All key expressions of one study."""
+
+    study: str
+
+    def __post_init__(self) -> None:
+        check_id(self.study, "study id")
+
+    @property
+    def root(self) -> str:
+        return f"amps/{self.study}"
+
+    @property
+    def everything(self) -> str:
+        """Every key of the study (for the recorder and the launcher)."""
+        return f"{self.root}/**"
+
+    # -- simulator --------------------------------------------------------------------------
+    def sim(self, robot: str, op: SimOp) -> str:
+        return f"{self.root}/sim/{robot}/{op}"
+
+    def sim_all(self, op: SimOp) -> str:
+        """What the simulator declares: one queryable per op for every robot."""
+        return f"{self.root}/sim/*/{op}"
+
+    # -- robot (learner) --------------------------------------------------------------------
+    def robot(self, robot: str, topic: str) -> str:
+        return f"{self.root}/robot/{robot}/{topic}"
+
+    def step_event(self, robot: str = "*") -> str:
+        return self.robot(robot, "step")
+
+    def episode(self, robot: str = "*") -> str:
+        return self.robot(robot, "episode")
+
+    def robot_status(self, robot: str = "*") -> str:
+        return self.robot(robot, "status")
+
+    def query(self, robot: str = "*") -> str:
+        return self.robot(robot, "query")
+
+    def attention_request(self, robot: str = "*") -> str:
+        return self.robot(robot, "attention/request")
+
+    def attention_release(self, robot: str = "*") -> str:
+        return self.robot(robot, "attention/release")
+
+    # -- teacher ----------------------------------------------------------------------------
+    def teacher(self, teacher: str, topic: str) -> str:
+        return f"{self.root}/teacher/{teacher}/{topic}"
+
+    def label(self, teacher: str = "*", robot: str = "*") -> str:
+        return self.teacher(teacher, f"label/{robot}")
+
+    def grant(self, teacher: str = "*", robot: str = "*") -> str:
+        return self.teacher(teacher, f"grant/{robot}")
+
+    def teacher_status(self, teacher: str = "*") -> str:
+        return self.teacher(teacher, "status")
+
+    def teacher_policy(self, teacher: str = "*", robot: str = "*") -> str:
+        return self.teacher(teacher, f"policy/{robot}")
+
+    # -- service plumbing -------------------------------------------------------------------
+    def alive(self, role: str = "*", name: str = "*") -> str:
+        return f"{self.root}/alive/{role}/{name}"
+
+    def errors(self, service: str = "*") -> str:
+        return f"{self.root}/errors/{service}"
+
+
+def segment(key: str, index: int) -> str:
+    """The `index`-th '/'-separated segment of a concrete key (negative counts from the end)."""
+    return key.split("/")[index]

@@ -1,0 +1,495 @@
+"""Every message the services exchange: the wire contract.
+
+Each message is a pydantic model encoded as JSON. It carries the protocol version and a ``type``
+tag, so any payload can be decoded without knowing its key (see `schemas.codec`). Field
+docstrings are the protocol reference: `docs/protocol.md` is generated from them.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.version import PROTOCOL_VERSION
+
+RobotId = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+StateId = Annotated[int, Field(ge=0)]
+ActionId = Annotated[int, Field(ge=0)]
+
+
+def new_id() -> str:
+    """A fresh unique id for a query, label or request."""
+    return uuid.uuid4().hex
+
+
+class Message(BaseModel):
+    """Fields every message has."""
+
+    model_config = ConfigDict(
+        extra="ignore", frozen=True, use_attribute_docstrings=True, allow_inf_nan=False
+    )
+
+    must_arrive: ClassVar[bool] = True
+    """Published with congestion control BLOCK (never dropped) when true."""
+
+    protocol: str = PROTOCOL_VERSION
+    """Protocol version of the sender, "major.minor"."""
+    sent_at: float = Field(default_factory=time.time)
+    """Sender's wall clock when the message was made, seconds since the Unix epoch."""
+
+
+# ------------------------------------------------------------------------------------------
+# Environment: requests the learner sends to the simulator, and the replies.
+# ------------------------------------------------------------------------------------------
+
+
+class EnvDescribeRequest(Message):
+    """Asks the simulator to create (or look up) the robot's environment and describe it."""
+
+    type: Literal["env.describe.request"] = "env.describe.request"
+    robot: RobotId
+    """The robot whose environment this is."""
+    env_id: str
+    """Gymnasium id of the environment, e.g. "amps/CautiousGrid-v0" or "CliffWalking-v1"."""
+    env_kwargs: dict[str, Any] = Field(default_factory=dict)
+    """Keyword arguments passed to the environment's constructor."""
+    seed: int | None = None
+    """Seed of the environment's random number generator."""
+
+
+class EnvDescription(Message):
+    """What a learner needs to know of its environment."""
+
+    type: Literal["env.description"] = "env.description"
+    robot: RobotId
+    """The robot whose environment this is."""
+    env_id: str
+    """Gymnasium id of the environment."""
+    n_states: int = Field(ge=1)
+    """Number of discrete states; states are 0 .. n_states-1."""
+    n_actions: int = Field(ge=1)
+    """Number of discrete actions; actions are 0 .. n_actions-1."""
+    action_names: list[str]
+    """A short name per action, for consoles and logs."""
+    feature_names: list[str]
+    """Names of the state features f_s, in order."""
+    features: list[list[float]] | None = None
+    """f_s for every state (n_states rows), when the states can be listed; else null."""
+    states_listable: bool
+    """Whether every state id is known in advance (all grid worlds)."""
+    start_states: list[StateId]
+    """States an episode can start in."""
+    max_episode_steps: int | None = None
+    """Steps after which an episode is truncated, if the environment has a limit."""
+
+
+class EnvResetRequest(Message):
+    """Starts a new episode of the robot's environment."""
+
+    type: Literal["env.reset.request"] = "env.reset.request"
+    robot: RobotId
+    """The robot whose environment to reset."""
+    seed: int | None = None
+    """Reseeds the environment when given."""
+
+
+class EnvResetReply(Message):
+    """The first state of the new episode."""
+
+    type: Literal["env.reset.reply"] = "env.reset.reply"
+    robot: RobotId
+    """The robot whose environment was reset."""
+    state: StateId
+    """The state the episode starts in."""
+
+
+class EnvStepRequest(Message):
+    """Carries out one action in the robot's environment."""
+
+    type: Literal["env.step.request"] = "env.step.request"
+    robot: RobotId
+    """The robot acting."""
+    action: int
+    """The action, 0 .. n_actions-1 (a value out of range gets an error reply)."""
+
+
+class EnvStepReply(Message):
+    """The outcome of one action."""
+
+    type: Literal["env.step.reply"] = "env.step.reply"
+    robot: RobotId
+    """The robot that acted."""
+    state: StateId
+    """The state after the action."""
+    reward: float
+    """The environment's reward for the action."""
+    terminated: bool
+    """The episode ended in a terminal state (goal, pit)."""
+    truncated: bool
+    """The episode was cut short by the step limit."""
+    hazard: bool = False
+    """The action caused a hazardous event (a cliff fall, a pit, a block knocked off)."""
+
+
+class EnvRenderRequest(Message):
+    """Asks for a picture of the robot's environment."""
+
+    type: Literal["env.render.request"] = "env.render.request"
+    robot: RobotId
+    """The robot whose environment to draw."""
+    state: StateId | None = None
+    """Draw this state instead of the current one, where the environment allows it."""
+
+
+class EnvRender(Message):
+    """A drawing of the environment."""
+
+    type: Literal["env.render"] = "env.render"
+    robot: RobotId
+    """The robot whose environment this is."""
+    state: StateId | None
+    """The state drawn."""
+    text: str
+    """A text drawing (grid worlds draw themselves as text)."""
+    image_png_base64: str | None = None
+    """A PNG image, base64-encoded, where the simulator renders images; else null."""
+
+
+class EnvModelRequest(Message):
+    """Asks for the true transition model of the robot's environment (for the oracle)."""
+
+    type: Literal["env.model.request"] = "env.model.request"
+    robot: RobotId
+    """The robot whose environment's model is wanted."""
+
+
+class EnvModel(Message):
+    """The true model, sparse: entry k of each list describes one (s, a, s') with P > 0."""
+
+    type: Literal["env.model"] = "env.model"
+    robot: RobotId
+    """The robot whose environment this is."""
+    n_states: int = Field(ge=1)
+    """Number of states."""
+    n_actions: int = Field(ge=1)
+    """Number of actions."""
+    state: list[int]
+    """s of each transition."""
+    action: list[int]
+    """a of each transition."""
+    prob: list[float]
+    """P(s' | s, a) of each transition."""
+    next_state: list[int]
+    """s' of each transition."""
+    reward: list[float]
+    """Reward of each transition."""
+    terminated: list[bool]
+    """Whether s' ends the episode."""
+    hazard: list[bool]
+    """Whether the transition is a hazardous event."""
+    start_states: list[int]
+    """States an episode can start in."""
+
+
+# ------------------------------------------------------------------------------------------
+# Learner: what a robot publishes about itself.
+# ------------------------------------------------------------------------------------------
+
+
+class StepEvent(Message):
+    """One action of a robot, as it happened (telemetry: may be dropped under load)."""
+
+    must_arrive: ClassVar[bool] = False
+
+    type: Literal["robot.step"] = "robot.step"
+    robot: RobotId
+    """The robot."""
+    episode: int = Field(ge=0)
+    """Episode number, from 0."""
+    step: int = Field(ge=0)
+    """Step within the episode, from 0."""
+    total_steps: int = Field(ge=0)
+    """Actions the robot has taken in the whole run, this one included."""
+    state: StateId
+    """The state the action was taken in."""
+    action: ActionId
+    """The action taken."""
+    reward: float
+    """The reward received."""
+    next_state: StateId
+    """The state reached."""
+    terminated: bool
+    """The episode ended in a terminal state."""
+    truncated: bool
+    """The episode was cut by the step limit."""
+    hazard: bool = False
+    """The action caused a hazardous event."""
+
+
+class EpisodeSummary(Message):
+    """The result of one finished episode of a robot."""
+
+    type: Literal["robot.episode"] = "robot.episode"
+    robot: RobotId
+    """The robot."""
+    condition: str
+    """The learning condition the robot runs (q_learning, policy_shaping, ...)."""
+    episode: int = Field(ge=0)
+    """Episode number, from 0."""
+    episodes_total: int = Field(ge=1)
+    """Episodes the robot will run in all."""
+    return_: float = Field(alias="return")
+    """Sum of the environment's rewards in the episode."""
+    steps: int = Field(ge=0)
+    """Actions taken in the episode."""
+    total_steps: int = Field(ge=0)
+    """Actions taken in the run so far."""
+    hazards: int = Field(ge=0)
+    """Hazardous events in the episode."""
+    terminated: bool
+    """The episode ended in a terminal state (rather than by the step limit)."""
+    queries: int = Field(ge=0)
+    """Feedback queries the robot sent in the episode."""
+    labels_positive: int = Field(ge=0)
+    """Positive labels from the teacher received in the episode."""
+    labels_negative: int = Field(ge=0)
+    """Negative labels from the teacher received in the episode."""
+    model_labels: int = Field(default=0, ge=0)
+    """Labels the feedback model gave in the teacher's place in the episode."""
+    attention_requests: int = Field(default=0, ge=0)
+    """Attention requests the robot made in the episode."""
+    greedy_policy: list[int] | None = None
+    """The greedy shaped action in every state after the episode (listable states only)."""
+    wall_time_s: float = Field(ge=0)
+    """Wall-clock duration of the episode."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+
+RobotPhase = Literal["starting", "running", "done", "failed"]
+
+
+class RobotStatus(Message):
+    """A robot's life cycle: published on start, at the end and on failure."""
+
+    type: Literal["robot.status"] = "robot.status"
+    robot: RobotId
+    """The robot."""
+    phase: RobotPhase
+    """starting, running, done or failed."""
+    episodes_done: int = Field(ge=0)
+    """Episodes finished so far."""
+    episodes_total: int = Field(ge=0)
+    """Episodes the robot will run in all."""
+    detail: str = ""
+    """Why it failed, or other news."""
+
+
+# ------------------------------------------------------------------------------------------
+# Teaching: queries, labels, attention.
+# ------------------------------------------------------------------------------------------
+
+
+class FeedbackQuery(Message):
+    """A robot asks its teacher to judge one action it took (or proposes) in a state."""
+
+    type: Literal["feedback.query"] = "feedback.query"
+    query_id: str = Field(default_factory=new_id)
+    """Unique id; the label that answers it names it."""
+    robot: RobotId
+    """The robot asking."""
+    episode: int = Field(ge=0)
+    """The robot's episode."""
+    step: int = Field(ge=0)
+    """The robot's step within the episode."""
+    total_steps: int = Field(ge=0)
+    """Actions the robot has taken in the run (the robot's clock)."""
+    state: StateId
+    """The state."""
+    action: ActionId
+    """The action to judge."""
+    action_name: str = ""
+    """The action's name, for a human teacher."""
+    request_id: str | None = None
+    """The attention request this query belongs to, if any."""
+
+
+FeedbackValue = Literal[1, -1]
+
+
+class FeedbackLabel(Message):
+    """A teacher's judgement of one (state, action): good (+1), bad (-1), or no answer."""
+
+    type: Literal["feedback.label"] = "feedback.label"
+    label_id: str = Field(default_factory=new_id)
+    """Unique id of this label: a label received twice is counted once."""
+    query_id: str | None = None
+    """The query answered, if the label answers one (a watching teacher may label unasked)."""
+    robot: RobotId
+    """The robot the label is for."""
+    teacher: str
+    """The teacher who gave it."""
+    state: StateId
+    """The state judged."""
+    action: ActionId
+    """The action judged."""
+    label: FeedbackValue | None
+    """+1 good, -1 bad, null when the teacher saw the query and chose not to answer."""
+    delay_actions: int = Field(default=0, ge=0)
+    """The teacher's response delay in the robot's actions: the learner applies the label this
+    many of its actions after the query (the oracle's simulated delay; 0 for a person)."""
+
+
+class AttentionRequest(Message):
+    """A robot asks a teacher for attention on `n_states` states."""
+
+    type: Literal["attention.request"] = "attention.request"
+    request_id: str = Field(default_factory=new_id)
+    """Unique id of the request."""
+    robot: RobotId
+    """The robot asking."""
+    n_states: int = Field(ge=1)
+    """How many states the robot will ask about once granted."""
+    confidence: float = Field(ge=0.0, le=1.0)
+    """The feedback model's lowest confidence, which made the robot ask."""
+    total_steps: int = Field(ge=0)
+    """The robot's clock when it asked."""
+    wait_s: float = Field(gt=0)
+    """How long the robot will wait for a grant before it gives up and goes on learning."""
+
+
+class AttentionGrant(Message):
+    """A teacher attends to a robot's request."""
+
+    type: Literal["attention.grant"] = "attention.grant"
+    request_id: str
+    """The request granted."""
+    robot: RobotId
+    """The robot granted."""
+    teacher: str
+    """The teacher attending."""
+
+
+ReleaseReason = Literal["done", "expired", "skipped", "cancelled"]
+
+
+class AttentionRelease(Message):
+    """The end of a request: answered, expired (the robot stopped waiting), skipped or cancelled."""
+
+    type: Literal["attention.release"] = "attention.release"
+    request_id: str
+    """The request ended."""
+    robot: RobotId
+    """The robot that asked."""
+    by: str
+    """Who ended it: the robot's id or the teacher's name."""
+    reason: ReleaseReason
+    """done, expired, skipped or cancelled."""
+
+
+class TeacherStatus(Message):
+    """A teacher's presence, published on every change and periodically."""
+
+    type: Literal["teacher.status"] = "teacher.status"
+    teacher: str
+    """The teacher."""
+    present: bool
+    """Whether the teacher is attending (present) or away."""
+    serving: str | None = None
+    """The robot being served, if any."""
+    queue_length: int = Field(default=0, ge=0)
+    """Requests and queries waiting for this teacher."""
+
+
+class TeacherPolicyRequest(Message):
+    """Asks the oracle for its teacher policy for a robot's environment (for evaluation)."""
+
+    type: Literal["teacher.policy.request"] = "teacher.policy.request"
+    robot: RobotId
+    """The robot whose environment the policy is for."""
+
+
+class TeacherPolicy(Message):
+    """The oracle's teacher policy: the actions it approves, and its path from the start."""
+
+    type: Literal["teacher.policy"] = "teacher.policy"
+    robot: RobotId
+    """The robot whose environment this is."""
+    teacher: str
+    """The oracle's name."""
+    kind: str
+    """optimal or cautious."""
+    approved: list[list[int]]
+    """For every state, the actions the teacher approves."""
+    path: list[int]
+    """The states the teacher's policy visits from the start state."""
+    relevant_states: list[int]
+    """Reachable non-terminal states, over which agreement is measured."""
+    expected_return: float
+    """The teacher policy's expected return from the start (for normalising returns)."""
+
+
+# ------------------------------------------------------------------------------------------
+# Errors.
+# ------------------------------------------------------------------------------------------
+
+ErrorCode = Literal[
+    "bad_request", "unknown_robot", "invalid_action", "not_started", "version", "internal"
+]
+
+
+class ErrorReply(Message):
+    """The reply to a request that could not be carried out."""
+
+    type: Literal["error"] = "error"
+    code: ErrorCode
+    """What kind of failure: bad_request, unknown_robot, invalid_action, not_started, version,
+    internal."""
+    message: str
+    """What went wrong and what to do, for a person."""
+
+
+class RejectedPayload(Message):
+    """A service dropped a payload it could not decode; published on the errors key."""
+
+    must_arrive: ClassVar[bool] = False
+
+    type: Literal["error.rejected"] = "error.rejected"
+    service: str
+    """The service that dropped it."""
+    key: str
+    """The key the payload arrived on."""
+    reason: str
+    """Why it was rejected."""
+    rejected_total: int = Field(ge=1)
+    """Payloads this service has rejected so far."""
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    EnvDescribeRequest,
+    EnvDescription,
+    EnvResetRequest,
+    EnvResetReply,
+    EnvStepRequest,
+    EnvStepReply,
+    EnvRenderRequest,
+    EnvRender,
+    EnvModelRequest,
+    EnvModel,
+    StepEvent,
+    EpisodeSummary,
+    RobotStatus,
+    FeedbackQuery,
+    FeedbackLabel,
+    AttentionRequest,
+    AttentionGrant,
+    AttentionRelease,
+    TeacherStatus,
+    TeacherPolicyRequest,
+    TeacherPolicy,
+    ErrorReply,
+    RejectedPayload,
+)

@@ -1,0 +1,219 @@
+"""Study files: what a study runs, as data. `amps run STUDY.toml` reads one.
+
+A study names an environment, a teacher, learner parameters and groups of robots, each group a
+condition run by `count` robots (one seed each). `StudySpec.robot_runs()` expands it into one
+`RobotRun` per learner process; the launcher hands each learner its `RobotRun` as JSON.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from schemas.keys import check_id
+
+Condition = Literal["q_learning", "policy_shaping"]
+"""q_learning: no teacher at all. policy_shaping: the teacher judges every action."""
+
+CONDITIONS_WITH_TEACHER: frozenset[str] = frozenset({"policy_shaping"})
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+
+class StudyFileError(ValueError):
+    """A study file that cannot be read or does not validate; the message names file and field."""
+
+
+class StudyMeta(Strict):
+    id: str
+    """The study's id: it becomes part of every key on the bus and the run folder's name."""
+    seed: int = 0
+    """Base seed: robot i of the study is seeded with seed + i."""
+    episodes: int = Field(default=200, ge=1)
+    """Episodes each robot runs, unless its group says otherwise."""
+    description: str = ""
+    """A line for people reading the results."""
+
+    @field_validator("id")
+    @classmethod
+    def _valid_id(cls, value: str) -> str:
+        return check_id(value, "study id")
+
+
+class EnvSpec(Strict):
+    id: str = "amps/CautiousGrid-v0"
+    """Gymnasium id of the environment."""
+    kwargs: dict[str, Any] = Field(default_factory=dict)
+    """Keyword arguments for the environment's constructor."""
+
+
+class LearnerParams(Strict):
+    alpha: float = Field(default=0.5, gt=0.0, le=1.0)
+    """Q-learning step size α."""
+    gamma: float = Field(default=0.95, ge=0.0, le=1.0)
+    """Discount factor γ."""
+    tau: float = Field(default=0.5, gt=0.0)
+    """Boltzmann temperature τ: Pr_q(a) ∝ exp(Q(s,a)/τ)."""
+    q_init: float = 0.0
+    """Initial Q-values."""
+    consistency: float = Field(default=0.9, gt=0.0, lt=1.0)
+    """C, the assumed consistency of the teacher's feedback, strictly between 0 and 1."""
+    shaping_form: Literal["per_action", "single_optimal"] = "per_action"
+    """per_action: Pr_c(a) = C^Δ/(C^Δ+(1-C)^Δ) per action (the paper's form). single_optimal:
+    Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
+    label_timeout_s: float = Field(default=5.0, gt=0.0)
+    """How long the robot waits for the teacher's answer to a query before it goes on."""
+
+
+class TeacherSpec(Strict):
+    kind: Literal["oracle"] = "oracle"
+    """Who teaches: the headless oracle."""
+    name: str = "oracle"
+    """The teacher's name on the bus."""
+    policy: Literal["optimal", "cautious"] = "cautious"
+    """The teacher's own policy: optimal by value iteration, or cautious (avoids risky states)."""
+    consistency: float = Field(default=1.0, ge=0.0, le=1.0)
+    """C_T: probability that a label is correct."""
+    likelihood: float = Field(default=1.0, ge=0.0, le=1.0)
+    """L_T: probability that the teacher answers a query at all."""
+    delay_actions: int = Field(default=0, ge=0)
+    """Response delay, in the robot's actions."""
+    delay_s: float = Field(default=0.0, ge=0.0)
+    """Extra wall-clock delay before each answer (to mimic a person's pace)."""
+    risk_penalty: float = Field(default=20.0, ge=0.0)
+    """The cautious teacher's extra cost for entering a risky state."""
+    gamma: float = Field(default=0.99, gt=0.0, le=1.0)
+    """Discount of the teacher's value iteration."""
+
+    @field_validator("name")
+    @classmethod
+    def _valid_name(cls, value: str) -> str:
+        return check_id(value, "teacher name")
+
+
+class RobotGroup(Strict):
+    condition: Condition
+    """The learning condition of this group's robots."""
+    count: int = Field(default=1, ge=1, le=256)
+    """How many robots (seeds) run this condition."""
+    id: str | None = None
+    """Prefix of the robots' ids (default: the condition); robots are PREFIX-0, PREFIX-1, ..."""
+    episodes: int | None = Field(default=None, ge=1)
+    """Episodes for this group, overriding the study's."""
+    env: EnvSpec | None = None
+    """An environment for this group, overriding the study's."""
+    learner: dict[str, Any] = Field(default_factory=dict)
+    """Learner parameters for this group, overriding the study's one by one."""
+
+    @field_validator("id")
+    @classmethod
+    def _valid_prefix(cls, value: str | None) -> str | None:
+        return None if value is None else check_id(value, "robot id prefix")
+
+
+class RobotRun(Strict):
+    """Everything one learner process needs to run one robot."""
+
+    study: str
+    """The study id."""
+    robot: str
+    """The robot's id."""
+    condition: Condition
+    """The learning condition."""
+    env: EnvSpec
+    """The environment."""
+    learner: LearnerParams
+    """Learner parameters."""
+    episodes: int = Field(ge=1)
+    """Episodes to run."""
+    seed: int
+    """The robot's seed (agent and environment)."""
+    teacher: str | None
+    """The teacher's name, when the condition uses one."""
+
+
+class StudySpec(Strict):
+    study: StudyMeta
+    """Id, seed and length of the study."""
+    env: EnvSpec = EnvSpec()
+    """The environment every robot runs, unless its group overrides it."""
+    teacher: TeacherSpec | None = None
+    """The teacher; required when a group's condition uses one."""
+    learner: LearnerParams = LearnerParams()
+    """Learner parameters of every robot, unless its group overrides some."""
+    robots: list[RobotGroup] = Field(min_length=1)
+    """Groups of robots, one condition each."""
+
+    @model_validator(mode="after")
+    def _check(self) -> StudySpec:
+        needs_teacher = [g.condition for g in self.robots if g.condition in CONDITIONS_WITH_TEACHER]
+        if needs_teacher and self.teacher is None:
+            raise ValueError(
+                f"condition {needs_teacher[0]!r} needs a teacher: add a [teacher] table"
+            )
+        ids = [run.robot for run in self.robot_runs()]
+        dupes = sorted({i for i in ids if ids.count(i) > 1})
+        if dupes:
+            raise ValueError(f"robot ids repeat: {', '.join(dupes)}; give the groups an id")
+        return self
+
+    def robot_runs(self) -> list[RobotRun]:
+        runs: list[RobotRun] = []
+        for group in self.robots:
+            params = self.learner.model_copy(update=group.learner)
+            learner = LearnerParams.model_validate(params.model_dump())
+            prefix = group.id or group.condition.replace("_", "-")
+            for i in range(group.count):
+                runs.append(
+                    RobotRun(
+                        study=self.study.id,
+                        robot=check_id(f"{prefix}-{i}", "robot id"),
+                        condition=group.condition,
+                        env=group.env or self.env,
+                        learner=learner,
+                        episodes=group.episodes or self.study.episodes,
+                        seed=self.study.seed + len(runs),
+                        teacher=self.teacher.name
+                        if self.teacher and group.condition in CONDITIONS_WITH_TEACHER
+                        else None,
+                    )
+                )
+        return runs
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    lines = [f"{source}: {exc.error_count()} problem(s):"]
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field (check its spelling and the documented fields)"
+        lines.append(f"  {where}: {msg}")
+    return "\n".join(lines)
+
+
+def load_study(path: Path) -> StudySpec:
+    """Read and validate a study file; StudyFileError names the file and every bad field."""
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StudyFileError(f"{path}: no such study file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StudyFileError(f"{path}: cannot read it: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyFileError(f"{path}: not valid TOML: {exc}") from None
+    return parse_study(raw, str(path))
+
+
+def parse_study(raw: dict[str, Any], source: str = "study") -> StudySpec:
+    try:
+        return StudySpec.model_validate(raw)
+    except ValidationError as exc:
+        raise StudyFileError(format_validation_error(exc, source)) from None
+    except ValueError as exc:  # an invalid id raised while expanding groups
+        raise StudyFileError(f"{source}: {exc}") from None

@@ -1,0 +1,245 @@
+"""A Zenoh session that speaks the project's messages.
+
+`Bus` publishes, subscribes, answers and sends queries in terms of `schemas` messages. A payload
+that fails to decode is logged with its key and reason, counted, reported on the study's errors
+key, and dropped: a service never dies of bad input.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import zenoh
+
+from schemas import DecodeError, Keys, Message, ProtocolVersionError, decode, decode_any, encode
+from schemas.messages import ErrorReply, RejectedPayload
+from services.bus.config import ZenohOptions, zenoh_config
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+R = TypeVar("R", bound=Message)
+
+LOG_FIRST_REJECTS = 20
+"""Rejected payloads logged one by one; after these, one line per hundred."""
+
+
+class RemoteError(RuntimeError):
+    """The peer answered a request with an error reply."""
+
+    def __init__(self, reply: ErrorReply, key: str) -> None:
+        super().__init__(f"{key}: {reply.code}: {reply.message}")
+        self.reply = reply
+        self.code = reply.code
+        self.key = key
+
+
+class RequestTimeout(TimeoutError):
+    """No peer answered a request in time."""
+
+
+class Bus:
+    """One service's Zenoh session: typed publish/subscribe/query, liveliness, rejects counted."""
+
+    def __init__(
+        self,
+        options: ZenohOptions | zenoh.Config,
+        study: str,
+        role: str,
+        name: str,
+    ) -> None:
+        conf = options if isinstance(options, zenoh.Config) else zenoh_config(options)
+        self.keys = Keys(study)
+        self.role = role
+        self.name = name
+        self.session = zenoh.open(conf)
+        self.rejected: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
+        self._entities: list[Any] = []
+        self._token = self.session.liveliness().declare_token(self.keys.alive(role, name))
+
+    # -- lifecycle --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare everything and close the session (publications sent so far are flushed)."""
+        with contextlib.suppress(zenoh.ZError):
+            self._token.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    # -- rejects ----------------------------------------------------------------------------
+    def reject(self, key: str, reason: str) -> None:
+        """Count, log and report a payload this service could not use."""
+        with self._lock:
+            self.rejected[key] += 1
+            total = sum(self.rejected.values())
+        if total <= LOG_FIRST_REJECTS or total % 100 == 0:
+            log.warning("rejected payload on %s: %s (%d rejected so far)", key, reason, total)
+        report = RejectedPayload(
+            service=f"{self.role}/{self.name}", key=key, reason=reason[:500], rejected_total=total
+        )
+        try:
+            self.publish(self.keys.errors(self.name), report)
+        except zenoh.ZError:
+            log.debug("could not publish the reject report", exc_info=True)
+
+    # -- publish / subscribe ----------------------------------------------------------------
+    def _publisher(self, key: str, must_arrive: bool) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get((key, must_arrive))
+            if pub is None:
+                congestion = (
+                    zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DROP
+                )
+                pub = self.session.declare_publisher(
+                    key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
+                )
+                self._publishers[(key, must_arrive)] = pub
+            return pub
+
+    def publish(self, key: str, message: Message) -> None:
+        """Publish `message` on `key`; BLOCK congestion control when the message must arrive."""
+        self._publisher(key, message.must_arrive).put(encode(message))
+
+    def subscribe(
+        self, key: str, cls: type[M], handler: Callable[[M, str], None]
+    ) -> zenoh.Subscriber[None]:
+        """Call `handler(message, key)` for every valid `cls` published on `key` (on a Zenoh
+        thread); invalid payloads are rejected and dropped."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            where = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                message = decode(sample.payload.to_bytes(), cls)
+            except DecodeError as exc:
+                self.reject(where, str(exc))
+                return
+            try:
+                handler(message, where)
+            except Exception:
+                log.exception("handler for %s failed on %s", cls.__name__, where)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def subscribe_any(
+        self, key: str, handler: Callable[[Message, str], None]
+    ) -> zenoh.Subscriber[None]:
+        """Like `subscribe`, for messages of any type (decoded by their type tag)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            where = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                message = decode_any(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.reject(where, str(exc))
+                return
+            try:
+                handler(message, where)
+            except Exception:
+                log.exception("handler failed on %s", where)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    # -- queries ----------------------------------------------------------------------------
+    def serve(
+        self, key: str, cls: type[M], handler: Callable[[M, str], Message]
+    ) -> zenoh.Queryable[None]:
+        """Answer queries on `key` carrying a `cls` with `handler(request, key)`'s reply.
+
+        A request that does not decode, or a handler that raises, gets an ErrorReply, so the
+        asker learns why at once instead of waiting for a timeout.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            where = str(query.key_expr)
+            data = query.payload.to_bytes() if query.payload is not None else b""
+            reply: Message
+            try:
+                request = decode(data, cls)
+            except ProtocolVersionError as exc:
+                self.reject(where, str(exc))
+                reply = ErrorReply(code="version", message=str(exc))
+            except DecodeError as exc:
+                self.reject(where, str(exc))
+                reply = ErrorReply(code="bad_request", message=str(exc))
+            else:
+                try:
+                    reply = handler(request, where)
+                except Exception as exc:
+                    log.exception("handler for %s failed on %s", cls.__name__, where)
+                    reply = ErrorReply(code="internal", message=f"{type(exc).__name__}: {exc}")
+            try:
+                query.reply(query.key_expr, encode(reply))
+            except zenoh.ZError:
+                log.warning("could not reply on %s", where, exc_info=True)
+
+        queryable = self.session.declare_queryable(key, on_query)
+        self._entities.append(queryable)
+        return queryable
+
+    def request(self, key: str, message: Message, reply_cls: type[R], timeout: float = 5.0) -> R:
+        """Send `message` as a query on `key` and return the first reply, as `reply_cls`.
+
+        Raises RemoteError when the peer replied with an error, RequestTimeout when nobody
+        answered within `timeout` seconds, DecodeError when the reply was not understood.
+        """
+        replies = self.session.get(key, payload=encode(message), timeout=timeout)
+        return _first_reply(replies, key, reply_cls)
+
+    def requester(
+        self, key: str, reply_cls: type[R], timeout: float = 5.0
+    ) -> Callable[[Message], R]:
+        """A function that sends requests to one fixed key (a declared querier: the fast path)."""
+        querier = self.session.declare_querier(key, timeout=timeout)
+        self._entities.append(querier)
+
+        def send(message: Message) -> R:
+            return _first_reply(querier.get(payload=encode(message)), key, reply_cls)
+
+        return send
+
+    # -- liveliness -------------------------------------------------------------------------
+    def alive(self, role: str = "*", name: str = "*", timeout: float = 1.0) -> set[str]:
+        """The `role/name` of every service of the study that is up now."""
+        found = set()
+        for reply in self.session.liveliness().get(self.keys.alive(role, name), timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                found.add(f"{parts[-2]}/{parts[-1]}")
+        return found
+
+
+def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
+    for reply in replies:
+        if reply.ok is None:
+            detail = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else ""
+            raise RemoteError(ErrorReply(code="internal", message=detail), key)
+        message = decode_any(reply.ok.payload.to_bytes())
+        if isinstance(message, ErrorReply):
+            raise RemoteError(message, key)
+        if not isinstance(message, reply_cls):
+            raise DecodeError(f"{key}: expected {reply_cls.__name__}, got {type(message).__name__}")
+        return message
+    raise RequestTimeout(f"no answer on {key}: is the service that answers it running?")

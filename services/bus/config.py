@@ -1,0 +1,130 @@
+"""The same Zenoh flags for every service, turned into a safe `zenoh.Config`.
+
+Safe means: multicast scouting is always off, and the session listens only where it is told,
+by default on an ephemeral port of 127.0.0.1. A configuration file may add to that (TLS, access
+control, a router's endpoints), but cannot turn multicast scouting back on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where a service connects when neither --connect nor --listen is given."""
+
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+"""What a peer listens on by default: an ephemeral loopback port (other peers reach it there)."""
+
+Mode = Literal["peer", "client", "router"]
+
+
+@dataclass
+class ZenohOptions:
+    """The Zenoh flags every service takes."""
+
+    mode: Mode = "peer"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config: Path | None = None
+    lease_ms: int | None = None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
+        return cls(
+            mode=args.mode,
+            connect=list(args.connect or []),
+            listen=list(args.listen or []),
+            config=args.config,
+        )
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add --mode, --connect, --listen and --config, the flags of every service."""
+    group = parser.add_argument_group("Zenoh")
+    group.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default="peer",
+        help="Zenoh session mode (default: peer)",
+    )
+    group.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT} "
+        "when no --listen is given)",
+    )
+    group.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default: {LOOPBACK_LISTEN} for peers)",
+    )
+    group.add_argument(
+        "-c",
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="Zenoh JSON5 configuration file (multicast scouting stays off)",
+    )
+
+
+def _set(conf: zenoh.Config, key: str, value: object) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """A Zenoh configuration from the flags, with multicast scouting off and explicit endpoints.
+
+    A configuration file keeps the endpoints it names; where it names none (Zenoh's default is
+    every interface), the session listens on loopback only.
+    """
+    if options.config is not None:
+        if not options.config.is_file():
+            raise FileNotFoundError(f"Zenoh configuration file not found: {options.config}")
+        conf = zenoh.Config.from_file(str(options.config))
+    else:
+        conf = zenoh.Config()
+    _set(conf, "mode", options.mode)
+    _set(conf, "scouting/multicast/enabled", False)
+    if options.connect:
+        _set(conf, "connect/endpoints", options.connect)
+    elif options.config is None:
+        _set(conf, "connect/endpoints", [] if options.listen else [DEFAULT_ENDPOINT])
+    if options.listen:
+        _set(conf, "listen/endpoints", options.listen)
+    elif options.config is None or not isinstance(
+        json.loads(conf.get_json("listen/endpoints")), list
+    ):
+        _set(conf, "listen/endpoints", _default_listen(options.mode))
+    if options.lease_ms is not None:
+        _set(conf, "transport/link/tx/lease", options.lease_ms)
+    return conf
+
+
+def _default_listen(mode: Mode) -> list[str]:
+    if mode == "client":
+        return []
+    if mode == "router":
+        return [DEFAULT_ENDPOINT]
+    return [LOOPBACK_LISTEN]
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A Zenoh TCP endpoint on a port of `host` that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        port = sock.getsockname()[1]
+    return f"tcp/{host}:{port}"

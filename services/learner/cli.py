@@ -1,0 +1,95 @@
+"""Command line of the learner service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from schemas.study import RobotRun, format_validation_error
+from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
+from services.bus.service import setup_logging, stop_on_signals
+from services.learner.service import report_failure, run
+
+log = logging.getLogger("services.learner")
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="python -m services.learner")
+    parser.description = (
+        "Run one robot: Q-learning with Boltzmann exploration and policy shaping, "
+        "against the simulator and teacher on the bus."
+    )
+    parser.add_argument(
+        "--spec",
+        type=Path,
+        help="the robot's RobotRun as a JSON file (what `amps run` writes for each robot)",
+    )
+    parser.add_argument("--study", help="study id (with no --spec)")
+    parser.add_argument("--robot", help="robot id (with no --spec)")
+    parser.add_argument(
+        "--condition",
+        choices=["q_learning", "policy_shaping"],
+        default="q_learning",
+        help="learning condition (with no --spec; default: q_learning)",
+    )
+    parser.add_argument(
+        "--env", default="amps/CautiousGrid-v0", help="Gymnasium environment id (with no --spec)"
+    )
+    parser.add_argument("--episodes", type=int, default=200, help="episodes (with no --spec)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (with no --spec)")
+    parser.add_argument("--teacher", default="oracle", help="teacher name (with no --spec)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def load_spec(args: argparse.Namespace) -> RobotRun:
+    if args.spec is not None:
+        try:
+            return RobotRun.model_validate_json(args.spec.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise SystemExit(f"cannot read {args.spec}: {exc}") from None
+        except ValidationError as exc:
+            raise SystemExit(format_validation_error(exc, str(args.spec))) from None
+    if not args.study or not args.robot:
+        raise SystemExit("give --spec FILE, or --study and --robot")
+    raw = {
+        "study": args.study,
+        "robot": args.robot,
+        "condition": args.condition,
+        "env": {"id": args.env},
+        "learner": {},
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "teacher": args.teacher if args.condition != "q_learning" else None,
+    }
+    try:
+        return RobotRun.model_validate(raw)
+    except ValidationError as exc:
+        raise SystemExit(format_validation_error(exc, "command line")) from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    spec = load_spec(args)
+    stop_on_signals()
+    with Bus(ZenohOptions.from_args(args), spec.study, "learner", spec.robot) as bus:
+        try:
+            run(bus, spec)
+        except (RequestTimeout, RemoteError) as exc:
+            log.error("robot %s stopped: %s", spec.robot, exc)
+            report_failure(bus, spec, str(exc))
+            return 1
+        except KeyboardInterrupt:
+            log.info("robot %s interrupted", spec.robot)
+            return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

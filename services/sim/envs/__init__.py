@@ -1,0 +1,37 @@
+"""Discrete environments for the simulator: our cautious grid and a task wrapper over toy-text."""
+
+from services.sim.envs.grid import CautiousGridEnv, InvalidLayoutError
+from services.sim.envs.registration import CAUTIOUS_GRID_ID, register_envs
+from services.sim.envs.tasks import (
+    DiscreteTask,
+    EpisodeNotStartedError,
+    InvalidActionError,
+    InvalidStateError,
+    ModelUnavailableError,
+    StepOutcome,
+    TaskError,
+    TransitionModel,
+    UnknownEnvironmentError,
+    list_environments,
+    make_task,
+)
+
+register_envs()
+
+__all__ = [
+    "CAUTIOUS_GRID_ID",
+    "CautiousGridEnv",
+    "DiscreteTask",
+    "EpisodeNotStartedError",
+    "InvalidActionError",
+    "InvalidLayoutError",
+    "InvalidStateError",
+    "ModelUnavailableError",
+    "StepOutcome",
+    "TaskError",
+    "TransitionModel",
+    "UnknownEnvironmentError",
+    "list_environments",
+    "make_task",
+    "register_envs",
+]

@@ -1,0 +1,445 @@
+"""One discrete-task interface over Gymnasium toy-text environments.
+
+A ``DiscreteTask`` steps an environment by integer states and actions, names its actions, gives
+each state a feature vector that lets a classifier generalise across similar states, flags
+hazardous transitions (cliff falls, pits, holes) and exports the true transition model.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.registration import load_env_creator
+from gymnasium.envs.toy_text.cliffwalking import CliffWalkingEnv
+from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
+from gymnasium.envs.toy_text.taxi import TaxiEnv
+
+from services.sim.envs.grid import CautiousGridEnv
+from services.sim.envs.registration import CAUTIOUS_GRID_ID, register_envs
+
+TaskKind = Literal["cliff", "grid", "frozenlake", "taxi", "generic"]
+
+SUPPORTED_IDS: tuple[str, ...] = ("CliffWalking-v1", "FrozenLake-v1", "Taxi-v3", CAUTIOUS_GRID_ID)
+# Ids accepted in place of one another when the installed Gymnasium lacks the one asked for.
+ID_ALIASES: dict[str, tuple[str, ...]] = {
+    "CliffWalking-v0": ("CliffWalking-v1",),
+    "CliffWalking-v1": ("CliffWalking-v0",),
+    "Taxi-v3": ("Taxi-v4",),
+    "Taxi-v4": ("Taxi-v3",),
+}
+ACTION_NAMES: dict[TaskKind, list[str]] = {
+    "cliff": ["up", "right", "down", "left"],
+    "grid": ["up", "right", "down", "left"],
+    "frozenlake": ["left", "down", "right", "up"],
+    "taxi": ["south", "north", "east", "west", "pickup", "dropoff"],
+}
+CLIFF_REWARD = -100.0
+ONE_HOT_MAX_STATES = 64
+
+
+class TaskError(Exception):
+    """Base class of the errors a DiscreteTask raises."""
+
+
+class UnknownEnvironmentError(TaskError, ValueError):
+    """The environment id is not registered, or its spaces are not Discrete."""
+
+
+class InvalidActionError(TaskError, ValueError):
+    """The action is not an integer in [0, n_actions)."""
+
+
+class InvalidStateError(TaskError, ValueError):
+    """The state is not an integer in [0, n_states)."""
+
+
+class EpisodeNotStartedError(TaskError, RuntimeError):
+    """step() was called before reset() or after the episode ended."""
+
+
+class ModelUnavailableError(TaskError, RuntimeError):
+    """The environment does not expose a toy-text transition table ``P``."""
+
+
+@dataclass(frozen=True)
+class TransitionModel:
+    """The true model, sparse: one row per distinct (s, a, s', reward, terminated) outcome."""
+
+    n_states: int
+    n_actions: int
+    state: np.ndarray
+    """int64 (K,): the state the transition leaves."""
+    action: np.ndarray
+    """int64 (K,): the action taken."""
+    prob: np.ndarray
+    """float64 (K,): probability of this outcome given (state, action); sums to 1 per pair."""
+    next_state: np.ndarray
+    """int64 (K,): the state reached."""
+    reward: np.ndarray
+    """float64 (K,): the reward received."""
+    terminated: np.ndarray
+    """bool (K,): the episode ends with this transition."""
+    hazard: np.ndarray
+    """bool (K,): the transition is a hazardous event (cliff fall, pit, hole)."""
+    start_states: np.ndarray
+    """int64: support of the initial state distribution."""
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one step did."""
+
+    next_state: int
+    reward: float
+    terminated: bool
+    """The episode ended inside the task (goal, pit, hole, drop-off)."""
+    truncated: bool
+    """The episode was cut by the time limit."""
+    hazard: bool
+    """The step was a hazardous event."""
+
+
+def _resolve_env_id(env_id: str) -> str:
+    for candidate in (env_id, *ID_ALIASES.get(env_id, ())):
+        if candidate in gym.registry:
+            return candidate
+    raise UnknownEnvironmentError(
+        f"unknown environment id {env_id!r}; supported ids: {', '.join(list_environments())} "
+        "(any other registered environment with Discrete spaces works too)"
+    )
+
+
+def list_environments() -> list[str]:
+    """The supported environment ids, as registered in the installed Gymnasium."""
+    register_envs()
+    found: list[str] = []
+    for env_id in SUPPORTED_IDS:
+        for candidate in (env_id, *ID_ALIASES.get(env_id, ())):
+            if candidate in gym.registry:
+                found.append(candidate)
+                break
+    return found
+
+
+def _supports_ansi(env_id: str) -> bool:
+    entry_point = gym.spec(env_id).entry_point
+    creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    metadata = getattr(creator, "metadata", {}) or {}
+    return "ansi" in metadata.get("render_modes", [])
+
+
+def make_task(env_id: str, seed: int | None = None, **env_kwargs: Any) -> DiscreteTask:
+    """Build a DiscreteTask for a registered environment; ``seed`` seeds the first reset."""
+    register_envs()
+    resolved = _resolve_env_id(env_id)
+    if _supports_ansi(resolved):
+        env_kwargs = {"render_mode": "ansi", **env_kwargs}
+    env = gym.make(resolved, **env_kwargs)
+    try:
+        return DiscreteTask(env, resolved, seed=seed)
+    except TaskError:
+        env.close()
+        raise
+
+
+def _kind_of(unwrapped: gym.Env[Any, Any]) -> TaskKind:
+    if isinstance(unwrapped, CautiousGridEnv):
+        return "grid"
+    if isinstance(unwrapped, CliffWalkingEnv):
+        return "cliff"
+    if isinstance(unwrapped, FrozenLakeEnv):
+        return "frozenlake"
+    if isinstance(unwrapped, TaxiEnv):
+        return "taxi"
+    return "generic"
+
+
+def _grid_geometry(unwrapped: Any, kind: TaskKind) -> tuple[int, int, np.ndarray]:
+    """(rows, cols, hazard-cell mask over states) of a grid-shaped environment."""
+    if kind == "cliff":
+        nrow, ncol = (int(n) for n in unwrapped.shape)
+        cliff = getattr(unwrapped, "_cliff", None)
+        if cliff is None:
+            cliff = np.zeros((nrow, ncol), dtype=bool)
+            cliff[-1, 1:-1] = True
+        return nrow, ncol, np.asarray(cliff, dtype=bool).ravel()
+    if kind == "grid":
+        return int(unwrapped.nrow), int(unwrapped.ncol), np.asarray(unwrapped.pit_mask, bool)
+    desc = np.asarray(unwrapped.desc)
+    return int(unwrapped.nrow), int(unwrapped.ncol), (desc == b"H").ravel()
+
+
+def _grid_features(nrow: int, ncol: int, hazard_cells: np.ndarray) -> np.ndarray:
+    rows, cols = np.divmod(np.arange(nrow * ncol), ncol)
+    hazard_rows, hazard_cols = np.divmod(np.flatnonzero(hazard_cells), ncol)
+    max_distance = max(nrow - 1 + ncol - 1, 1)
+    if hazard_rows.size:
+        distance = (
+            np.abs(rows[:, None] - hazard_rows[None, :])
+            + np.abs(cols[:, None] - hazard_cols[None, :])
+        ).min(axis=1) / max_distance
+    else:
+        distance = np.ones(nrow * ncol)
+    return np.column_stack(
+        [rows / max(nrow - 1, 1), cols / max(ncol - 1, 1), distance.astype(np.float64)]
+    )
+
+
+def _taxi_features(unwrapped: Any, n_states: int) -> tuple[np.ndarray, list[str]]:
+    n_locs = len(unwrapped.locs)
+    loc_names = ["R", "G", "Y", "B"] if n_locs == 4 else [f"loc{i}" for i in range(n_locs)]
+    names = [
+        "taxi_row",
+        "taxi_col",
+        *(f"passenger_at_{name}" for name in loc_names),
+        "passenger_in_taxi",
+        *(f"destination_{name}" for name in loc_names),
+    ]
+    nrow = ncol = 5
+    matrix = np.zeros((n_states, len(names)))
+    for s in range(n_states):
+        taxi_row, taxi_col, passenger, destination = unwrapped.decode(s)
+        matrix[s, 0] = taxi_row / (nrow - 1)
+        matrix[s, 1] = taxi_col / (ncol - 1)
+        matrix[s, 2 + passenger] = 1.0
+        matrix[s, 3 + n_locs + destination] = 1.0
+    return matrix, names
+
+
+def _generic_features(n_states: int) -> tuple[np.ndarray, list[str]]:
+    ids = np.arange(n_states, dtype=np.float64)
+    columns = [ids / max(n_states - 1, 1)]
+    names = ["state_id"]
+    if n_states <= ONE_HOT_MAX_STATES:
+        columns.extend(np.eye(n_states).T)
+        names.extend(f"is_state_{s}" for s in range(n_states))
+    return np.column_stack(columns), names
+
+
+class DiscreteTask:
+    """A Gymnasium environment with Discrete spaces, seen through integer states and actions."""
+
+    def __init__(self, env: gym.Env[Any, Any], env_id: str, seed: int | None = None) -> None:
+        if not isinstance(env.observation_space, spaces.Discrete) or not isinstance(
+            env.action_space, spaces.Discrete
+        ):
+            raise UnknownEnvironmentError(
+                f"{env_id!r} has spaces {env.observation_space} / {env.action_space}, not "
+                f"Discrete; supported ids: {', '.join(list_environments())}"
+            )
+        self.env = env
+        self.env_id = env_id
+        self.kind: TaskKind = _kind_of(env.unwrapped)
+        self.n_states = int(env.observation_space.n)
+        self.n_actions = int(env.action_space.n)
+        self.action_names: list[str] = ACTION_NAMES.get(
+            self.kind, [f"a{i}" for i in range(self.n_actions)]
+        )
+        self.max_episode_steps: int | None = env.spec.max_episode_steps if env.spec else None
+        self.state: int | None = None
+        self._active = False
+        self._pending_seed = seed
+        self._first_state: int | None = None
+        self._model: TransitionModel | None = None
+        self._features, self.feature_names = self._build_features()
+        self._features.setflags(write=False)
+        self.feature_dim = self._features.shape[1]
+        self._hazard = self._hazard_rule()
+        if seed is not None:
+            env.action_space.seed(seed)
+
+    def _build_features(self) -> tuple[np.ndarray, list[str]]:
+        unwrapped = self.env.unwrapped
+        if self.kind in ("cliff", "grid", "frozenlake"):
+            nrow, ncol, hazard_cells = _grid_geometry(unwrapped, self.kind)
+            return _grid_features(nrow, ncol, hazard_cells), ["row", "col", "hazard_distance"]
+        if self.kind == "taxi":
+            return _taxi_features(unwrapped, self.n_states)
+        return _generic_features(self.n_states)
+
+    def _hazard_rule(self) -> Callable[[int, int, float], bool]:
+        """A function (state, next_state, reward) -> is this transition hazardous."""
+        unwrapped: Any = self.env.unwrapped
+        if self.kind == "cliff":
+            return lambda s, ns, r: r == CLIFF_REWARD
+        if self.kind == "grid":
+            return lambda s, ns, r: bool(unwrapped.is_hazard(s, ns))
+        if self.kind == "frozenlake":
+            desc = np.asarray(unwrapped.desc).ravel()
+            holes, ends = desc == b"H", np.isin(desc, [b"H", b"G"])
+            return lambda s, ns, r: bool(holes[ns] and not ends[s])
+        return lambda s, ns, r: False
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> int:
+        """Start an episode and return its first state."""
+        if seed is None:
+            seed, self._pending_seed = self._pending_seed, None
+        else:
+            self._pending_seed = None
+        observation, _ = self.env.reset(seed=seed)
+        self.state = int(observation)
+        if self._first_state is None:
+            self._first_state = self.state
+        self._active = True
+        return self.state
+
+    def step(self, action: int) -> StepOutcome:
+        """Take one action; raises InvalidActionError or EpisodeNotStartedError."""
+        if isinstance(action, bool) or not isinstance(action, int | np.integer):
+            raise InvalidActionError(f"action must be an int, got {action!r}")
+        if not 0 <= int(action) < self.n_actions:
+            raise InvalidActionError(
+                f"action {action} out of range [0, {self.n_actions}) for {self.env_id}: "
+                f"{dict(enumerate(self.action_names))}"
+            )
+        if not self._active or self.state is None:
+            raise EpisodeNotStartedError(
+                "call reset() before step(), and again after an episode ends"
+            )
+        previous = self.state
+        observation, reward, terminated, truncated, info = self.env.step(int(action))
+        next_state, reward = int(observation), float(reward)
+        hazard = bool(info.get("hazard", self._hazard(previous, next_state, reward)))
+        self.state = next_state
+        self._active = not (terminated or truncated)
+        return StepOutcome(next_state, reward, bool(terminated), bool(truncated), hazard)
+
+    def render_text(self, state: int | None = None) -> str:
+        """The environment's text rendering of the current state, or of another given state."""
+        if state is None:
+            if self.state is None:
+                raise EpisodeNotStartedError("no current state to render; call reset() first")
+            state = self.state
+        self._check_state(state)
+        unwrapped: Any = self.env.unwrapped
+        if getattr(unwrapped, "render_mode", None) != "ansi":
+            return f"state {state}"
+        if state == self.state:
+            return str(unwrapped.render())
+        missing = object()
+        saved = {name: getattr(unwrapped, name, missing) for name in ("s", "lastaction")}
+        try:
+            unwrapped.s = int(state)
+            if saved["lastaction"] is missing:
+                unwrapped.lastaction = None
+            return str(unwrapped.render())
+        finally:
+            for name, value in saved.items():
+                if value is missing:
+                    if hasattr(unwrapped, name):
+                        delattr(unwrapped, name)
+                else:
+                    setattr(unwrapped, name, value)
+
+    def close(self) -> None:
+        self.env.close()
+
+    def __enter__(self) -> DiscreteTask:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # -- states and features ----------------------------------------------------------------
+
+    def _check_state(self, state: int) -> None:
+        if isinstance(state, bool) or not isinstance(state, int | np.integer):
+            raise InvalidStateError(f"state must be an int, got {state!r}")
+        if not 0 <= int(state) < self.n_states:
+            raise InvalidStateError(f"state {state} out of range [0, {self.n_states})")
+
+    def states(self) -> list[int] | None:
+        """Every state id (all toy-text states are listable)."""
+        return list(range(self.n_states))
+
+    def features(self, state: int) -> np.ndarray:
+        """The state's feature vector (float64, length ``feature_dim``)."""
+        self._check_state(state)
+        return self._features[int(state)].copy()
+
+    def feature_matrix(self) -> np.ndarray:
+        """Features of every state, shape (n_states, feature_dim)."""
+        return self._features.copy()
+
+    # -- the true model ---------------------------------------------------------------------
+
+    def model(self) -> TransitionModel:
+        """The true transition model from the environment's ``P`` table (cached)."""
+        if self._model is None:
+            self._model = self._build_model()
+        return self._model
+
+    def _build_model(self) -> TransitionModel:
+        table = getattr(self.env.unwrapped, "P", None)
+        if not isinstance(table, dict):
+            raise ModelUnavailableError(f"{self.env_id} has no toy-text transition table P")
+        outcomes: dict[tuple[int, int, int, float, bool], float] = {}
+        for s in range(self.n_states):
+            for a in range(self.n_actions):
+                for prob, next_state, reward, terminated in table[s][a]:
+                    if prob > 0.0:
+                        key = (s, a, int(next_state), float(reward), bool(terminated))
+                        outcomes[key] = outcomes.get(key, 0.0) + float(prob)
+        keys = list(outcomes)
+        columns = list(zip(*keys, strict=True)) if keys else [(), (), (), (), ()]
+        state, action, next_state, reward, terminated = (np.asarray(c) for c in columns)
+        hazard = np.array([self._hazard(s, ns, r) for s, _, ns, r, _ in keys], dtype=bool)
+        arrays = {
+            "state": state.astype(np.int64),
+            "action": action.astype(np.int64),
+            "prob": np.array(list(outcomes.values()), dtype=np.float64),
+            "next_state": next_state.astype(np.int64),
+            "reward": reward.astype(np.float64),
+            "terminated": terminated.astype(bool),
+            "hazard": hazard,
+            "start_states": self._start_states(),
+        }
+        for array in arrays.values():
+            array.setflags(write=False)
+        return TransitionModel(n_states=self.n_states, n_actions=self.n_actions, **arrays)
+
+    def _start_states(self) -> np.ndarray:
+        unwrapped: Any = self.env.unwrapped
+        distribution = getattr(unwrapped, "initial_state_distrib", None)
+        if distribution is not None:
+            return np.flatnonzero(np.asarray(distribution) > 0).astype(np.int64)
+        if self.kind == "cliff":
+            return np.array([int(getattr(unwrapped, "start_state_index", 36))], dtype=np.int64)
+        if self._first_state is None:
+            self.reset()
+            self._active = False
+        return np.array([self._first_state], dtype=np.int64)
+
+    def terminal_states(self) -> np.ndarray:
+        """States entered by a terminating transition, sorted."""
+        model = self.model()
+        return np.unique(model.next_state[model.terminated]).astype(np.int64)
+
+    def reachable_states(self) -> np.ndarray:
+        """States reachable from the start states under any actions (terminal ones included)."""
+        model = self.model()
+        terminal = np.zeros(self.n_states, dtype=bool)
+        terminal[self.terminal_states()] = True
+        order = np.argsort(model.state, kind="stable")
+        bounds = np.searchsorted(model.state[order], np.arange(self.n_states + 1))
+        successors = model.next_state[order]
+        seen = np.zeros(self.n_states, dtype=bool)
+        seen[model.start_states] = True
+        queue = deque(int(s) for s in model.start_states)
+        while queue:
+            s = queue.popleft()
+            if terminal[s] and not np.isin(s, model.start_states):
+                continue
+            for ns in successors[bounds[s] : bounds[s + 1]]:
+                if not seen[ns]:
+                    seen[ns] = True
+                    queue.append(int(ns))
+        return np.flatnonzero(seen).astype(np.int64)

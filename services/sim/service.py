@@ -1,0 +1,194 @@
+"""The simulator service: one environment per robot, served over the bus.
+
+Queryables under ``amps/<study>/sim/<robot>/``: describe (creates the robot's environment),
+reset, step, render, model. Every failure is answered with an ErrorReply that says what to do;
+the service lives on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from schemas import Message, keys
+from schemas.messages import (
+    EnvDescribeRequest,
+    EnvDescription,
+    EnvModel,
+    EnvModelRequest,
+    EnvRender,
+    EnvRenderRequest,
+    EnvResetReply,
+    EnvResetRequest,
+    EnvStepReply,
+    EnvStepRequest,
+    ErrorReply,
+)
+from services.bus import Bus
+from services.sim.envs import (
+    DiscreteTask,
+    EpisodeNotStartedError,
+    InvalidActionError,
+    UnknownEnvironmentError,
+    make_task,
+)
+
+log = logging.getLogger(__name__)
+
+Req = TypeVar("Req", bound=Message)
+
+
+@dataclass
+class Slot:
+    """One robot's environment and the lock that serialises its requests."""
+
+    task: DiscreteTask
+    env_id: str
+    env_kwargs: dict[str, Any]
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Simulator:
+    """The environments of every robot of a study, and the answers to their requests."""
+
+    def __init__(self) -> None:
+        self.slots: dict[str, Slot] = {}
+        self._lock = threading.Lock()
+
+    def _slot(self, robot: str) -> Slot | ErrorReply:
+        slot = self.slots.get(robot)
+        if slot is None:
+            return ErrorReply(
+                code="unknown_robot",
+                message=f"robot {robot!r} has no environment here: send describe first",
+            )
+        return slot
+
+    def describe(self, req: EnvDescribeRequest) -> Message:
+        with self._lock:
+            slot = self.slots.get(req.robot)
+            if slot is not None and (slot.env_id, slot.env_kwargs) != (req.env_id, req.env_kwargs):
+                return ErrorReply(
+                    code="bad_request",
+                    message=f"robot {req.robot!r} already runs {slot.env_id}; "
+                    f"a robot id keeps one environment (asked for {req.env_id})",
+                )
+            if slot is None:
+                try:
+                    task = make_task(req.env_id, seed=req.seed, **req.env_kwargs)
+                except UnknownEnvironmentError as exc:
+                    return ErrorReply(code="bad_request", message=str(exc))
+                except TypeError as exc:
+                    return ErrorReply(
+                        code="bad_request", message=f"bad arguments for {req.env_id}: {exc}"
+                    )
+                slot = Slot(task=task, env_id=req.env_id, env_kwargs=dict(req.env_kwargs))
+                self.slots[req.robot] = slot
+                log.info("robot %s: created %s", req.robot, req.env_id)
+        task = slot.task
+        states = task.states()
+        return EnvDescription(
+            robot=req.robot,
+            env_id=slot.env_id,
+            n_states=task.n_states,
+            n_actions=task.n_actions,
+            action_names=list(task.action_names),
+            feature_names=list(task.feature_names),
+            features=task.feature_matrix().tolist() if states is not None else None,
+            states_listable=states is not None,
+            start_states=[int(s) for s in task.model().start_states],
+            max_episode_steps=task.max_episode_steps,
+        )
+
+    def reset(self, req: EnvResetRequest) -> Message:
+        slot = self._slot(req.robot)
+        if isinstance(slot, ErrorReply):
+            return slot
+        with slot.lock:
+            state = slot.task.reset(seed=req.seed)
+        return EnvResetReply(robot=req.robot, state=state)
+
+    def step(self, req: EnvStepRequest) -> Message:
+        slot = self._slot(req.robot)
+        if isinstance(slot, ErrorReply):
+            return slot
+        with slot.lock:
+            try:
+                out = slot.task.step(req.action)
+            except InvalidActionError as exc:
+                return ErrorReply(code="invalid_action", message=str(exc))
+            except EpisodeNotStartedError as exc:
+                return ErrorReply(code="not_started", message=str(exc))
+        return EnvStepReply(
+            robot=req.robot,
+            state=out.next_state,
+            reward=out.reward,
+            terminated=out.terminated,
+            truncated=out.truncated,
+            hazard=out.hazard,
+        )
+
+    def render(self, req: EnvRenderRequest) -> Message:
+        slot = self._slot(req.robot)
+        if isinstance(slot, ErrorReply):
+            return slot
+        with slot.lock:
+            if req.state is not None and not 0 <= req.state < slot.task.n_states:
+                return ErrorReply(
+                    code="bad_request",
+                    message=f"state {req.state} is out of range 0..{slot.task.n_states - 1}",
+                )
+            text = slot.task.render_text(req.state)
+            state = req.state if req.state is not None else slot.task.state
+        return EnvRender(robot=req.robot, state=state, text=text)
+
+    def model(self, req: EnvModelRequest) -> Message:
+        slot = self._slot(req.robot)
+        if isinstance(slot, ErrorReply):
+            return slot
+        m = slot.task.model()
+        return EnvModel(
+            robot=req.robot,
+            n_states=m.n_states,
+            n_actions=m.n_actions,
+            state=m.state.tolist(),
+            action=m.action.tolist(),
+            prob=m.prob.tolist(),
+            next_state=m.next_state.tolist(),
+            reward=m.reward.tolist(),
+            terminated=m.terminated.tolist(),
+            hazard=m.hazard.tolist(),
+            start_states=m.start_states.tolist(),
+        )
+
+
+def _checked(
+    handler: Callable[[Req], Message],
+) -> Callable[[Req, str], Message]:
+    """Answer only when the robot in the key is the robot in the request."""
+
+    def answer(req: Req, key: str) -> Message:
+        robot = keys.segment(key, -2)
+        if getattr(req, "robot", robot) != robot:
+            return ErrorReply(
+                code="bad_request",
+                message=f"request for robot {getattr(req, 'robot', '?')!r} sent on {key}",
+            )
+        return handler(req)
+
+    return answer
+
+
+def serve(bus: Bus, simulator: Simulator | None = None) -> Simulator:
+    """Declare the simulator's queryables on `bus`; returns the simulator."""
+    sim = simulator or Simulator()
+    k = bus.keys
+    bus.serve(k.sim_all("describe"), EnvDescribeRequest, _checked(sim.describe))
+    bus.serve(k.sim_all("reset"), EnvResetRequest, _checked(sim.reset))
+    bus.serve(k.sim_all("step"), EnvStepRequest, _checked(sim.step))
+    bus.serve(k.sim_all("render"), EnvRenderRequest, _checked(sim.render))
+    bus.serve(k.sim_all("model"), EnvModelRequest, _checked(sim.model))
+    return sim
