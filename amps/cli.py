@@ -19,7 +19,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import StudyFailed, print_table, run_study_file
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    out = Console()
+    out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
         result = run_study_file(args.study, args.runs, verbose=args.verbose)
     except StudyFileError as exc:
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     if argv and argv[0] in ("sim", "learner", "oracle"):
         cli = __import__(f"services.{argv[0]}.cli", fromlist=["main"])
-        result: int = cli.main(argv[1:])
+        result: int = cli.main(argv[1:], prog=f"amps {argv[0]}")
         return result
     args = parser.parse_args(argv)
     handler: Handler = args.handler

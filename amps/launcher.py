@@ -226,16 +226,11 @@ class Launcher:
 
 def print_table(console: Console, result: RunResult) -> None:
     table = Table(title="Results per condition", title_justify="left")
-    for column in (
-        "condition",
-        "robots",
-        "final return",
-        "episodes to teacher's path",
-        "final agreement",
-        "labels",
-        "hazards",
-    ):
-        table.add_column(column, justify="left" if column == "condition" else "right")
+    table.add_column("condition", no_wrap=True)
+    for column in ("robots", "final return", "episodes to teacher's path", "agreement"):
+        table.add_column(column, justify="right")
+    table.add_column("labels", justify="right")
+    table.add_column("hazards", justify="right")
     for row in result.table:
         agreement = row["final_agreement"]
         table.add_row(
@@ -248,10 +243,18 @@ def print_table(console: Console, result: RunResult) -> None:
             f"{row['hazards']:.1f}",
         )
     console.print(table)
+    console.print(
+        "final return: mean of the last 10% of episodes; episodes to teacher's path: median "
+        "episode from which the greedy policy keeps to the teacher's path (robots that got "
+        "there); agreement: share of states where the greedy action is one the teacher "
+        "approves; labels and hazards: mean per robot.",
+        style="dim",
+    )
+    console.print(f"results in {result.run_dir}:", soft_wrap=True)
     for name in ("episodes.csv", "summary.csv", "labels.csv", "learning_curve.png"):
         path = result.run_dir / name
         if path.exists():
-            console.print(f"  {name:<20} {path}")
+            console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
 def run_study_file(path: Path, runs_dir: Path, verbose: bool = False) -> RunResult:

@@ -229,16 +229,21 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 def plot_learning_curves(
     rows: list[dict[str, Any]], path: Path, title: str, reference: float | None = None
 ) -> None:
-    """Return per episode, mean over each condition's robots, a band of ±1 std across robots."""
+    """Left: return per episode, mean over each condition's robots, a band of ±1 std across
+    robots. Right: hazardous events so far (cliff falls, pits), mean per robot."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    hazards: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for row in rows:
         curves[row["condition"]][row["robot"]].append(float(row["return"]))
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+        hazards[row["condition"]][row["robot"]].append(float(row["hazards"]))
+    fig, (ax, ax_h) = plt.subplots(
+        1, 2, figsize=(11, 4.5), dpi=110, gridspec_kw={"width_ratios": [2, 1]}
+    )
     for condition, robots in sorted(curves.items()):
         length = min(len(r) for r in robots.values())
         data = np.array([r[:length] for r in robots.values()])
@@ -248,6 +253,8 @@ def plot_learning_curves(
         x = np.arange(1, length + 1)
         (line,) = ax.plot(x, mean, label=f"{condition} ({len(robots)} robots)")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        falls = np.array([h[:length] for h in hazards[condition].values()]).cumsum(axis=1)
+        ax_h.plot(x, falls.mean(axis=0), color=line.get_color(), label=condition)
     if reference is not None:
         ax.axhline(reference, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
     ax.set_xlabel("episode")
@@ -255,6 +262,10 @@ def plot_learning_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
+    ax_h.set_xlabel("episode")
+    ax_h.set_ylabel("hazardous events so far (mean per robot)")
+    ax_h.set_title("safety while learning")
+    ax_h.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -50,6 +50,7 @@ class EnvDescribeRequest(Message):
     """Asks the simulator to create (or look up) the robot's environment and describe it."""
 
     type: Literal["env.describe.request"] = "env.describe.request"
+    """Type tag: always "env.describe.request"."""
     robot: RobotId
     """The robot whose environment this is."""
     env_id: str
@@ -64,6 +65,7 @@ class EnvDescription(Message):
     """What a learner needs to know of its environment."""
 
     type: Literal["env.description"] = "env.description"
+    """Type tag: always "env.description"."""
     robot: RobotId
     """The robot whose environment this is."""
     env_id: str
@@ -90,6 +92,7 @@ class EnvResetRequest(Message):
     """Starts a new episode of the robot's environment."""
 
     type: Literal["env.reset.request"] = "env.reset.request"
+    """Type tag: always "env.reset.request"."""
     robot: RobotId
     """The robot whose environment to reset."""
     seed: int | None = None
@@ -100,6 +103,7 @@ class EnvResetReply(Message):
     """The first state of the new episode."""
 
     type: Literal["env.reset.reply"] = "env.reset.reply"
+    """Type tag: always "env.reset.reply"."""
     robot: RobotId
     """The robot whose environment was reset."""
     state: StateId
@@ -110,6 +114,7 @@ class EnvStepRequest(Message):
     """Carries out one action in the robot's environment."""
 
     type: Literal["env.step.request"] = "env.step.request"
+    """Type tag: always "env.step.request"."""
     robot: RobotId
     """The robot acting."""
     action: int
@@ -120,6 +125,7 @@ class EnvStepReply(Message):
     """The outcome of one action."""
 
     type: Literal["env.step.reply"] = "env.step.reply"
+    """Type tag: always "env.step.reply"."""
     robot: RobotId
     """The robot that acted."""
     state: StateId
@@ -138,6 +144,7 @@ class EnvRenderRequest(Message):
     """Asks for a picture of the robot's environment."""
 
     type: Literal["env.render.request"] = "env.render.request"
+    """Type tag: always "env.render.request"."""
     robot: RobotId
     """The robot whose environment to draw."""
     state: StateId | None = None
@@ -148,6 +155,7 @@ class EnvRender(Message):
     """A drawing of the environment."""
 
     type: Literal["env.render"] = "env.render"
+    """Type tag: always "env.render"."""
     robot: RobotId
     """The robot whose environment this is."""
     state: StateId | None
@@ -162,6 +170,7 @@ class EnvModelRequest(Message):
     """Asks for the true transition model of the robot's environment (for the oracle)."""
 
     type: Literal["env.model.request"] = "env.model.request"
+    """Type tag: always "env.model.request"."""
     robot: RobotId
     """The robot whose environment's model is wanted."""
 
@@ -170,6 +179,7 @@ class EnvModel(Message):
     """The true model, sparse: entry k of each list describes one (s, a, s') with P > 0."""
 
     type: Literal["env.model"] = "env.model"
+    """Type tag: always "env.model"."""
     robot: RobotId
     """The robot whose environment this is."""
     n_states: int = Field(ge=1)
@@ -205,6 +215,7 @@ class StepEvent(Message):
     must_arrive: ClassVar[bool] = False
 
     type: Literal["robot.step"] = "robot.step"
+    """Type tag: always "robot.step"."""
     robot: RobotId
     """The robot."""
     episode: int = Field(ge=0)
@@ -233,6 +244,7 @@ class EpisodeSummary(Message):
     """The result of one finished episode of a robot."""
 
     type: Literal["robot.episode"] = "robot.episode"
+    """Type tag: always "robot.episode"."""
     robot: RobotId
     """The robot."""
     condition: str
@@ -276,6 +288,7 @@ class RobotStatus(Message):
     """A robot's life cycle: published on start, at the end and on failure."""
 
     type: Literal["robot.status"] = "robot.status"
+    """Type tag: always "robot.status"."""
     robot: RobotId
     """The robot."""
     phase: RobotPhase
@@ -297,6 +310,7 @@ class FeedbackQuery(Message):
     """A robot asks its teacher to judge one action it took (or proposes) in a state."""
 
     type: Literal["feedback.query"] = "feedback.query"
+    """Type tag: always "feedback.query"."""
     query_id: str = Field(default_factory=new_id)
     """Unique id; the label that answers it names it."""
     robot: RobotId
@@ -324,6 +338,7 @@ class FeedbackLabel(Message):
     """A teacher's judgement of one (state, action): good (+1), bad (-1), or no answer."""
 
     type: Literal["feedback.label"] = "feedback.label"
+    """Type tag: always "feedback.label"."""
     label_id: str = Field(default_factory=new_id)
     """Unique id of this label: a label received twice is counted once."""
     query_id: str | None = None
@@ -347,6 +362,7 @@ class AttentionRequest(Message):
     """A robot asks a teacher for attention on `n_states` states."""
 
     type: Literal["attention.request"] = "attention.request"
+    """Type tag: always "attention.request"."""
     request_id: str = Field(default_factory=new_id)
     """Unique id of the request."""
     robot: RobotId
@@ -365,6 +381,7 @@ class AttentionGrant(Message):
     """A teacher attends to a robot's request."""
 
     type: Literal["attention.grant"] = "attention.grant"
+    """Type tag: always "attention.grant"."""
     request_id: str
     """The request granted."""
     robot: RobotId
@@ -380,6 +397,7 @@ class AttentionRelease(Message):
     """The end of a request: answered, expired (the robot stopped waiting), skipped or cancelled."""
 
     type: Literal["attention.release"] = "attention.release"
+    """Type tag: always "attention.release"."""
     request_id: str
     """The request ended."""
     robot: RobotId
@@ -394,6 +412,7 @@ class TeacherStatus(Message):
     """A teacher's presence, published on every change and periodically."""
 
     type: Literal["teacher.status"] = "teacher.status"
+    """Type tag: always "teacher.status"."""
     teacher: str
     """The teacher."""
     present: bool
@@ -408,6 +427,7 @@ class TeacherPolicyRequest(Message):
     """Asks the oracle for its teacher policy for a robot's environment (for evaluation)."""
 
     type: Literal["teacher.policy.request"] = "teacher.policy.request"
+    """Type tag: always "teacher.policy.request"."""
     robot: RobotId
     """The robot whose environment the policy is for."""
 
@@ -416,6 +436,7 @@ class TeacherPolicy(Message):
     """The oracle's teacher policy: the actions it approves, and its path from the start."""
 
     type: Literal["teacher.policy"] = "teacher.policy"
+    """Type tag: always "teacher.policy"."""
     robot: RobotId
     """The robot whose environment this is."""
     teacher: str
@@ -445,6 +466,7 @@ class ErrorReply(Message):
     """The reply to a request that could not be carried out."""
 
     type: Literal["error"] = "error"
+    """Type tag: always "error"."""
     code: ErrorCode
     """What kind of failure: bad_request, unknown_robot, invalid_action, not_started, version,
     internal."""
@@ -458,6 +480,7 @@ class RejectedPayload(Message):
     must_arrive: ClassVar[bool] = False
 
     type: Literal["error.rejected"] = "error.rejected"
+    """Type tag: always "error.rejected"."""
     service: str
     """The service that dropped it."""
     key: str

@@ -73,8 +73,9 @@ def load_spec(args: argparse.Namespace) -> RobotRun:
         raise SystemExit(format_validation_error(exc, "command line")) from None
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
+    args = parser.parse_args(argv)
     setup_logging(args.verbose)
     spec = load_spec(args)
     stop_on_signals()

@@ -112,8 +112,8 @@ def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescript
             time.sleep(0.2)
 
 
-def run(bus: Bus, spec: RobotRun) -> None:
-    """Run the robot's episodes to the end."""
+def run(bus: Bus, spec: RobotRun) -> PolicyShapingAgent:
+    """Run the robot's episodes to the end; returns the trained agent."""
     keys: Keys = bus.keys
     robot = spec.robot
     bus.publish(
@@ -226,6 +226,7 @@ def run(bus: Bus, spec: RobotRun) -> None:
     log.info(
         "robot %s: done (%d steps, %d duplicate labels ignored)", robot, clock, inbox.duplicates
     )
+    return agent
 
 
 def report_failure(bus: Bus, spec: RobotRun, detail: str) -> None:

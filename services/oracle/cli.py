@@ -47,8 +47,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
+    args = parser.parse_args(argv)
     setup_logging(args.verbose)
     try:
         if args.spec:

@@ -1,0 +1,153 @@
+"""Whole studies through `amps run`, as a user runs them: subprocesses on a loopback endpoint."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def study_file(
+    tmp_path: Path, study_id: str, episodes: int, env: str = "amps/CautiousGrid-v0"
+) -> Path:
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = {episodes}
+
+[env]
+id = "{env}"
+
+[teacher]
+policy = "cautious"
+
+[[robots]]
+condition = "q_learning"
+
+[[robots]]
+condition = "policy_shaping"
+""",
+        encoding="utf-8",
+    )
+    return path
+
+
+def amps(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "amps.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def processes_with(marker: str) -> list[int]:
+    """Pids of processes whose command line mentions `marker` (this test's unique study id)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if marker in cmdline:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.fixture
+def study_id() -> Iterator[str]:
+    sid = f"e2e-{uuid.uuid4().hex[:8]}"
+    yield sid
+    for pid in processes_with(sid):  # only processes this test started, found by its own id
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_amps_run_tiny_study(tmp_path: Path, study_id: str) -> None:
+    result = amps("run", str(study_file(tmp_path, study_id, 5)), "--runs", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    [run_dir] = list((tmp_path / "runs" / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 10
+    assert {r["condition"] for r in rows} == {"q_learning", "policy_shaping"}
+    assert all(r["agreement"] != "" for r in rows)
+    with (run_dir / "labels.csv").open() as f:
+        labels = list(csv.DictReader(f))
+    ps_labels = sum(
+        int(r["labels_positive"]) + int(r["labels_negative"])
+        for r in rows
+        if r["condition"] == "policy_shaping"
+    )
+    assert len(labels) == ps_labels > 0
+    assert (run_dir / "learning_curve.png").stat().st_size > 1000
+    assert (run_dir / "summary.csv").exists()
+    assert "policy_shaping" in result.stdout
+    assert not processes_with(study_id), "the launcher left processes behind"
+
+
+def test_bad_study_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('[study]\nid = "x"\n[[robots]]\ncondition = "nope"\n')
+    result = amps("run", str(path), "--runs", str(tmp_path / "runs"))
+    assert result.returncode == 2
+    assert "robots.0.condition" in result.stdout and str(path) in result.stdout
+    assert "Traceback" not in result.stdout + result.stderr
+
+
+def test_a_dying_service_is_named_with_its_log(tmp_path: Path, study_id: str) -> None:
+    path = study_file(tmp_path, study_id, 3, env="NoSuchEnv-v0")
+    result = amps("run", str(path), "--runs", str(tmp_path / "runs"))
+    assert result.returncode == 1
+    out = result.stdout
+    assert "study failed" in out and "learner-" in out and "NoSuchEnv-v0" in out
+    assert "Traceback" not in out
+    assert not processes_with(study_id)
+
+
+def test_ctrl_c_stops_everything_and_keeps_partial_results(tmp_path: Path, study_id: str) -> None:
+    path = study_file(tmp_path, study_id, 100_000)
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(processes_with(study_id)) < 4:
+            time.sleep(0.2)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, out + err
+    assert "interrupted" in out
+    time.sleep(0.5)
+    assert not processes_with(study_id)
+    [run_dir] = list((runs / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        assert len(list(csv.DictReader(f))) > 0

@@ -1,0 +1,149 @@
+"""Sim + oracle + learners, each with its own in-process Zenoh session on loopback."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from schemas.messages import EpisodeSummary, FeedbackLabel
+from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
+from services.learner.core import PolicyShapingAgent
+from services.learner.service import run as run_learner
+from services.oracle.service import run as run_oracle
+from services.sim.service import serve
+from tests.conftest import BusFactory
+
+pytestmark = pytest.mark.zenoh
+
+
+def robot(
+    name: str, condition: str = "policy_shaping", episodes: int = 8, seed: int = 0
+) -> RobotRun:
+    return RobotRun(
+        study="t",
+        robot=name,
+        condition=condition,  # type: ignore[arg-type]
+        env=EnvSpec(id="amps/CautiousGrid-v0"),
+        learner=LearnerParams(label_timeout_s=3.0),
+        episodes=episodes,
+        seed=seed,
+        teacher="oracle" if condition == "policy_shaping" else None,
+    )
+
+
+@pytest.fixture
+def study(
+    make_bus: BusFactory,
+) -> Iterator[tuple[BusFactory, list[FeedbackLabel], list[EpisodeSummary]]]:
+    observer = make_bus("launcher", "observer")
+    labels: list[FeedbackLabel] = []
+    episodes: list[EpisodeSummary] = []
+    observer.subscribe(observer.keys.label("*", "*"), FeedbackLabel, lambda m, _: labels.append(m))
+    observer.subscribe(observer.keys.episode("*"), EpisodeSummary, lambda m, _: episodes.append(m))
+    serve(make_bus("sim", "sim"))
+    yield make_bus, labels, episodes
+
+
+def start_oracle(
+    make_bus: BusFactory, spec: TeacherSpec
+) -> tuple[threading.Event, threading.Thread]:
+    stop = threading.Event()
+    bus = make_bus("teacher", spec.name)
+    thread = threading.Thread(
+        target=run_oracle, args=(bus, spec), kwargs={"stop": stop}, daemon=True
+    )
+    thread.start()
+    time.sleep(0.3)
+    return stop, thread
+
+
+def run_robots(make_bus: BusFactory, runs: list[RobotRun]) -> dict[str, PolicyShapingAgent]:
+    agents: dict[str, PolicyShapingAgent] = {}
+    errors: list[BaseException] = []
+
+    def work(spec: RobotRun) -> None:
+        try:
+            agents[spec.robot] = run_learner(make_bus("learner", spec.robot), spec)
+        except BaseException as exc:  # re-raised below, in the test's thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(r,)) for r in runs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    if errors:
+        raise errors[0]
+    return agents
+
+
+def wait_for(predicate, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def test_policy_shaping_with_the_oracle_two_robots(study) -> None:  # type: ignore[no-untyped-def]
+    make_bus, labels, episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0, likelihood=1.0))
+    try:
+        agents = run_robots(make_bus, [robot("ps-0", seed=1), robot("ps-1", seed=2)])
+    finally:
+        stop.set()
+        thread.join(5)
+    wait_for(lambda: len(episodes) == 16)
+    assert len(episodes) == 16
+    for name, agent in agents.items():
+        mine = [lab for lab in labels if lab.robot == name and lab.label is not None]
+        summaries = [e for e in episodes if e.robot == name]
+        received = sum(e.labels_positive + e.labels_negative for e in summaries)
+        assert received == len(mine) == sum(e.queries for e in summaries)
+        positives = sum(lab.label == 1 for lab in mine)
+        assert agent.delta.sum() == pytest.approx(positives - (len(mine) - positives))
+        assert np.abs(agent.delta).sum() > 0
+
+
+def test_q_learning_needs_no_teacher(study) -> None:  # type: ignore[no-untyped-def]
+    make_bus, labels, episodes = study
+    agents = run_robots(make_bus, [robot("q-0", condition="q_learning", episodes=5)])
+    wait_for(lambda: len(episodes) == 5)
+    assert len(episodes) == 5 and not labels
+    assert not agents["q-0"].delta.any()
+    assert all(e.queries == 0 for e in episodes)
+
+
+def test_a_teacher_who_sometimes_says_nothing(study) -> None:  # type: ignore[no-untyped-def]
+    make_bus, labels, episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(likelihood=0.5, delay_actions=2))
+    try:
+        agents = run_robots(make_bus, [robot("ps-0", episodes=6)])
+    finally:
+        stop.set()
+        thread.join(5)
+    wait_for(lambda: len(episodes) == 6)
+    answered = [lab for lab in labels if lab.label is not None]
+    queries = sum(e.queries for e in episodes)
+    assert 0.3 * queries < len(answered) < 0.7 * queries
+    applied = sum(e.labels_positive + e.labels_negative for e in episodes)
+    # A label is applied two actions after its query: the last ones may still be pending.
+    assert len(answered) - 2 <= applied <= len(answered)
+    assert np.abs(agents["ps-0"].delta).sum() <= applied
+
+
+def test_seeded_robot_repeats(study) -> None:  # type: ignore[no-untyped-def]
+    make_bus, _labels, episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0))
+    try:
+        run_robots(make_bus, [robot("a-0", seed=5, episodes=4)])
+        run_robots(make_bus, [robot("b-0", seed=5, episodes=4)])
+    finally:
+        stop.set()
+        thread.join(5)
+    wait_for(lambda: len(episodes) == 8)
+    a = [(e.return_, e.steps) for e in episodes if e.robot == "a-0"]
+    b = [(e.return_, e.steps) for e in episodes if e.robot == "b-0"]
+    assert a == b
