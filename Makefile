@@ -37,6 +37,8 @@ pytest: setup
 bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_bus
 	$(BIN)/python -m bench.bench_learner
+	$(BIN)/python -m bench.bench_feedback_model
+	MUJOCO_GL=egl $(BIN)/python -m bench.bench_blocks
 
 clean:  ## remove the virtualenv and caches (run folders stay)
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.sim.service import Simulator, serve
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -37,3 +38,12 @@ def make_bus(endpoint: str) -> Iterator[BusFactory]:
     for bus in reversed(opened):
         with contextlib.suppress(Exception):
             bus.close()
+
+
+@pytest.fixture
+def sim_service(make_bus: BusFactory) -> Iterator[tuple[Bus, Simulator]]:
+    """A simulator serving on the test network (its environments closed at the end)."""
+    bus = make_bus("sim", "sim")
+    simulator = serve(bus)
+    yield bus, simulator
+    simulator.close()

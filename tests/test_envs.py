@@ -25,7 +25,7 @@ from services.sim.envs import (
 )
 
 ENV_IDS = list_environments()
-DETERMINISTIC_IDS = [e for e in ENV_IDS if not e.startswith("FrozenLake")]
+DETERMINISTIC_IDS = [e for e in ENV_IDS if not e.startswith(("FrozenLake", "amps/Blocks"))]
 
 
 @pytest.fixture(params=ENV_IDS)
@@ -34,7 +34,7 @@ def task(request: pytest.FixtureRequest) -> DiscreteTask:
 
 
 def test_supported_environments_are_listed() -> None:
-    assert len(ENV_IDS) == 4
+    assert len(ENV_IDS) == 6
     assert CAUTIOUS_GRID_ID in ENV_IDS
     assert any(e.startswith("CliffWalking") for e in ENV_IDS)
     assert any(e.startswith("Taxi") for e in ENV_IDS)

@@ -14,7 +14,6 @@ from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
 from services.learner.core import PolicyShapingAgent
 from services.learner.service import run as run_learner
 from services.oracle.service import run as run_oracle
-from services.sim.service import serve
 from tests.conftest import BusFactory
 
 pytestmark = pytest.mark.zenoh
@@ -38,13 +37,13 @@ def robot(
 @pytest.fixture
 def study(
     make_bus: BusFactory,
+    sim_service: object,
 ) -> Iterator[tuple[BusFactory, list[FeedbackLabel], list[EpisodeSummary]]]:
     observer = make_bus("launcher", "observer")
     labels: list[FeedbackLabel] = []
     episodes: list[EpisodeSummary] = []
     observer.subscribe(observer.keys.label("*", "*"), FeedbackLabel, lambda m, _: labels.append(m))
     observer.subscribe(observer.keys.episode("*"), EpisodeSummary, lambda m, _: episodes.append(m))
-    serve(make_bus("sim", "sim"))
     yield make_bus, labels, episodes
 
 

@@ -19,16 +19,14 @@ from schemas.messages import (
     EnvStepRequest,
 )
 from services.bus import Bus, RemoteError
-from services.sim.service import serve
 from tests.conftest import BusFactory
 
 pytestmark = pytest.mark.zenoh
 
 
 @pytest.fixture
-def sim_and_client(make_bus: BusFactory) -> tuple[Bus, Bus]:
-    sim = make_bus("sim", "sim")
-    serve(sim)
+def sim_and_client(make_bus: BusFactory, sim_service: tuple[Bus, object]) -> tuple[Bus, Bus]:
+    sim, _ = sim_service
     client = make_bus("learner", "r0")
     time.sleep(0.3)
     return sim, client

@@ -39,4 +39,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             threading.Event().wait()
         except KeyboardInterrupt:
             log.info("simulator stopping (%d robots served)", len(sim.slots))
+        finally:
+            sim.close()
     return 0

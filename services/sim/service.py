@@ -7,9 +7,11 @@ the service lives on.
 
 from __future__ import annotations
 
+import base64
 import logging
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -57,6 +59,18 @@ class Simulator:
     def __init__(self) -> None:
         self.slots: dict[str, Slot] = {}
         self._lock = threading.Lock()
+        # An OpenGL context belongs to the thread that made it: every image is drawn, and every
+        # environment closed, on this one thread, whichever Zenoh thread asked.
+        self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-render")
+
+    def close(self) -> None:
+        """Close every environment (their renderers on the render thread)."""
+        with self._lock:
+            slots, self.slots = list(self.slots.values()), {}
+        for slot in slots:
+            with slot.lock:
+                self._gl.submit(slot.task.close).result()
+        self._gl.shutdown(wait=True)
 
     def _slot(self, robot: str) -> Slot | ErrorReply:
         slot = self.slots.get(robot)
@@ -141,9 +155,14 @@ class Simulator:
                     code="bad_request",
                     message=f"state {req.state} is out of range 0..{slot.task.n_states - 1}",
                 )
-            text = slot.task.render_text(req.state)
+            try:
+                text = slot.task.render_text(req.state)
+                png = self._gl.submit(slot.task.render_png).result() if req.state is None else None
+            except EpisodeNotStartedError as exc:
+                return ErrorReply(code="not_started", message=str(exc))
             state = req.state if req.state is not None else slot.task.state
-        return EnvRender(robot=req.robot, state=state, text=text)
+        image = base64.b64encode(png).decode() if png is not None else None
+        return EnvRender(robot=req.robot, state=state, text=text, image_png_base64=image)
 
     def model(self, req: EnvModelRequest) -> Message:
         slot = self._slot(req.robot)

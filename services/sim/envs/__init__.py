@@ -1,7 +1,13 @@
-"""Discrete environments for the simulator: our cautious grid and a task wrapper over toy-text."""
+"""Discrete environments for the simulator: our cautious grid, the blocks task, and a task
+wrapper over toy-text."""
 
 from services.sim.envs.grid import CautiousGridEnv, InvalidLayoutError
-from services.sim.envs.registration import CAUTIOUS_GRID_ID, register_envs
+from services.sim.envs.registration import (
+    BLOCKS_ID,
+    BLOCKS_SYMBOLIC_ID,
+    CAUTIOUS_GRID_ID,
+    register_envs,
+)
 from services.sim.envs.tasks import (
     DiscreteTask,
     EpisodeNotStartedError,
@@ -19,6 +25,8 @@ from services.sim.envs.tasks import (
 register_envs()
 
 __all__ = [
+    "BLOCKS_ID",
+    "BLOCKS_SYMBOLIC_ID",
     "CAUTIOUS_GRID_ID",
     "CautiousGridEnv",
     "DiscreteTask",

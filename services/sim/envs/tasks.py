@@ -7,6 +7,7 @@ hazardous transitions (cliff falls, pits, holes) and exports the true transition
 
 from __future__ import annotations
 
+import importlib.util
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,12 +21,26 @@ from gymnasium.envs.toy_text.cliffwalking import CliffWalkingEnv
 from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
 from gymnasium.envs.toy_text.taxi import TaxiEnv
 
+from services.sim.envs.blocks.env import BlocksEnv
 from services.sim.envs.grid import CautiousGridEnv
-from services.sim.envs.registration import CAUTIOUS_GRID_ID, register_envs
+from services.sim.envs.registration import (
+    BLOCKS_ID,
+    BLOCKS_SYMBOLIC_ID,
+    CAUTIOUS_GRID_ID,
+    register_envs,
+)
 
-TaskKind = Literal["cliff", "grid", "frozenlake", "taxi", "generic"]
+TaskKind = Literal["cliff", "grid", "frozenlake", "taxi", "blocks", "generic"]
 
-SUPPORTED_IDS: tuple[str, ...] = ("CliffWalking-v1", "FrozenLake-v1", "Taxi-v3", CAUTIOUS_GRID_ID)
+SUPPORTED_IDS: tuple[str, ...] = (
+    "CliffWalking-v1",
+    "FrozenLake-v1",
+    "Taxi-v3",
+    CAUTIOUS_GRID_ID,
+    BLOCKS_SYMBOLIC_ID,
+    BLOCKS_ID,
+)
+NEEDS_MUJOCO: frozenset[str] = frozenset({BLOCKS_ID})
 # Ids accepted in place of one another when the installed Gymnasium lacks the one asked for.
 ID_ALIASES: dict[str, tuple[str, ...]] = {
     "CliffWalking-v0": ("CliffWalking-v1",),
@@ -119,7 +134,10 @@ def list_environments() -> list[str]:
     """The supported environment ids, as registered in the installed Gymnasium."""
     register_envs()
     found: list[str] = []
+    has_mujoco = importlib.util.find_spec("mujoco") is not None
     for env_id in SUPPORTED_IDS:
+        if env_id in NEEDS_MUJOCO and not has_mujoco:
+            continue
         for candidate in (env_id, *ID_ALIASES.get(env_id, ())):
             if candidate in gym.registry:
                 found.append(candidate)
@@ -151,6 +169,8 @@ def make_task(env_id: str, seed: int | None = None, **env_kwargs: Any) -> Discre
 def _kind_of(unwrapped: gym.Env[Any, Any]) -> TaskKind:
     if isinstance(unwrapped, CautiousGridEnv):
         return "grid"
+    if isinstance(unwrapped, BlocksEnv):
+        return "blocks"
     if isinstance(unwrapped, CliffWalkingEnv):
         return "cliff"
     if isinstance(unwrapped, FrozenLakeEnv):
@@ -238,8 +258,10 @@ class DiscreteTask:
         self.kind: TaskKind = _kind_of(env.unwrapped)
         self.n_states = int(env.observation_space.n)
         self.n_actions = int(env.action_space.n)
-        self.action_names: list[str] = ACTION_NAMES.get(
-            self.kind, [f"a{i}" for i in range(self.n_actions)]
+        self.action_names: list[str] = (
+            list(env.unwrapped.action_names)
+            if isinstance(env.unwrapped, BlocksEnv)
+            else ACTION_NAMES.get(self.kind, [f"a{i}" for i in range(self.n_actions)])
         )
         self.max_episode_steps: int | None = env.spec.max_episode_steps if env.spec else None
         self.state: int | None = None
@@ -255,12 +277,14 @@ class DiscreteTask:
             env.action_space.seed(seed)
 
     def _build_features(self) -> tuple[np.ndarray, list[str]]:
-        unwrapped = self.env.unwrapped
+        unwrapped: Any = self.env.unwrapped
         if self.kind in ("cliff", "grid", "frozenlake"):
             nrow, ncol, hazard_cells = _grid_geometry(unwrapped, self.kind)
             return _grid_features(nrow, ncol, hazard_cells), ["row", "col", "hazard_distance"]
         if self.kind == "taxi":
             return _taxi_features(unwrapped, self.n_states)
+        if self.kind == "blocks":
+            return unwrapped.feature_matrix(), list(unwrapped.feature_names)
         return _generic_features(self.n_states)
 
     def _hazard_rule(self) -> Callable[[int, int, float], bool]:
@@ -268,7 +292,7 @@ class DiscreteTask:
         unwrapped: Any = self.env.unwrapped
         if self.kind == "cliff":
             return lambda s, ns, r: r == CLIFF_REWARD
-        if self.kind == "grid":
+        if self.kind in ("grid", "blocks"):
             return lambda s, ns, r: bool(unwrapped.is_hazard(s, ns))
         if self.kind == "frozenlake":
             desc = np.asarray(unwrapped.desc).ravel()
@@ -320,6 +344,8 @@ class DiscreteTask:
             state = self.state
         self._check_state(state)
         unwrapped: Any = self.env.unwrapped
+        if self.kind == "blocks":
+            return str(unwrapped.text_of(int(state)))
         if getattr(unwrapped, "render_mode", None) != "ansi":
             return f"state {state}"
         if state == self.state:
@@ -338,6 +364,15 @@ class DiscreteTask:
                         delattr(unwrapped, name)
                 else:
                     setattr(unwrapped, name, value)
+
+    def render_png(self) -> bytes | None:
+        """A PNG picture of the current state, where the environment draws images; else None."""
+        render_png = getattr(self.env.unwrapped, "render_png", None)
+        if render_png is None:
+            return None
+        if self.state is None:
+            raise EpisodeNotStartedError("no current state to render; call reset() first")
+        return bytes(render_png())
 
     def close(self) -> None:
         self.env.close()

@@ -1,0 +1,92 @@
+"""Sim step round trip over Zenoh next to a bare Zenoh query between the same two processes.
+
+    .venv/bin/python -m bench.bench_bus [--n 3000]
+
+The bare query carries a 200-byte payload each way, about the size of a step request and reply;
+the step goes through the project's codec, validation, the sim's handler and the environment.
+Target: our p50 at most 1.5x the bare p50.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from bench._server import ECHO_KEY
+from schemas.messages import (
+    EnvDescribeRequest,
+    EnvDescription,
+    EnvResetReply,
+    EnvResetRequest,
+    EnvStepReply,
+    EnvStepRequest,
+)
+from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+
+
+def percentiles(samples: list[float]) -> tuple[float, float]:
+    arr = np.array(samples) * 1e6
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=3000, help="round trips of each kind")
+    args = parser.parse_args()
+    endpoint = free_tcp_endpoint()
+    bus = Bus(ZenohOptions(listen=[endpoint]), "bench", "learner", "r0")
+    server = subprocess.Popen(
+        [sys.executable, "-m", "bench._server", endpoint], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert server.stdout is not None and server.stdout.readline().strip() == "ready"
+        time.sleep(0.5)
+        keys = bus.keys
+        bus.request(
+            keys.sim("r0", "describe"),
+            EnvDescribeRequest(robot="r0", env_id="CliffWalking-v1", seed=0),
+            EnvDescription,
+            timeout=10,
+        )
+        reset = bus.requester(keys.sim("r0", "reset"), EnvResetReply)
+        step = bus.requester(keys.sim("r0", "step"), EnvStepReply)
+        echo = bus.session.declare_querier(ECHO_KEY, timeout=5.0)
+        payload = b"y" * 200
+        rng = np.random.default_rng(0)
+        reset(EnvResetRequest(robot="r0"))
+        bare: list[float] = []
+        ours: list[float] = []
+        for block in range(2 * args.n // 100):
+            for _ in range(100):
+                if block % 2 == 0:
+                    t0 = time.perf_counter()
+                    for reply in echo.get(payload=payload):
+                        reply.ok.payload.to_bytes()  # type: ignore[union-attr]
+                    bare.append(time.perf_counter() - t0)
+                else:
+                    request = EnvStepRequest(robot="r0", action=int(rng.integers(4)))
+                    t0 = time.perf_counter()
+                    out = step(request)
+                    ours.append(time.perf_counter() - t0)
+                    if out.terminated or out.truncated:
+                        reset(EnvResetRequest(robot="r0"))
+        b50, b99 = percentiles(bare)
+        o50, o99 = percentiles(ours)
+        n = len(bare)
+        print(f"bare Zenoh query round trip  p50 {b50:7.1f} µs  p99 {b99:7.1f} µs  (n={n})")
+        print(f"sim step round trip (ours)   p50 {o50:7.1f} µs  p99 {o99:7.1f} µs  (n={n})")
+        ratio = o50 / b50
+        verdict = "meets" if ratio <= 1.5 else "misses"
+        print(f"overhead ratio (p50 ours / p50 bare): {ratio:.2f}x — {verdict} the 1.5x target")
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+        bus.close()
+
+
+if __name__ == "__main__":
+    main()
