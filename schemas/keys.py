@@ -9,6 +9,7 @@ so that access control can be written per role:
   attention requests and releases, status);
 - ``teacher/<teacher>/...``: what a teacher publishes (labels and grants addressed to a robot,
   its status) and, for the oracle, its policy for evaluation;
+- ``trainer/<trainer>/...``: the feedback-model trainer's predictions and reports per robot;
 - ``alive/<role>/<name>``: liveliness tokens, one per running service;
 - ``errors/<service>``: rejected payloads and failures a service reports.
 """
@@ -87,6 +88,22 @@ class Keys:
 
     def attention_release(self, robot: str = "*") -> str:
         return self.robot(robot, "attention/release")
+
+    def features(self, robot: str = "*") -> str:
+        return self.robot(robot, "features")
+
+    def values(self, robot: str = "*") -> str:
+        return self.robot(robot, "values")
+
+    # -- trainer (feedback model) -----------------------------------------------------------
+    def trainer(self, trainer: str, topic: str) -> str:
+        return f"{self.root}/trainer/{trainer}/{topic}"
+
+    def predictions(self, trainer: str = "*", robot: str = "*") -> str:
+        return self.trainer(trainer, f"predictions/{robot}")
+
+    def model_report(self, trainer: str = "*", robot: str = "*") -> str:
+        return self.trainer(trainer, f"report/{robot}")
 
     # -- teacher ----------------------------------------------------------------------------
     def teacher(self, teacher: str, topic: str) -> str:

@@ -356,6 +356,8 @@ class FeedbackLabel(Message):
     delay_actions: int = Field(default=0, ge=0)
     """The teacher's response delay in the robot's actions: the learner applies the label this
     many of its actions after the query (the oracle's simulated delay; 0 for a person)."""
+    attending: bool = True
+    """False when the teacher was away and did not see the query (then label is null)."""
 
 
 class AttentionRequest(Message):
@@ -390,11 +392,12 @@ class AttentionGrant(Message):
     """The teacher attending."""
 
 
-ReleaseReason = Literal["done", "expired", "skipped", "cancelled"]
+ReleaseReason = Literal["done", "expired", "skipped", "cancelled", "away"]
 
 
 class AttentionRelease(Message):
-    """The end of a request: answered, expired (the robot stopped waiting), skipped or cancelled."""
+    """The end of a request: answered, expired (the robot stopped waiting), skipped, cancelled,
+    or refused because the teacher is away."""
 
     type: Literal["attention.release"] = "attention.release"
     """Type tag: always "attention.release"."""
@@ -405,7 +408,7 @@ class AttentionRelease(Message):
     by: str
     """Who ended it: the robot's id or the teacher's name."""
     reason: ReleaseReason
-    """done, expired, skipped or cancelled."""
+    """done, expired, skipped, cancelled or away."""
 
 
 class TeacherStatus(Message):
@@ -450,7 +453,95 @@ class TeacherPolicy(Message):
     relevant_states: list[int]
     """Reachable non-terminal states, over which agreement is measured."""
     expected_return: float
-    """The teacher policy's expected return from the start (for normalising returns)."""
+    """The teacher policy's expected return from the start (normalised return 1)."""
+    random_return: float = 0.0
+    """A uniformly random policy's expected return from the start (normalised return 0)."""
+
+
+# ------------------------------------------------------------------------------------------
+# The feedback model: what the learner tells the trainer, and the trainer's predictions.
+# ------------------------------------------------------------------------------------------
+
+
+class FeatureTable(Message):
+    """The robot's states and their features f_s, for the feedback-model trainer."""
+
+    type: Literal["robot.features"] = "robot.features"
+    """Type tag: always "robot.features"."""
+    robot: RobotId
+    """The robot."""
+    n_actions: int = Field(ge=1)
+    """Number of actions."""
+    feature_names: list[str]
+    """Names of the features, in order."""
+    features: list[list[float]]
+    """f_s for every state id 0 .. n_states-1."""
+
+
+class ValueSnapshot(Message):
+    """The robot's current state values v_s = max_a Q(s, a), for the trainer."""
+
+    type: Literal["robot.values"] = "robot.values"
+    """Type tag: always "robot.values"."""
+    robot: RobotId
+    """The robot."""
+    seq: int = Field(ge=0)
+    """Snapshot number, increasing."""
+    total_steps: int = Field(ge=0)
+    """The robot's clock when the snapshot was taken."""
+    values: list[float]
+    """v_s for every state id."""
+    known_states: list[int]
+    """The states the robot knows: visited so far, or all where the states can be listed."""
+
+
+class FeedbackPredictions(Message):
+    """The trainer's model of the teacher for one robot: P(positive) and confidence per (s, a)."""
+
+    type: Literal["trainer.predictions"] = "trainer.predictions"
+    """Type tag: always "trainer.predictions"."""
+    robot: RobotId
+    """The robot the model is of."""
+    trainer: str
+    """The trainer's name."""
+    seq: int = Field(ge=0)
+    """Prediction number, increasing."""
+    values_seq: int = Field(ge=-1)
+    """The value snapshot the predictions were made with (-1: none yet)."""
+    labels_used: int = Field(ge=0)
+    """Teacher labels the model was trained on."""
+    classifier: str
+    """The classifier's name (svm, gp, bagging, knn, logistic)."""
+    p: list[list[float]]
+    """P(positive | s, a) for every state id and action; 0.5 before both labels were seen."""
+    kappa: list[list[float]]
+    """Confidence κ(s, a) in [0, 1] for every state id and action; 0 before both labels."""
+
+
+class ModelReport(Message):
+    """How good the trainer's model is, measured against the oracle's ground truth."""
+
+    type: Literal["trainer.report"] = "trainer.report"
+    """Type tag: always "trainer.report"."""
+    robot: RobotId
+    """The robot the model is of."""
+    trainer: str
+    """The trainer's name."""
+    labels_used: int = Field(ge=0)
+    """Teacher labels the model was trained on."""
+    accuracy: float | None
+    """Share of (s, a) over the teacher's relevant states where p > 0.5 matches the teacher's
+    approval; null without an oracle."""
+    brier: float | None
+    """Brier score of p against the teacher's approval; null without an oracle."""
+    ece: float | None
+    """Expected calibration error (10 bins); null without an oracle."""
+    confident_share: float
+    """Share of (s, a) over the known states with κ ≥ the study's threshold c."""
+    threshold: float
+    """The threshold c the share is measured at."""
+    fit_ms: float = Field(ge=0)
+    """Milliseconds the last fit and prediction took."""
 
 
 # ------------------------------------------------------------------------------------------
@@ -513,6 +604,10 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     TeacherStatus,
     TeacherPolicyRequest,
     TeacherPolicy,
+    FeatureTable,
+    ValueSnapshot,
+    FeedbackPredictions,
+    ModelReport,
     ErrorReply,
     RejectedPayload,
 )

@@ -34,6 +34,10 @@ WHERE: dict[str, tuple[str, str]] = {
     "teacher.status": (KEYS.teacher_status(TEACHER), "teacher publishes"),
     "teacher.policy.request": (KEYS.teacher_policy(TEACHER, ROBOT), "any → oracle (query)"),
     "teacher.policy": (KEYS.teacher_policy(TEACHER, ROBOT), "oracle → asker (reply)"),
+    "robot.features": (KEYS.features(ROBOT), "learner publishes (once, at the start)"),
+    "robot.values": (KEYS.values(ROBOT), "learner publishes (every few steps)"),
+    "trainer.predictions": (KEYS.predictions("TRAINER", ROBOT), "trainer publishes"),
+    "trainer.report": (KEYS.model_report("TRAINER", ROBOT), "trainer publishes"),
     "error": ("the key of the query", "any service → asker (reply)"),
     "error.rejected": (KEYS.errors("SERVICE"), "any service publishes"),
 }
@@ -114,6 +118,7 @@ control can be written per role:
 | `amps/STUDY/sim/ROBOT/{{describe,reset,step,render,model}}` | the simulator answers (queries) |
 | `amps/STUDY/robot/ROBOT/...` | the robot's learner publishes |
 | `amps/STUDY/teacher/TEACHER/...` | a teacher publishes (labels and grants end in `/ROBOT`) |
+| `amps/STUDY/trainer/TRAINER/...` | the feedback-model trainer publishes (per robot) |
 | `amps/STUDY/alive/ROLE/NAME` | liveliness token of every running service |
 | `amps/STUDY/errors/SERVICE` | rejected payloads |
 

@@ -15,10 +15,34 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from schemas.keys import check_id
 
-Condition = Literal["q_learning", "policy_shaping"]
-"""q_learning: no teacher at all. policy_shaping: the teacher judges every action."""
+Condition = Literal[
+    "q_learning",
+    "policy_shaping",
+    "amps",
+    "active_amps",
+    "active_amps_no_requests",
+    "random_requests",
+]
+"""The paper's conditions (its section IV):
 
-CONDITIONS_WITH_TEACHER: frozenset[str] = frozenset({"policy_shaping"})
+- q_learning: never any attention;
+- policy_shaping: the teacher judges every action (always attends);
+- amps: the teacher decides when to attend (its attention schedule); with attention the robot
+  explores actions the teacher has not judged, without it favours approved ones;
+- active_amps: the robot asks for attention where its feedback model is unsure, at least t
+  actions apart, planning its way to the least confident state;
+- active_amps_no_requests: no requests and no planning; while the teacher happens to attend, the
+  robot takes the least confident action;
+- random_requests: requests at random times at least t apart, without planning.
+"""
+
+CONDITIONS_WITH_TEACHER: frozenset[str] = frozenset(
+    {"policy_shaping", "amps", "active_amps", "active_amps_no_requests", "random_requests"}
+)
+CONDITIONS_WITH_MODEL: frozenset[str] = frozenset(
+    {"active_amps", "active_amps_no_requests", "random_requests"}
+)
+ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
 
 
 class Strict(BaseModel):
@@ -68,6 +92,27 @@ class LearnerParams(Strict):
     Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
     label_timeout_s: float = Field(default=5.0, gt=0.0)
     """How long the robot waits for the teacher's answer to a query before it goes on."""
+    confidence_threshold: float = Field(default=0.8, ge=0.0, le=1.0)
+    """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
+    the teacher where κ ≥ c."""
+    t_schedule: Literal["constant", "increasing"] = "increasing"
+    """How the time threshold t (minimum actions between requests) moves after each request."""
+    t_start: int = Field(default=1, ge=1)
+    """t at the start (the paper starts at 1 action)."""
+    t_growth: float = Field(default=1.5, ge=1.0)
+    """With the increasing schedule, t ← min(t_cap, ceil(t · t_growth)) after each request."""
+    t_cap: int = Field(default=200, ge=1)
+    """The largest t the increasing schedule reaches."""
+    n_states: int = Field(default=1, ge=1, le=100)
+    """n: states asked about in one attention request."""
+    model_label_weight: float = Field(default=0.5, gt=0.0, le=1.0)
+    """Weight of a label the feedback model gives in the teacher's place (a teacher's is 1)."""
+    attention_wait_s: float = Field(default=5.0, gt=0.0)
+    """How long the robot waits for a grant before it goes on learning and asks again later."""
+    values_every: int = Field(default=25, ge=1)
+    """Actions between two value snapshots sent to the trainer."""
+    amps_unjudged_bonus: float = Field(default=2.0, ge=1.0)
+    """AMPS: while the teacher attends, actions it has not judged are this much more likely."""
 
 
 class TeacherSpec(Strict):
@@ -89,11 +134,36 @@ class TeacherSpec(Strict):
     """The cautious teacher's extra cost for entering a risky state."""
     gamma: float = Field(default=0.99, gt=0.0, le=1.0)
     """Discount of the teacher's value iteration."""
+    present_actions: int | None = Field(default=None, ge=1)
+    """Attention schedule, in each robot's actions: present for this many actions, then away for
+    `away_actions`, and so on, starting present. None: always present."""
+    away_actions: int = Field(default=0, ge=0)
+    """Away stretch of the attention schedule."""
+
+    def attending(self, robot_clock: int) -> bool:
+        """Whether the teacher attends at this point of a robot's clock."""
+        if self.present_actions is None or self.away_actions == 0:
+            return True
+        return robot_clock % (self.present_actions + self.away_actions) < self.present_actions
 
     @field_validator("name")
     @classmethod
     def _valid_name(cls, value: str) -> str:
         return check_id(value, "teacher name")
+
+
+class TrainerSpec(Strict):
+    name: str = "trainer"
+    """The trainer's name on the bus."""
+    classifier: ClassifierName = "svm"
+    """The feedback model's classifier."""
+    options: dict[str, Any] = Field(default_factory=dict)
+    """Classifier options (see docs/feedback-model.md)."""
+
+    @field_validator("name")
+    @classmethod
+    def _valid_name(cls, value: str) -> str:
+        return check_id(value, "trainer name")
 
 
 class RobotGroup(Strict):
@@ -135,6 +205,8 @@ class RobotRun(Strict):
     """The robot's seed (agent and environment)."""
     teacher: str | None
     """The teacher's name, when the condition uses one."""
+    trainer: str | None = None
+    """The feedback-model trainer's name, when the condition uses one."""
 
 
 class StudySpec(Strict):
@@ -146,6 +218,8 @@ class StudySpec(Strict):
     """The teacher; required when a group's condition uses one."""
     learner: LearnerParams = LearnerParams()
     """Learner parameters of every robot, unless its group overrides some."""
+    trainer: TrainerSpec = TrainerSpec()
+    """The feedback-model trainer, started when a group's condition uses the model."""
     robots: list[RobotGroup] = Field(min_length=1)
     """Groups of robots, one condition each."""
 
@@ -156,11 +230,21 @@ class StudySpec(Strict):
             raise ValueError(
                 f"condition {needs_teacher[0]!r} needs a teacher: add a [teacher] table"
             )
+        if (
+            self.needs_trainer
+            and self.teacher is not None
+            and self.teacher.name == self.trainer.name
+        ):
+            raise ValueError("the teacher and the trainer need different names")
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
             raise ValueError(f"robot ids repeat: {', '.join(dupes)}; give the groups an id")
         return self
+
+    @property
+    def needs_trainer(self) -> bool:
+        return any(g.condition in CONDITIONS_WITH_MODEL for g in self.robots)
 
     def robot_runs(self) -> list[RobotRun]:
         runs: list[RobotRun] = []
@@ -180,6 +264,9 @@ class StudySpec(Strict):
                         seed=self.study.seed + len(runs),
                         teacher=self.teacher.name
                         if self.teacher and group.condition in CONDITIONS_WITH_TEACHER
+                        else None,
+                        trainer=self.trainer.name
+                        if group.condition in CONDITIONS_WITH_MODEL
                         else None,
                     )
                 )
