@@ -202,6 +202,8 @@ class EnvModel(Message):
     """Whether the transition is a hazardous event."""
     start_states: list[int]
     """States an episode can start in."""
+    max_episode_steps: int | None = None
+    """Steps after which an episode is truncated, if the environment has a limit."""
 
 
 # ------------------------------------------------------------------------------------------

@@ -33,12 +33,15 @@ from services.oracle.teacher import (
     TabularModel,
     TeacherPolicy,
     policy_return,
+    random_policy_return,
     teacher_policy,
 )
 
 log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 2.0
+DEFAULT_HORIZON = 200
+"""Episode length assumed for expected returns when the environment sets no step limit."""
 
 
 def tabular_model(msg: EnvModel) -> TabularModel:
@@ -64,32 +67,38 @@ class Oracle:
         self.spec = spec
         self.seed = seed
         self.queries: queue.Queue[FeedbackQuery | None] = queue.Queue()
-        self.policies: dict[str, tuple[TeacherPolicy, float]] = {}
+        self.policies: dict[str, tuple[TeacherPolicy, float, float]] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
         self._lock = threading.Lock()
 
-    def policy_for(self, robot: str) -> tuple[TeacherPolicy, float]:
-        """The teacher policy for a robot's environment and its expected return (cached)."""
+    def policy_for(self, robot: str) -> tuple[TeacherPolicy, float, float]:
+        """The teacher policy for a robot's environment, its expected return and a random
+        policy's (cached)."""
         with self._lock:
             if robot not in self.policies:
                 model_msg = self.bus.request(
                     self.bus.keys.sim(robot, "model"), EnvModelRequest(robot=robot), EnvModel
                 )
                 model = tabular_model(model_msg)
+                horizon = model_msg.max_episode_steps or DEFAULT_HORIZON
                 policy = teacher_policy(
                     model,
                     self.spec.policy,
                     gamma=self.spec.gamma,
                     risk_penalty=self.spec.risk_penalty,
                 )
-                self.policies[robot] = (policy, policy_return(model, policy.greedy))
+                self.policies[robot] = (
+                    policy,
+                    policy_return(model, policy.greedy, horizon=horizon),
+                    random_policy_return(model, horizon=horizon),
+                )
                 log.info("robot %s: %s teacher policy ready", robot, self.spec.policy)
             return self.policies[robot]
 
     def teacher_for(self, robot: str) -> OracleTeacher:
         if robot not in self.teachers:
-            policy, _ = self.policy_for(robot)
+            policy, _, _ = self.policy_for(robot)
             rng = np.random.default_rng([self.seed, zlib.crc32(robot.encode())])
             self.teachers[robot] = OracleTeacher(
                 policy, self.spec.consistency, self.spec.likelihood, rng
@@ -129,7 +138,7 @@ class Oracle:
             self.labels_given += label.label is not None
 
     def describe_policy(self, req: TeacherPolicyRequest, _key: str) -> Message:
-        policy, expected = self.policy_for(req.robot)
+        policy, expected, random = self.policy_for(req.robot)
         approved = [np.flatnonzero(row).tolist() for row in policy.approved]
         return TeacherPolicyMessage(
             robot=req.robot,
@@ -139,6 +148,7 @@ class Oracle:
             path=[int(s) for s in policy.path],
             relevant_states=[int(s) for s in policy.relevant_states],
             expected_return=expected,
+            random_return=random,
         )
 
     def status(self) -> TeacherStatus:

@@ -349,3 +349,17 @@ def policy_return(
     for _ in range(horizon):
         value = np.bincount(s, weights=p * (r + gamma * value[s2] * cont), minlength=model.n_states)
     return float(np.mean(value[model.start_states]))
+
+
+def random_policy_return(model: TabularModel, horizon: int = 200, gamma: float = 1.0) -> float:
+    """Expected return of the uniformly random policy over `horizon` steps, averaged over the
+    start states: normalised return 0."""
+    s, s2, r = model.state, model.next_state, model.reward
+    weight = model.prob / model.n_actions
+    cont = ~model.terminated
+    value: np.ndarray = np.zeros(model.n_states)
+    for _ in range(horizon):
+        value = np.bincount(
+            s, weights=weight * (r + gamma * value[s2] * cont), minlength=model.n_states
+        )
+    return float(np.mean(value[model.start_states]))

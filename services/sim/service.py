@@ -181,6 +181,7 @@ class Simulator:
             terminated=m.terminated.tolist(),
             hazard=m.hazard.tolist(),
             start_states=m.start_states.tolist(),
+            max_episode_steps=slot.task.max_episode_steps,
         )
 
 
