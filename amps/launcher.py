@@ -9,6 +9,7 @@ results into a fresh run folder.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
 import shutil
 import sys
@@ -144,6 +145,27 @@ class Launcher:
                     ),
                 )
                 needed.add(f"teacher/{spec.teacher.name}")
+            if spec.needs_trainer:
+                trainer = spec.trainer
+                procs.start(
+                    "trainer",
+                    _python(
+                        "services.trainer",
+                        "--study",
+                        spec.study.id,
+                        "--name",
+                        trainer.name,
+                        "--classifier",
+                        trainer.classifier,
+                        "--options",
+                        json.dumps(trainer.options),
+                        "--threshold",
+                        str(spec.learner.confidence_threshold),
+                        *(["--teacher", spec.teacher.name] if spec.teacher else []),
+                        *zenoh_flags,
+                    ),
+                )
+                needed.add(f"trainer/{trainer.name}")
             _wait_alive(bus, procs, needed, STARTUP_TIMEOUT_S)
             spec_dir = run_dir / "robots"
             spec_dir.mkdir()

@@ -13,8 +13,13 @@ import queue
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from schemas import Keys
 from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
     EnvDescribeRequest,
     EnvDescription,
     EnvResetReply,
@@ -22,13 +27,19 @@ from schemas.messages import (
     EnvStepReply,
     EnvStepRequest,
     EpisodeSummary,
+    FeatureTable,
     FeedbackLabel,
+    FeedbackPredictions,
     FeedbackQuery,
+    ReleaseReason,
     RobotStatus,
     StepEvent,
+    TeacherStatus,
+    ValueSnapshot,
 )
-from schemas.study import CONDITIONS_WITH_TEACHER, RobotRun
+from schemas.study import CONDITIONS_WITH_MODEL, CONDITIONS_WITH_TEACHER, RobotRun
 from services.bus import Bus, RequestTimeout
+from services.learner.active import FeedbackBelief, LearnedModel, TimeThreshold, amps_probs
 from services.learner.core import PolicyShapingAgent
 
 log = logging.getLogger(__name__)
@@ -64,19 +75,20 @@ class LabelInbox:
         heapq.heappush(self.due, (due_at, self._order, label))
         return True
 
-    def wait_for(self, query_id: str, timeout: float) -> bool:
-        """Take in labels until the one answering `query_id` has come, or `timeout` passes."""
+    def wait_for(self, query_id: str, timeout: float) -> FeedbackLabel | None:
+        """Take in labels until the one answering `query_id` has come (returned), or `timeout`
+        passes (None)."""
         deadline = time.monotonic() + timeout
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                return False
+                return None
             try:
                 label = self.arrived.get(timeout=remaining)
             except queue.Empty:
-                return False
+                return None
             if self._accept(label) and label.query_id == query_id:
-                return True
+                return label
 
     def drain(self) -> None:
         """Take in whatever labels have arrived, without waiting."""
@@ -112,121 +124,395 @@ def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescript
             time.sleep(0.2)
 
 
-def run(bus: Bus, spec: RobotRun) -> PolicyShapingAgent:
-    """Run the robot's episodes to the end; returns the trained agent."""
-    keys: Keys = bus.keys
-    robot = spec.robot
-    bus.publish(
-        keys.robot_status(robot),
-        RobotStatus(robot=robot, phase="starting", episodes_done=0, episodes_total=spec.episodes),
-    )
-    env = describe(bus, spec)
-    p = spec.learner
-    agent = PolicyShapingAgent(
-        n_states=env.n_states,
-        n_actions=env.n_actions,
-        alpha=p.alpha,
-        gamma=p.gamma,
-        tau=p.tau,
-        consistency=p.consistency,
-        form=p.shaping_form,
-        q_init=p.q_init,
-        seed=spec.seed,
-    )
-    asks_teacher = spec.condition in CONDITIONS_WITH_TEACHER
-    inbox = LabelInbox()
-    if asks_teacher:
-        bus.subscribe(keys.label("*", robot), FeedbackLabel, inbox.on_label)
-    reset = bus.requester(keys.sim(robot, "reset"), EnvResetReply)
-    step = bus.requester(keys.sim(robot, "step"), EnvStepReply)
-    bus.publish(
-        keys.robot_status(robot),
-        RobotStatus(robot=robot, phase="running", episodes_done=0, episodes_total=spec.episodes),
-    )
-    log.info("robot %s: %s on %s, %d episodes", robot, spec.condition, env.env_id, spec.episodes)
+@dataclass
+class EpisodeStats:
+    """What one episode counts, for its summary."""
 
-    clock = 0
-    for episode in range(spec.episodes):
-        started = time.monotonic()
-        state = reset(EnvResetRequest(robot=robot, seed=spec.seed if episode == 0 else None)).state
-        ret, steps, hazards, queries, positive, negative = 0.0, 0, 0, 0, 0, 0
-        terminated = truncated = False
-        while not (terminated or truncated):
-            action = agent.act(state)
-            outcome = step(EnvStepRequest(robot=robot, action=action))
-            terminated, truncated = outcome.terminated, outcome.truncated
-            agent.update(state, action, outcome.reward, outcome.state, terminated)
-            clock += 1
-            ret += outcome.reward
-            hazards += int(outcome.hazard)
-            bus.publish(
-                keys.step_event(robot),
-                StepEvent(
-                    robot=robot,
-                    episode=episode,
-                    step=steps,
-                    total_steps=clock,
-                    state=state,
-                    action=action,
-                    reward=outcome.reward,
-                    next_state=outcome.state,
-                    terminated=terminated,
-                    truncated=truncated,
-                    hazard=outcome.hazard,
-                ),
+    ret: float = 0.0
+    steps: int = 0
+    hazards: int = 0
+    queries: int = 0
+    positive: int = 0
+    negative: int = 0
+    model_labels: int = 0
+    requests: int = 0
+
+
+class Robot:
+    """One robot's learning loop: every condition of the paper's evaluation."""
+
+    def __init__(self, bus: Bus, spec: RobotRun, env: EnvDescription) -> None:
+        self.bus, self.spec, self.env = bus, spec, env
+        self.keys: Keys = bus.keys
+        self.name = spec.robot
+        self.params = p = spec.learner
+        self.condition = spec.condition
+        self.agent = PolicyShapingAgent(
+            n_states=env.n_states,
+            n_actions=env.n_actions,
+            alpha=p.alpha,
+            gamma=p.gamma,
+            tau=p.tau,
+            consistency=p.consistency,
+            form=p.shaping_form,
+            q_init=p.q_init,
+            seed=spec.seed,
+        )
+        self.rng = np.random.default_rng([spec.seed, 1])
+        self.inbox = LabelInbox()
+        self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
+        self.belief = FeedbackBelief(env.n_states, env.n_actions)
+        self.model = LearnedModel(env.n_states, env.n_actions)
+        self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap)
+        self.known: set[int] = set()
+        self.unreachable: set[int] = set()
+        self.plan: tuple[int, list[int]] | None = None
+        self.clock = 0
+        self.since_request = 0
+        self.snapshots = 0
+        self.attending = True
+        self.teacher_present = True
+        self.stats = EpisodeStats()
+        self._predictions: FeedbackPredictions | None = None
+        self._grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
+        self.uses_teacher = self.condition in CONDITIONS_WITH_TEACHER
+        self.uses_model = self.condition in CONDITIONS_WITH_MODEL
+        if self.uses_model and env.features is None:
+            raise ValueError(
+                f"condition {self.condition} needs the environment's states listed with their "
+                f"features; {env.env_id} does not list them"
             )
-            if asks_teacher:
-                query = FeedbackQuery(
-                    robot=robot,
-                    episode=episode,
-                    step=steps,
-                    total_steps=clock,
-                    state=state,
-                    action=action,
-                    action_name=env.action_names[action],
-                )
-                inbox.query_clock[query.query_id] = clock
-                bus.publish(keys.query(robot), query)
-                queries += 1
-                if not inbox.wait_for(query.query_id, p.label_timeout_s):
-                    log.debug("robot %s: no label for query %s", robot, query.query_id)
-            inbox.drain()
-            for label in inbox.pop_due(clock):
-                assert label.label is not None
-                agent.add_label(label.state, label.action, label.label)
-                positive += label.label > 0
-                negative += label.label < 0
-            steps += 1
-            state = outcome.state
-        bus.publish(
-            keys.episode(robot),
-            EpisodeSummary(
-                robot=robot,
-                condition=spec.condition,
+        self.reset = bus.requester(self.keys.sim(self.name, "reset"), EnvResetReply)
+        self.step_env = bus.requester(self.keys.sim(self.name, "step"), EnvStepReply)
+
+    # -- wiring -----------------------------------------------------------------------------
+    def connect(self) -> None:
+        k, name = self.keys, self.name
+        if self.uses_teacher:
+            self.bus.subscribe(k.label("*", name), FeedbackLabel, self.inbox.on_label)
+            self.bus.subscribe(k.grant("*", name), AttentionGrant, self._on_grant)
+            self.bus.subscribe(k.attention_release(name), AttentionRelease, self._on_release)
+            self.bus.subscribe(k.teacher_status("*"), TeacherStatus, self._on_status)
+        if self.uses_model:
+            trainer = self.spec.trainer or "*"
+            self.bus.subscribe(k.predictions(trainer, name), FeedbackPredictions, self._on_pred)
+            self.publish_features()
+
+    def _on_grant(self, grant: AttentionGrant, _key: str) -> None:
+        self._grants.put(grant)
+
+    def _on_release(self, release: AttentionRelease, _key: str) -> None:
+        if release.by != self.name:
+            self._grants.put(release)
+
+    def _on_status(self, status: TeacherStatus, _key: str) -> None:
+        if self.spec.teacher in (None, status.teacher):
+            self.teacher_present = status.present
+
+    def _on_pred(self, msg: FeedbackPredictions, key: str) -> None:
+        shape = (self.env.n_states, self.env.n_actions)
+        if len(msg.p) != shape[0] or any(len(row) != shape[1] for row in msg.p):
+            self.bus.reject(key, f"predictions are not {shape[0]} x {shape[1]}")
+            return
+        self._predictions = msg
+
+    def publish_features(self) -> None:
+        assert self.env.features is not None
+        self.bus.publish(
+            self.keys.features(self.name),
+            FeatureTable(
+                robot=self.name,
+                n_actions=self.env.n_actions,
+                feature_names=self.env.feature_names,
+                features=self.env.features,
+            ),
+        )
+
+    def publish_values(self) -> None:
+        self.snapshots += 1
+        if self.snapshots % 10 == 0:
+            self.publish_features()
+        self.bus.publish(
+            self.keys.values(self.name),
+            ValueSnapshot(
+                robot=self.name,
+                seq=self.snapshots,
+                total_steps=self.clock,
+                values=self.agent.values().tolist(),
+                known_states=sorted(self.known),
+            ),
+        )
+
+    def refresh_belief(self) -> None:
+        msg = self._predictions
+        if msg is not None and msg.seq > self.belief.seq:
+            try:
+                self.belief.update(np.array(msg.p), np.array(msg.kappa), msg.seq)
+            except ValueError as exc:
+                log.warning("robot %s: predictions dropped: %s", self.name, exc)
+
+    # -- teaching ---------------------------------------------------------------------------
+    def ask(self, state: int, action: int, episode: int, step: int, request_id: str | None) -> None:
+        """Send a feedback query about (state, action) and wait for its label (bounded)."""
+        query = FeedbackQuery(
+            robot=self.name,
+            episode=episode,
+            step=step,
+            total_steps=self.clock,
+            state=state,
+            action=action,
+            action_name=self.env.action_names[action],
+            request_id=request_id,
+        )
+        self.inbox.query_clock[query.query_id] = self.clock
+        self.bus.publish(self.keys.query(self.name), query)
+        self.stats.queries += 1
+        label = self.inbox.wait_for(query.query_id, self.params.label_timeout_s)
+        if label is None:
+            log.debug("robot %s: no label for query %s", self.name, query.query_id)
+        else:
+            self.attending = label.attending
+
+    def apply_labels(self) -> None:
+        self.inbox.drain()
+        for label in self.inbox.pop_due(self.clock):
+            assert label.label is not None
+            self.agent.add_label(label.state, label.action, label.label)
+            self.judged[label.state, label.action] += 1
+            self.stats.positive += label.label > 0
+            self.stats.negative += label.label < 0
+
+    def request_attention(self, state: int, confidence: float) -> str | None:
+        """Ask for the teacher's attention; the request id when granted, None when not."""
+        request = AttentionRequest(
+            robot=self.name,
+            n_states=self.params.n_states,
+            confidence=max(0.0, min(1.0, confidence)),
+            total_steps=self.clock,
+            wait_s=self.params.attention_wait_s,
+        )
+        while not self._grants.empty():
+            self._grants.get_nowait()
+        self.bus.publish(self.keys.attention_request(self.name), request)
+        self.stats.requests += 1
+        self.since_request = 0
+        deadline = time.monotonic() + self.params.attention_wait_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                answer = self._grants.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if answer.request_id != request.request_id:
+                continue
+            if isinstance(answer, AttentionGrant):
+                return request.request_id
+            log.debug("robot %s: request %s ended: %s", self.name, answer.request_id, answer.reason)
+            return None
+        self.release(request.request_id, "expired")
+        return None
+
+    def release(self, request_id: str, reason: ReleaseReason) -> None:
+        self.bus.publish(
+            self.keys.attention_release(self.name),
+            AttentionRelease(request_id=request_id, robot=self.name, by=self.name, reason=reason),
+        )
+
+    # -- acting -----------------------------------------------------------------------------
+    def choose(self, state: int) -> int:
+        """The action by the condition's own rule (no planning)."""
+        if self.condition == "amps":
+            probs = amps_probs(
+                self.agent.q[state],
+                self.agent.delta[state],
+                self.judged[state],
+                self.attending and self.teacher_present,
+                self.agent.tau,
+                self.agent.consistency,
+                self.params.amps_unjudged_bonus,
+            )
+            return int(self.agent.rng.choice(len(probs), p=probs))
+        if self.condition == "active_amps_no_requests" and self.attending and self.teacher_present:
+            return self.belief.least_confident_action(state)
+        return self.agent.act(state)
+
+    def take(
+        self, episode: int, state: int, action: int, query: bool, request_id: str | None = None
+    ) -> EnvStepReply:
+        """Carry out one action: step, learn, tell the bus, ask or let the model label."""
+        if query:
+            self.ask(state, action, episode, self.stats.steps, request_id)
+        outcome = self.step_env(EnvStepRequest(robot=self.name, action=action))
+        self.agent.update(state, action, outcome.reward, outcome.state, outcome.terminated)
+        self.model.record(state, action, outcome.state)
+        self.known.add(state)
+        self.clock += 1
+        self.since_request += 1
+        self.stats.ret += outcome.reward
+        self.stats.hazards += int(outcome.hazard)
+        self.bus.publish(
+            self.keys.step_event(self.name),
+            StepEvent(
+                robot=self.name,
                 episode=episode,
-                episodes_total=spec.episodes,
-                return_=ret,
-                steps=steps,
-                total_steps=clock,
-                hazards=hazards,
+                step=self.stats.steps,
+                total_steps=self.clock,
+                state=state,
+                action=action,
+                reward=outcome.reward,
+                next_state=outcome.state,
+                terminated=outcome.terminated,
+                truncated=outcome.truncated,
+                hazard=outcome.hazard,
+            ),
+        )
+        if self.uses_model and not query:
+            label = self.belief.model_label(state, action, self.params.confidence_threshold)
+            if label is not None:
+                self.agent.add_label(state, action, label, weight=self.params.model_label_weight)
+                self.stats.model_labels += 1
+        self.apply_labels()
+        self.stats.steps += 1
+        if self.uses_model and self.clock % self.params.values_every == 0:
+            self.publish_values()
+        return outcome
+
+    def attention_block(self, episode: int, state: int, confidence: float) -> EnvStepReply | None:
+        """Request attention here; once granted, n queries on the least confident actions."""
+        request_id = self.request_attention(state, confidence)
+        if request_id is None:
+            return None
+        outcome = None
+        for _ in range(self.params.n_states):
+            action = self.belief.least_confident_action(state)
+            outcome = self.take(episode, state, action, query=True, request_id=request_id)
+            state = outcome.state
+            if outcome.terminated or outcome.truncated:
+                break
+        self.release(request_id, "done")
+        self.threshold.increase()
+        self.unreachable.clear()
+        return outcome
+
+    def active_step(self, episode: int, state: int, fresh: bool) -> EnvStepReply | None:
+        """One decision of Active AMPS; None means: end the episode (no path to the target)."""
+        c = self.params.confidence_threshold
+        if self.plan is None and self.since_request >= self.threshold.t:
+            known = np.array(sorted(self.known - self.unreachable | {state}), dtype=np.int64)
+            if self.belief.unsure_somewhere(known, c):
+                target, _ = self.belief.least_confident(known)
+                path = self.model.path(state, target)
+                if path is not None:
+                    self.plan = (target, path)
+                elif fresh:
+                    self.unreachable.add(target)
+                else:
+                    return None
+        if self.plan is not None:
+            target, path = self.plan
+            if state == target or not path:
+                self.plan = None
+                confidence = float(self.belief.kappa[state].min())
+                outcome = self.attention_block(episode, state, confidence)
+                if outcome is not None:
+                    return outcome
+                return self.take(episode, state, self.choose(state), query=False)
+            action = path.pop(0)
+            expected = self.model.likely_next(state, action)
+            outcome = self.take(episode, state, action, query=False)
+            if outcome.state != expected:
+                self.plan = None
+            return outcome
+        return self.take(episode, state, self.choose(state), query=False)
+
+    def step(self, episode: int, state: int, fresh: bool) -> EnvStepReply | None:
+        self.refresh_belief()
+        if self.condition == "active_amps":
+            return self.active_step(episode, state, fresh)
+        due = self.condition == "random_requests" and self.since_request >= self.threshold.t
+        if due and self.rng.random() < RANDOM_REQUEST_RATE:
+            outcome = self.attention_block(episode, state, float(self.belief.kappa[state].min()))
+            if outcome is not None:
+                return outcome
+        query = self.condition in ("policy_shaping", "amps", "active_amps_no_requests")
+        query = query and self.teacher_present
+        return self.take(episode, state, self.choose(state), query=query)
+
+    def run_episode(self, episode: int) -> None:
+        started = time.monotonic()
+        self.stats = EpisodeStats()
+        seed = self.spec.seed if episode == 0 else None
+        state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
+        self.plan = None
+        terminated = truncated = False
+        fresh = True
+        while not (terminated or truncated):
+            outcome = self.step(episode, state, fresh)
+            if outcome is None:
+                truncated = True
+                break
+            terminated, truncated = outcome.terminated, outcome.truncated
+            state = outcome.state
+            fresh = False
+        self.bus.publish(
+            self.keys.episode(self.name),
+            EpisodeSummary(
+                robot=self.name,
+                condition=self.condition,
+                episode=episode,
+                episodes_total=self.spec.episodes,
+                return_=self.stats.ret,
+                steps=self.stats.steps,
+                total_steps=self.clock,
+                hazards=self.stats.hazards,
                 terminated=terminated,
-                queries=queries,
-                labels_positive=positive,
-                labels_negative=negative,
-                greedy_policy=agent.greedy_policy().tolist() if env.states_listable else None,
+                queries=self.stats.queries,
+                labels_positive=self.stats.positive,
+                labels_negative=self.stats.negative,
+                model_labels=self.stats.model_labels,
+                attention_requests=self.stats.requests,
+                greedy_policy=self.agent.greedy_policy().tolist()
+                if self.env.states_listable
+                else None,
                 wall_time_s=time.monotonic() - started,
             ),
         )
+
+
+RANDOM_REQUEST_RATE = 0.1
+"""random_requests: once t actions have passed, the chance per action of a request."""
+
+
+def run(bus: Bus, spec: RobotRun) -> PolicyShapingAgent:
+    """Run the robot's episodes to the end; returns the trained agent."""
+    robot = spec.robot
+    status = bus.keys.robot_status(robot)
     bus.publish(
-        keys.robot_status(robot),
+        status,
+        RobotStatus(robot=robot, phase="starting", episodes_done=0, episodes_total=spec.episodes),
+    )
+    env = describe(bus, spec)
+    learner = Robot(bus, spec, env)
+    learner.connect()
+    bus.publish(
+        status,
+        RobotStatus(robot=robot, phase="running", episodes_done=0, episodes_total=spec.episodes),
+    )
+    log.info("robot %s: %s on %s, %d episodes", robot, spec.condition, env.env_id, spec.episodes)
+    for episode in range(spec.episodes):
+        learner.run_episode(episode)
+    bus.publish(
+        status,
         RobotStatus(
             robot=robot, phase="done", episodes_done=spec.episodes, episodes_total=spec.episodes
         ),
     )
     log.info(
-        "robot %s: done (%d steps, %d duplicate labels ignored)", robot, clock, inbox.duplicates
+        "robot %s: done (%d steps, %d duplicate labels ignored)",
+        robot,
+        learner.clock,
+        learner.inbox.duplicates,
     )
-    return agent
+    return learner.agent
 
 
 def report_failure(bus: Bus, spec: RobotRun, detail: str) -> None:

@@ -17,6 +17,9 @@ import zlib
 import numpy as np
 
 from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
     EnvModel,
     EnvModelRequest,
     FeedbackLabel,
@@ -66,7 +69,12 @@ class Oracle:
         self.bus = bus
         self.spec = spec
         self.seed = seed
-        self.queries: queue.Queue[FeedbackQuery | None] = queue.Queue()
+        self.queries: queue.Queue[FeedbackQuery | AttentionRequest | AttentionRelease | None] = (
+            queue.Queue()
+        )
+        self.serving: AttentionRequest | None = None
+        self.pending: list[AttentionRequest] = []
+        self.grants = 0
         self.policies: dict[str, tuple[TeacherPolicy, float, float]] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
@@ -105,12 +113,16 @@ class Oracle:
             )
         return self.teachers[robot]
 
-    def on_query(self, query: FeedbackQuery, _key: str) -> None:
-        self.queries.put(query)
+    def on_message(
+        self, message: FeedbackQuery | AttentionRequest | AttentionRelease, _key: str
+    ) -> None:
+        self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
-        teacher = self.teacher_for(query.robot)
-        label = teacher.label(query.state, query.action)
+        attending = query.request_id is not None or self.spec.attending(query.total_steps)
+        label = (
+            self.teacher_for(query.robot).label(query.state, query.action) if attending else None
+        )
         return FeedbackLabel(
             query_id=query.query_id,
             robot=query.robot,
@@ -119,7 +131,48 @@ class Oracle:
             action=query.action,
             label=label,
             delay_actions=self.spec.delay_actions,
+            attending=attending,
         )
+
+    def grant(self, request: AttentionRequest) -> None:
+        self.serving = request
+        self.grants += 1
+        self.bus.publish(
+            self.bus.keys.grant(self.spec.name, request.robot),
+            AttentionGrant(
+                request_id=request.request_id, robot=request.robot, teacher=self.spec.name
+            ),
+        )
+
+    def on_request(self, request: AttentionRequest) -> None:
+        """Grant at once when free and attending at the robot's clock; queue when busy."""
+        if not self.spec.attending(request.total_steps):
+            self.bus.publish(
+                self.bus.keys.attention_release(request.robot),
+                AttentionRelease(
+                    request_id=request.request_id,
+                    robot=request.robot,
+                    by=self.spec.name,
+                    reason="away",
+                ),
+            )
+        elif self.serving is None:
+            self.grant(request)
+        else:
+            self.pending.append(request)
+
+    def on_release(self, release: AttentionRelease) -> None:
+        """The robot is done with (or gave up) a request: serve the next one still waiting."""
+        if release.by == self.spec.name:
+            return
+        self.pending = [r for r in self.pending if r.request_id != release.request_id]
+        if self.serving is not None and self.serving.request_id == release.request_id:
+            self.serving = None
+            now = time.time()
+            while self.pending and self.serving is None:
+                nxt = self.pending.pop(0)
+                if nxt.sent_at + nxt.wait_s > now:
+                    self.grant(nxt)
 
     def serve_queries(self) -> None:
         """Answer queries one at a time, in arrival order, until a None arrives."""
@@ -127,12 +180,18 @@ class Oracle:
             query = self.queries.get()
             if query is None:
                 return
+            if isinstance(query, AttentionRequest):
+                self.on_request(query)
+                continue
+            if isinstance(query, AttentionRelease):
+                self.on_release(query)
+                continue
             try:
                 label = self.answer(query)
             except Exception as exc:
                 log.error("cannot answer robot %s's query: %s", query.robot, exc)
                 continue
-            if self.spec.delay_s > 0:
+            if self.spec.delay_s > 0 and label.attending:
                 time.sleep(self.spec.delay_s)
             self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
             self.labels_given += label.label is not None
@@ -152,15 +211,21 @@ class Oracle:
         )
 
     def status(self) -> TeacherStatus:
+        serving = self.serving
         return TeacherStatus(
-            teacher=self.spec.name, present=True, queue_length=self.queries.qsize()
+            teacher=self.spec.name,
+            present=True,
+            serving=serving.robot if serving else None,
+            queue_length=self.queries.qsize() + len(self.pending),
         )
 
 
 def run(bus: Bus, spec: TeacherSpec, seed: int = 0, stop: threading.Event | None = None) -> Oracle:
     """Serve as the study's oracle until `stop` is set (or forever)."""
     oracle = Oracle(bus, spec, seed)
-    bus.subscribe(bus.keys.query("*"), FeedbackQuery, oracle.on_query)
+    bus.subscribe(bus.keys.query("*"), FeedbackQuery, oracle.on_message)
+    bus.subscribe(bus.keys.attention_request("*"), AttentionRequest, oracle.on_message)
+    bus.subscribe(bus.keys.attention_release("*"), AttentionRelease, oracle.on_message)
     bus.serve(bus.keys.teacher_policy(spec.name, "*"), TeacherPolicyRequest, oracle.describe_policy)
     worker = threading.Thread(target=oracle.serve_queries, name="oracle-queries", daemon=True)
     worker.start()

@@ -1,0 +1,175 @@
+"""The Active AMPS controller and the AMPS action choice: the rest of the learner's core.
+
+Pure numpy, no Zenoh. DESIGN.md section 3 is the specification; in short, at every step:
+
+1. If some known state has κ(s, a) < c for some a, and at least t actions have passed since the
+   last request: pick the least confident state, walk to it along a path planned on a transition
+   model learned from experience (ending the episode and planning from the start when there is
+   no path), and there request the teacher's attention for n states, asking in each about the
+   least confident action.
+2. Otherwise act by policy shaping; where φ is confident (κ ≥ c), its label stands in for the
+   teacher's, with a weight below 1.
+
+The paper's Algorithm 1 reads ``if min(confidence) > c then ask``: reversed. Its text (and this
+code) asks when some (s, a) is *below* c, and stops asking once φ is confident everywhere.
+
+"Known states" are the states the robot has acted in. Listing every state instead would include
+walls and terminal cells that no action reaches, and the planner would chase them for ever.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.learner.core import FloatArray, shaped_log_scores, softmax
+
+Schedule = Literal["constant", "increasing"]
+
+
+@dataclass
+class TimeThreshold:
+    """t, the least number of actions between two attention requests, and its schedule."""
+
+    schedule: Schedule = "increasing"
+    start: int = 1
+    growth: float = 1.5
+    cap: int = 200
+    t: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.start < 1 or self.cap < 1 or self.growth < 1:
+            raise ValueError("t starts at 1 or more, grows by a factor of 1 or more, caps at 1+")
+        self.t = self.start
+
+    def increase(self) -> None:
+        """After each request: constant stays; increasing becomes min(cap, ceil(t · growth))."""
+        if self.schedule == "increasing":
+            self.t = min(self.cap, max(self.t + 1, math.ceil(self.t * self.growth)))
+
+
+@dataclass
+class LearnedModel:
+    """Transitions seen so far, counted; plans with the most often seen successor of (s, a)."""
+
+    n_states: int
+    n_actions: int
+    counts: dict[tuple[int, int], dict[int, int]] = field(default_factory=lambda: defaultdict(dict))
+
+    def record(self, state: int, action: int, next_state: int) -> None:
+        successors = self.counts[(state, action)]
+        successors[next_state] = successors.get(next_state, 0) + 1
+
+    def likely_next(self, state: int, action: int) -> int | None:
+        successors = self.counts.get((state, action))
+        if not successors:
+            return None
+        return max(successors.items(), key=lambda item: (item[1], -item[0]))[0]
+
+    def path(self, start: int, goal: int) -> list[int] | None:
+        """Shortest action sequence from `start` to `goal` over the likely successors
+        (breadth first); [] when already there, None when the goal cannot be reached."""
+        if start == goal:
+            return []
+        edges: dict[int, list[tuple[int, int]]] = defaultdict(list)
+        for s, a in self.counts:
+            nxt = self.likely_next(s, a)
+            if nxt is not None and nxt != s:
+                edges[s].append((a, nxt))
+        parent: dict[int, tuple[int, int]] = {}
+        frontier = deque([start])
+        seen = {start}
+        while frontier:
+            s = frontier.popleft()
+            for a, nxt in sorted(edges[s]):
+                if nxt in seen:
+                    continue
+                seen.add(nxt)
+                parent[nxt] = (s, a)
+                if nxt == goal:
+                    actions = []
+                    while nxt != start:
+                        prev, act = parent[nxt]
+                        actions.append(act)
+                        nxt = prev
+                    return actions[::-1]
+                frontier.append(nxt)
+        return None
+
+
+@dataclass
+class FeedbackBelief:
+    """The latest predictions of the feedback model: p = P(positive) and κ per (s, a)."""
+
+    n_states: int
+    n_actions: int
+    p: FloatArray = field(init=False)
+    kappa: FloatArray = field(init=False)
+    seq: int = -1
+
+    def __post_init__(self) -> None:
+        self.p = np.full((self.n_states, self.n_actions), 0.5)
+        self.kappa = np.zeros((self.n_states, self.n_actions))
+
+    def update(self, p: FloatArray, kappa: FloatArray, seq: int) -> None:
+        """Take newer predictions (an older or misshapen set is refused with ValueError)."""
+        p, kappa = np.asarray(p, dtype=np.float64), np.asarray(kappa, dtype=np.float64)
+        shape = (self.n_states, self.n_actions)
+        if p.shape != shape or kappa.shape != shape:
+            raise ValueError(f"predictions of shape {p.shape}/{kappa.shape}, expected {shape}")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(kappa))):
+            raise ValueError("predictions with NaN or infinite values")
+        if seq <= self.seq:
+            return
+        self.p, self.kappa, self.seq = np.clip(p, 0, 1), np.clip(kappa, 0, 1), seq
+
+    def least_confident(self, known: NDArray[np.int64]) -> tuple[int, float]:
+        """The known state with the lowest confidence over its actions, and that confidence."""
+        if len(known) == 0:
+            raise ValueError("no known states yet")
+        lowest = self.kappa[known].min(axis=1)
+        i = int(np.argmin(lowest))
+        return int(known[i]), float(lowest[i])
+
+    def least_confident_action(self, state: int) -> int:
+        return int(np.argmin(self.kappa[state]))
+
+    def unsure_somewhere(self, known: NDArray[np.int64], c: float) -> bool:
+        """Whether some known (s, a) has κ < c."""
+        return len(known) > 0 and bool(np.any(self.kappa[known] < c))
+
+    def model_label(self, state: int, action: int, c: float) -> int | None:
+        """φ's label for (s, a) where it is confident (κ ≥ c), else None."""
+        if self.kappa[state, action] < c or self.kappa[state, action] <= 0:
+            return None
+        return 1 if self.p[state, action] >= 0.5 else -1
+
+
+def amps_probs(
+    q_row: FloatArray,
+    delta_row: FloatArray,
+    judged_row: NDArray[np.int64],
+    attending: bool,
+    tau: float,
+    consistency: float,
+    unjudged_bonus: float = 2.0,
+) -> FloatArray:
+    """AMPS's action distribution (Faulkner et al., IROS 2018), on top of policy shaping.
+
+    With the teacher's attention, actions the teacher has not judged in this state are
+    `unjudged_bonus` times more likely (explore where a label can be had). Without it, the robot
+    keeps to the actions the teacher approved (Δ > 0) where there are any.
+    """
+    scores = shaped_log_scores(q_row, delta_row, tau, consistency)
+    if attending:
+        scores = scores + np.where(judged_row == 0, math.log(unjudged_bonus), 0.0)
+    else:
+        approved = np.asarray(delta_row) > 0
+        if approved.any():
+            scores = np.where(approved, scores, -np.inf)
+    return softmax(scores)

@@ -1,0 +1,125 @@
+"""The Active AMPS rules on tiny deterministic cases: t gate, schedules, planner, belief, AMPS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.learner.active import FeedbackBelief, LearnedModel, TimeThreshold, amps_probs
+
+
+def test_constant_schedule_stays() -> None:
+    t = TimeThreshold("constant", start=10)
+    for _ in range(5):
+        t.increase()
+    assert t.t == 10
+
+
+def test_increasing_schedule_starts_at_one_grows_and_caps() -> None:
+    t = TimeThreshold("increasing", start=1, growth=2.0, cap=10)
+    seen = [t.t]
+    for _ in range(6):
+        t.increase()
+        seen.append(t.t)
+    assert seen == [1, 2, 4, 8, 10, 10, 10]
+
+
+def test_increasing_schedule_always_grows_by_at_least_one() -> None:
+    t = TimeThreshold("increasing", start=1, growth=1.0, cap=3)
+    t.increase()
+    t.increase()
+    t.increase()
+    assert t.t == 3
+
+
+def test_bad_schedule_values() -> None:
+    with pytest.raises(ValueError):
+        TimeThreshold("constant", start=0)
+
+
+def chain() -> LearnedModel:
+    # 0 -right-> 1 -right-> 2 -right-> 3; left goes back; action 2 stays.
+    model = LearnedModel(n_states=5, n_actions=3)
+    for s in range(3):
+        model.record(s, 1, s + 1)
+        model.record(s + 1, 0, s)
+        model.record(s, 2, s)
+    return model
+
+
+def test_planner_finds_the_shortest_path() -> None:
+    model = chain()
+    assert model.path(0, 3) == [1, 1, 1]
+    assert model.path(3, 0) == [0, 0, 0]
+    assert model.path(2, 2) == []
+
+
+def test_planner_says_none_when_unreachable() -> None:
+    assert chain().path(0, 4) is None
+
+
+def test_planner_follows_the_most_often_seen_successor() -> None:
+    model = LearnedModel(n_states=3, n_actions=1)
+    model.record(0, 0, 1)
+    model.record(0, 0, 2)
+    model.record(0, 0, 2)
+    assert model.likely_next(0, 0) == 2
+    assert model.path(0, 2) == [0]
+    assert model.path(0, 1) is None
+
+
+def test_belief_starts_uniform_and_unsure() -> None:
+    belief = FeedbackBelief(4, 2)
+    assert np.all(belief.p == 0.5) and np.all(belief.kappa == 0)
+    known = np.array([0, 1])
+    assert belief.unsure_somewhere(known, 0.5)
+    assert belief.model_label(0, 0, 0.0) is None, "κ = 0 never labels, even at c = 0"
+
+
+def test_belief_argmins() -> None:
+    belief = FeedbackBelief(3, 2)
+    kappa = np.array([[0.9, 0.8], [0.95, 0.2], [0.1, 0.05]])
+    belief.update(np.full((3, 2), 0.7), kappa, seq=1)
+    assert belief.least_confident(np.array([0, 1])) == (1, 0.2)
+    assert belief.least_confident(np.array([0, 1, 2]))[0] == 2
+    assert belief.least_confident_action(1) == 1
+    assert not belief.unsure_somewhere(np.array([0]), 0.8)
+    assert belief.unsure_somewhere(np.array([0]), 0.85)
+
+
+def test_model_labels_only_at_or_above_c() -> None:
+    belief = FeedbackBelief(1, 3)
+    belief.update(np.array([[0.9, 0.2, 0.6]]), np.array([[0.8, 0.6, 0.2]]), seq=1)
+    assert belief.model_label(0, 0, 0.7) == 1
+    assert belief.model_label(0, 1, 0.7) is None
+    assert belief.model_label(0, 1, 0.6) == -1
+    assert belief.model_label(0, 2, 0.7) is None
+
+
+def test_belief_refuses_bad_predictions_and_keeps_the_last() -> None:
+    belief = FeedbackBelief(2, 2)
+    belief.update(np.full((2, 2), 0.9), np.full((2, 2), 0.8), seq=3)
+    with pytest.raises(ValueError, match="shape"):
+        belief.update(np.zeros((3, 2)), np.zeros((3, 2)), seq=4)
+    with pytest.raises(ValueError, match="NaN"):
+        belief.update(np.full((2, 2), np.nan), np.zeros((2, 2)), seq=5)
+    belief.update(np.zeros((2, 2)), np.zeros((2, 2)), seq=2)  # older: ignored
+    assert belief.seq == 3 and belief.kappa[0, 0] == 0.8
+
+
+def test_amps_with_attention_favours_unjudged_actions() -> None:
+    q = np.zeros(3)
+    delta = np.zeros(3)
+    judged = np.array([1, 0, 0])
+    p = amps_probs(q, delta, judged, attending=True, tau=1.0, consistency=0.9, unjudged_bonus=2.0)
+    assert p[1] == pytest.approx(2 * p[0])
+    assert p[1] == pytest.approx(p[2])
+
+
+def test_amps_without_attention_keeps_to_approved_actions() -> None:
+    q = np.array([5.0, 0.0, 0.0])
+    delta = np.array([-1.0, 1.0, 0.0])
+    p = amps_probs(q, delta, np.array([1, 1, 0]), attending=False, tau=1.0, consistency=0.9)
+    assert p.tolist() == [0.0, 1.0, 0.0]
+    none_approved = amps_probs(q, np.zeros(3), np.zeros(3, dtype=np.int64), False, 1.0, 0.9)
+    assert none_approved.sum() == pytest.approx(1.0) and none_approved[0] > 0.9
