@@ -50,6 +50,8 @@ STARTUP_TIMEOUT_S = 30.0
 """How long the sim and the oracle get to come up."""
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
+MAX_RESTARTS = 3
+"""How often a learner killed by a signal is started again (it resumes from its checkpoint)."""
 
 
 class StudyFailed(RuntimeError):
@@ -172,7 +174,8 @@ class Launcher:
             for robot in robots:
                 path = spec_dir / f"{robot.robot}.json"
                 path.write_text(robot.model_dump_json(indent=2), encoding="utf-8")
-                flags = ["--spec", str(path), *zenoh_flags] + (["-v"] if self.verbose else [])
+                flags = ["--spec", str(path), "--checkpoints", str(run_dir / "checkpoints")]
+                flags += [*zenoh_flags, *(["-v"] if self.verbose else [])]
                 procs.start(f"learner-{robot.robot}", _python("services.learner", *flags))
             self._watch(procs, [r.robot for r in robots], sum(r.episodes for r in robots))
             self._fetch_policies(bus, [r.robot for r in robots])
@@ -202,6 +205,11 @@ class Launcher:
         with Progress(*columns, console=self.console, transient=False) as bar:
             task = bar.add_task(self.spec.study.id, total=total, labels=0)
             while True:
+                for child in procs.restart_killed(learners, MAX_RESTARTS):
+                    bar.console.print(
+                        f"[yellow]{child.name} was killed: restarted it from its checkpoint "
+                        f"({child.restarts} of {MAX_RESTARTS} restarts)[/]"
+                    )
                 procs.check(allowed_to_finish=learners)
                 done = self.collector.episodes_done()
                 bar.update(task, completed=done, labels=self.collector.labels_given())

@@ -30,6 +30,8 @@ class Child:
     process: subprocess.Popen[bytes]
     log_path: Path
     log_file: IO[bytes]
+    argv: list[str]
+    restarts: int = 0
 
     @property
     def pid(self) -> int:
@@ -81,9 +83,24 @@ class ProcessGroup:
             start_new_session=True,
             preexec_fn=_die_with_parent,
         )
-        child = Child(name, process, log_path, log_file)
+        previous = self.children.get(name)
+        child = Child(name, process, log_path, log_file, argv)
+        if previous is not None:
+            previous.log_file.close()
+            child.restarts = previous.restarts + 1
         self.children[name] = child
         return child
+
+    def restart_killed(self, names: set[str], max_restarts: int) -> list[Child]:
+        """Start again those of `names` that were killed by a signal (kill -9, OOM), at most
+        `max_restarts` times each; returns the restarted children."""
+        restarted = []
+        for name in sorted(names):
+            child = self.children[name]
+            code = child.returncode()
+            if code is not None and code < 0 and child.restarts < max_restarts:
+                restarted.append(self.start(name, child.argv))
+        return restarted
 
     def check(self, allowed_to_finish: set[str] | None = None) -> None:
         """Raise ServiceDied if a child has exited, unless it may finish and exited with 0."""

@@ -112,6 +112,10 @@ class Keys:
     def label(self, teacher: str = "*", robot: str = "*") -> str:
         return self.teacher(teacher, f"label/{robot}")
 
+    def labels_given(self, teacher: str = "*", robot: str = "*") -> str:
+        """Where a teacher answers LabelsRequests (queryable)."""
+        return self.teacher(teacher, f"labels/{robot}")
+
     def grant(self, teacher: str = "*", robot: str = "*") -> str:
         return self.teacher(teacher, f"grant/{robot}")
 

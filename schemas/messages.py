@@ -362,6 +362,32 @@ class FeedbackLabel(Message):
     """False when the teacher was away and did not see the query (then label is null)."""
 
 
+class LabelsRequest(Message):
+    """A (re)started robot asks a teacher for the labels it gave the robot since a time, so that
+    none sent while the robot was down is lost."""
+
+    type: Literal["feedback.labels.request"] = "feedback.labels.request"
+    """Type tag: always "feedback.labels.request"."""
+    robot: RobotId
+    """The robot."""
+    since: float
+    """Labels sent at or after this time (seconds since the Unix epoch)."""
+
+
+class LabelsReply(Message):
+    """The labels a teacher gave a robot since the time asked; the robot counts each label id
+    once, so a label it already has does no harm."""
+
+    type: Literal["feedback.labels"] = "feedback.labels"
+    """Type tag: always "feedback.labels"."""
+    robot: RobotId
+    """The robot."""
+    teacher: str
+    """The teacher."""
+    labels: list[FeedbackLabel]
+    """The labels, oldest first."""
+
+
 class AttentionRequest(Message):
     """A robot asks a teacher for attention on `n_states` states."""
 
@@ -600,6 +626,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     RobotStatus,
     FeedbackQuery,
     FeedbackLabel,
+    LabelsRequest,
+    LabelsReply,
     AttentionRequest,
     AttentionGrant,
     AttentionRelease,

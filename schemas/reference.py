@@ -28,6 +28,8 @@ WHERE: dict[str, tuple[str, str]] = {
     "robot.status": (KEYS.robot_status(ROBOT), "learner publishes"),
     "feedback.query": (KEYS.query(ROBOT), "learner publishes"),
     "feedback.label": (KEYS.label(TEACHER, ROBOT), "teacher publishes"),
+    "feedback.labels.request": (KEYS.labels_given(TEACHER, ROBOT), "learner → teacher (query)"),
+    "feedback.labels": (KEYS.labels_given(TEACHER, ROBOT), "teacher → learner (reply)"),
     "attention.request": (KEYS.attention_request(ROBOT), "learner publishes"),
     "attention.grant": (KEYS.grant(TEACHER, ROBOT), "teacher publishes"),
     "attention.release": (KEYS.attention_release(ROBOT), "learner or teacher publishes"),

@@ -151,3 +151,50 @@ def test_ctrl_c_stops_everything_and_keeps_partial_results(tmp_path: Path, study
     [run_dir] = list((runs / study_id).iterdir())
     with (run_dir / "episodes.csv").open() as f:
         assert len(list(csv.DictReader(f))) > 0
+
+
+def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str) -> None:
+    path = study_file(tmp_path, study_id, 300)
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        victim = None
+        while victim is None and time.monotonic() < deadline:
+            learners = [p for p in processes_with(study_id) if b"services.learner" in cmdline(p)]
+            checkpoints = list(runs.glob(f"{study_id}/*/checkpoints/policy-shaping-0.npz"))
+            if learners and checkpoints:
+                victim = next(p for p in learners if b"policy-shaping-0" in cmdline(p))
+            time.sleep(0.1)
+        assert victim is not None, "the learner never checkpointed"
+        os.kill(victim, signal.SIGKILL)
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out + err
+    assert "restarted it from its checkpoint" in out + err
+    [run_dir] = list((runs / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
+    assert [int(r["episode"]) for r in rows] == list(range(300))
+    with (run_dir / "labels.csv").open() as f:
+        labels = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    given = sum(1 for r in labels if r["label"] != "")
+    # Labels given in the killed episode were journaled before they were applied: none lost.
+    assert counted == given
+
+
+def cmdline(pid: int) -> bytes:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes()
+    except OSError:
+        return b""

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from schemas.study import RobotRun, format_validation_error
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
+from services.learner.checkpoint import CheckpointError
 from services.learner.service import report_failure, run
 
 log = logging.getLogger("services.learner")
@@ -42,6 +43,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--episodes", type=int, default=200, help="episodes (with no --spec)")
     parser.add_argument("--seed", type=int, default=0, help="seed (with no --spec)")
     parser.add_argument("--teacher", default="oracle", help="teacher name (with no --spec)")
+    parser.add_argument(
+        "--checkpoints",
+        type=Path,
+        metavar="DIR",
+        help="keep a checkpoint per episode here, and resume from it when restarted",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
     return parser
@@ -81,8 +88,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     stop_on_signals()
     with Bus(ZenohOptions.from_args(args), spec.study, "learner", spec.robot) as bus:
         try:
-            run(bus, spec)
-        except (RequestTimeout, RemoteError) as exc:
+            run(bus, spec, args.checkpoints)
+        except (RequestTimeout, RemoteError, CheckpointError) as exc:
             log.error("robot %s stopped: %s", spec.robot, exc)
             report_failure(bus, spec, str(exc))
             return 1

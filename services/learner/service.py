@@ -12,6 +12,7 @@ import logging
 import queue
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +32,8 @@ from schemas.messages import (
     FeedbackLabel,
     FeedbackPredictions,
     FeedbackQuery,
+    LabelsReply,
+    LabelsRequest,
     ReleaseReason,
     RobotStatus,
     StepEvent,
@@ -38,8 +41,9 @@ from schemas.messages import (
     ValueSnapshot,
 )
 from schemas.study import CONDITIONS_WITH_MODEL, CONDITIONS_WITH_TEACHER, RobotRun
-from services.bus import Bus, RequestTimeout
+from services.bus import Bus, RemoteError, RequestTimeout
 from services.learner.active import FeedbackBelief, LearnedModel, TimeThreshold, amps_probs
+from services.learner.checkpoint import Checkpoint, CheckpointStore
 from services.learner.core import PolicyShapingAgent
 
 log = logging.getLogger(__name__)
@@ -141,8 +145,14 @@ class EpisodeStats:
 class Robot:
     """One robot's learning loop: every condition of the paper's evaluation."""
 
-    def __init__(self, bus: Bus, spec: RobotRun, env: EnvDescription) -> None:
-        self.bus, self.spec, self.env = bus, spec, env
+    def __init__(
+        self,
+        bus: Bus,
+        spec: RobotRun,
+        env: EnvDescription,
+        store: CheckpointStore | None = None,
+    ) -> None:
+        self.bus, self.spec, self.env, self.store = bus, spec, env, store
         self.keys: Keys = bus.keys
         self.name = spec.robot
         self.params = p = spec.learner
@@ -173,6 +183,7 @@ class Robot:
         self.attending = True
         self.teacher_present = True
         self.stats = EpisodeStats()
+        self.resumed_since: float | None = None
         self._predictions: FeedbackPredictions | None = None
         self._grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
         self.uses_teacher = self.condition in CONDITIONS_WITH_TEACHER
@@ -251,6 +262,23 @@ class Robot:
             except ValueError as exc:
                 log.warning("robot %s: predictions dropped: %s", self.name, exc)
 
+    def catch_up_labels(self) -> None:
+        """After a restart: take the labels the teacher gave while this robot was down."""
+        if self.resumed_since is None or not self.uses_teacher or self.spec.teacher is None:
+            return
+        key = self.keys.labels_given(self.spec.teacher, self.name)
+        since = self.resumed_since - CLOCK_SKEW_S
+        try:
+            reply = self.bus.request(key, LabelsRequest(robot=self.name, since=since), LabelsReply)
+        except (RequestTimeout, RemoteError) as exc:
+            log.warning("robot %s: could not catch up on labels: %s", self.name, exc)
+            return
+        fresh = [lab for lab in reply.labels if lab.label_id not in self.inbox.seen]
+        for label in fresh:
+            self.inbox.arrived.put(label)
+        self.apply_labels()
+        log.info("robot %s: %d labels given while it was down", self.name, len(fresh))
+
     # -- teaching ---------------------------------------------------------------------------
     def ask(self, state: int, action: int, episode: int, step: int, request_id: str | None) -> None:
         """Send a feedback query about (state, action) and wait for its label (bounded)."""
@@ -277,10 +305,93 @@ class Robot:
         self.inbox.drain()
         for label in self.inbox.pop_due(self.clock):
             assert label.label is not None
-            self.agent.add_label(label.state, label.action, label.label)
-            self.judged[label.state, label.action] += 1
-            self.stats.positive += label.label > 0
-            self.stats.negative += label.label < 0
+            if self.store is not None:
+                self.store.journal(label.label_id, label.state, label.action, label.label)
+            self.apply_label(label.state, label.action, label.label)
+
+    def apply_label(self, state: int, action: int, label: int) -> None:
+        self.agent.add_label(state, action, label)
+        self.judged[state, action] += 1
+        self.stats.positive += label > 0
+        self.stats.negative += label < 0
+
+    # -- checkpoints ------------------------------------------------------------------------
+    @property
+    def spec_key(self) -> str:
+        """What a checkpoint must match to be resumed: the spec, less the episode count (a run
+        may be resumed with more episodes)."""
+        return self.spec.model_dump_json(exclude={"episodes"})
+
+    def save_checkpoint(self, episodes_done: int) -> None:
+        if self.store is None:
+            return
+        transitions = [
+            (s, a, s2, n) for (s, a), succ in self.model.counts.items() for s2, n in succ.items()
+        ]
+        self.store.save(
+            Checkpoint(
+                spec=self.spec_key,
+                episodes_done=episodes_done,
+                clock=self.clock,
+                q=self.agent.q,
+                delta=self.agent.delta,
+                judged=self.judged,
+                transitions=transitions,
+                known=sorted(self.known),
+                t=self.threshold.t,
+                since_request=self.since_request,
+                snapshots=self.snapshots,
+                labels_seen=sorted(self.inbox.seen),
+                pending_labels=[lab.model_dump(mode="json") for _, _, lab in self.inbox.due],
+                agent_rng=dict(self.agent.rng.bit_generator.state),
+                robot_rng=dict(self.rng.bit_generator.state),
+                extra={"saved_at": time.time()},
+            )
+        )
+
+    def restore(self) -> int:
+        """Resume from the checkpoint and journal, if any; returns the episodes already done."""
+        if self.store is None:
+            return 0
+        ckpt = self.store.load(self.spec_key)
+        done = 0
+        if ckpt is not None:
+            done = ckpt.episodes_done
+            self.clock, self.since_request, self.snapshots = (
+                ckpt.clock,
+                ckpt.since_request,
+                ckpt.snapshots,
+            )
+            self.agent.q[:] = ckpt.q
+            self.agent.delta[:] = ckpt.delta
+            self.judged[:] = ckpt.judged
+            for s, a, s2, n in ckpt.transitions:
+                self.model.counts[(s, a)][s2] = n
+            self.known = set(ckpt.known)
+            self.threshold.t = ckpt.t
+            self.inbox.seen = set(ckpt.labels_seen)
+            for raw in ckpt.pending_labels:
+                pending = FeedbackLabel.model_validate(raw)
+                self.inbox.seen.discard(pending.label_id)
+                self.inbox.arrived.put(pending)
+            self.agent.rng.bit_generator.state = ckpt.agent_rng
+            self.rng.bit_generator.state = ckpt.robot_rng
+        replayed = 0
+        for entry in self.store.journal_entries():
+            if entry.label_id in self.inbox.seen:
+                continue
+            self.inbox.seen.add(entry.label_id)
+            self.apply_label(entry.state, entry.action, entry.label)
+            replayed += 1
+        if ckpt is not None or replayed:
+            self.resumed_since = float(ckpt.extra.get("saved_at", 0.0)) if ckpt else 0.0
+            log.info(
+                "robot %s: resumed after episode %d (%d labels from the journal)",
+                self.name,
+                done,
+                replayed,
+            )
+        return done
 
     def request_attention(self, state: int, confidence: float) -> str | None:
         """Ask for the teacher's attention; the request id when granted, None when not."""
@@ -439,7 +550,6 @@ class Robot:
 
     def run_episode(self, episode: int) -> None:
         started = time.monotonic()
-        self.stats = EpisodeStats()
         seed = self.spec.seed if episode == 0 else None
         state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
         self.plan = None
@@ -476,14 +586,19 @@ class Robot:
                 wall_time_s=time.monotonic() - started,
             ),
         )
+        self.stats = EpisodeStats()
+        self.save_checkpoint(episode + 1)
 
 
+CLOCK_SKEW_S = 5.0
+"""Margin on the teacher's clock when asking for the labels given since a checkpoint."""
 RANDOM_REQUEST_RATE = 0.1
 """random_requests: once t actions have passed, the chance per action of a request."""
 
 
-def run(bus: Bus, spec: RobotRun) -> PolicyShapingAgent:
-    """Run the robot's episodes to the end; returns the trained agent."""
+def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShapingAgent:
+    """Run the robot's episodes to the end; returns the trained agent. With a checkpoint
+    folder, resume where a previous run of the same robot stopped."""
     robot = spec.robot
     status = bus.keys.robot_status(robot)
     bus.publish(
@@ -491,15 +606,22 @@ def run(bus: Bus, spec: RobotRun) -> PolicyShapingAgent:
         RobotStatus(robot=robot, phase="starting", episodes_done=0, episodes_total=spec.episodes),
     )
     env = describe(bus, spec)
-    learner = Robot(bus, spec, env)
+    store = CheckpointStore(checkpoints, robot) if checkpoints is not None else None
+    learner = Robot(bus, spec, env, store)
+    first = learner.restore()
     learner.connect()
+    learner.catch_up_labels()
     bus.publish(
         status,
-        RobotStatus(robot=robot, phase="running", episodes_done=0, episodes_total=spec.episodes),
+        RobotStatus(
+            robot=robot, phase="running", episodes_done=first, episodes_total=spec.episodes
+        ),
     )
     log.info("robot %s: %s on %s, %d episodes", robot, spec.condition, env.env_id, spec.episodes)
-    for episode in range(spec.episodes):
+    for episode in range(first, spec.episodes):
         learner.run_episode(episode)
+    if store is not None:
+        store.close()
     bus.publish(
         status,
         RobotStatus(

@@ -24,6 +24,8 @@ from schemas.messages import (
     EnvModelRequest,
     FeedbackLabel,
     FeedbackQuery,
+    LabelsReply,
+    LabelsRequest,
     Message,
     TeacherPolicyRequest,
     TeacherStatus,
@@ -75,6 +77,7 @@ class Oracle:
         self.serving: AttentionRequest | None = None
         self.pending: list[AttentionRequest] = []
         self.grants = 0
+        self.given: dict[str, list[FeedbackLabel]] = {}
         self.policies: dict[str, tuple[TeacherPolicy, float, float]] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
@@ -193,6 +196,8 @@ class Oracle:
                 continue
             if self.spec.delay_s > 0 and label.attending:
                 time.sleep(self.spec.delay_s)
+            with self._lock:
+                self.given.setdefault(query.robot, []).append(label)
             self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
             self.labels_given += label.label is not None
 
@@ -209,6 +214,11 @@ class Oracle:
             expected_return=expected,
             random_return=random,
         )
+
+    def labels_since(self, req: LabelsRequest, _key: str) -> Message:
+        with self._lock:
+            labels = [lab for lab in self.given.get(req.robot, []) if lab.sent_at >= req.since]
+        return LabelsReply(robot=req.robot, teacher=self.spec.name, labels=labels)
 
     def status(self) -> TeacherStatus:
         serving = self.serving
@@ -227,6 +237,7 @@ def run(bus: Bus, spec: TeacherSpec, seed: int = 0, stop: threading.Event | None
     bus.subscribe(bus.keys.attention_request("*"), AttentionRequest, oracle.on_message)
     bus.subscribe(bus.keys.attention_release("*"), AttentionRelease, oracle.on_message)
     bus.serve(bus.keys.teacher_policy(spec.name, "*"), TeacherPolicyRequest, oracle.describe_policy)
+    bus.serve(bus.keys.labels_given(spec.name, "*"), LabelsRequest, oracle.labels_since)
     worker = threading.Thread(target=oracle.serve_queries, name="oracle-queries", daemon=True)
     worker.start()
     stop = stop or threading.Event()
