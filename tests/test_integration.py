@@ -146,3 +146,46 @@ def test_seeded_robot_repeats(study) -> None:  # type: ignore[no-untyped-def]
     a = [(e.return_, e.steps) for e in episodes if e.robot == "a-0"]
     b = [(e.return_, e.steps) for e in episodes if e.robot == "b-0"]
     assert a == b
+
+
+GARBAGE = [b"", b"\xff", b"{", b"[]", b'{"protocol":"1.0"}', b'{"protocol":"7.0","type":"x"}']
+
+
+def test_garbage_on_every_key_the_oracle_and_learner_hear(study) -> None:  # type: ignore[no-untyped-def]
+    make_bus, labels, episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0))
+    vandal = make_bus("vandal", "vandal")
+    k = vandal.keys
+    keys = [
+        k.query("ps-0"),
+        k.attention_request("ps-0"),
+        k.attention_release("ps-0"),
+        k.label("oracle", "ps-0"),
+        k.grant("oracle", "ps-0"),
+        k.teacher_status("oracle"),
+        k.predictions("trainer", "ps-0"),
+    ]
+    done = threading.Event()
+
+    def spray() -> None:
+        for _ in range(200):  # bounded: 200 rounds of every payload on every key
+            if done.is_set():
+                return
+            for key in keys:
+                for payload in GARBAGE:
+                    vandal.session.put(key, payload)
+            time.sleep(0.005)
+
+    sprayer = threading.Thread(target=spray, daemon=True)
+    sprayer.start()
+    try:
+        agents = run_robots(make_bus, [robot("ps-0", episodes=4)])
+    finally:
+        done.set()
+        sprayer.join(5)
+        stop.set()
+        thread.join(5)
+    wait_for(lambda: len(episodes) == 4)
+    assert len(episodes) == 4
+    assert np.abs(agents["ps-0"].delta).sum() > 0
+    assert all(lab.label is not None for lab in labels)
