@@ -15,6 +15,13 @@ from schemas.study import StudyFileError, load_study
 Handler = Callable[[argparse.Namespace, list[str]], int]
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
 def _run(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import StudyFailed, print_table, run_study_file
 
@@ -33,6 +40,37 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
         out.print(f"[yellow]interrupted: partial results in {result.run_dir}[/]")
         return 130
     return 0
+
+
+def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
+    from amps.sweep import (
+        SweepFileError,
+        default_out,
+        default_parallel,
+        describe,
+        load_sweep,
+        report,
+        run_sweep,
+    )
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    out = Console() if sys.stdout.isatty() else Console(width=120)
+    try:
+        sweep = load_sweep(args.sweep)
+    except SweepFileError as exc:
+        out.print(f"[red]error:[/] {exc}", highlight=False)
+        return 2
+    folder = args.out or default_out(sweep)
+    if args.dry_run:
+        describe(out, sweep, folder)
+        return 0
+    parallel = args.parallel or default_parallel()
+    out.print(
+        f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time, in {folder}",
+        highlight=False,
+    )
+    result = run_sweep(sweep, folder, parallel, Console(stderr=True))
+    return report(out, sweep, result)
 
 
 def _check(args: argparse.Namespace, _rest: list[str]) -> int:
@@ -93,6 +131,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="store_true", help="services log debug messages")
     p.set_defaults(handler=_run)
+
+    p = sub.add_parser("sweep", help="run a grid of studies in parallel, then tabulate them")
+    p.description = (
+        "Run a sweep file: one study per condition × parameter combination × seed block, each "
+        "by `amps run` in a subprocess, several at a time. Finished points are kept and not "
+        "run again. Writes results.csv (one row per robot run), sweep_summary.csv and "
+        "sweep.png into the output folder. The file format is in docs/measures.md."
+    )
+    p.add_argument("sweep", type=Path, help="sweep file (TOML), e.g. deploy/sweeps/smoke.toml")
+    p.add_argument(
+        "--parallel",
+        type=_positive_int,
+        metavar="N",
+        help="points run at the same time (default: the number of cores)",
+    )
+    p.add_argument("--out", type=Path, help="output folder (default: runs/sweeps/<sweep id>/)")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="validate the sweep file and list its points (and which have finished); run nothing",
+    )
+    p.set_defaults(handler=_sweep)
 
     p = sub.add_parser("check", help="validate a study file and list its robots")
     p.description = "Validate a study file and list the robots it would run."

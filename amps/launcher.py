@@ -31,6 +31,7 @@ from amps.results import (
     episode_rows,
     label_rows,
     plot_learning_curves,
+    plot_normalised_curves,
     summary_rows,
     write_csv,
 )
@@ -251,13 +252,14 @@ class Launcher:
         if rows:
             title = f"{self.spec.study.id}: {self.spec.env.id}" + (" (partial)" if partial else "")
             plot_learning_curves(rows, run_dir / "learning_curve.png", title, reference)
+            plot_normalised_curves(rows, run_dir / "normalised_return.png", title)
         return summary, condition_table(summary)
 
 
 def print_table(console: Console, result: RunResult) -> None:
     table = Table(title="Results per condition", title_justify="left")
     table.add_column("condition", no_wrap=True)
-    for column in ("robots", "final return", "episodes to teacher's path", "agreement"):
+    for column in ("robots", "final return", "AUC", "episodes to teacher's path", "agreement"):
         table.add_column(column, justify="right")
     table.add_column("labels", justify="right")
     table.add_column("hazards", justify="right")
@@ -267,6 +269,7 @@ def print_table(console: Console, result: RunResult) -> None:
             str(row["condition"]),
             str(row["robots"]),
             f"{row['final_return']:.1f}",
+            "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
             str(row["episodes_to_teacher_path"]),
             "n/a" if agreement is None else f"{agreement:.0%}",
             f"{row['labels']:.0f}",
@@ -274,6 +277,7 @@ def print_table(console: Console, result: RunResult) -> None:
         )
     console.print(table)
     console.print(
+        "AUC: mean normalised return (0 = random policy, 1 = the teacher's); "
         "final return: mean of the last 10% of episodes; episodes to teacher's path: median "
         "episode from which the greedy policy keeps to the teacher's path (robots that got "
         "there); agreement: share of states where the greedy action is one the teacher "
@@ -281,7 +285,13 @@ def print_table(console: Console, result: RunResult) -> None:
         style="dim",
     )
     console.print(f"results in {result.run_dir}:", soft_wrap=True)
-    for name in ("episodes.csv", "summary.csv", "labels.csv", "learning_curve.png"):
+    for name in (
+        "episodes.csv",
+        "summary.csv",
+        "labels.csv",
+        "learning_curve.png",
+        "normalised_return.png",
+    ):
         path = result.run_dir / name
         if path.exists():
             console.print(f"  {name:<20} {path}", soft_wrap=True)

@@ -1,11 +1,16 @@
 """A study's results: collected from the bus while it runs, then written to the run folder.
 
 Files written:
-- ``episodes.csv``: one row per robot and episode (return, steps, hazards, labels, agreement with
-  the teacher's policy, whether the greedy policy follows the teacher's path);
+- ``episodes.csv``: one row per robot and episode (return, normalised return, steps, hazards,
+  labels, agreement with the teacher's policy, whether the greedy policy follows the teacher's
+  path);
 - ``labels.csv``: every label a teacher gave, once each (by label id);
-- ``summary.csv``: one row per robot (final return, episodes to reach the teacher's path, ...);
+- ``summary.csv``: one row per robot (final return, area under the learning curve, episodes to
+  reach the teacher's path, labels, attention requests, ...);
 - ``learning_curve.png``: return per episode, mean over each condition's robots, with a band.
+
+The measures are defined in docs/measures.md. Normalised return is
+(R - R_random) / (R_teacher - R_random): 0 is a uniformly random policy, 1 the teacher's.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ EPISODE_FIELDS = [
     "condition",
     "episode",
     "return",
+    "normalised_return",
     "steps",
     "total_steps",
     "hazards",
@@ -56,6 +62,10 @@ SUMMARY_FIELDS = [
     "queries",
     "hazards",
     "steps",
+    "auc",
+    "final_normalised_return",
+    "attention_requests",
+    "model_labels",
 ]
 
 
@@ -124,6 +134,38 @@ def episodes_to_path(flags: list[bool]) -> int | None:
     return first + 1
 
 
+def normalised_return(value: float, teacher_return: float, random_return: float) -> float | None:
+    """(R - R_random) / (R_teacher - R_random): 0 = a uniformly random policy, 1 = the teacher's
+    policy. None when the two reference returns coincide (nothing to scale by)."""
+    span = teacher_return - random_return
+    if abs(span) < 1e-9:
+        return None
+    return (value - random_return) / span
+
+
+def area_under_curve(normalised: list[float]) -> float | None:
+    """Area under the learning curve: the mean normalised return over the episodes, so 1.0 is
+    the teacher's policy from the first episode and 0.0 a random policy throughout."""
+    if not normalised:
+        return None
+    return float(np.mean(normalised))
+
+
+def mean_std(values: list[float]) -> tuple[float, float] | None:
+    """Mean and population standard deviation, or None for no values."""
+    if not values:
+        return None
+    data = np.asarray(values, dtype=float)
+    return float(data.mean()), float(data.std())
+
+
+def _number(value: Any) -> float | None:
+    """A CSV cell as a float: None for the empty cell of a measure that does not apply."""
+    if value in ("", None):
+        return None
+    return float(value)
+
+
 def episode_rows(collector: Collector) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for robot in sorted(collector.episodes):
@@ -131,7 +173,10 @@ def episode_rows(collector: Collector) -> list[dict[str, Any]]:
         approved = _approved_sets(policy) if policy else []
         for ep in collector.robot_episodes(robot):
             row = ep.model_dump(by_alias=True, include=set(EPISODE_FIELDS) | {"return_"})
-            row["agreement"] = row["on_teacher_path"] = ""
+            row["agreement"] = row["on_teacher_path"] = row["normalised_return"] = ""
+            if policy is not None:
+                scaled = normalised_return(ep.return_, policy.expected_return, policy.random_return)
+                row["normalised_return"] = "" if scaled is None else round(scaled, 4)
             if policy is not None and ep.greedy_policy is not None:
                 row["agreement"] = round(agreement(ep.greedy_policy, policy, approved), 4)
                 row["on_teacher_path"] = on_path(ep.greedy_policy, policy, approved)
@@ -149,6 +194,11 @@ def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         tail = max(1, math.ceil(len(eps) * FINAL_SHARE))
         flags = [r["on_teacher_path"] is True for r in eps]
         has_policy = eps[-1]["agreement"] != ""
+        scaled = [x for x in (_number(r.get("normalised_return")) for r in eps) if x is not None]
+        auc = area_under_curve(scaled) if len(scaled) == len(eps) else None
+        final_scaled = (
+            float(np.mean(scaled[-tail:])) if len(scaled) == len(eps) and scaled else None
+        )
         out.append(
             {
                 "robot": robot,
@@ -162,6 +212,10 @@ def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "queries": sum(int(r["queries"]) for r in eps),
                 "hazards": sum(int(r["hazards"]) for r in eps),
                 "steps": sum(int(r["steps"]) for r in eps),
+                "auc": "" if auc is None else round(auc, 4),
+                "final_normalised_return": "" if final_scaled is None else round(final_scaled, 4),
+                "attention_requests": sum(int(r.get("attention_requests") or 0) for r in eps),
+                "model_labels": sum(int(r.get("model_labels") or 0) for r in eps),
             }
         )
     return out
@@ -180,7 +234,9 @@ def label_rows(collector: Collector) -> list[dict[str, Any]]:
 
 
 def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per condition: robots, mean final return, episodes to the teacher's path, labels."""
+    """Per condition: robots, mean final return, area under the learning curve (mean and std
+    across robots; None without a teacher policy), episodes to the teacher's path, final
+    agreement, and mean labels, attention requests, model labels and hazards per robot."""
     groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in summary:
         groups[row["condition"]].append(row)
@@ -188,6 +244,8 @@ def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for condition, robots in groups.items():
         reached = [r["episodes_to_teacher_path"] for r in robots]
         numeric = [int(x) for x in reached if x not in ("", None)]
+        aucs = [x for x in (_number(r.get("auc")) for r in robots) if x is not None]
+        auc = mean_std(aucs) if len(aucs) == len(robots) else None
         table.append(
             {
                 "condition": condition,
@@ -201,7 +259,13 @@ def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     if robots[0]["final_agreement"] != ""
                     else None
                 ),
+                "auc": None if auc is None else auc[0],
+                "auc_std": None if auc is None else auc[1],
                 "labels": float(np.mean([r["labels"] for r in robots])),
+                "attention_requests": float(
+                    np.mean([r.get("attention_requests", 0) for r in robots])
+                ),
+                "model_labels": float(np.mean([r.get("model_labels", 0) for r in robots])),
                 "hazards": float(np.mean([r["hazards"] for r in robots])),
             }
         )
@@ -269,3 +333,41 @@ def plot_learning_curves(
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -> bool:
+    """Normalised return per episode, mean over each condition's robots with a ±1 std band;
+    0 is a random policy, 1 the teacher's. Writes nothing (returns False) if no row has one."""
+    curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        value = _number(row.get("normalised_return"))
+        if value is not None:
+            curves[row["condition"]][row["robot"]].append(value)
+    if not curves:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+    for condition, robots in sorted(curves.items()):
+        length = min(len(r) for r in robots.values())
+        data = np.array([r[:length] for r in robots.values()])
+        smoothed = np.array([smooth(r, max(1, length // 25)) for r in data])
+        mean, std = smoothed.mean(axis=0), smoothed.std(axis=0)
+        x = np.arange(1, length + 1)
+        auc = float(data.mean())
+        (line,) = ax.plot(x, mean, label=f"{condition} (AUC {auc:.2f}, {len(robots)} robots)")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy (1)")
+    ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy (0)")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("normalised return (moving average)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True

@@ -1,0 +1,918 @@
+"""`amps sweep SWEEP.toml`: a grid of studies (conditions × parameters × seeds), run in parallel.
+
+Each point of the grid is one study with one robot group, written out as a study file and run by
+`amps run` in a subprocess, so a sweep takes exactly the code path of a study. Points run
+`--parallel` at a time; a point whose run finished is not run again (resume); a point that fails is
+reported with where its log is and the others go on. At the end the sweep writes `results.csv`
+(one row per robot run), `sweep_summary.csv` (one row per point: mean ± std, ratios against the
+reference condition) and `sweep.png` (area under the learning curve against labels, one dot per
+run), and prints the summary.
+
+A sweep file (TOML); every field is optional except `id`, `study` and `points`:
+
+    [sweep]
+    id = "headline"                  # names the output folder and the points' study ids
+    study = "../studies/demo.toml"   # base study, relative to this file; or a list of them
+    seeds = 10                       # robots per point, seeded study.seed + i; or a list of
+                                     # seeds, one study per seed
+    reference = "amps"               # condition (or point name) the ratios are taken against
+    set = { "study.episodes" = 100 } # overrides for every point: dotted paths into the study
+    grid = { "teacher.consistency" = [0.8, 1.0] }   # crossed with every point's grid
+
+    [[sweep.points]]                 # one robot group of the base study each
+    condition = "q_learning"
+
+    [[sweep.points]]
+    condition = "active_amps"
+    name = "active_amps"             # label in the tables (default: the condition)
+    set = { "learner.t_schedule" = "constant" }
+    grid = { "learner.confidence_threshold" = [0.5, 0.8], "learner.n_states" = [1, 3] }
+
+A dotted path names a field of the study file (`learner.tau`, `teacher.consistency`,
+`env.kwargs.max_episode_steps`, `study.episodes`); `robots`, `study.id` and `study.seed` belong
+to the sweep. Every generated point is validated as a study before anything runs.
+
+Output folder (default `runs/sweeps/<id>/`): `points/<name>-<hash>/` per point, holding
+`study.toml` (the resolved study), `amps-run.log`, `runs/` (the study's run folder) and `done` once
+it finished; the hash is of the resolved study, so an edited point runs afresh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import itertools
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from pydantic import Field, ValidationError, field_validator, model_validator
+from rich import box
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from amps.results import mean_std, write_csv
+from schemas.keys import check_id
+from schemas.study import (
+    Condition,
+    Strict,
+    StudyFileError,
+    StudySpec,
+    format_validation_error,
+    load_study,
+    parse_study,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+RESERVED_PATHS = ("robots", "study.id", "study.seed")
+"""Parts of a study the sweep itself sets."""
+STOP_TIMEOUT_S = 30.0
+"""How long an interrupted point gets to stop its services and write partial results."""
+LOG_TAIL = 12
+"""Lines of a failed point's log shown."""
+
+
+class SweepFileError(ValueError):
+    """A sweep file that cannot be read, does not validate, or makes an invalid study."""
+
+
+# ------------------------------------------------------------------------------------------
+# The sweep file.
+# ------------------------------------------------------------------------------------------
+
+
+def _check_paths(paths: list[str]) -> None:
+    for path in paths:
+        if not path or any(not part for part in path.split(".")):
+            raise ValueError(f"{path!r} is not a dotted path into the study (like 'learner.tau')")
+        if any(path == r or path.startswith(r + ".") for r in RESERVED_PATHS):
+            raise ValueError(f"{path!r} is set by the sweep itself (robots, study.id, study.seed)")
+
+
+class PointSpec(Strict):
+    condition: Condition
+    """The condition this point's robots run."""
+    name: str | None = None
+    """The point's label in the tables (default: the condition)."""
+    fixed: dict[str, Any] = Field(default_factory=dict, alias="set")
+    """`set`: overrides for this point, by dotted path into the study."""
+    grid: dict[str, list[Any]] = Field(default_factory=dict)
+    """Values to cross, by dotted path into the study: one study per combination."""
+
+    @model_validator(mode="after")
+    def _valid(self) -> PointSpec:
+        _check_paths([*self.fixed, *self.grid])
+        both = sorted(set(self.fixed) & set(self.grid))
+        if both:
+            raise ValueError(f"{both[0]!r} is both in set and in grid")
+        empty = [k for k, values in self.grid.items() if not values]
+        if empty:
+            raise ValueError(f"grid {empty[0]!r} has no values")
+        if self.name is not None:
+            check_id(self.name, "point name")
+        return self
+
+    @property
+    def label(self) -> str:
+        return self.name or self.condition
+
+
+class SweepMeta(Strict):
+    id: str
+    """The sweep's id: names the output folder and prefixes the points' study ids."""
+    description: str = ""
+    """A line for people reading the results."""
+    study: str | list[str]
+    """Base study file(s), relative to the sweep file; every point runs on each."""
+    seeds: int | list[int] = 10
+    """Robots per point (seeded study.seed + i, one study), or a list of seeds (one study each)."""
+    reference: str | None = None
+    """The condition (or point name) that AUC and labels ratios are taken against."""
+    fixed: dict[str, Any] = Field(default_factory=dict, alias="set")
+    """`set`: overrides for every point, by dotted path into the study."""
+    grid: dict[str, list[Any]] = Field(default_factory=dict)
+    """Values crossed with every point's grid."""
+    points: list[PointSpec] = Field(min_length=1)
+    """The points: one robot group of the base study each."""
+
+    @field_validator("id")
+    @classmethod
+    def _valid_id(cls, value: str) -> str:
+        if len(value) > 48:
+            raise ValueError("use at most 48 characters (a hash is appended to name each point)")
+        return check_id(value, "sweep id")
+
+    @field_validator("seeds")
+    @classmethod
+    def _valid_seeds(cls, value: int | list[int]) -> int | list[int]:
+        if isinstance(value, int):
+            if not 1 <= value <= 256:
+                raise ValueError("give between 1 and 256 seeds")
+        elif not value or len(set(value)) != len(value):
+            raise ValueError("give a non-empty list of distinct seeds")
+        return value
+
+    @model_validator(mode="after")
+    def _valid(self) -> SweepMeta:
+        _check_paths([*self.fixed, *self.grid])
+        names = {p.label for p in self.points} | {p.condition for p in self.points}
+        if self.reference is not None and self.reference not in names:
+            raise ValueError(
+                f"reference {self.reference!r} is not a point's condition or name "
+                f"({', '.join(sorted(names))})"
+            )
+        return self
+
+    @property
+    def studies(self) -> list[str]:
+        return [self.study] if isinstance(self.study, str) else self.study
+
+
+class SweepFile(Strict):
+    sweep: SweepMeta
+    """The sweep."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One study of the sweep."""
+
+    label: str
+    """The point's name (its condition unless named)."""
+    condition: str
+    base: str
+    """The base study's id."""
+    params: dict[str, Any]
+    """The point's own settings (its `set` and every grid value), by dotted path."""
+    spec: StudySpec
+    digest: str
+    """Hash of the resolved study: the point's identity for resume."""
+
+    @property
+    def title(self) -> str:
+        """The label with the parameter values, for tables and logs."""
+        extra = " ".join(f"{_short(k)}={_fmt_value(v)}" for k, v in self.params.items())
+        return f"{self.label} {extra}".strip()
+
+    @property
+    def folder(self) -> str:
+        return f"{self.base}-{self.label}-{self.digest[:10]}"
+
+    def seeds(self) -> dict[str, int]:
+        return {run.robot: run.seed for run in self.spec.robot_runs()}
+
+
+@dataclass
+class Sweep:
+    path: Path
+    meta: SweepMeta
+    points: list[Point]
+
+    @property
+    def param_columns(self) -> list[str]:
+        columns: dict[str, None] = {}
+        for point in self.points:
+            columns.update(dict.fromkeys(point.params))
+        return list(columns)
+
+
+def _short(path: str) -> str:
+    return path.rsplit(".", 1)[-1]
+
+
+def _fmt_value(value: Any) -> str:
+    return (
+        json.dumps(value, separators=(",", ":")) if isinstance(value, dict | list) else str(value)
+    )
+
+
+def _set_path(raw: dict[str, Any], path: str, value: Any) -> None:
+    *parents, last = path.split(".")
+    node = raw
+    for i, part in enumerate(parents):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ValueError(f"{path!r}: {'.'.join(parents[: i + 1])} is not a table")
+        node = child
+    node[last] = value
+
+
+def _combinations(grid: dict[str, list[Any]]) -> Iterator[dict[str, Any]]:
+    keys = list(grid)
+    for values in itertools.product(*(grid[k] for k in keys)):
+        yield dict(zip(keys, values, strict=True))
+
+
+def digest_of(spec: StudySpec) -> str:
+    text = json.dumps(spec.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def load_sweep(path: Path) -> Sweep:
+    """Read a sweep file and expand it into validated studies; SweepFileError names the file,
+    the field, and for a point that makes an invalid study, the point and the study's field."""
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SweepFileError(f"{path}: no such sweep file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepFileError(f"{path}: cannot read it: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepFileError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        meta = SweepFile.model_validate(raw).sweep
+    except ValidationError as exc:
+        raise SweepFileError(format_validation_error(exc, str(path))) from None
+    return Sweep(path, meta, list(expand(meta, path)))
+
+
+def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
+    """Every study of the sweep: base studies × points × grid combinations × seed blocks."""
+    seed_blocks: list[tuple[int | None, int]] = (
+        [(None, meta.seeds)] if isinstance(meta.seeds, int) else [(s, 1) for s in meta.seeds]
+    )
+    seen: dict[str, str] = {}
+    base_ids: set[str] = set()
+    for study_file in meta.studies:
+        base_path = (path.parent / study_file).resolve()
+        try:
+            base = load_study(base_path)
+        except StudyFileError as exc:
+            raise SweepFileError(f"{path}: base study {study_file!r}: {exc}") from None
+        if base.study.id in base_ids:
+            raise SweepFileError(
+                f"{path}: sweep.study: two base studies have the id {base.study.id!r}; "
+                "the tables tell them apart by it"
+            )
+        base_ids.add(base.study.id)
+        base_raw = base.model_dump(mode="json", exclude_none=True, by_alias=True)
+        base_raw.pop("robots")
+        for index, point in enumerate(meta.points):
+            # a point's own keys win over the sweep's
+            grid = {k: v for k, v in meta.grid.items() if k not in point.fixed} | point.grid
+            for combo in _combinations(grid):
+                for seed, count in seed_blocks:
+                    params = {**point.fixed, **combo}
+                    where = f"{path}: sweep.points.{index} ({point.label} on {base.study.id}"
+                    where += "".join(f", {k}={_fmt_value(v)}" for k, v in params.items()) + ")"
+                    study = json.loads(json.dumps(base_raw))
+                    try:
+                        for key, value in {**meta.fixed, **params}.items():
+                            _set_path(study, key, value)
+                    except ValueError as exc:
+                        raise SweepFileError(f"{where}: {exc}") from None
+                    study["study"]["id"] = meta.id
+                    if seed is not None:
+                        study["study"]["seed"] = seed
+                    study["robots"] = [{"condition": point.condition, "count": count}]
+                    try:
+                        spec = parse_study(study, where)
+                    except StudyFileError as exc:
+                        raise SweepFileError(str(exc)) from None
+                    digest = digest_of(spec)
+                    final = spec.model_copy(
+                        update={
+                            "study": spec.study.model_copy(update={"id": f"{meta.id}-{digest[:8]}"})
+                        }
+                    )
+                    if digest in seen:
+                        raise SweepFileError(f"{where}: the same study as {seen[digest]}")
+                    seen[digest] = where
+                    yield Point(point.label, point.condition, base.study.id, params, final, digest)
+
+
+# ------------------------------------------------------------------------------------------
+# A point's study file: TOML written from the resolved study.
+# ------------------------------------------------------------------------------------------
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        items = ", ".join(f"{json.dumps(str(k))} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + items + " }" if items else "{}"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def study_toml(spec: StudySpec) -> str:
+    """The study as a TOML study file; reading it back gives the same study."""
+    raw = spec.model_dump(mode="json", exclude_none=True, by_alias=True)
+    lines: list[str] = []
+    for table, body in raw.items():
+        rows = body if isinstance(body, list) else [body]
+        header = f"[[{table}]]" if isinstance(body, list) else f"[{table}]"
+        for row in rows:
+            lines.append(header)
+            lines.extend(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in row.items())
+            lines.append("")
+    text = "\n".join(lines)
+    if parse_study(tomllib.loads(text), "generated study") != spec:
+        raise RuntimeError("the generated study file does not read back as the same study")
+    return text
+
+
+# ------------------------------------------------------------------------------------------
+# Running the points.
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Outcome:
+    point: Point
+    status: str
+    """done, cached (finished by an earlier run), failed, interrupted or not run."""
+    run_dir: Path | None = None
+    detail: str = ""
+
+
+@dataclass
+class _Running:
+    point: Point
+    process: subprocess.Popen[bytes]
+    log: IO[bytes]
+    runs_before: set[Path]
+
+
+@dataclass
+class SweepRunner:
+    sweep: Sweep
+    out: Path
+    parallel: int
+    console: Console
+    outcomes: dict[str, Outcome] = field(default_factory=dict)
+    interrupted: bool = False
+
+    def point_dir(self, point: Point) -> Path:
+        return self.out / "points" / point.folder
+
+    def finished_run(self, point: Point) -> Path | None:
+        """The run folder of the point's finished run, if it has one."""
+        marker = self.point_dir(point) / "done"
+        if not marker.exists():
+            return None
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            run_dir = self.out / json.loads(marker.read_text(encoding="utf-8"))["run_dir"]
+            if (run_dir / "summary.csv").exists():
+                return run_dir
+        return None
+
+    def _runs(self, point: Point) -> set[Path]:
+        base = self.point_dir(point) / "runs" / point.spec.study.id
+        return set(base.iterdir()) if base.exists() else set()
+
+    def _start(self, point: Point) -> _Running:
+        folder = self.point_dir(point)
+        folder.mkdir(parents=True, exist_ok=True)
+        study = folder / "study.toml"
+        study.write_text(
+            f"# {self.sweep.meta.id}: {point.title} on {point.base} (generated by amps sweep)\n"
+            + study_toml(point.spec),
+            encoding="utf-8",
+        )
+        info = {"label": point.label, "base": point.base, "params": point.params}
+        (folder / "point.json").write_text(json.dumps(info, indent=2), encoding="utf-8")
+        log = (folder / "amps-run.log").open("wb")
+        before = self._runs(point)
+        argv = [sys.executable, "-m", "amps.cli", "run", str(study), "--runs", str(folder / "runs")]
+        process = subprocess.Popen(
+            argv,
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"},
+            start_new_session=True,  # Ctrl-C reaches the sweep only; it stops the points itself
+        )
+        return _Running(point, process, log, before)
+
+    def _finish(self, running: _Running, code: int) -> Outcome:
+        running.log.close()
+        point = running.point
+        folder = self.point_dir(point)
+        new = sorted(self._runs(point) - running.runs_before)
+        run_dir = new[-1] if new else None
+        log_path = folder / "amps-run.log"
+        if code == 0 and run_dir is not None and (run_dir / "summary.csv").exists():
+            marker = {"run_dir": str(run_dir.relative_to(self.out)), "finished_at": time.time()}
+            (folder / "done").write_text(json.dumps(marker), encoding="utf-8")
+            return Outcome(point, "done", run_dir)
+        if code == 130 or self.interrupted:
+            return Outcome(point, "interrupted", run_dir, f"partial results in {run_dir}")
+        tail = _tail(log_path, LOG_TAIL)
+        detail = f"exit code {code}; its log: {log_path}\n" + "\n".join(f"    {t}" for t in tail)
+        return Outcome(point, "failed", run_dir, detail)
+
+    def run(self) -> dict[str, Outcome]:
+        points = self.sweep.points
+        pending: list[Point] = []
+        for point in points:
+            run_dir = self.finished_run(point)
+            if run_dir is None:
+                pending.append(point)
+            else:
+                self.outcomes[point.digest] = Outcome(point, "cached", run_dir)
+        running: list[_Running] = []
+        columns = (
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("points · {task.fields[running]} running · {task.fields[failed]} failed"),
+            TimeElapsedColumn(),
+        )
+        failed = 0
+        with Progress(*columns, console=self.console) as bar, _sigterm_as_interrupt():
+            task = bar.add_task(
+                self.sweep.meta.id,
+                total=len(points),
+                completed=len(self.outcomes),
+                running=0,
+                failed=0,
+            )
+            try:
+                while pending or running:
+                    while pending and len(running) < self.parallel:
+                        running.append(self._start(pending.pop(0)))
+                    for item in list(running):
+                        code = item.process.poll()
+                        if code is None:
+                            continue
+                        running.remove(item)
+                        outcome = self._finish(item, code)
+                        self.outcomes[item.point.digest] = outcome
+                        if outcome.status == "failed":
+                            failed += 1
+                            bar.console.print(
+                                f"[red]point failed:[/] {item.point.title} on {item.point.base}: "
+                                f"{outcome.detail}",
+                                highlight=False,
+                            )
+                        bar.advance(task)
+                    bar.update(task, running=len(running), failed=failed)
+                    time.sleep(0.2)
+            except KeyboardInterrupt:
+                self.interrupted = True
+                bar.console.print("[yellow]interrupted: stopping the running points[/]")
+                self._stop(running)
+        for point in points:
+            self.outcomes.setdefault(point.digest, Outcome(point, "not run"))
+        return self.outcomes
+
+    def _stop(self, running: list[_Running]) -> None:
+        """SIGINT each running point's process group (amps run stops its services and writes
+        partial results), then SIGKILL what has not exited in STOP_TIMEOUT_S."""
+        for item in running:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(item.process.pid, signal.SIGINT)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for item in running:
+            try:
+                code = item.process.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except (subprocess.TimeoutExpired, KeyboardInterrupt):  # a second Ctrl-C: kill
+                deadline = 0.0
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(item.process.pid, signal.SIGKILL)
+                code = item.process.wait()
+            self.outcomes[item.point.digest] = self._finish(item, code)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While running, SIGTERM stops the sweep the way Ctrl-C does."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _tail(path: Path, n: int) -> list[str]:
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return []
+    return [line.rstrip() for line in lines if line.strip()][-n:]
+
+
+# ------------------------------------------------------------------------------------------
+# Results: one row per robot run, one summary row per point, a plot.
+# ------------------------------------------------------------------------------------------
+
+MEASURES = [
+    "auc",
+    "episodes_to_teacher_path",
+    "final_agreement",
+    "labels",
+    "attention_requests",
+    "model_labels",
+    "hazards",
+    "final_return",
+    "final_normalised_return",
+]
+"""Per robot, from the point's summary.csv (see amps/results.py and docs/measures.md)."""
+
+
+def result_fields(sweep: Sweep) -> list[str]:
+    return [
+        "study",
+        "env",
+        "point",
+        "condition",
+        *sweep.param_columns,
+        "robot",
+        "seed",
+        *MEASURES,
+        "episodes",
+        "run_dir",
+    ]
+
+
+SUMMARY_MEASURES = ["auc", "labels", "final_agreement", "attention_requests", "model_labels"]
+SUMMARY_MEASURES += ["hazards", "final_return"]
+
+
+def summary_fields(sweep: Sweep) -> list[str]:
+    fields = ["study", "env", "point", "condition", *sweep.param_columns, "runs"]
+    for measure in SUMMARY_MEASURES:
+        fields += [f"{measure}_mean", f"{measure}_std"]
+        if measure in ("auc", "labels"):
+            fields.append(f"{measure}_ratio")
+    return [*fields, "episodes_to_teacher_path", "reached_teacher_path"]
+
+
+def _cell(value: str) -> Any:
+    if value == "":
+        return ""
+    for kind in (int, float):
+        with contextlib.suppress(ValueError):
+            return kind(value)
+    return value
+
+
+def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for point in sweep.points:
+        outcome = outcomes.get(point.digest)
+        if outcome is None or outcome.status not in ("done", "cached") or not outcome.run_dir:
+            continue
+        seeds = point.seeds()
+        with (outcome.run_dir / "summary.csv").open(encoding="utf-8", newline="") as f:
+            for robot in csv.DictReader(f):
+                row: dict[str, Any] = {
+                    "study": point.base,
+                    "env": point.spec.env.id,
+                    "point": point.title,
+                    "condition": point.condition,
+                    **{k: _fmt_value(v) for k, v in point.params.items()},
+                    "robot": robot["robot"],
+                    "seed": seeds.get(robot["robot"], ""),
+                    "episodes": _cell(robot.get("episodes", "")),
+                    "run_dir": str(outcome.run_dir.relative_to(out)),
+                }
+                row.update({m: _cell(robot.get(m, "")) for m in MEASURES})
+                rows.append(row)
+    return rows
+
+
+def _numbers(rows: list[dict[str, Any]], measure: str) -> list[float] | None:
+    """The measure over the rows, or None if some row lacks it."""
+    values = [row[measure] for row in rows]
+    if any(v in ("", None) for v in values):
+        return None
+    return [float(v) for v in values]
+
+
+def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per point (base study and point title): mean and std of each measure over its
+    robots, and the ratio of mean AUC and mean labels to the reference point's."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["study"], row["point"])].append(row)
+    by_key = {(p.base, p.title): p for p in sweep.points}
+    table: list[dict[str, Any]] = []
+    for key, robots in groups.items():
+        point = by_key[key]
+        entry: dict[str, Any] = {
+            "study": point.base,
+            "env": point.spec.env.id,
+            "point": point.title,
+            "label": point.label,
+            "condition": point.condition,
+            **{k: _fmt_value(v) for k, v in point.params.items()},
+            "runs": len(robots),
+        }
+        for measure in SUMMARY_MEASURES:
+            values = _numbers(robots, measure)
+            stats = mean_std(values) if values else None
+            entry[f"{measure}_mean"] = "" if stats is None else round(stats[0], 4)
+            entry[f"{measure}_std"] = "" if stats is None else round(stats[1], 4)
+        reached = [int(r["episodes_to_teacher_path"]) for r in robots if _is_int(r)]
+        entry["episodes_to_teacher_path"] = float(np.median(reached)) if reached else ""
+        entry["reached_teacher_path"] = f"{len(reached)}/{len(robots)}"
+        table.append(entry)
+    reference = sweep.meta.reference
+    for entry in table:
+        ref = _reference_row(entry, table, reference, sweep.param_columns) if reference else None
+        for measure in ("auc", "labels"):
+            entry[f"{measure}_ratio"] = _ratio(entry, ref, measure)
+    return table
+
+
+def _is_int(row: dict[str, Any]) -> bool:
+    return isinstance(row["episodes_to_teacher_path"], int)
+
+
+def _reference_row(
+    entry: dict[str, Any], table: list[dict[str, Any]], reference: str, params: list[str]
+) -> dict[str, Any] | None:
+    """The reference point on the same base study whose shared parameters agree with this one's;
+    None if there is none or more than one."""
+    candidates = []
+    for other in table:
+        if other["study"] != entry["study"] or reference not in (
+            other["label"],
+            other["condition"],
+        ):
+            continue
+        shared = [p for p in params if p in entry and p in other]
+        if all(entry[p] == other[p] for p in shared):
+            candidates.append(other)
+    return candidates[0] if len(candidates) == 1 else None
+
+
+def _ratio(entry: dict[str, Any], ref: dict[str, Any] | None, measure: str) -> float | str:
+    """mean / reference mean; blank without a reference or when its mean is not positive."""
+    if ref is None or entry[f"{measure}_mean"] == "" or ref[f"{measure}_mean"] in ("", None):
+        return ""
+    denominator = float(ref[f"{measure}_mean"])
+    if denominator <= 0:
+        return ""
+    return round(float(entry[f"{measure}_mean"]) / denominator, 4)
+
+
+def _pm(entry: dict[str, Any], measure: str, fmt: str) -> str:
+    mean, std = entry[f"{measure}_mean"], entry[f"{measure}_std"]
+    if mean == "":
+        return "n/a"
+    return f"{format(mean, fmt)} ± {format(std, fmt)}"
+
+
+def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -> None:
+    """One table per base study: each point's measures, mean ± std across its runs."""
+    ref = sweep.meta.reference
+    headers = ["runs", "AUC", "×ref" if ref else "", "labels", "×ref" if ref else ""]
+    headers += ["to path", "agree", "requests", "model", "hazards"]
+    for study in dict.fromkeys(e["study"] for e in table):
+        entries = [e for e in table if e["study"] == study]
+        title = f"{sweep.meta.id} · {study} ({entries[0]['env']})" + (
+            f"; ref = {ref}" if ref else ""
+        )
+        out = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+        out.add_column("point", no_wrap=True)
+        for header in headers:
+            if header:
+                out.add_column(header, justify="right", no_wrap=True)
+        for entry in entries:
+            cells = [entry["point"], str(entry["runs"]), _pm(entry, "auc", ".2f")]
+            if ref:
+                cells.append(_times(entry["auc_ratio"]))
+            cells.append(_pm(entry, "labels", ".0f"))
+            if ref:
+                cells.append(_times(entry["labels_ratio"]))
+            to_path, reached = entry["episodes_to_teacher_path"], entry["reached_teacher_path"]
+            cells.append(f"{to_path:.0f} ({reached})" if to_path != "" else f"never ({reached})")
+            agreement = entry["final_agreement_mean"]
+            cells.append("n/a" if agreement == "" else f"{agreement:.0%}")
+            cells.append(_mean(entry, "attention_requests"))
+            cells.append(_mean(entry, "model_labels"))
+            cells.append(_pm(entry, "hazards", ".1f"))
+            out.add_row(*cells)
+        console.print(out)
+    console.print(
+        "AUC: mean normalised return over the episodes (0 = a random policy, 1 = the teacher's); "
+        "labels, requests (attention requests), model (labels the feedback model gave), hazards: "
+        "per robot run; to path: median episode from which the greedy policy keeps to the "
+        "teacher's path (runs that got there); agree: final share of states where the greedy "
+        "action is one the teacher approves"
+        + (f"; ×ref: ratio of the means to {ref}'s." if ref else "."),
+        style="dim",
+    )
+
+
+def _mean(entry: dict[str, Any], measure: str) -> str:
+    mean = entry[f"{measure}_mean"]
+    return "n/a" if mean == "" else f"{mean:.0f}"
+
+
+def _times(value: Any) -> str:
+    return "n/a" if value == "" else f"{value:.2f}×"
+
+
+def plot_sweep(rows: list[dict[str, Any]], path: Path, title: str) -> bool:
+    """AUC against labels, one dot per robot run, coloured by condition, one marker per base
+    study. Returns False (and writes nothing) if no run has an AUC."""
+    dots = [r for r in rows if r["auc"] != "" and r["labels"] != ""]
+    if not dots:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=110)
+    conditions = sorted({r["condition"] for r in dots})
+    studies = sorted({r["study"] for r in dots})
+    markers = "osD^vP*X"
+    colours = plt.get_cmap("tab10")
+    for ci, condition in enumerate(conditions):
+        for si, study in enumerate(studies):
+            sel = [r for r in dots if r["condition"] == condition and r["study"] == study]
+            if not sel:
+                continue
+            label = condition if len(studies) == 1 else f"{condition} · {study}"
+            ax.scatter(
+                [float(r["labels"]) for r in sel],
+                [float(r["auc"]) for r in sel],
+                color=colours(ci % 10),
+                marker=markers[si % len(markers)],
+                alpha=0.75,
+                label=label,
+            )
+    ax.set_xscale("symlog", linthresh=10)
+    ax.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+    ax.axhline(0.0, color="grey", linestyle=":", linewidth=1)
+    ax.set_xlabel("teacher's labels per run (symlog)")
+    ax.set_ylabel("area under the learning curve (normalised)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+# ------------------------------------------------------------------------------------------
+# The command.
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SweepResult:
+    out: Path
+    outcomes: dict[str, Outcome]
+    rows: list[dict[str, Any]]
+    table: list[dict[str, Any]]
+    interrupted: bool
+
+    @property
+    def failed(self) -> list[Outcome]:
+        return [o for o in self.outcomes.values() if o.status == "failed"]
+
+
+def default_parallel() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def default_out(sweep: Sweep) -> Path:
+    return Path("runs") / "sweeps" / sweep.meta.id
+
+
+def run_sweep(sweep: Sweep, out: Path, parallel: int, console: Console) -> SweepResult:
+    """Run the sweep's unfinished points, then write results.csv, sweep_summary.csv, sweep.png."""
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.toml").write_text(sweep.path.read_text(encoding="utf-8"), encoding="utf-8")
+    runner = SweepRunner(sweep, out, max(1, parallel), console)
+    outcomes = runner.run()
+    rows = result_rows(sweep, outcomes, out)
+    write_csv(out / "results.csv", result_fields(sweep), rows)
+    table = summarise(sweep, rows)
+    write_csv(out / "sweep_summary.csv", summary_fields(sweep), table)
+    if not plot_sweep(rows, out / "sweep.png", f"{sweep.meta.id}: AUC against labels"):
+        (out / "sweep.png").unlink(missing_ok=True)
+    return SweepResult(out, outcomes, rows, table, runner.interrupted)
+
+
+def describe(console: Console, sweep: Sweep, out: Path) -> None:
+    """List the sweep's points, and which have finished in `out`."""
+    runner = SweepRunner(sweep, out.resolve(), 1, console)
+    robots = sum(len(p.spec.robot_runs()) for p in sweep.points)
+    console.print(
+        f"{sweep.path}: valid; {len(sweep.points)} points, {robots} robot runs; output in {out}",
+        highlight=False,
+    )
+    table = Table(title_justify="left")
+    for column in ("study", "point", "robots", "episodes", "env", "status"):
+        table.add_column(column, justify="right" if column in ("robots", "episodes") else "left")
+    for point in sweep.points:
+        runs = point.spec.robot_runs()
+        done = "done" if runner.finished_run(point) else "to run"
+        table.add_row(
+            point.base, point.title, str(len(runs)), str(runs[0].episodes), point.spec.env.id, done
+        )
+    console.print(table)
+
+
+def report(console: Console, sweep: Sweep, result: SweepResult) -> int:
+    """Print the summary, failures and output paths; return the exit code."""
+    if result.table:
+        print_summary(console, sweep, result.table)
+    counts: dict[str, int] = defaultdict(int)
+    for outcome in result.outcomes.values():
+        counts[outcome.status] += 1
+    console.print(
+        "points: " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())),
+        highlight=False,
+    )
+    for outcome in result.failed:
+        console.print(
+            f"[red]failed:[/] {outcome.point.title} on {outcome.point.base}: "
+            f"{outcome.detail.splitlines()[0]}",
+            highlight=False,
+            soft_wrap=True,
+        )
+    console.print(f"results in {result.out}:", soft_wrap=True)
+    for name in ("results.csv", "sweep_summary.csv", "sweep.png"):
+        if (result.out / name).exists():
+            console.print(f"  {name:<18} {result.out / name}", soft_wrap=True)
+    if result.interrupted:
+        console.print("[yellow]interrupted: finished points are kept; run again to resume[/]")
+        return 130
+    return 1 if result.failed else 0

@@ -1,0 +1,400 @@
+"""`amps sweep`: sweep files expand into valid studies; whole sweeps run, resume and report."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
+from schemas.study import load_study
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEPS = ROOT / "deploy" / "sweeps"
+
+BASE_STUDY = """
+[study]
+id = "base"
+episodes = {episodes}
+
+[env]
+id = "amps/CautiousGrid-v0"
+
+[teacher]
+policy = "cautious"
+
+[[robots]]
+condition = "q_learning"
+"""
+
+
+def write_sweep(tmp_path: Path, body: str, episodes: int = 4) -> Path:
+    (tmp_path / "base.toml").write_text(BASE_STUDY.format(episodes=episodes), encoding="utf-8")
+    path = tmp_path / "sweep.toml"
+    path.write_text(body, encoding="utf-8")
+    return path
+
+
+# ------------------------------------------------------------------------------------------
+# Sweep files.
+# ------------------------------------------------------------------------------------------
+
+
+def test_headline_sweep_expands_into_the_papers_comparison() -> None:
+    sweep = load_sweep(SWEEPS / "headline.toml")
+    assert sweep.meta.reference == "amps"
+    envs = {p.spec.env.id for p in sweep.points}
+    assert envs == {"amps/CautiousGrid-v0", "CliffWalking-v1"}
+    for env in envs:
+        conditions = [p.condition for p in sweep.points if p.spec.env.id == env]
+        assert conditions == ["q_learning", "policy_shaping", "amps", "active_amps"]
+    for point in sweep.points:
+        runs = point.spec.robot_runs()
+        assert len(runs) == 10 and {r.condition for r in runs} == {point.condition}
+        assert [r.seed for r in runs] == list(range(10))
+        assert point.spec.teacher is not None and point.spec.teacher.consistency == 0.9
+        if point.spec.env.id == "CliffWalking-v1":
+            assert point.spec.env.kwargs == {"max_episode_steps": 200}
+    assert len({p.folder for p in sweep.points}) == len(sweep.points)
+
+
+def test_smoke_sweep_is_small() -> None:
+    sweep = load_sweep(SWEEPS / "smoke.toml")
+    assert [p.condition for p in sweep.points] == ["q_learning", "policy_shaping"]
+    assert sum(len(p.spec.robot_runs()) * p.spec.study.episodes for p in sweep.points) <= 400
+
+
+@pytest.mark.parametrize("path", sorted(SWEEPS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_sweeps_write_study_files_that_read_back(path: Path, tmp_path: Path) -> None:
+    for point in load_sweep(path).points:
+        study = tmp_path / f"{point.folder}.toml"
+        study.write_text(study_toml(point.spec), encoding="utf-8")
+        assert load_study(study) == point.spec
+
+
+def test_grids_cross_and_seed_lists_split(tmp_path: Path) -> None:
+    path = write_sweep(
+        tmp_path,
+        """
+[sweep]
+id = "g"
+study = "base.toml"
+seeds = [3, 7]
+grid = { "teacher.consistency" = [0.8, 1.0] }
+[[sweep.points]]
+condition = "policy_shaping"
+set = { "learner.tau" = 0.2 }
+grid = { "learner.consistency" = [0.6, 0.9] }
+""",
+    )
+    points = load_sweep(path).points
+    assert len(points) == 2 * 2 * 2
+    assert {(p.spec.study.seed, len(p.spec.robot_runs())) for p in points} == {(3, 1), (7, 1)}
+    combos = {(p.params["teacher.consistency"], p.params["learner.consistency"]) for p in points}
+    assert combos == {(0.8, 0.6), (0.8, 0.9), (1.0, 0.6), (1.0, 0.9)}
+    assert all(p.spec.learner.tau == 0.2 and p.params["learner.tau"] == 0.2 for p in points)
+    assert len({p.digest for p in points}) == 8
+    assert [p.folder for p in load_sweep(path).points] == [p.folder for p in points]  # stable
+
+
+def test_a_points_own_settings_win_over_the_sweeps(tmp_path: Path) -> None:
+    path = write_sweep(
+        tmp_path,
+        """
+[sweep]
+id = "p"
+study = "base.toml"
+seeds = 1
+grid = { "learner.tau" = [0.1, 0.2] }
+[[sweep.points]]
+condition = "q_learning"
+set = { "learner.tau" = 0.3 }
+[[sweep.points]]
+condition = "policy_shaping"
+""",
+    )
+    taus = [(p.condition, p.spec.learner.tau) for p in load_sweep(path).points]
+    assert taus == [("q_learning", 0.3), ("policy_shaping", 0.1), ("policy_shaping", 0.2)]
+
+
+def test_summary_ratios_against_the_reference(tmp_path: Path) -> None:
+    path = write_sweep(
+        tmp_path,
+        """
+[sweep]
+id = "r"
+study = "base.toml"
+seeds = 2
+reference = "policy_shaping"
+[[sweep.points]]
+condition = "q_learning"
+[[sweep.points]]
+condition = "policy_shaping"
+""",
+    )
+    sweep = load_sweep(path)
+
+    def row(condition: str, auc: float, labels: int) -> dict[str, object]:
+        return {
+            "study": "base",
+            "point": condition,
+            "condition": condition,
+            "auc": auc,
+            "labels": labels,
+            "final_agreement": 1.0,
+            "attention_requests": 0,
+            "model_labels": 0,
+            "hazards": 1,
+            "final_return": 0.0,
+            "episodes_to_teacher_path": "",
+        }
+
+    rows = [row("q_learning", 0.2, 0), row("q_learning", 0.4, 0)]
+    rows += [row("policy_shaping", 0.5, 90), row("policy_shaping", 0.7, 110)]
+    table = {e["condition"]: e for e in summarise(sweep, rows)}
+    q, ps = table["q_learning"], table["policy_shaping"]
+    assert q["auc_mean"] == pytest.approx(0.3) and q["auc_std"] == pytest.approx(0.1)
+    assert q["auc_ratio"] == pytest.approx(0.5) and q["labels_ratio"] == 0.0
+    assert ps["auc_ratio"] == 1.0 and ps["labels_mean"] == 100.0
+    assert q["reached_teacher_path"] == "0/2" and q["episodes_to_teacher_path"] == ""
+    worse_than_random = [
+        {**r, "auc": -0.1} if r["condition"] == "policy_shaping" else r for r in rows
+    ]
+    assert {e["auc_ratio"] for e in summarise(sweep, worse_than_random)} == {""}
+
+
+@pytest.mark.parametrize(
+    ("points", "expected"),
+    [
+        ('[[sweep.points]]\nconditon = "q_learning"\n', "sweep.points.0.conditon"),
+        ('[[sweep.points]]\ncondition = "q_lerning"\n', "sweep.points.0.condition"),
+        (
+            '[[sweep.points]]\ncondition = "q_learning"\n'
+            'grid = { "learner.confidenc_threshold" = [0.5] }\n',
+            "learner.confidenc_threshold",
+        ),
+        (
+            '[[sweep.points]]\ncondition = "q_learning"\nset = { "learner.tau" = -1 }\n',
+            "learner.tau",
+        ),
+        ('[[sweep.points]]\ncondition = "q_learning"\nset = { "study.seed" = 4 }\n', "study.seed"),
+        (
+            '[[sweep.points]]\ncondition = "q_learning"\ngrid = { "learner.tau" = [] }\n',
+            "no values",
+        ),
+        (
+            '[[sweep.points]]\ncondition = "q_learning"\nset = { "learner.tau" = 1 }\n'
+            'grid = { "learner.tau" = [2] }\n',
+            "both in set and in grid",
+        ),
+        ("", "sweep.points"),
+    ],
+)
+def test_a_bad_sweep_names_file_and_field(tmp_path: Path, points: str, expected: str) -> None:
+    path = write_sweep(tmp_path, f'[sweep]\nid = "b"\nstudy = "base.toml"\n{points}')
+    with pytest.raises(SweepFileError) as err:
+        load_sweep(path)
+    assert str(path) in str(err.value) and expected in str(err.value)
+
+
+def test_bad_reference_and_missing_base_study(tmp_path: Path) -> None:
+    point = '[[sweep.points]]\ncondition = "q_learning"\n'
+    path = write_sweep(
+        tmp_path, f'[sweep]\nid = "b"\nstudy = "base.toml"\nreference = "x"\n{point}'
+    )
+    with pytest.raises(SweepFileError, match="reference 'x'"):
+        load_sweep(path)
+    path = write_sweep(tmp_path, f'[sweep]\nid = "b"\nstudy = "nope.toml"\n{point}')
+    with pytest.raises(SweepFileError, match="no such study file"):
+        load_sweep(path)
+
+
+def test_the_same_study_twice_is_an_error(tmp_path: Path) -> None:
+    point = '[[sweep.points]]\ncondition = "q_learning"\n'
+    path = write_sweep(tmp_path, f'[sweep]\nid = "b"\nstudy = "base.toml"\n{point}{point}')
+    with pytest.raises(SweepFileError, match="the same study"):
+        load_sweep(path)
+
+
+# ------------------------------------------------------------------------------------------
+# Whole sweeps, through `amps sweep` as a user runs them.
+# ------------------------------------------------------------------------------------------
+
+
+def amps(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "amps.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def processes_with(marker: str) -> list[int]:
+    """Pids of processes whose command line mentions `marker` (this test's sweep id)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if marker in cmdline:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.fixture
+def sweep_id() -> Iterator[str]:
+    sid = f"sw-{uuid.uuid4().hex[:8]}"
+    yield sid
+    for pid in processes_with(sid):  # only processes this test started, found by its own id
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.e2e
+def test_sweep_runs_tabulates_and_resumes(tmp_path: Path, sweep_id: str) -> None:
+    path = write_sweep(
+        tmp_path,
+        f"""
+[sweep]
+id = "{sweep_id}"
+study = "base.toml"
+seeds = 2
+reference = "policy_shaping"
+[[sweep.points]]
+condition = "q_learning"
+[[sweep.points]]
+condition = "policy_shaping"
+""",
+    )
+    out = tmp_path / "out"
+    first = amps("sweep", str(path), "--out", str(out), "--parallel", "2")
+    assert first.returncode == 0, first.stdout + first.stderr
+    rows = read_csv(out / "results.csv")
+    assert sorted((r["condition"], r["seed"]) for r in rows) == [
+        ("policy_shaping", "0"),
+        ("policy_shaping", "1"),
+        ("q_learning", "0"),
+        ("q_learning", "1"),
+    ]
+    assert all(r["auc"] != "" and r["final_agreement"] != "" for r in rows)
+    assert all(int(r["labels"]) > 0 for r in rows if r["condition"] == "policy_shaping")
+    summary = {r["condition"]: r for r in read_csv(out / "sweep_summary.csv")}
+    assert set(summary) == {"q_learning", "policy_shaping"}
+    assert summary["policy_shaping"]["runs"] == "2"
+    assert float(summary["policy_shaping"]["auc_ratio"]) == 1.0
+    assert float(summary["q_learning"]["labels_ratio"]) == 0.0
+    assert (out / "sweep.png").stat().st_size > 1000
+    assert "policy_shaping" in first.stdout and "2 done" in first.stdout
+    markers = sorted(out.glob("points/*/done"))
+    assert len(markers) == 2
+    stamps = [m.stat().st_mtime_ns for m in markers]
+    runs = sorted(out.glob("points/*/runs/*/*"))
+
+    second = amps("sweep", str(path), "--out", str(out))
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "2 cached" in second.stdout
+    assert [m.stat().st_mtime_ns for m in markers] == stamps
+    assert sorted(out.glob("points/*/runs/*/*")) == runs
+    assert len(read_csv(out / "results.csv")) == 4
+    assert not processes_with(sweep_id)
+
+
+@pytest.mark.e2e
+def test_a_failing_point_is_reported_and_the_others_finish(tmp_path: Path, sweep_id: str) -> None:
+    path = write_sweep(
+        tmp_path,
+        f"""
+[sweep]
+id = "{sweep_id}"
+study = "base.toml"
+seeds = 1
+[[sweep.points]]
+condition = "q_learning"
+[[sweep.points]]
+condition = "q_learning"
+name = "broken"
+set = {{ "env.id" = "NoSuchEnv-v0" }}
+""",
+    )
+    out = tmp_path / "out"
+    result = amps("sweep", str(path), "--out", str(out), "--parallel", "2")
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "failed" in result.stdout and "broken" in result.stdout
+    assert "amps-run.log" in result.stdout and "Traceback" not in result.stdout
+    [log] = out.glob("points/*broken*/amps-run.log")
+    assert "NoSuchEnv-v0" in log.read_text()
+    rows = read_csv(out / "results.csv")
+    assert [r["point"] for r in rows] == ["q_learning"]
+    assert not processes_with(sweep_id)
+
+
+@pytest.mark.e2e
+def test_a_bad_sweep_file_runs_nothing(tmp_path: Path) -> None:
+    path = write_sweep(tmp_path, '[sweep]\nid = "b"\nstudy = "base.toml"\nseed = 3\n')
+    result = amps("sweep", str(path), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert str(path) in result.stdout and "sweep.seed" in result.stdout
+    assert "Traceback" not in result.stdout + result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.e2e
+def test_ctrl_c_stops_the_points_and_keeps_what_finished(tmp_path: Path, sweep_id: str) -> None:
+    path = write_sweep(
+        tmp_path,
+        f"""
+[sweep]
+id = "{sweep_id}"
+study = "base.toml"
+seeds = 1
+[[sweep.points]]
+condition = "q_learning"
+[[sweep.points]]
+condition = "policy_shaping"
+""",
+        episodes=100_000,
+    )
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "sweep", str(path), "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(list(out.glob("points/*/runs/*/*/robots"))) < 2:
+            time.sleep(0.2)
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stdout
+    time.sleep(0.5)
+    assert not processes_with(sweep_id)
+    assert not list(out.glob("points/*/done"))
+    assert len(list(out.glob("points/*/runs/*/*/episodes.csv"))) == 2  # partial results kept
