@@ -168,6 +168,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="write it to this file instead of stdout")
     p.set_defaults(handler=_protocol)
 
+    from amps.hosts import add_security_arguments, security_main
+    from amps.router import add_probe_arguments, add_router_arguments, probe_main, router_main
+
+    p = sub.add_parser("router", help="run the study's Zenoh router (TLS, access control)")
+    p.description = "Run a Zenoh session in router mode, the hub of a study across hosts."
+    add_router_arguments(p)
+    p.set_defaults(handler=lambda a, _r: router_main(a))
+
+    p = sub.add_parser("probe", help="measure step and label latency through the router")
+    p.description = "Measure the step round trip and label latency through a study's router."
+    add_probe_arguments(p)
+    p.set_defaults(handler=lambda a, _r: probe_main(a))
+
+    p = sub.add_parser("security", help="a study's CA, certificates, passwords, access rules")
+    p.description = "Create a study's security bundle for a deployment across hosts."
+    security_sub = p.add_subparsers(dest="security_command", required=True, metavar="COMMAND")
+    p = security_sub.add_parser("init", help="create the bundle from the study's [hosts]")
+    add_security_arguments(p)
+    p.set_defaults(handler=lambda a, _r: security_main(a))
+
     services = {
         "sim": "serve environments (the simulator service)",
         "learner": "run one robot (the learner service)",

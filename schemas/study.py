@@ -8,6 +8,7 @@ condition run by `count` robots (one seed each). `StudySpec.robot_runs()` expand
 from __future__ import annotations
 
 import tomllib
+from ipaddress import ip_address
 from pathlib import Path
 from typing import Any, Literal
 
@@ -209,6 +210,50 @@ class RobotRun(Strict):
     """The feedback-model trainer's name, when the condition uses one."""
 
 
+ROUTER_PORT = 7447
+"""The study router's default port."""
+ServiceRole = Literal["sim", "teacher", "trainer", "recorder"]
+"""Services a host can run besides robots (learners)."""
+
+
+class HostSpec(BaseModel):
+    """One machine of a study."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    address: str
+    """The address (IP or DNS name) the other hosts reach this one at; it goes in the host's
+    certificate, so it must be the one they connect to."""
+    router: bool = False
+    """Whether the study's Zenoh router runs here (exactly one host has it)."""
+    router_port: int = Field(default=ROUTER_PORT, ge=1, le=65535)
+    """The router's port (on the router host)."""
+    router_command: Literal["amps", "zenohd", "external"] = "amps"
+    """How the router runs: `amps router` (a Zenoh session in router mode, started by `amps run
+    --host`), `zenohd` (started by `amps run --host` with the same configuration file), or
+    external (already running, e.g. as a systemd service: `amps run` does not start it)."""
+    services: list[ServiceRole] = Field(default_factory=list)
+    """Services run here: sim, teacher, trainer, recorder (each on one host at most)."""
+    robots: list[str] = Field(default_factory=list)
+    """Robots run here: robot ids (as `amps check` lists them) or shell patterns of them."""
+
+    @field_validator("address")
+    @classmethod
+    def _valid_address(cls, value: str) -> str:
+        if not value or any(c in value for c in "/ :,"):
+            raise ValueError(f"{value!r} is not a host address: give an IP or a DNS name")
+        return value
+
+    @property
+    def loopback(self) -> bool:
+        if self.address == "localhost":
+            return True
+        try:
+            return ip_address(self.address).is_loopback
+        except ValueError:
+            return False
+
+
 class StudySpec(Strict):
     study: StudyMeta
     """Id, seed and length of the study."""
@@ -222,6 +267,15 @@ class StudySpec(Strict):
     """The feedback-model trainer, started when a group's condition uses the model."""
     robots: list[RobotGroup] = Field(min_length=1)
     """Groups of robots, one condition each."""
+    hosts: dict[str, HostSpec] | None = None
+    """Machines of a study across hosts (docs/deploy.md); None: everything on this machine."""
+
+    @field_validator("hosts")
+    @classmethod
+    def _valid_host_names(cls, value: dict[str, HostSpec] | None) -> dict[str, HostSpec] | None:
+        for name in value or {}:
+            check_id(name, "host name")
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> StudySpec:

@@ -1,0 +1,541 @@
+"""Studies across hosts: which service runs where, with which Zenoh configuration.
+
+A study file may carry a ``[hosts]`` table, one entry per machine::
+
+    [hosts.lab]
+    address = "10.213.7.1"      # where the other hosts reach it; goes in its certificate
+    router = true               # the study's Zenoh router runs here
+    services = ["teacher"]
+
+    [hosts.robot-a]
+    address = "10.213.7.2"
+    services = ["sim"]
+    robots = ["policy-shaping-0"]
+
+    [hosts.robot-b]
+    address = "10.213.7.3"
+    robots = ["policy-shaping-*"]   # robot ids, or shell patterns of them
+
+Every service connects to the router as a Zenoh client (so that all of its traffic passes the
+router's access control). `amps run STUDY --host NAME` starts the router if NAME has it, then
+the services placed on NAME; the router's host also collects the study's results.
+
+Everything here is pure, except `load_study_with_hosts` (reads the file), `init_security` and
+`write_insecure_configs` (write the configuration bundles).
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from amps import security
+from amps.security import Principal
+from schemas.keys import check_id
+from schemas.study import (
+    HostSpec,
+    ServiceRole,
+    StudyFileError,
+    StudySpec,
+    format_validation_error,
+    load_study,
+)
+
+log = logging.getLogger(__name__)
+
+
+MODULES: dict[security.Role, str] = {
+    "robot": "services.learner",
+    "sim": "services.sim",
+    "teacher": "services.oracle",
+    "trainer": "services.trainer",
+    "recorder": "services.recorder",
+}
+"""The program of each role (the launcher adds the role's own arguments)."""
+
+
+class HostsError(ValueError):
+    """A ``[hosts]`` table that does not place the study's services; the message says why."""
+
+
+class InsecureStudyError(RuntimeError):
+    """A study across hosts without its security material, and no --insecure."""
+
+
+def parse_hosts(raw: Any, source: str = "study") -> dict[str, HostSpec]:
+    """Validate a ``hosts`` table; StudyFileError names the file and every bad field."""
+    if not isinstance(raw, dict) or not raw:
+        raise StudyFileError(f"{source}: hosts: give one [hosts.NAME] table per machine")
+    hosts: dict[str, HostSpec] = {}
+    problems: list[str] = []
+    for name, value in raw.items():
+        try:
+            check_id(name, "host name")
+            hosts[name] = HostSpec.model_validate(value)
+        except ValidationError as exc:
+            problems.extend(
+                line.replace("  ", f"  hosts.{name}.", 1)
+                for line in format_validation_error(exc, source).splitlines()[1:]
+            )
+        except ValueError as exc:
+            problems.append(f"  hosts.{name}: {exc}")
+    if problems:
+        raise StudyFileError("\n".join([f"{source}: {len(problems)} problem(s):", *problems]))
+    return hosts
+
+
+def load_study_with_hosts(path: Path) -> tuple[StudySpec, dict[str, HostSpec] | None]:
+    """Read a study file and check that its ``hosts`` table places every service."""
+    spec = load_study(path)
+    if spec.hosts is not None:
+        try:
+            place(spec, spec.hosts)
+        except HostsError as exc:
+            raise StudyFileError(f"{path}: hosts: {exc}") from None
+    return spec, spec.hosts
+
+
+# -- placement ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where everything of a study runs."""
+
+    router_host: str
+    """The host of the study's router (it also collects the results)."""
+    by_user: dict[str, str]
+    """Each principal's user name (`Principal.user`) → its host."""
+
+    def host_of(self, principal: Principal) -> str:
+        return self.by_user[principal.user]
+
+
+def _one_host(hosts: dict[str, HostSpec], role: ServiceRole, required: bool) -> str | None:
+    found = [name for name, h in hosts.items() if role in h.services]
+    if len(found) > 1:
+        raise HostsError(f"the {role} is placed on several hosts ({', '.join(found)}): pick one")
+    if required and not found:
+        raise HostsError(f"no host runs the {role}: add it to one host's services")
+    return found[0] if found else None
+
+
+def place(spec: StudySpec, hosts: dict[str, HostSpec]) -> Placement:
+    """Check that the hosts run the study's services exactly once each, and say where."""
+    routers = [name for name, h in hosts.items() if h.router]
+    if len(routers) != 1:
+        raise HostsError(
+            f"exactly one host needs `router = true` (found {len(routers)}: "
+            f"{', '.join(routers) or 'none'})"
+        )
+    router_host = routers[0]
+    where: dict[str, str] = {}
+    for p in security.study_principals(spec):
+        if p.role == "launcher":
+            where[p.user] = router_host
+        elif p.role == "robot":
+            matched = [
+                name
+                for name, h in hosts.items()
+                if any(fnmatch.fnmatchcase(p.name, pattern) for pattern in h.robots)
+            ]
+            if len(matched) != 1:
+                raise HostsError(
+                    f"robot {p.name} is placed on "
+                    + (f"several hosts ({', '.join(matched)})" if matched else "no host")
+                    + ": every robot needs exactly one"
+                )
+            where[p.user] = matched[0]
+        else:
+            role: ServiceRole = p.role
+            host = _one_host(hosts, role, required=p.role != "recorder")
+            if host is not None:
+                where[p.user] = host
+    robots = {p.name for p in security.study_principals(spec) if p.role == "robot"}
+    for name, h in hosts.items():
+        for pattern in h.robots:
+            if not any(fnmatch.fnmatchcase(r, pattern) for r in robots):
+                raise HostsError(f"hosts.{name}.robots: {pattern!r} names no robot of the study")
+        if "trainer" in h.services and not spec.needs_trainer:
+            raise HostsError(f"hosts.{name}: the study runs no trainer (no condition uses one)")
+        if "teacher" in h.services and spec.teacher is None:
+            raise HostsError(f"hosts.{name}: the study has no [teacher]")
+    return Placement(router_host, where)
+
+
+def placed_principals(spec: StudySpec, hosts: dict[str, HostSpec]) -> list[Principal]:
+    """The study's principals, each bound to its host (the recorder left out if unplaced)."""
+    placement = place(spec, hosts)
+    return [p for p in security.study_principals(spec, placement.by_user) if p.host is not None]
+
+
+def is_multi_host(hosts: dict[str, HostSpec] | None) -> bool:
+    """A study that leaves this machine: more than one host, or one that is not loopback."""
+    if not hosts:
+        return False
+    return len(hosts) > 1 or any(not h.loopback for h in hosts.values())
+
+
+# -- configuration bundles ----------------------------------------------------------------------
+
+
+def config_name(principal: Principal) -> str:
+    """The file name of a principal's Zenoh configuration in its host's folder."""
+    return f"{principal.user}.json5"
+
+
+ROUTER_CONFIG = "router.json5"
+CREDENTIALS = "credentials.txt"
+
+
+def router_endpoint(hosts: dict[str, HostSpec], tls: bool) -> tuple[str, str]:
+    """The router's host name and the endpoint every service connects to."""
+    name = next(n for n, h in hosts.items() if h.router)
+    spec = hosts[name]
+    return name, security.endpoint(spec.address, spec.router_port, tls)
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """What `init_security` wrote."""
+
+    folder: Path
+    """The bundle's root: ``ca/`` (keep it on the issuing machine) and ``hosts/<host>/``."""
+    hosts: dict[str, Path]
+    """Each host's folder: copy it to the host (see docs/deploy.md)."""
+    ca_certificate: Path
+
+
+def init_security(
+    spec: StudySpec,
+    hosts: dict[str, HostSpec],
+    out: Path,
+    install_dir: Path | None = None,
+) -> Bundle:
+    """Create a study's CA, a certificate per host, a password per principal, the router's
+    dictionary and access control, and the Zenoh configuration of every principal, under `out`.
+
+    Each host's folder ``out/hosts/<host>/`` is self-contained. The configuration files name
+    certificate paths inside it; where the folder will be copied elsewhere on the host, give
+    `install_dir` (e.g. ``/etc/amps/<study>``) and the paths name that place instead.
+    """
+    principals = placed_principals(spec, hosts)
+    out = out.resolve()
+    ca = security.create_ca(out / "ca", spec.study.id)
+    credentials = security.new_credentials(principals)
+    router_host, connect = router_endpoint(hosts, tls=True)
+    folders: dict[str, Path] = {}
+    for name, host in hosts.items():
+        folder = out / "hosts" / name
+        there = install_dir.resolve() if install_dir is not None else folder
+        cert = security.issue_host_certificate(ca, folder, name, [host.address])
+        security.verify_certificate(ca.certificate, cert.certificate)
+        (folder / "ca.pem").write_bytes(ca.certificate.read_bytes())
+        installed = security.HostCertificate(name, there / "host.pem", there / "host-key.pem")
+        ca_there = there / "ca.pem"
+        zenoh_dir = folder / "zenoh"
+        for p in principals:
+            if p.host != name:
+                continue
+            conf = security.client_config(
+                [connect], installed, ca_there, p.user, credentials[p.user]
+            )
+            security.write_config(zenoh_dir / config_name(p), conf, spec.study.id, p.user)
+        _write_specs(spec, principals, name, folder)
+        if name == router_host:
+            security.write_credentials(folder / CREDENTIALS, credentials)
+            conf = security.router_config(
+                [security.endpoint(host.address, host.router_port, tls=True)],
+                installed,
+                ca_there,
+                there / CREDENTIALS,
+                credentials[security.ROUTER_USER],
+                security.acl_config(spec, principals, bind_hosts=True),
+            )
+            security.write_config(zenoh_dir / ROUTER_CONFIG, conf, spec.study.id, "the router")
+        folders[name] = folder
+    return Bundle(out, folders, ca.certificate)
+
+
+def _write_specs(spec: StudySpec, principals: list[Principal], host: str, folder: Path) -> None:
+    """What services started outside `amps run` (systemd units) need: each robot's RobotRun as
+    ``robots/<id>.json`` and the teacher's spec as ``teacher.json``."""
+    here = {p.user for p in principals if p.host == host}
+    for run in spec.robot_runs():
+        if f"robot.{run.robot}" in here:
+            path = folder / "robots" / f"{run.robot}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(run.model_dump_json(indent=2), encoding="utf-8")
+    if spec.teacher is not None and f"teacher.{spec.teacher.name}" in here:
+        (folder / "teacher.json").write_text(spec.teacher.model_dump_json(), encoding="utf-8")
+
+
+def write_insecure_configs(spec: StudySpec, hosts: dict[str, HostSpec], out: Path) -> Path:
+    """Plain TCP configurations (no TLS, no passwords, no access control) for every principal,
+    under ``out/hosts/<host>/zenoh/``: what `--insecure` runs with."""
+    principals = placed_principals(spec, hosts)
+    router_host, connect = router_endpoint(hosts, tls=False)
+    for name, host in hosts.items():
+        zenoh_dir = out / "hosts" / name / "zenoh"
+        for p in principals:
+            if p.host == name:
+                conf = security.client_config([connect])
+                security.write_config(zenoh_dir / config_name(p), conf, spec.study.id, p.user)
+        if name == router_host:
+            listen = [security.endpoint(host.address, host.router_port, tls=False)]
+            conf = security.router_config(listen)
+            security.write_config(zenoh_dir / ROUTER_CONFIG, conf, spec.study.id, "the router")
+    return out
+
+
+# -- one host's share of the study --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServicePlan:
+    """One service to start on this host."""
+
+    principal: Principal
+    """Who it is (role and name)."""
+    module: str
+    """The Python module to run (`python -m MODULE`)."""
+    config: Path
+    """Its Zenoh configuration file."""
+
+    @property
+    def process_name(self) -> str:
+        """The name `amps run` gives its process (and its log file)."""
+        p = self.principal
+        return {"robot": f"learner-{p.name}", "teacher": "oracle"}.get(p.role, p.role)
+
+    @property
+    def zenoh_flags(self) -> list[str]:
+        """The Zenoh flags to start it with: a client of the study's router."""
+        return ["--mode", "client", "--config", str(self.config)]
+
+
+@dataclass(frozen=True)
+class RouterPlan:
+    """The study's router, when this host has it."""
+
+    config: Path
+    command: list[str] | None
+    """How to start it; None when it runs outside `amps run` (router_command = "external")."""
+    endpoint: str
+
+
+@dataclass(frozen=True)
+class HostPlan:
+    """What `amps run STUDY --host NAME` does on host NAME."""
+
+    host: str
+    secure: bool
+    router_endpoint: str
+    """Where every service of the study connects."""
+    router: RouterPlan | None
+    """The router, if it runs on this host."""
+    services: list[ServicePlan] = field(default_factory=list)
+    """The services placed on this host (sim, teacher, trainer, recorder first, then robots)."""
+    launcher_config: Path | None = None
+    """On the router's host: the configuration the launcher's own session (which collects the
+    results) opens with."""
+
+    @property
+    def collects_results(self) -> bool:
+        return self.launcher_config is not None
+
+    @property
+    def robots(self) -> list[str]:
+        return [s.principal.name for s in self.services if s.principal.role == "robot"]
+
+
+def plan_host(
+    spec: StudySpec,
+    hosts: dict[str, HostSpec],
+    host: str,
+    folder: Path,
+    secure: bool,
+) -> HostPlan:
+    """Host `host`'s share of the study. `folder` is the host's configuration folder: its
+    installed security bundle (``<bundle>/hosts/<host>``, or where it was copied), or, with
+    --insecure, the folder `write_insecure_configs` wrote (``<out>/hosts/<host>``)."""
+    if host not in hosts:
+        raise HostsError(
+            f"no host {host!r} in the study; its hosts are: {', '.join(sorted(hosts))}"
+        )
+    placement = place(spec, hosts)
+    zenoh_dir = folder / "zenoh"
+    router_host, connect = router_endpoint(hosts, tls=secure)
+    mine = [p for p in security.study_principals(spec, placement.by_user) if p.host == host]
+    order = {"sim": 0, "teacher": 1, "trainer": 2, "recorder": 3, "robot": 4}
+    services = [
+        ServicePlan(p, MODULES[p.role], zenoh_dir / config_name(p))
+        for p in sorted(mine, key=lambda p: order.get(p.role, 5))
+        if p.role != "launcher"
+    ]
+    launcher = next((p for p in mine if p.role == "launcher"), None)
+    router = None
+    if host == router_host:
+        spec_h = hosts[host]
+        config = zenoh_dir / ROUTER_CONFIG
+        command: list[str] | None = {
+            "amps": [sys.executable, "-m", "amps.router", "--config", str(config)],
+            "zenohd": ["zenohd", "--config", str(config)],
+            "external": None,
+        }[spec_h.router_command]
+        router = RouterPlan(config, command, connect)
+    plan = HostPlan(
+        host,
+        secure,
+        connect,
+        router,
+        services,
+        zenoh_dir / config_name(launcher) if launcher else None,
+    )
+    missing = [
+        str(path)
+        for path in [
+            *(s.config for s in plan.services),
+            *([plan.launcher_config] if plan.launcher_config else []),
+            *([router.config] if router else []),
+        ]
+        if not path.is_file()
+    ]
+    if missing:
+        raise HostsError(
+            f"host {host}: configuration files missing: {', '.join(missing)}"
+            + (
+                f" (create them with `amps security init STUDY` and copy hosts/{host}/ here)"
+                if secure
+                else ""
+            )
+        )
+    return plan
+
+
+# -- secure by default --------------------------------------------------------------------------
+
+INSECURE_WARNING = (
+    "INSECURE: study {study} spans hosts ({hosts}) and runs WITHOUT TLS, passwords or access "
+    "control (--insecure). Anyone who can reach {endpoint} can read every message, publish "
+    "labels and answer robots' steps. Use this only on a network you trust entirely."
+)
+
+
+@dataclass(frozen=True)
+class SecurityDecision:
+    secure: bool
+    """Run with the study's TLS, passwords and access control."""
+    warning: str | None = None
+    """Print this loudly (red, to stderr and the log) before starting anything."""
+
+
+def check_security(
+    spec: StudySpec,
+    hosts: dict[str, HostSpec] | None,
+    host_folder: Path | None,
+    insecure: bool,
+) -> SecurityDecision:
+    """Secure by default: a study spanning hosts needs its security bundle (`host_folder`, the
+    host's folder of `amps security init`), unless told `insecure`, which it says loudly.
+    A study on this machine alone (no hosts, or loopback only) needs neither."""
+    if not is_multi_host(hosts):
+        return SecurityDecision(secure=False)
+    assert hosts is not None
+    names = ", ".join(sorted(hosts))
+    if insecure:
+        _, connect = router_endpoint(hosts, tls=False)
+        warning = INSECURE_WARNING.format(study=spec.study.id, hosts=names, endpoint=connect)
+        log.warning(warning)
+        return SecurityDecision(secure=False, warning=warning)
+    if host_folder is None or not (host_folder / "host.pem").is_file():
+        where = host_folder if host_folder is not None else "(no folder given)"
+        raise InsecureStudyError(
+            f"study {spec.study.id} spans hosts ({names}) and this host's security material is "
+            f"missing at {where}. Create it with `amps security init STUDY` (a CA, a "
+            "certificate per host, passwords and access rules), copy each host's folder to it, "
+            "and give --security FOLDER; or run with --insecure on a network you trust."
+        )
+    return SecurityDecision(secure=True)
+
+
+# -- `amps security init` -----------------------------------------------------------------------
+
+
+def default_security_dir(study_id: str) -> Path:
+    """Where `amps security init` writes a study's bundle unless told: ``security/<study>``."""
+    return Path("security") / study_id
+
+
+def add_security_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of `amps security init`."""
+    parser.description = (
+        "Create a study's security bundle from its [hosts] table: a certificate authority, a "
+        "certificate per host, a password per service, the router's access-control rules, and "
+        "the Zenoh configuration of every service on every host. Copy hosts/<host>/ to each "
+        "host; keep ca/ (the CA's key) on this machine."
+    )
+    parser.add_argument("study", type=Path, help="study file (TOML) with a [hosts] table")
+    parser.add_argument(
+        "--out", type=Path, help="where to write it (default: security/<study id>/)"
+    )
+    parser.add_argument(
+        "--install-dir",
+        type=Path,
+        help="where each host's folder will live on that host (e.g. /etc/amps/<study>); the "
+        "configurations name paths there (default: the folder written)",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="replace an existing bundle (new CA, new passwords)"
+    )
+
+
+def security_main(args: argparse.Namespace) -> int:
+    """`amps security init`: write the bundle and say what to copy where."""
+    try:
+        spec, hosts = load_study_with_hosts(args.study)
+    except StudyFileError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not hosts:
+        print(f"error: {args.study} has no [hosts] table: nothing to secure", file=sys.stderr)
+        return 2
+    out: Path = args.out or default_security_dir(spec.study.id)
+    if (out / "ca").exists() and not args.force:
+        print(
+            f"error: {out} already holds a bundle; give --force to replace it (every host then "
+            "needs its new folder)",
+            file=sys.stderr,
+        )
+        return 1
+    try:
+        bundle = init_security(spec, hosts, out, args.install_dir)
+    except (security.SecurityError, HostsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"study {spec.study.id}: security bundle in {bundle.folder}")
+    print(f"  CA certificate {bundle.ca_certificate} (its key stays in {bundle.folder / 'ca'})")
+    for name, folder in bundle.hosts.items():
+        print(f"  host {name:<16} copy {folder}/ to {args.install_dir or folder} on {name}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m amps.hosts init STUDY ...``: `amps security init` without the `amps` entry."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "init":
+        argv = argv[1:]
+    parser = argparse.ArgumentParser(prog="python -m amps.hosts init")
+    add_security_arguments(parser)
+    return security_main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,462 @@
+"""A study's security material: its certificate authority, host certificates, credentials, the
+access-control rules, and the Zenoh configuration of every role on every host.
+
+The model (see docs/deploy.md):
+
+- **TLS with the study's own CA.** `create_ca` makes a CA (a key and a self-signed certificate
+  with ``CA:TRUE``); `issue_host_certificate` gives every host a key and a certificate signed by
+  it, naming the host's address in subjectAltName, for both server and client use. The router
+  asks for a client certificate (mutual TLS), so a session must come from a host of the study.
+  A lone self-signed certificate used as its own root is rejected by Zenoh's TLS stack (rustls
+  refuses a CA certificate as an end entity), which is why there are two levels.
+  Certificates are made with the ``openssl`` command line: the ``cryptography`` package is not
+  among the project's dependencies.
+- **User and password per role instance.** Each service signs in to the router as its own user
+  (``robot.<id>``, ``sim.<name>``, ``teacher.<name>``, ``trainer.<name>``,
+  ``recorder.recorder``, ``launcher.launcher``); the router keeps the dictionary.
+- **Access control at the router**, generated from the study: default deny; every user may
+  receive anything of its study and subscribe to it; what a user may *send* is confined to its
+  role: a robot publishes only under ``robot/<its id>/`` and asks only its own sim slot; only
+  teachers publish under ``teacher/``, so only they can label; only the sim declares and answers
+  ``sim/`` queries, so only it can answer a step. With mutual TLS each user is also bound to the
+  host the study assigns it to (its certificate's common name).
+
+Everything here is pure apart from `create_ca`, `issue_host_certificate`, `verify_certificate`
+and the ``write_*`` functions, which write files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from ipaddress import ip_address
+from pathlib import Path
+from typing import Any, Literal
+
+from schemas.keys import Keys
+from schemas.study import StudySpec
+
+Role = Literal["robot", "sim", "teacher", "trainer", "recorder", "launcher"]
+ROLES: tuple[Role, ...] = ("robot", "sim", "teacher", "trainer", "recorder", "launcher")
+
+BUS_ROLE: dict[Role, str] = {
+    "robot": "learner",
+    "sim": "sim",
+    "teacher": "teacher",
+    "trainer": "trainer",
+    "recorder": "recorder",
+    "launcher": "launcher",
+}
+"""The role each principal declares its liveliness token under (`Keys.alive(role, name)`)."""
+
+ROUTER_USER = "router"
+"""The router's own user name (it needs one to sign in to other routers, should a lab chain
+them)."""
+
+DEFAULT_PORT = 7447
+CERT_DAYS = 825
+"""Validity of host certificates (the CA gets twice as long)."""
+
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
+"""Every message kind Zenoh 1.x access control filters."""
+
+
+class SecurityError(RuntimeError):
+    """Security material that cannot be made or does not check out; the message says why."""
+
+
+# -- principals ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Principal:
+    """One session that signs in to the study's router."""
+
+    role: Role
+    """What it does in the study."""
+    name: str
+    """Its name on the bus: the robot's id, the teacher's or trainer's name, 'sim', ..."""
+    host: str | None = None
+    """The host the study places it on (its certificate's common name), if known."""
+
+    @property
+    def user(self) -> str:
+        """Its user name at the router: ``<role>.<name>``."""
+        return f"{self.role}.{self.name}"
+
+
+def study_principals(spec: StudySpec, placement: dict[str, str] | None = None) -> list[Principal]:
+    """Every session a study runs, in a stable order.
+
+    `placement` maps a principal's user name to the host it runs on (see `amps.hosts.place`);
+    without it no principal is bound to a host.
+    """
+    where = placement or {}
+    found = [Principal("sim", "sim")]
+    if spec.teacher is not None:
+        found.append(Principal("teacher", spec.teacher.name))
+    if spec.needs_trainer:
+        found.append(Principal("trainer", spec.trainer.name))
+    found.append(Principal("recorder", "recorder"))
+    found.append(Principal("launcher", "launcher"))
+    found.extend(Principal("robot", run.robot) for run in spec.robot_runs())
+    return [Principal(p.role, p.name, where.get(p.user)) for p in found]
+
+
+# -- access control -----------------------------------------------------------------------------
+
+
+def _ingress(rule_id: str, messages: Sequence[str], key_exprs: Iterable[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": ["ingress"],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
+
+
+def role_ingress(keys: Keys, principal: Principal) -> list[tuple[list[str], list[str]]]:
+    """What a principal may send to the router: (message kinds, key expressions) pairs."""
+    root = keys.root
+    name = principal.name
+    common: list[tuple[list[str], list[str]]] = [
+        (["declare_subscriber"], [keys.everything]),
+        (["liveliness_token"], [keys.alive(BUS_ROLE[principal.role], name)]),
+        (["liveliness_query", "declare_liveliness_subscriber"], [f"{root}/alive/**"]),
+        (["put"], [keys.errors(name)]),
+    ]
+    own: list[tuple[list[str], list[str]]]
+    if principal.role == "robot":
+        own = [
+            (["put", "delete"], [f"{root}/robot/{name}/**"]),
+            (["query"], [f"{root}/sim/{name}/**"]),
+        ]
+    elif principal.role == "sim":
+        own = [(["declare_queryable", "reply"], [f"{root}/sim/**"])]
+    elif principal.role == "teacher":
+        own = [
+            (["put", "delete"], [f"{root}/teacher/{name}/**"]),
+            # a teacher that is away releases a robot's attention request on the robot's key
+            (["put"], [keys.attention_release("*")]),
+            (["query"], [f"{root}/sim/*/model"]),
+            (["declare_queryable", "reply"], [f"{root}/teacher/{name}/**"]),
+        ]
+    elif principal.role == "trainer":
+        own = [
+            (["put", "delete"], [f"{root}/trainer/{name}/**"]),
+            (["query"], [f"{root}/teacher/**"]),
+        ]
+    else:  # recorder, launcher: they listen, and ask teachers for their policies
+        own = [(["query"], [f"{root}/teacher/**"])]
+    return common + own
+
+
+def acl_config(
+    spec: StudySpec, principals: Sequence[Principal], bind_hosts: bool = False
+) -> dict[str, Any]:
+    """The router's ``access_control`` section for a study (default deny).
+
+    Every principal may receive anything of its study (egress), and send only what its role
+    needs (`role_ingress`). With `bind_hosts` (mutual TLS), a principal placed on a host must
+    also come with that host's certificate.
+    """
+    keys = Keys(spec.study.id)
+    rules: list[dict[str, Any]] = [
+        {
+            "id": "receive-study",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ALL_MESSAGES,
+            "key_exprs": [keys.everything],
+        }
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for p in principals:
+        rule_ids = ["receive-study"]
+        for i, (messages, key_exprs) in enumerate(role_ingress(keys, p)):
+            rule_id = f"{p.user}/{i}"
+            rules.append(_ingress(rule_id, messages, key_exprs))
+            rule_ids.append(rule_id)
+        subject: dict[str, Any] = {"id": p.user, "usernames": [p.user]}
+        if bind_hosts and p.host is not None:
+            subject["cert_common_names"] = [p.host]
+        subjects.append(subject)
+        policies.append({"id": p.user, "rules": rule_ids, "subjects": [p.user]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# -- credentials --------------------------------------------------------------------------------
+
+
+def new_credentials(principals: Iterable[Principal]) -> dict[str, str]:
+    """A fresh random password for every principal, and for the router."""
+    users = [ROUTER_USER, *(p.user for p in principals)]
+    return {user: secrets.token_urlsafe(24) for user in users}
+
+
+def credentials_text(credentials: dict[str, str]) -> str:
+    """The router's dictionary file: one ``user:password`` a line."""
+    for user in credentials:
+        if ":" in user or "\n" in user:
+            raise SecurityError(f"user name {user!r} cannot go in a dictionary file")
+    return "".join(f"{u}:{p}\n" for u, p in credentials.items() if u != ROUTER_USER)
+
+
+def read_credentials(path: Path) -> dict[str, str]:
+    """Read a dictionary file written by `write_credentials`."""
+    found = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            user, _, password = line.partition(":")
+            found[user] = password
+    return found
+
+
+def _write_private(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as out:
+        out.write(text)
+    path.chmod(0o600)
+
+
+def write_credentials(path: Path, credentials: dict[str, str]) -> None:
+    """Write the router's dictionary file, readable by its owner only."""
+    _write_private(path, credentials_text(credentials))
+
+
+# -- certificates (openssl) ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CertificateAuthority:
+    """A study's CA: its certificate (given to every host) and key (kept by whoever issues)."""
+
+    certificate: Path
+    key: Path
+
+
+@dataclass(frozen=True)
+class HostCertificate:
+    """One host's key and CA-signed certificate."""
+
+    host: str
+    certificate: Path
+    key: Path
+
+
+def _openssl(*args: str) -> str:
+    try:
+        done = subprocess.run(
+            ["openssl", *args], capture_output=True, text=True, check=False, timeout=60
+        )
+    except FileNotFoundError:
+        raise SecurityError("the `openssl` command is needed to make certificates") from None
+    if done.returncode != 0:
+        raise SecurityError(f"openssl {args[0]} failed: {done.stderr.strip()}")
+    return done.stdout
+
+
+def _new_key(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _openssl(
+        "genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(path)
+    )
+    path.chmod(0o600)
+
+
+def create_ca(folder: Path, study_id: str, days: int = 2 * CERT_DAYS) -> CertificateAuthority:
+    """Make the study's certificate authority in `folder` (ca.pem, ca-key.pem)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    ca = CertificateAuthority(folder / "ca.pem", folder / "ca-key.pem")
+    _new_key(ca.key)
+    _openssl(
+        "req", "-x509", "-new", "-key", str(ca.key), "-sha256", "-days", str(days),
+        "-subj", f"/O=amps study {study_id}/CN=amps {study_id} CA",
+        "-addext", "basicConstraints=critical,CA:TRUE,pathlen:0",
+        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+        "-addext", "subjectKeyIdentifier=hash",
+        "-out", str(ca.certificate),
+    )  # fmt: skip
+    return ca
+
+
+def subject_alt_names(host: str, addresses: Iterable[str]) -> list[str]:
+    """subjectAltName entries for a host: its name, and each address as IP or DNS."""
+    names = [f"DNS:{host}"]
+    for address in addresses:
+        try:
+            ip_address(address)
+        except ValueError:
+            entry = f"DNS:{address}"
+        else:
+            entry = f"IP:{address}"
+        if entry not in names:
+            names.append(entry)
+    return names
+
+
+def issue_host_certificate(
+    ca: CertificateAuthority,
+    folder: Path,
+    host: str,
+    addresses: Iterable[str],
+    days: int = CERT_DAYS,
+) -> HostCertificate:
+    """A key and a certificate for `host`, signed by `ca`, valid for the host's name and
+    addresses, for TLS servers and clients alike; its common name is the host's name."""
+    folder.mkdir(parents=True, exist_ok=True)
+    cert = HostCertificate(host, folder / "host.pem", folder / "host-key.pem")
+    _new_key(cert.key)
+    san = ",".join(subject_alt_names(host, addresses))
+    with tempfile.TemporaryDirectory() as tmp:
+        csr = Path(tmp) / "host.csr"
+        ext = Path(tmp) / "host.ext"
+        ext.write_text(
+            "basicConstraints=critical,CA:FALSE\n"
+            "keyUsage=critical,digitalSignature,keyEncipherment\n"
+            "extendedKeyUsage=serverAuth,clientAuth\n"
+            f"subjectAltName={san}\n"
+            "authorityKeyIdentifier=keyid\n"
+            "subjectKeyIdentifier=hash\n",
+            encoding="utf-8",
+        )
+        _openssl("req", "-new", "-key", str(cert.key), "-subj", f"/CN={host}", "-out", str(csr))
+        _openssl(
+            "x509", "-req", "-in", str(csr), "-CA", str(ca.certificate), "-CAkey", str(ca.key),
+            "-CAcreateserial", "-CAserial", str(Path(tmp) / "ca.srl"), "-sha256",
+            "-days", str(days), "-extfile", str(ext), "-out", str(cert.certificate),
+        )  # fmt: skip
+    return cert
+
+
+def verify_certificate(ca_certificate: Path, certificate: Path) -> None:
+    """Raise SecurityError unless `certificate` chains to `ca_certificate`."""
+    _openssl("verify", "-x509_strict", "-CAfile", str(ca_certificate), str(certificate))
+
+
+def certificate_text(certificate: Path) -> str:
+    """openssl's human-readable dump of a certificate."""
+    return _openssl("x509", "-in", str(certificate), "-noout", "-text")
+
+
+# -- Zenoh configurations -----------------------------------------------------------------------
+
+
+def endpoint(address: str, port: int = DEFAULT_PORT, tls: bool = True) -> str:
+    """A Zenoh endpoint: ``tls/ADDRESS:PORT`` (or ``tcp/...``)."""
+    return f"{'tls' if tls else 'tcp'}/{address}:{port}"
+
+
+def _base(mode: str, listen: list[str], connect: list[str]) -> dict[str, Any]:
+    return {
+        "mode": mode,
+        "connect": {"endpoints": connect},
+        "listen": {"endpoints": listen},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+
+
+def router_config(
+    listen: list[str],
+    tls: HostCertificate | None = None,
+    ca_certificate: Path | None = None,
+    dictionary_file: Path | None = None,
+    router_password: str | None = None,
+    access_control: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The study router's Zenoh configuration (for `amps router` and zenohd alike)."""
+    conf = _base("router", listen, [])
+    transport: dict[str, Any] = {}
+    if tls is not None:
+        if ca_certificate is None:
+            raise SecurityError("a TLS router needs the study's CA certificate")
+        transport["link"] = {
+            "protocols": ["tls"],
+            "tls": {
+                "root_ca_certificate": str(ca_certificate),
+                "listen_certificate": str(tls.certificate),
+                "listen_private_key": str(tls.key),
+                "enable_mtls": True,
+            },
+        }
+    if dictionary_file is not None:
+        transport["auth"] = {
+            "usrpwd": {
+                "user": ROUTER_USER,
+                "password": router_password or secrets.token_urlsafe(24),
+                "dictionary_file": str(dictionary_file),
+            }
+        }
+    if transport:
+        conf["transport"] = transport
+    if access_control is not None:
+        conf["access_control"] = access_control
+    return conf
+
+
+def client_config(
+    connect: list[str],
+    tls: HostCertificate | None = None,
+    ca_certificate: Path | None = None,
+    user: str | None = None,
+    password: str | None = None,
+) -> dict[str, Any]:
+    """One service's Zenoh configuration: a client of the study's router (so that all its
+    traffic passes the router's access control), listening nowhere."""
+    conf = _base("client", [], connect)
+    transport: dict[str, Any] = {}
+    if tls is not None:
+        if ca_certificate is None:
+            raise SecurityError("a TLS client needs the study's CA certificate")
+        transport["link"] = {
+            "tls": {
+                "root_ca_certificate": str(ca_certificate),
+                "connect_certificate": str(tls.certificate),
+                "connect_private_key": str(tls.key),
+                "enable_mtls": True,
+            }
+        }
+    if user is not None:
+        if password is None:
+            raise SecurityError(f"user {user} needs a password")
+        transport["auth"] = {"usrpwd": {"user": user, "password": password}}
+    if transport:
+        conf["transport"] = transport
+    return conf
+
+
+CONFIG_HEADER = (
+    "// Generated by `amps security` for study {study}: {what}.\n"
+    "// JSON5 (plain JSON is valid JSON5). Multicast scouting is off.\n"
+)
+
+
+def write_config(path: Path, conf: dict[str, Any], study: str, what: str) -> Path:
+    """Write a Zenoh configuration file; owner-only, since it may hold a password."""
+    text = CONFIG_HEADER.format(study=study, what=what) + json.dumps(conf, indent=2) + "\n"
+    _write_private(path, text)
+    return path
