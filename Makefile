@@ -38,6 +38,7 @@ bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_bus
 	$(BIN)/python -m bench.bench_learner
 	$(BIN)/python -m bench.bench_feedback_model
+	$(BIN)/python -m bench.bench_trainer
 	MUJOCO_GL=egl $(BIN)/python -m bench.bench_blocks
 
 clean:  ## remove the virtualenv and caches (run folders stay)

@@ -192,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sim": "serve environments (the simulator service)",
         "learner": "run one robot (the learner service)",
         "oracle": "the headless teacher (the oracle service)",
+        "trainer": "the feedback-model trainer (the trainer service)",
     }
     for name, text in services.items():
         p = sub.add_parser(name, help=text, add_help=False)
@@ -202,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if argv and argv[0] in ("sim", "learner", "oracle"):
+    if argv and argv[0] in ("sim", "learner", "oracle", "trainer"):
         cli = __import__(f"services.{argv[0]}.cli", fromlist=["main"])
         result: int = cli.main(argv[1:], prog=f"amps {argv[0]}")
         return result

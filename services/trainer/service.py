@@ -1,0 +1,461 @@
+"""The trainer service: learns the feedback model φ of each robot's teacher and publishes it.
+
+Per robot it keeps the learner's feature table and latest values and the teacher's labels. Zenoh
+callbacks only record what arrived and mark the robot dirty; one worker thread takes the dirty
+robots, refits φ when new labels came (once for a whole burst), predicts p and κ over all states
+with the latest values, and publishes them (also when only the values changed). Before labels of
+both kinds the predictions are the uniform start, p = 0.5 and κ = 0, published all the same so the
+learner knows the trainer is up. Predictions are numbered per robot from the trainer's start time
+in ms, so a restarted trainer's are newer than its predecessor's; p and κ are rounded to 6
+decimals.
+
+With a teacher named (an oracle), the worker asks it once per robot for its policy and, after each
+fit, publishes a `ModelReport`: φ's accuracy and calibration against the teacher's approval.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from schemas import DecodeError
+from schemas.keys import segment
+from schemas.messages import (
+    FeatureTable,
+    FeedbackLabel,
+    FeedbackPredictions,
+    ModelReport,
+    TeacherPolicy,
+    TeacherPolicyRequest,
+    ValueSnapshot,
+)
+from schemas.study import TrainerSpec
+from services.bus import Bus, RemoteError, RequestTimeout
+from services.trainer.model import (
+    FeedbackModel,
+    InvalidLabelError,
+    accuracy_and_calibration,
+    confident_share,
+)
+
+log = logging.getLogger(__name__)
+
+MAX_WAITING_LABELS = 10_000
+"""Labels kept for robots whose feature table has not arrived yet; more are rejected."""
+MAX_PAIRS = 1_000_000
+"""Largest states × actions a robot may have (its predictions are ~40 MB of JSON then)."""
+POLICY_TIMEOUT_S = 5.0
+"""How long one request for the teacher's policy may take."""
+POLICY_RETRY_S = (1.0, 30.0)
+"""First and longest wait before asking the teacher for its policy again (doubling)."""
+IDLE_WAKE_S = 0.5
+"""The worker wakes at least this often (to see the stop flag and policy retries)."""
+DECIMALS = 6
+"""p and κ are published rounded to this many decimals (halves the payload)."""
+
+FloatArray = NDArray[np.float64]
+
+
+class InvalidInputError(ValueError):
+    """A message that is well-formed but cannot be used (wrong size, out of range)."""
+
+
+def check_options(spec: TrainerSpec) -> None:
+    """Raise ValueError with a reason if the classifier's options are invalid."""
+    try:
+        FeedbackModel(1, 1, classifier=spec.classifier, **spec.options)
+    except TypeError as exc:  # an option of the wrong type
+        raise ValueError(f"invalid classifier option: {exc}") from None
+
+
+@dataclass
+class Label:
+    """A teacher label accepted for training, with the value its state had when it arrived."""
+
+    state: int
+    action: int
+    value: float
+    sign: int
+
+
+@dataclass
+class RobotModel:
+    """Everything the trainer knows about one robot. Fields marked (lock) change under the
+    trainer's lock; the model itself is touched only by the worker."""
+
+    robot: str
+    features: FloatArray
+    n_actions: int
+    model: FeedbackModel
+    values: FloatArray
+    """Latest v_s for every state (lock); zeros before any snapshot."""
+    values_seq: int = -1
+    """The snapshot `values` came from (lock); -1: none yet."""
+    known_states: list[int] | None = None
+    """The robot's known states from the latest snapshot (lock)."""
+    new_labels: list[Label] = field(default_factory=list)
+    """Accepted labels not yet given to the model (lock)."""
+    label_ids: set[str] = field(default_factory=set)
+    """Ids of the labels seen, so a label received twice counts once (lock)."""
+    seq: int = 0
+    """Number of the next predictions published (worker)."""
+    fit_ms: float = 0.0
+    """Milliseconds the last fit and prediction took."""
+    policy: TeacherPolicy | None = None
+    """The teacher's policy, once fetched (worker)."""
+    policy_next_try: float = 0.0
+    policy_wait_s: float = POLICY_RETRY_S[0]
+    report_due: bool = False
+    """A report is to be published after the next prediction (worker)."""
+
+    @property
+    def n_states(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.n_states, int(self.features.shape[1]), self.n_actions
+
+
+class Trainer:
+    """The trainer's state: one `RobotModel` per robot, the dirty set and the worker."""
+
+    def __init__(self, bus: Bus, spec: TrainerSpec, threshold: float, teacher: str | None) -> None:
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"threshold must lie in [0, 1], not {threshold}")
+        check_options(spec)
+        self.bus = bus
+        self.spec = spec
+        self.threshold = threshold
+        self.teacher = teacher
+        self.robots: dict[str, RobotModel] = {}
+        self.waiting: deque[tuple[FeedbackLabel, str]] = deque()
+        """Labels (with their key) for robots that have no feature table yet."""
+        self.predictions_published = 0
+        self.fits = 0
+        self.first_seq = time.time_ns() // 1_000_000
+        """Predictions are numbered from the start time in ms, so that a restarted trainer's
+        are newer than its predecessor's to a learner that keeps the highest seq."""
+        self._dirty: set[str] = set()
+        self._changed = threading.Condition()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+
+    # -- callbacks (Zenoh threads): record and mark dirty ------------------------------------
+
+    def on_features(self, table: FeatureTable, key: str) -> None:
+        try:
+            robot = self._robot_of(key, -2, table.robot)
+            features = np.asarray(table.features, dtype=np.float64)
+            if features.ndim != 2 or features.shape[0] == 0 or features.shape[1] == 0:
+                raise InvalidInputError(
+                    "features must be one non-empty row of equal length per state"
+                )
+            if features.shape[0] * table.n_actions > MAX_PAIRS:
+                raise InvalidInputError(
+                    f"{features.shape[0]} states × {table.n_actions} actions is more than "
+                    f"the {MAX_PAIRS} pairs a trainer models"
+                )
+        except (InvalidInputError, ValueError) as exc:
+            self.bus.reject(key, str(exc))
+            return
+        shape = (features.shape[0], features.shape[1], table.n_actions)
+        with self._changed:
+            known = self.robots.get(robot)
+            if known is not None and known.shape == shape:
+                return  # the learner's periodic repeat
+            seq = known.seq if known is not None else self.first_seq
+            model = FeedbackModel(
+                table.n_actions,
+                features.shape[1],
+                classifier=self.spec.classifier,
+                **self.spec.options,
+            )
+            entry = RobotModel(
+                robot=robot,
+                features=features,
+                n_actions=table.n_actions,
+                model=model,
+                values=np.zeros(features.shape[0]),
+                seq=seq,
+            )
+            self.robots[robot] = entry
+            self._dirty.add(robot)
+            waiting = [item for item in self.waiting if item[0].robot == robot]
+            self.waiting = deque(item for item in self.waiting if item[0].robot != robot)
+            self._changed.notify()
+        if known is None:
+            log.info("robot %s: %d states × %d actions", robot, shape[0], shape[2])
+        else:
+            log.warning(
+                "robot %s: new feature table %s (was %s), model reset", robot, shape, known.shape
+            )
+        for label, label_key in waiting:
+            self.on_label(label, label_key)
+
+    def on_values(self, snapshot: ValueSnapshot, key: str) -> None:
+        try:
+            robot = self._robot_of(key, -2, snapshot.robot)
+        except InvalidInputError as exc:
+            self.bus.reject(key, str(exc))
+            return
+        with self._changed:
+            entry = self.robots.get(robot)
+            if entry is None:
+                log.debug("robot %s: values before its feature table, dropped", robot)
+                return
+            if len(snapshot.values) != entry.n_states:
+                reason = (
+                    f"{len(snapshot.values)} values for robot {robot}, which has "
+                    f"{entry.n_states} states"
+                )
+            elif any(not 0 <= s < entry.n_states for s in snapshot.known_states):
+                reason = f"known_states of robot {robot} outside 0..{entry.n_states - 1}"
+            else:
+                reason = ""
+                entry.values = np.asarray(snapshot.values, dtype=np.float64)
+                entry.values_seq = snapshot.seq
+                entry.known_states = sorted(set(snapshot.known_states))
+                self._dirty.add(robot)
+                self._changed.notify()
+        if reason:
+            self.bus.reject(key, reason)
+
+    def on_label(self, label: FeedbackLabel, key: str) -> None:
+        try:
+            robot = self._robot_of(key, -1, label.robot)
+        except InvalidInputError as exc:
+            self.bus.reject(key, str(exc))
+            return
+        reason = ""
+        with self._changed:
+            entry = self.robots.get(robot)
+            if entry is None:
+                if len(self.waiting) < MAX_WAITING_LABELS:
+                    self.waiting.append((label, key))
+                    log.debug("robot %s: label waits for the feature table", robot)
+                    return
+                reason = f"robot {robot} has no feature table yet and {MAX_WAITING_LABELS} wait"
+            elif label.label_id in entry.label_ids:
+                return
+            elif label.state >= entry.n_states:
+                reason = f"state {label.state} outside robot {robot}'s 0..{entry.n_states - 1}"
+            elif label.action >= entry.n_actions:
+                reason = f"action {label.action} outside robot {robot}'s 0..{entry.n_actions - 1}"
+            else:
+                entry.label_ids.add(label.label_id)
+                if label.label is None:
+                    return
+                value = float(entry.values[label.state])
+                entry.new_labels.append(Label(label.state, label.action, value, label.label))
+                self._dirty.add(robot)
+                self._changed.notify()
+        if reason:
+            self.bus.reject(key, reason)
+
+    @staticmethod
+    def _robot_of(key: str, index: int, robot: str) -> str:
+        """The robot named by the key, which must be the message's."""
+        named = segment(key, index)
+        if named != robot:
+            raise InvalidInputError(f"message for robot {robot!r} sent on {key}")
+        return robot
+
+    # -- worker -------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._worker = threading.Thread(target=self._work, name="trainer-worker", daemon=True)
+        self._worker.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._changed:
+            self._changed.notify()
+        if self._worker is not None:
+            self._worker.join(timeout=10.0)
+            if self._worker.is_alive():
+                log.warning("the trainer's worker did not stop within 10 s")
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._changed:
+                if not self._dirty:
+                    self._changed.wait(IDLE_WAKE_S)
+                dirty = sorted(self._dirty)
+                self._dirty.clear()
+            for robot in dirty:
+                if self._stop.is_set():
+                    return
+                try:
+                    self.refresh(robot)
+                except zenoh.ZError:
+                    if not self._stop.is_set():
+                        log.exception("robot %s: cannot publish the predictions", robot)
+                except Exception:
+                    log.exception("robot %s: fit or prediction failed", robot)
+            if self.teacher is not None and not self._stop.is_set():
+                self._fetch_policies()
+
+    def refresh(self, robot: str) -> None:
+        """Refit on new labels (if any), predict over all states, publish (worker only)."""
+        with self._changed:
+            entry = self.robots[robot]
+            labels, entry.new_labels = entry.new_labels, []
+            values, values_seq = entry.values, entry.values_seq
+            known = entry.known_states
+        start = time.perf_counter()
+        for label in labels:
+            try:
+                entry.model.add_label(
+                    entry.features[label.state], label.value, label.action, label.sign
+                )
+            except InvalidLabelError as exc:
+                log.warning("robot %s: label not used: %s", robot, exc)
+        if labels:
+            entry.model.fit()
+            self.fits += 1
+            entry.report_due = True
+        p, kappa = entry.model.predict(entry.features, values)
+        if labels:
+            entry.fit_ms = (time.perf_counter() - start) * 1e3
+        message = FeedbackPredictions(
+            robot=robot,
+            trainer=self.spec.name,
+            seq=entry.seq,
+            values_seq=values_seq,
+            labels_used=entry.model.n_labels,
+            classifier=self.spec.classifier,
+            p=np.round(p, DECIMALS).tolist(),
+            kappa=np.round(kappa, DECIMALS).tolist(),
+        )
+        self.bus.publish(self.bus.keys.predictions(self.spec.name, robot), message)
+        entry.seq += 1
+        self.predictions_published += 1
+        if labels:
+            log.debug(
+                "robot %s: fitted on %d labels (+%d) in %.1f ms",
+                robot,
+                entry.model.n_labels,
+                len(labels),
+                entry.fit_ms,
+            )
+        if entry.report_due:
+            self.bus.publish(
+                self.bus.keys.model_report(self.spec.name, robot),
+                self.report(entry, p, kappa, known),
+            )
+            entry.report_due = False
+
+    def report(
+        self, entry: RobotModel, p: FloatArray, kappa: FloatArray, known: list[int] | None
+    ) -> ModelReport:
+        """φ against the teacher's approval (when its policy is known), and its confident share."""
+        scores: dict[str, Any] = {"accuracy": None, "brier": None, "ece": None}
+        policy = entry.policy
+        if policy is not None and policy.relevant_states:
+            states = np.asarray(policy.relevant_states, dtype=np.int64)
+            truth = np.zeros((states.size, entry.n_actions), dtype=bool)
+            for row, s in enumerate(states):
+                truth[row, policy.approved[s]] = True
+            measured = accuracy_and_calibration(p[states], truth)
+            scores = {
+                "accuracy": measured["accuracy"],
+                "brier": measured["brier"],
+                "ece": measured["ece"],
+            }
+        over = kappa[known] if known else kappa
+        return ModelReport(
+            robot=entry.robot,
+            trainer=self.spec.name,
+            labels_used=entry.model.n_labels,
+            confident_share=confident_share(over, self.threshold),
+            threshold=self.threshold,
+            fit_ms=entry.fit_ms,
+            **scores,
+        )
+
+    def _fetch_policies(self) -> None:
+        """Ask the teacher for its policy for each robot that lacks one and is due (worker)."""
+        assert self.teacher is not None
+        now = time.monotonic()
+        with self._changed:
+            due = [e for e in self.robots.values() if e.policy is None and e.policy_next_try <= now]
+        for entry in due:
+            key = self.bus.keys.teacher_policy(self.teacher, entry.robot)
+            try:
+                policy = self.bus.request(
+                    key, TeacherPolicyRequest(robot=entry.robot), TeacherPolicy, POLICY_TIMEOUT_S
+                )
+                problem = self._check_policy(entry, policy)
+            except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
+                problem = str(exc)
+            if problem:
+                log.info(
+                    "robot %s: no policy from teacher %s yet (%s); retrying in %.0f s",
+                    entry.robot,
+                    self.teacher,
+                    problem,
+                    entry.policy_wait_s,
+                )
+                entry.policy_next_try = time.monotonic() + entry.policy_wait_s
+                entry.policy_wait_s = min(2 * entry.policy_wait_s, POLICY_RETRY_S[1])
+                continue
+            entry.policy = policy
+            entry.report_due = entry.model.n_labels > 0
+            log.info(
+                "robot %s: %s policy of teacher %s fetched", entry.robot, policy.kind, self.teacher
+            )
+            if entry.report_due:
+                with self._changed:
+                    self._dirty.add(entry.robot)
+
+    @staticmethod
+    def _check_policy(entry: RobotModel, policy: TeacherPolicy) -> str:
+        if len(policy.approved) != entry.n_states:
+            return (
+                f"its policy covers {len(policy.approved)} states, the robot has {entry.n_states}"
+            )
+        if any(not 0 <= s < entry.n_states for s in policy.relevant_states):
+            return "its relevant states are out of range"
+        if any(not 0 <= a < entry.n_actions for row in policy.approved for a in row):
+            return "it approves actions out of range"
+        return ""
+
+
+def run(
+    bus: Bus,
+    spec: TrainerSpec,
+    threshold: float = 0.8,
+    teacher: str | None = None,
+    stop: threading.Event | None = None,
+) -> Trainer:
+    """Train and publish the feedback models of the study's robots until `stop` is set (or
+    forever); the worker is joined on the way out, also on KeyboardInterrupt."""
+    trainer = Trainer(bus, spec, threshold, teacher)
+    keys = bus.keys
+    subscribers = [
+        bus.subscribe(keys.features("*"), FeatureTable, trainer.on_features),
+        bus.subscribe(keys.values("*"), ValueSnapshot, trainer.on_values),
+        bus.subscribe(keys.label("*", "*"), FeedbackLabel, trainer.on_label),
+    ]
+    trainer.start()
+    stop = stop or threading.Event()
+    try:
+        while not stop.wait(IDLE_WAKE_S):
+            pass
+    finally:
+        # Stop listening first: no callback may run while the process winds down.
+        for subscriber in subscribers:
+            with contextlib.suppress(zenoh.ZError):
+                subscriber.undeclare()
+        trainer.stop()
+    return trainer
