@@ -188,11 +188,24 @@ def build_parser() -> argparse.ArgumentParser:
     add_security_arguments(p)
     p.set_defaults(handler=lambda a, _r: security_main(a))
 
+    from amps.report import add_report_arguments, report_main
+
+    p = sub.add_parser("report", help="write a study's report (Markdown, HTML, figures)")
+    add_report_arguments(p)
+    p.set_defaults(handler=lambda a, _r: report_main(a))
+
+    from amps.replay import add_replay_arguments, replay_main
+
+    p = sub.add_parser("replay", help="re-publish a recorded study on the bus")
+    add_replay_arguments(p)
+    p.set_defaults(handler=lambda a, _r: replay_main(a))
+
     services = {
         "sim": "serve environments (the simulator service)",
         "learner": "run one robot (the learner service)",
         "oracle": "the headless teacher (the oracle service)",
         "trainer": "the feedback-model trainer (the trainer service)",
+        "recorder": "record every message of a study (the recorder service)",
     }
     for name, text in services.items():
         p = sub.add_parser(name, help=text, add_help=False)
@@ -203,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if argv and argv[0] in ("sim", "learner", "oracle", "trainer"):
+    if argv and argv[0] in ("sim", "learner", "oracle", "trainer", "recorder"):
         cli = __import__(f"services.{argv[0]}.cli", fromlist=["main"])
         result: int = cli.main(argv[1:], prog=f"amps {argv[0]}")
         return result

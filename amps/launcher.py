@@ -44,6 +44,7 @@ from schemas.messages import (
 )
 from schemas.study import StudySpec, load_study
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
+from services.recorder.store import STORE_NAME
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,21 @@ DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
 MAX_RESTARTS = 3
 """How often a learner killed by a signal is started again (it resumes from its checkpoint)."""
+
+
+RECORDER_STOP_TIMEOUT_S = 15.0
+"""How long the recorder gets to drain and close its store once everything else has stopped."""
+
+
+def _stop_recorder_last(procs: ProcessGroup) -> None:
+    """Stop every service, then the recorder (it drains on SIGTERM): it keeps the last messages."""
+    recorder = procs.children.pop("recorder", None)
+    try:
+        procs.stop_all()
+    finally:
+        if recorder is not None:
+            procs.children["recorder"] = recorder
+            procs.stop("recorder", timeout=RECORDER_STOP_TIMEOUT_S)
 
 
 class StudyFailed(RuntimeError):
@@ -131,8 +147,19 @@ class Launcher:
             bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
             bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
             bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+            procs.start(
+                "recorder",
+                _python(
+                    "services.recorder",
+                    "--study",
+                    spec.study.id,
+                    "--store",
+                    str(run_dir / STORE_NAME),
+                    *zenoh_flags,
+                ),
+            )
             procs.start("sim", _python("services.sim", "--study", spec.study.id, *zenoh_flags))
-            needed = {"sim/sim"}
+            needed = {"sim/sim", "recorder/recorder"}
             if spec.teacher is not None:
                 procs.start(
                     "oracle",
@@ -184,12 +211,12 @@ class Launcher:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
         except ServiceDied as exc:
-            procs.stop_all()
+            _stop_recorder_last(procs)
             bus.close()
             self._write(run_dir, partial=True)
             raise StudyFailed(str(exc)) from None
         finally:
-            procs.stop_all()
+            _stop_recorder_last(procs)
         bus.close()
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
@@ -291,6 +318,7 @@ def print_table(console: Console, result: RunResult) -> None:
         "labels.csv",
         "learning_curve.png",
         "normalised_return.png",
+        STORE_NAME,
     ):
         path = result.run_dir / name
         if path.exists():

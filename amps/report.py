@@ -1,0 +1,1001 @@
+"""`amps report RUN_OR_SWEEP_FOLDER`: a study's report, computed from its recorded store.
+
+Every number comes from the store(s) the recorder wrote (``store.sqlite``), never from a
+process's memory. A run folder holds one store; a sweep folder holds run folders, and the report
+aggregates over all of them. Written into the folder (or ``--out``): ``report.md``,
+``report.html``, ``report.json`` (the headline numbers) and ``figures/*.png``.
+
+Definitions:
+- return is normalised, where every robot has its teacher's policy stored, as
+  (R - random) / (teacher - random): 0 is a random policy, 1 the teacher's; else raw;
+- AUC: mean (normalised) return over a robot's episodes (area under its learning curve / episodes);
+- final return: mean over the last 10% of the episodes;
+- teacher effort: labels the teacher gave the robot (answered queries, from the store);
+- waits: request -> grant (or -> release when never granted); attending: grant -> release.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import json
+import math
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.recorder.store import STORE_NAME, Store, StoreError
+
+FINAL_SHARE = 0.1
+"""Final return: mean over this last share of the episodes (at least one)."""
+MAX_TIMELINE_ROBOTS = 24
+MAX_TIMELINE_RUNS = 4
+CALIBRATION_BINS = 10
+
+
+class ReportError(RuntimeError):
+    """No report can be made; the message says why."""
+
+
+# ------------------------------------------------------------------------------------------
+# Loading
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunData:
+    """What a report needs of one recorded run, read from its store."""
+
+    name: str
+    path: Path
+    study: str
+    counts: dict[str, int]
+    sessions: int
+    episodes: list[dict[str, Any]]
+    greedy: dict[tuple[str, int], list[int]]
+    policies: dict[str, dict[str, Any]]
+    labels: list[dict[str, Any]]
+    queries: list[dict[str, Any]]
+    requests: list[dict[str, Any]]
+    reports: list[dict[str, Any]]
+    predictions: dict[str, dict[str, Any]]
+    teacher_status: list[dict[str, Any]]
+    start: float
+    end: float
+    settings: dict[str, Any] = field(default_factory=dict)
+    """The study's settings from ``study.json`` beside the store (flattened), to name groups."""
+
+
+def find_stores(path: Path) -> list[Path]:
+    """The store of a run folder (or the file itself), or every store below a sweep folder."""
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise ReportError(f"{path}: no such file or folder")
+    if (path / STORE_NAME).is_file():
+        return [path / STORE_NAME]
+    stores = sorted(path.rglob(STORE_NAME))
+    if not stores:
+        raise ReportError(f"{path}: no study store ({STORE_NAME}) in it or below it")
+    return stores
+
+
+def load_run(path: Path, name: str) -> RunData:
+    """Read one store; raises StoreError (one line) if it is not a whole study store."""
+    with Store.open_readonly(path) as store:
+        meta = store.meta()
+        episodes = store.rows("SELECT * FROM episodes ORDER BY robot, episode")
+        greedy: dict[tuple[str, int], list[int]] = {}
+        for row in store.rows(
+            "SELECT robot, json_extract(payload, '$.episode') AS episode, "
+            "json_extract(payload, '$.greedy_policy') AS greedy FROM messages "
+            "WHERE seq IN (SELECT seq FROM episodes)"
+        ):
+            if row["greedy"] is not None:
+                greedy[(row["robot"], int(row["episode"]))] = json.loads(row["greedy"])
+        policies = {}
+        for row in store.rows("SELECT robot, payload FROM teacher_policies"):
+            policies[row["robot"]] = json.loads(row["payload"])
+        predictions = {}
+        for row in store.rows(
+            "SELECT robot, payload FROM messages WHERE seq IN (SELECT max(seq) FROM messages "
+            "WHERE type = 'trainer.predictions' GROUP BY robot)"
+        ):
+            predictions[row["robot"]] = json.loads(row["payload"])
+        span = store.rows(
+            "SELECT min(received_at) AS start, max(received_at) AS end FROM messages "
+            "WHERE type LIKE 'robot.%' OR type LIKE 'feedback.%' OR type LIKE 'attention.%'"
+        )[0]
+        sessions = store.rows("SELECT count(*) AS n FROM sessions")[0]["n"]
+        return RunData(
+            name=name,
+            path=path,
+            study=meta.get("study", "?"),
+            counts=store.counts(),
+            sessions=int(sessions),
+            episodes=episodes,
+            greedy=greedy,
+            policies=policies,
+            labels=store.rows("SELECT * FROM labels ORDER BY seq"),
+            queries=store.rows("SELECT robot, received_at FROM queries ORDER BY seq"),
+            requests=store.rows("SELECT * FROM requests ORDER BY requested_at"),
+            reports=store.rows("SELECT * FROM model_reports ORDER BY seq"),
+            predictions=predictions,
+            teacher_status=store.payloads("teacher.status"),
+            start=float(span["start"] or 0.0),
+            end=float(span["end"] or 0.0),
+            settings=study_settings(path.parent / "study.json"),
+        )
+
+
+IGNORED_SETTINGS = ("study.id", "study.seed", "study.description")
+
+
+def study_settings(path: Path) -> dict[str, Any]:
+    """The study file's fields as dotted paths (robot groups' counts and ids left out)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        elif isinstance(value, list) and prefix == "robots":
+            for group in value:
+                if isinstance(group, dict):
+                    for k, v in group.items():
+                        if k not in ("count", "id", "condition", "episodes"):
+                            walk(f"robots.{k}", v)
+        else:
+            flat[prefix] = json.dumps(value, sort_keys=True)
+
+    walk("", data)
+    return {k: v for k, v in flat.items() if k not in IGNORED_SETTINGS}
+
+
+def group_names(runs: list[RunData]) -> dict[str, str]:
+    """Per run, what tells it apart from the others (settings that differ), for group labels."""
+    keys = sorted({k for run in runs for k in run.settings})
+    differing = [k for k in keys if len({run.settings.get(k) for run in runs}) > 1]
+    names = {}
+    for run in runs:
+        if differing:
+            names[run.name] = ", ".join(f"{k}={run.settings.get(k, '-')}" for k in differing)
+        elif len({r.study for r in runs}) > 1 and not any(r.settings for r in runs):
+            names[run.name] = run.study
+        else:
+            names[run.name] = ""
+    return names
+
+
+def load_runs(path: Path) -> list[RunData]:
+    stores = find_stores(path)
+    base = path if path.is_dir() else path.parent
+    runs = []
+    for store in stores:
+        name = str(store.parent.relative_to(base)) if store.parent != base else base.name
+        runs.append(load_run(store, name or base.name))
+    return runs
+
+
+# ------------------------------------------------------------------------------------------
+# Numbers
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RobotResult:
+    """One robot's learning run, summarised."""
+
+    run: str
+    robot: str
+    condition: str
+    group: str
+    returns: list[float]
+    curve: list[float]
+    normalised: bool
+    final_return: float
+    auc: float
+    hazards: int
+    labels: int
+    queries: int
+    requests: int
+    granted: int
+    waits: list[float] = field(default_factory=list)
+    agreement: float | None = None
+
+
+def final_mean(values: list[float]) -> float:
+    tail = max(1, math.ceil(len(values) * FINAL_SHARE))
+    return float(np.mean(values[-tail:]))
+
+
+def agreement(greedy: list[int], policy: dict[str, Any]) -> float | None:
+    """Share of the teacher's relevant states where the greedy action is approved."""
+    states = policy.get("relevant_states") or []
+    approved = policy.get("approved") or []
+    if not states or len(greedy) < len(approved):
+        return None
+    return sum(greedy[s] in approved[s] for s in states) / len(states)
+
+
+def normaliser(policy: dict[str, Any] | None) -> tuple[float, float] | None:
+    """(random return, teacher's return) when they differ enough to scale by."""
+    if policy is None:
+        return None
+    low, high = float(policy.get("random_return", 0.0)), float(policy["expected_return"])
+    return (low, high) if abs(high - low) > 1e-9 else None
+
+
+def robot_results(runs: list[RunData]) -> list[RobotResult]:
+    """Every robot of every run; returns normalised only if every robot can be."""
+    names = group_names(runs)
+    everyone_normalised = all(
+        normaliser(run.policies.get(ep["robot"])) is not None for run in runs for ep in run.episodes
+    )
+    results = []
+    for run in runs:
+        by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for ep in run.episodes:
+            by_robot[ep["robot"]].append(ep)
+        labels: dict[str, int] = defaultdict(int)
+        for lab in run.labels:
+            if lab["label"] is not None:
+                labels[lab["robot"]] += 1
+        queries: dict[str, int] = defaultdict(int)
+        for q in run.queries:
+            queries[q["robot"]] += 1
+        requests: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for req in run.requests:
+            requests[req["robot"]].append(req)
+        for robot, eps in sorted(by_robot.items()):
+            eps.sort(key=lambda e: e["episode"])
+            returns = [float(e["return"]) for e in eps]
+            curve = returns
+            scale = normaliser(run.policies.get(robot)) if everyone_normalised else None
+            if scale is not None:
+                low, high = scale
+                curve = [(r - low) / (high - low) for r in returns]
+            condition = str(eps[0]["condition"])
+            group = f"{condition} ({names[run.name]})" if names[run.name] else condition
+            policy = run.policies.get(robot)
+            last_greedy = run.greedy.get((robot, int(eps[-1]["episode"])))
+            reqs = requests.get(robot, [])
+            results.append(
+                RobotResult(
+                    run=run.name,
+                    robot=robot,
+                    condition=condition,
+                    group=group,
+                    returns=returns,
+                    curve=curve,
+                    normalised=scale is not None,
+                    final_return=final_mean(returns),
+                    auc=float(np.mean(curve)),
+                    hazards=sum(int(e["hazards"]) for e in eps),
+                    labels=labels.get(robot, 0),
+                    queries=queries.get(robot, 0),
+                    requests=len(reqs),
+                    granted=sum(r["granted_at"] is not None for r in reqs),
+                    waits=[w for w in (request_wait(r) for r in reqs) if w is not None],
+                    agreement=(agreement(last_greedy, policy) if policy and last_greedy else None),
+                )
+            )
+    return results
+
+
+def request_wait(req: dict[str, Any]) -> float | None:
+    """Seconds a robot waited: request -> grant, or -> release when never granted."""
+    end = req["granted_at"] if req["granted_at"] is not None else req["released_at"]
+    return None if end is None else max(0.0, float(end) - float(req["requested_at"]))
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point beats: effort (x) no higher and performance (y) no
+    lower, one of them strictly. Sorted by effort."""
+    front = []
+    for i, (x, y) in enumerate(points):
+        dominated = any(
+            (ox <= x and oy >= y) and (ox < x or oy > y)
+            for j, (ox, oy) in enumerate(points)
+            if j != i
+        )
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: (points[i][0], -points[i][1]))
+
+
+def mean_std(values: list[float]) -> tuple[float, float] | None:
+    if not values:
+        return None
+    return float(np.mean(values)), float(np.std(values))
+
+
+def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
+    """The headline numbers per condition: mean and std across robots (seeds)."""
+    groups: dict[str, list[RobotResult]] = defaultdict(list)
+    for r in results:
+        groups[r.group].append(r)
+    rows = []
+    for group, rs in sorted(groups.items()):
+        waits = [w for r in rs for w in r.waits]
+        agreements = [r.agreement for r in rs if r.agreement is not None]
+        rows.append(
+            {
+                "condition": group,
+                "robots": len(rs),
+                "runs": len({r.run for r in rs}),
+                "episodes": int(np.mean([len(r.returns) for r in rs])),
+                "auc": mean_std([r.auc for r in rs]),
+                "final_return": mean_std([r.final_return for r in rs]),
+                "labels": mean_std([float(r.labels) for r in rs]),
+                "queries": mean_std([float(r.queries) for r in rs]),
+                "requests": mean_std([float(r.requests) for r in rs]),
+                "hazards": mean_std([float(r.hazards) for r in rs]),
+                "agreement": mean_std(agreements) if len(agreements) == len(rs) else None,
+                "median_wait_s": float(np.median(waits)) if waits else None,
+            }
+        )
+    return rows
+
+
+def union_length(intervals: list[tuple[float, float]]) -> float:
+    """Total length covered by the intervals."""
+    total, end = 0.0, -math.inf
+    for lo, hi in sorted(intervals):
+        if hi <= end:
+            continue
+        total += hi - max(lo, end)
+        end = hi
+    return total
+
+
+def subtract(
+    intervals: list[tuple[float, float]], cut: list[tuple[float, float]]
+) -> list[tuple[float, float]]:
+    """`intervals` with the parts covered by `cut` removed."""
+    out = []
+    for lo, hi in intervals:
+        pieces = [(lo, hi)]
+        for clo, chi in cut:
+            pieces = [
+                p for a, b in pieces for p in ((a, min(b, clo)), (max(a, chi), b)) if p[1] > p[0]
+            ]
+        out.extend(pieces)
+    return out
+
+
+def teacher_time(run: RunData) -> list[dict[str, Any]]:
+    """Per teacher of a run: seconds attending (grant -> release), waited for (a request
+    pending, not attending), free (the rest of the study's span), labels and grants."""
+    teachers: set[str] = {lab["teacher"] for lab in run.labels if lab["teacher"]}
+    teachers |= {r["teacher"] for r in run.requests if r["teacher"]}
+    teachers |= {s["teacher"] for s in run.teacher_status if s.get("teacher")}
+    span = max(0.0, run.end - run.start)
+    scores: dict[str, Any] = {}
+    for status in run.teacher_status:
+        if status.get("distractor_score") is not None:
+            scores[status["teacher"]] = status["distractor_score"]
+    rows = []
+    for teacher in sorted(teachers):
+        mine = [r for r in run.requests if r["teacher"] == teacher]
+        attending = [(float(r["granted_at"]), float(r["released_at"] or run.end)) for r in mine]
+        waiting = [
+            (float(r["requested_at"]), float(r["granted_at"] or r["released_at"] or run.end))
+            for r in run.requests
+            if r["teacher"] in (teacher, None)
+        ]
+        attend_s = union_length(attending)
+        wait_s = union_length(subtract(waiting, attending))
+        rows.append(
+            {
+                "run": run.name,
+                "teacher": teacher,
+                "span_s": span,
+                "attending_s": attend_s,
+                "waiting_s": wait_s,
+                "free_s": max(0.0, span - attend_s - wait_s),
+                "labels": sum(
+                    1
+                    for lab in run.labels
+                    if lab["teacher"] == teacher and lab["label"] is not None
+                ),
+                "unanswered": sum(
+                    1 for lab in run.labels if lab["teacher"] == teacher and lab["label"] is None
+                ),
+                "granted": len(mine),
+                "distractor_score": scores.get(teacher),
+            }
+        )
+    return rows
+
+
+def calibration(runs: list[RunData]) -> dict[str, list[tuple[float, float]]]:
+    """Per condition: (p, truth) over the teacher's relevant states and every action, from the
+    last predictions of each robot's feedback model and the teacher policy's approvals."""
+    conditions = {
+        (run.name, ep["robot"]): str(ep["condition"]) for run in runs for ep in run.episodes
+    }
+    pairs: dict[str, list[tuple[float, float]]] = defaultdict(list)
+    for run in runs:
+        for robot, pred in run.predictions.items():
+            policy = run.policies.get(robot)
+            if policy is None:
+                continue
+            condition = conditions.get((run.name, robot), "?")
+            for s in policy["relevant_states"]:
+                approved = set(policy["approved"][s])
+                for a, p in enumerate(pred["p"][s]):
+                    pairs[condition].append((float(p), float(a in approved)))
+    return pairs
+
+
+# ------------------------------------------------------------------------------------------
+# Figures
+# ------------------------------------------------------------------------------------------
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average (shorter at the start)."""
+    if window <= 1:
+        return values
+    cumsum = np.cumsum(np.insert(values, 0, 0.0))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(0, idx - window)
+    return (cumsum[idx] - cumsum[lo]) / (idx - lo)
+
+
+def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+    groups: dict[str, list[RobotResult]] = defaultdict(list)
+    for r in results:
+        groups[r.group].append(r)
+    for group, rs in sorted(groups.items()):
+        length = min(len(r.curve) for r in rs)
+        window = max(1, length // 25)
+        data = np.array([smooth(np.array(r.curve[:length]), window) for r in rs])
+        mean, std = data.mean(axis=0), data.std(axis=0)
+        x = np.arange(1, length + 1)
+        (line,) = ax.plot(x, mean, label=f"{group} ({len(rs)} robots)")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    normalised = bool(results) and results[0].normalised
+    if normalised:
+        ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
+        ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("normalised return" if normalised else "return")
+    ax.set_title("learning curves (moving average; band: ±1 std across robots)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_effort(results: list[RobotResult], front: list[int], path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    groups = sorted({r.group for r in results})
+    for group in groups:
+        pts = [(r.labels, r.auc) for r in results if r.group == group]
+        ax.scatter([p[0] for p in pts], [p[1] for p in pts], label=group, alpha=0.8)
+    if front:
+        xs = [results[i].labels for i in front]
+        ys = [results[i].auc for i in front]
+        ax.step(xs, ys, where="post", color="black", linewidth=1, label="Pareto front")
+        ax.scatter(xs, ys, facecolors="none", edgecolors="black", s=120, linewidths=1.2)
+    ax.set_xlabel("teacher effort: labels given to the robot")
+    ax.set_ylabel("AUC (" + ("normalised" if results[0].normalised else "raw") + " return)")
+    ax.set_title("teacher effort against robot performance (one point per robot)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_timeline(run: RunData, path: Path) -> list[str]:
+    """Per robot: labels (ticks: green good, red bad, grey none), requests' waits (orange)
+    and attended spans (blue). Returns the robots drawn."""
+    plt = _pyplot()
+    robots = sorted({ep["robot"] for ep in run.episodes} | {lab["robot"] for lab in run.labels})
+    robots = robots[:MAX_TIMELINE_ROBOTS]
+    fig, ax = plt.subplots(figsize=(10, 1 + 0.45 * max(1, len(robots))), dpi=110)
+    t0 = run.start
+    colours = {1: "tab:green", -1: "tab:red", None: "tab:grey"}
+    for row, robot in enumerate(robots):
+        for req in (r for r in run.requests if r["robot"] == robot):
+            start = float(req["requested_at"]) - t0
+            wait = request_wait(req)
+            if wait:
+                ax.broken_barh([(start, wait)], (row - 0.35, 0.7), color="tab:orange", alpha=0.6)
+            if req["granted_at"] is not None:
+                g = float(req["granted_at"]) - t0
+                end = float(req["released_at"] or run.end) - t0
+                ax.broken_barh([(g, end - g)], (row - 0.35, 0.7), color="tab:blue", alpha=0.6)
+        for value, colour in colours.items():
+            ts = [
+                float(lab["received_at"]) - t0
+                for lab in run.labels
+                if lab["robot"] == robot and lab["label"] == value
+            ]
+            if ts:
+                ax.scatter(ts, [row] * len(ts), marker="|", color=colour, s=60, linewidths=0.8)
+    ax.set_yticks(range(len(robots)), robots)
+    ax.set_ylim(-0.7, len(robots) - 0.3)
+    ax.set_xlabel("seconds since the study's first robot message")
+    ax.set_title(
+        f"{run.name}: labels (green +1, red -1, grey none), waits (orange), attending (blue)"
+    )
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return robots
+
+
+def plot_teacher_time(rows: list[dict[str, Any]], path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 1.2 + 0.5 * len(rows)), dpi=110)
+    names = [f"{r['run']} / {r['teacher']}" for r in rows]
+    left = np.zeros(len(rows))
+    for part, colour in (
+        ("attending_s", "tab:blue"),
+        ("waiting_s", "tab:orange"),
+        ("free_s", "tab:green"),
+    ):
+        share = np.array([r[part] / r["span_s"] if r["span_s"] else 0.0 for r in rows])
+        ax.barh(names, share, left=left, color=colour, label=part.removesuffix("_s"))
+        left += share
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("share of the study's time")
+    ax.set_title("how the teacher's time was spent")
+    ax.legend(loc="lower right", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_model(
+    runs: list[RunData], pairs: dict[str, list[tuple[float, float]]], path: Path
+) -> None:
+    plt = _pyplot()
+    fig, (ax, ax_c) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=110)
+    conditions = {
+        (run.name, ep["robot"]): str(ep["condition"]) for run in runs for ep in run.episodes
+    }
+    colour_of: dict[str, Any] = {}
+    for run in runs:
+        by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for rep in run.reports:
+            if rep["accuracy"] is not None:
+                by_robot[rep["robot"]].append(rep)
+        for robot, reps in by_robot.items():
+            condition = conditions.get((run.name, robot), "?")
+            kwargs: dict[str, Any] = {"alpha": 0.7}
+            if condition in colour_of:
+                kwargs["color"] = colour_of[condition]
+            else:
+                kwargs["label"] = condition
+            (line,) = ax.plot(
+                [r["labels_used"] for r in reps], [r["accuracy"] for r in reps], **kwargs
+            )
+            colour_of.setdefault(condition, line.get_color())
+    ax.set_xlabel("labels the model was trained on")
+    ax.set_ylabel("accuracy against the oracle")
+    ax.set_title("feedback model accuracy")
+    ax.grid(alpha=0.3)
+    if colour_of:
+        ax.legend(fontsize="small")
+    edges = np.linspace(0, 1, CALIBRATION_BINS + 1)
+    for condition, pts in sorted(pairs.items()):
+        p = np.array([x for x, _ in pts])
+        truth = np.array([y for _, y in pts])
+        bins = np.clip(np.digitize(p, edges) - 1, 0, CALIBRATION_BINS - 1)
+        xs, ys = [], []
+        for b in range(CALIBRATION_BINS):
+            inside = bins == b
+            if inside.any():
+                xs.append(float(p[inside].mean()))
+                ys.append(float(truth[inside].mean()))
+        ax_c.plot(xs, ys, marker="o", label=condition)
+    ax_c.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1)
+    ax_c.set_xlabel("predicted P(approved)")
+    ax_c.set_ylabel("share the teacher approves")
+    ax_c.set_title("calibration (last predictions)")
+    ax_c.grid(alpha=0.3)
+    if pairs:
+        ax_c.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------
+# The document: blocks rendered to Markdown and HTML
+# ------------------------------------------------------------------------------------------
+
+Block = tuple[str, Any]
+"""("h1"|"h2"|"p"|"table"|"img", content); a table is (header, rows), an image (path, alt)."""
+
+
+def _fmt(value: Any, digits: int = 2) -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, tuple):
+        mean, std = value
+        return f"{mean:.{digits}f} ± {std:.{digits}f}"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def to_markdown(blocks: list[Block]) -> str:
+    out = []
+    for kind, content in blocks:
+        if kind == "h1":
+            out.append(f"# {content}\n")
+        elif kind == "h2":
+            out.append(f"## {content}\n")
+        elif kind == "p":
+            out.append(f"{content}\n")
+        elif kind == "img":
+            src, alt = content
+            out.append(f"![{alt}]({src})\n")
+        elif kind == "table":
+            header, rows = content
+            lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            lines += ["| " + " | ".join(cells) + " |" for cells in rows]
+            out.append("\n".join(lines) + "\n")
+    return "\n".join(out)
+
+
+def to_html(blocks: list[Block], title: str) -> str:
+    body = []
+    for kind, content in blocks:
+        if kind in ("h1", "h2"):
+            body.append(f"<{kind}>{html.escape(content)}</{kind}>")
+        elif kind == "p":
+            body.append(f"<p>{html.escape(content)}</p>")
+        elif kind == "img":
+            src, alt = content
+            body.append(f'<p><img src="{html.escape(src)}" alt="{html.escape(alt)}"></p>')
+        elif kind == "table":
+            header, rows = content
+            head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+            cells = "".join(
+                "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>"
+                for row in rows
+            )
+            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
+    style = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:4px 8px;"
+        "text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}"
+    )
+    return (
+        f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}"
+        f"</title><style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+    )
+
+
+@dataclass
+class Report:
+    """What `build_report` wrote, and its headline numbers."""
+
+    out: Path
+    files: list[Path]
+    conditions: list[dict[str, Any]]
+    robots: list[RobotResult]
+    teachers: list[dict[str, Any]]
+
+
+def build_report(source: Path, out: Path | None = None) -> Report:
+    """Read the store(s) under `source` and write the report into `out` (default: `source`,
+    or its folder when `source` is a store file)."""
+    runs = load_runs(source)
+    out = out or (source if source.is_dir() else source.parent)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    results = robot_results(runs)
+    conditions = condition_rows(results)
+    teachers = [row for run in runs for row in teacher_time(run)]
+    files: list[Path] = []
+    title = f"Study report: {', '.join(sorted({run.study for run in runs}))}"
+    blocks: list[Block] = [("h1", title)]
+    total = sum(sum(run.counts.values()) for run in runs)
+    blocks.append(
+        (
+            "p",
+            f"From {len(runs)} recorded run(s), {total} stored messages "
+            f"({', '.join(str(run.path) for run in runs[:5])}"
+            f"{', ...' if len(runs) > 5 else ''}). Every number here is read from the store.",
+        )
+    )
+    restarted = [run.name for run in runs if run.sessions > 1]
+    if restarted:
+        blocks.append(("p", f"The recorder was restarted during: {', '.join(restarted)}."))
+
+    blocks.append(("h2", "Headline numbers per condition"))
+    if results:
+        normalised = results[0].normalised
+        blocks.append(
+            (
+                "p",
+                "Mean ± std across robots (seeds). AUC: mean "
+                + (
+                    "normalised return (0 random, 1 the teacher's policy)"
+                    if normalised
+                    else "raw return (no teacher policy stored for every robot)"
+                )
+                + "; final return: mean of the last 10% of episodes (raw); labels: labels the "
+                "teacher gave; wait: median seconds from request to grant.",
+            )
+        )
+        header = [
+            "condition",
+            "robots",
+            "episodes",
+            "AUC",
+            "final return",
+            "labels",
+            "queries",
+            "requests",
+            "hazards",
+            "agreement",
+            "wait (s)",
+        ]
+        rows = [
+            [
+                row["condition"],
+                str(row["robots"]),
+                str(row["episodes"]),
+                _fmt(row["auc"], 3),
+                _fmt(row["final_return"]),
+                _fmt(row["labels"], 1),
+                _fmt(row["queries"], 1),
+                _fmt(row["requests"], 1),
+                _fmt(row["hazards"], 1),
+                _fmt(row["agreement"]),
+                _fmt(row["median_wait_s"]),
+            ]
+            for row in conditions
+        ]
+        blocks.append(("table", (header, rows)))
+
+        path = figures / "learning_curves.png"
+        plot_learning_curves(results, path)
+        files.append(path)
+        blocks += [
+            ("h2", "Learning curves"),
+            ("img", ("figures/learning_curves.png", "learning curves")),
+        ]
+
+        front = pareto_front([(float(r.labels), r.auc) for r in results])
+        path = figures / "effort_performance.png"
+        plot_effort(results, front, path)
+        files.append(path)
+        blocks += [
+            ("h2", "Teacher effort against robot performance"),
+            ("img", ("figures/effort_performance.png", "effort against performance")),
+            (
+                "p",
+                "On the Pareto front (no robot needed fewer labels for a higher AUC): "
+                + ", ".join(f"{results[i].robot} ({results[i].group})" for i in front)
+                + ".",
+            ),
+        ]
+    else:
+        blocks.append(("p", "No episode was recorded: no learning curves."))
+
+    blocks.append(("h2", "Timelines"))
+    for run in runs[:MAX_TIMELINE_RUNS]:
+        name = "timeline.png" if len(runs) == 1 else f"timeline-{_slug(run.name)}.png"
+        path = figures / name
+        drawn = plot_timeline(run, path)
+        files.append(path)
+        blocks.append(("img", (f"figures/{name}", f"timeline of {run.name}")))
+        if len(drawn) == MAX_TIMELINE_ROBOTS:
+            blocks.append(("p", f"(first {MAX_TIMELINE_ROBOTS} robots only)"))
+    if len(runs) > MAX_TIMELINE_RUNS:
+        blocks.append(("p", f"Timelines of the first {MAX_TIMELINE_RUNS} runs only."))
+
+    blocks.append(("h2", "The teacher's time"))
+    if teachers:
+        path = figures / "teacher_time.png"
+        plot_teacher_time(teachers, path)
+        files.append(path)
+        blocks.append(("img", ("figures/teacher_time.png", "teacher time")))
+        header = [
+            "run / teacher",
+            "span (s)",
+            "attending (s)",
+            "waited for (s)",
+            "free (s)",
+            "labels",
+            "no answer",
+            "requests granted",
+            "distractor score",
+        ]
+        rows = [
+            [
+                f"{t['run']} / {t['teacher']}",
+                _fmt(t["span_s"], 1),
+                _fmt(t["attending_s"], 1),
+                _fmt(t["waiting_s"], 1),
+                _fmt(t["free_s"], 1),
+                str(t["labels"]),
+                str(t["unanswered"]),
+                str(t["granted"]),
+                _fmt(t["distractor_score"]),
+            ]
+            for t in teachers
+        ]
+        blocks.append(("table", (header, rows)))
+        blocks.append(
+            (
+                "p",
+                "Attending: time between a grant and its release; waited for: a robot's "
+                "request pending while the teacher did not attend; free: the rest of the span "
+                "from the first to the last robot message. An oracle answers in no time, so "
+                "its effort is its labels and grants. The distractor score is shown when a "
+                "teacher's status carries one (a person at the console).",
+            )
+        )
+    else:
+        blocks.append(("p", "No teacher took part."))
+
+    blocks.append(("h2", "The feedback model"))
+    pairs = calibration(runs)
+    has_reports = any(rep["accuracy"] is not None for run in runs for rep in run.reports)
+    if has_reports or pairs:
+        path = figures / "model.png"
+        plot_model(runs, pairs, path)
+        files.append(path)
+        blocks.append(("img", ("figures/model.png", "feedback model")))
+        model_rows = model_table(runs, pairs)
+        blocks.append(
+            (
+                "table",
+                (
+                    ["condition", "robots", "accuracy", "Brier", "ECE", "confident share"],
+                    [
+                        [
+                            r["condition"],
+                            str(r["robots"]),
+                            _fmt(r["accuracy"], 3),
+                            _fmt(r["brier"], 3),
+                            _fmt(r["ece"], 3),
+                            _fmt(r["confident_share"], 3),
+                        ]
+                        for r in model_rows
+                    ],
+                ),
+            )
+        )
+        blocks.append(
+            (
+                "p",
+                "From each robot's last model report (trainer.report), against "
+                "the oracle's ground truth; calibration from the last predictions.",
+            )
+        )
+    else:
+        blocks.append(("p", "No feedback model report was recorded (no trainer, or no oracle)."))
+
+    md = out / "report.md"
+    md.write_text(to_markdown(blocks), encoding="utf-8")
+    page = out / "report.html"
+    page.write_text(to_html(blocks, title), encoding="utf-8")
+    numbers = out / "report.json"
+    numbers.write_text(
+        json.dumps(
+            {
+                "conditions": conditions,
+                "robots": [
+                    {k: v for k, v in vars(r).items() if k not in ("returns", "curve", "waits")}
+                    for r in results
+                ],
+                "teachers": teachers,
+            },
+            indent=2,
+        ),
+        encoding="utf-8",
+    )
+    return Report(out, [md, page, numbers, *files], conditions, results, teachers)
+
+
+def model_table(
+    runs: list[RunData], pairs: dict[str, list[tuple[float, float]]]
+) -> list[dict[str, Any]]:
+    """Per condition: the last model report of each robot, averaged."""
+    conditions = {
+        (run.name, ep["robot"]): str(ep["condition"]) for run in runs for ep in run.episodes
+    }
+    last: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for run in runs:
+        final: dict[str, dict[str, Any]] = {}
+        for rep in run.reports:
+            final[rep["robot"]] = rep
+        for robot, rep in final.items():
+            last[conditions.get((run.name, robot), "?")].append(rep)
+
+    def avg(reps: list[dict[str, Any]], name: str) -> tuple[float, float] | None:
+        values = [float(r[name]) for r in reps if r[name] is not None]
+        return mean_std(values)
+
+    return [
+        {
+            "condition": condition,
+            "robots": len(reps),
+            "accuracy": avg(reps, "accuracy"),
+            "brier": avg(reps, "brier"),
+            "ece": avg(reps, "ece"),
+            "confident_share": avg(reps, "confident_share"),
+        }
+        for condition, reps in sorted(last.items())
+    ]
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in text).strip("-") or "run"
+
+
+# ------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------
+
+
+def add_report_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Write a study's report (Markdown, HTML, PNG figures) from its recorded store: learning "
+        "curves, effort against performance, timelines, the teacher's time, the feedback model."
+    )
+    parser.add_argument(
+        "folder", type=Path, help=f"a run folder, a sweep folder of run folders, or a {STORE_NAME}"
+    )
+    parser.add_argument("--out", type=Path, help="where to write the report (default: FOLDER)")
+
+
+def report_main(args: argparse.Namespace) -> int:
+    """`amps report`: 0 on success, 2 with a one-line error when no report can be made."""
+    try:
+        report = build_report(args.folder, args.out)
+    except (StoreError, ReportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {report.out / 'report.md'}")
+    print(f"        {report.out / 'report.html'}")
+    return 0
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="amps report")
+    add_report_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
+    return report_main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,247 @@
+"""The recorder service: every message of a study, appended to the study store.
+
+Zenoh callbacks only enqueue (key, payload, time). One writer thread decodes, batches and
+commits: a transaction every `flush_s` seconds or every `batch` rows, whichever comes first, so
+a `kill -9` loses at most what arrived since the last commit. Payloads that do not decode are
+rejected (counted and reported on the errors key) and not stored. Liveliness tokens of the
+study's services are stored too (``alive.join`` / ``alive.leave`` rows).
+
+When a robot reports that it is done, the recorder asks the study's oracle for its teacher
+policy for that robot and stores the reply, so reports can normalise returns from the store.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from schemas import DecodeError, decode_any, encode
+from schemas.messages import RobotStatus, TeacherPolicy, TeacherPolicyRequest
+from services.bus import Bus, RemoteError, RequestTimeout
+from services.recorder.store import Record, Store, alive_record, record_of
+
+log = logging.getLogger(__name__)
+
+FLUSH_S = 0.02
+"""Longest time a received message waits before it is committed."""
+BATCH = 2000
+"""Most rows in one transaction."""
+QUEUE_MAX = 200_000
+"""Messages held in memory before the Zenoh callback blocks (backpressure on the publishers)."""
+DRAIN_S = 0.5
+"""On stop: how long to keep listening for messages still in flight."""
+POLICY_TIMEOUT_S = 5.0
+STATS_PERIOD_S = 10.0
+
+
+@dataclass
+class RecorderConfig:
+    """How the recorder stores a study."""
+
+    store: Path
+    """The store file (``store.sqlite`` in the run folder); appended to if it exists."""
+    flush_s: float = FLUSH_S
+    """Longest time between a message's arrival and its commit."""
+    batch: int = BATCH
+    """Most rows in one transaction."""
+    drain_s: float = DRAIN_S
+    """On stop, how long to keep listening for messages in flight."""
+    fetch_policies: bool = True
+    """Ask the oracle for its teacher policy for each robot that finishes."""
+
+
+_Item = tuple[str, bytes, float] | Record | threading.Event | None
+"""A sample, a ready row, a flush marker, or None: stop."""
+_TIMEOUT = object()
+
+
+@dataclass
+class RecorderStats:
+    received: int = 0
+    stored: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    commits: int = 0
+    max_commit_ms: float = 0.0
+    policies: set[str] = field(default_factory=set)
+
+
+class Recorder:
+    """The queue and the writer thread between the bus and the store."""
+
+    def __init__(self, bus: Bus, config: RecorderConfig) -> None:
+        self.bus = bus
+        self.config = config
+        self.store = Store.create_or_append(config.store, study=bus.keys.study)
+        self.queue: queue.Queue[_Item] = queue.Queue(maxsize=QUEUE_MAX)
+        self.stats = RecorderStats()
+        self._writer = threading.Thread(target=self._write_loop, name="recorder-writer")
+        self._policy_jobs: queue.Queue[str | None] = queue.Queue()
+        self._policy_worker = threading.Thread(
+            target=self._policy_loop, name="recorder-policies", daemon=True
+        )
+        self._subscriber: zenoh.Subscriber[None] | None = None
+        self._liveliness: zenoh.Subscriber[None] | None = None
+
+    # -- Zenoh callbacks: enqueue only --------------------------------------------------------
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        joined = sample.kind == zenoh.SampleKind.PUT
+        self.queue.put(alive_record(str(sample.key_expr), joined, time.time()))
+
+    # -- life cycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self._writer.start()
+        self._policy_worker.start()
+        session = self.bus.session
+        self._subscriber = session.declare_subscriber(self.bus.keys.everything, self.on_sample)
+        self._liveliness = session.liveliness().declare_subscriber(
+            self.bus.keys.alive(), self.on_alive, history=True
+        )
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until everything received so far is committed; False if `timeout` passed."""
+        done = threading.Event()
+        self.queue.put(done)
+        return done.wait(timeout)
+
+    def stop(self) -> None:
+        """Keep listening `drain_s` for messages in flight, then commit the rest and close."""
+        time.sleep(self.config.drain_s)
+        self._policy_jobs.put(None)
+        self._policy_worker.join(timeout=POLICY_TIMEOUT_S + 1)
+        for entity in (self._subscriber, self._liveliness):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    log.debug("undeclare failed", exc_info=True)
+        self.queue.put(None)
+        self._writer.join()
+        self.store.close()
+        log.info(
+            "recorder stopped: %d stored, %d duplicates, %d rejected in this session",
+            self.stats.stored,
+            self.stats.duplicates,
+            self.stats.rejected,
+        )
+
+    # -- the writer ---------------------------------------------------------------------------
+    def _record(self, item: tuple[str, bytes, float] | Record) -> Record | None:
+        if isinstance(item, Record):
+            return item
+        key, payload, received_at = item
+        try:
+            message = decode_any(payload)
+        except DecodeError as exc:
+            self.stats.rejected += 1
+            self.bus.reject(key, str(exc))
+            return None
+        if (
+            self.config.fetch_policies
+            and isinstance(message, RobotStatus)
+            and message.phase in ("done", "failed")
+        ):
+            self._policy_jobs.put(message.robot)
+        return record_of(key, message, payload, received_at)
+
+    def _write_loop(self) -> None:
+        batch: list[Record] = []
+        first_at = 0.0
+        while True:
+            wait = None if not batch else max(0.0, first_at + self.config.flush_s - time.time())
+            item: object
+            try:
+                item = self.queue.get(timeout=wait)
+            except queue.Empty:
+                item = _TIMEOUT
+            if item is None or isinstance(item, threading.Event):
+                self._commit(batch)
+                batch = []
+                if item is None:
+                    return
+                item.set()
+                continue
+            if isinstance(item, (tuple, Record)):
+                self.stats.received += 1
+                record = self._record(item)
+                if record is not None:
+                    if not batch:
+                        first_at = time.time()
+                    batch.append(record)
+            if batch and (
+                len(batch) >= self.config.batch or time.time() >= first_at + self.config.flush_s
+            ):
+                self._commit(batch)
+                batch = []
+
+    def _commit(self, batch: list[Record]) -> None:
+        if not batch:
+            return
+        started = time.perf_counter()
+        try:
+            added = self.store.append(batch)
+        except Exception:
+            log.exception("could not store %d messages", len(batch))
+            return
+        elapsed_ms = (time.perf_counter() - started) * 1e3
+        self.stats.stored += added
+        self.stats.duplicates += len(batch) - added
+        self.stats.commits += 1
+        self.stats.max_commit_ms = max(self.stats.max_commit_ms, elapsed_ms)
+
+    # -- teacher policies ---------------------------------------------------------------------
+    def _policy_loop(self) -> None:
+        while True:
+            robot = self._policy_jobs.get()
+            if robot is None:
+                return
+            if robot in self.stats.policies:
+                continue
+            self.stats.policies.add(robot)
+            key = self.bus.keys.teacher_policy("*", robot)
+            try:
+                policy = self.bus.request(
+                    key, TeacherPolicyRequest(robot=robot), TeacherPolicy, POLICY_TIMEOUT_S
+                )
+            except (RemoteError, RequestTimeout, DecodeError) as exc:
+                log.info("no teacher policy for %s: %s", robot, exc)
+                continue
+            concrete = self.bus.keys.teacher_policy(policy.teacher, robot)
+            self.queue.put(record_of(concrete, policy, encode(policy), time.time()))
+
+
+def run(bus: Bus, config: RecorderConfig, stop: threading.Event | None = None) -> Recorder:
+    """Record the study until `stop` is set (or forever), then drain and close the store."""
+    recorder = Recorder(bus, config)
+    recorder.start()
+    log.info("recording study %s into %s", bus.keys.study, config.store)
+    stop = stop or threading.Event()
+    try:
+        last = time.monotonic()
+        while not stop.wait(0.2):
+            if time.monotonic() - last >= STATS_PERIOD_S:
+                last = time.monotonic()
+                s = recorder.stats
+                log.info(
+                    "received %d, stored %d, duplicates %d, rejected %d, queue %d, "
+                    "slowest commit %.1f ms",
+                    s.received,
+                    s.stored,
+                    s.duplicates,
+                    s.rejected,
+                    recorder.queue.qsize(),
+                    s.max_commit_ms,
+                )
+    finally:
+        recorder.stop()
+    return recorder

@@ -1,0 +1,361 @@
+"""The recorder: the store alone, the service over in-process Zenoh, kill -9 and restart as a
+subprocess, and replay."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from amps.replay import rekey, replay
+from schemas import Message, decode_any, encode
+from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
+    FeedbackLabel,
+    RobotStatus,
+    StepEvent,
+    TeacherPolicy,
+    TeacherPolicyRequest,
+    new_id,
+)
+from services.bus import Bus
+from services.recorder.service import Recorder, RecorderConfig
+from services.recorder.store import (
+    ID_FIELDS,
+    CorruptStoreError,
+    NotAStoreError,
+    Store,
+    record_of,
+)
+from tests.conftest import BusFactory
+from tests.test_schemas import EXAMPLES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def fresh(message: Message) -> Message:
+    """A copy of `message` with a new id, where its type has one."""
+    kind = str(getattr(message, "type", ""))
+    field = ID_FIELDS.get(kind)
+    return message.model_copy(update={field: new_id()}) if field else message
+
+
+def key_of(message: Message) -> str:
+    return f"amps/t/test/{getattr(message, 'type', 'x')}"
+
+
+def label(i: int) -> FeedbackLabel:
+    return FeedbackLabel(
+        label_id=f"label-{i:05d}", robot="r0", teacher="oracle", state=i % 7, action=0, label=1
+    )
+
+
+def step(i: int) -> StepEvent:
+    return StepEvent(
+        robot="r0",
+        episode=0,
+        step=i,
+        total_steps=i + 1,
+        state=0,
+        action=0,
+        reward=-1.0,
+        next_state=1,
+        terminated=False,
+        truncated=False,
+    )
+
+
+# -- the store alone --------------------------------------------------------------------------
+
+
+def test_every_message_type_round_trips_through_the_store(tmp_path: Path) -> None:
+    n = 5
+    sent = [fresh(m) for m in EXAMPLES for _ in range(n)]
+    with Store.create_or_append(tmp_path / "s.sqlite", study="t") as store:
+        added = store.append(record_of(key_of(m), m, encode(m), time.time()) for m in sent)
+    assert added == len(sent)
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        counts = store.counts()
+        assert counts == {str(m.type): n for m in EXAMPLES}  # type: ignore[attr-defined]
+        back = [decode_any(payload.encode()) for *_, payload in store.iter_messages()]
+        keys = [key for _, _, key, _, _ in store.iter_messages()]
+    assert back == sent
+    assert keys == [key_of(m) for m in sent]
+
+
+def test_labels_requests_grants_releases_are_stored_once(tmp_path: Path) -> None:
+    request = AttentionRequest(robot="r0", n_states=2, confidence=0.1, total_steps=3, wait_s=1.0)
+    once = [
+        label(1),
+        request,
+        AttentionGrant(request_id=request.request_id, robot="r0", teacher="oracle"),
+        AttentionRelease(request_id=request.request_id, robot="r0", by="oracle", reason="done"),
+    ]
+    steps = [step(0), step(0)]  # no id: both are kept
+    with Store.create_or_append(tmp_path / "s.sqlite") as store:
+        rows = [record_of("k", m, encode(m), 1.0) for m in once + once + steps]
+        assert store.append(rows[:4]) == 4
+        assert store.append(rows[4:]) == 2
+        assert store.duplicates == 4
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        assert store.count() == 6
+        (req,) = store.rows("SELECT * FROM requests")
+    assert req["reason"] == "done" and req["teacher"] == "oracle"
+
+
+def test_a_reopened_store_appends_in_a_new_session(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    for first in (0, 10):
+        with Store.create_or_append(path, study="t") as store:
+            store.append(record_of("k", label(i), encode(label(i)), 1.0) for i in range(20))
+            assert store.stored == (20 if first == 0 else 0)
+    with Store.open_readonly(path) as store:
+        sessions = store.rows("SELECT session, stored, duplicates FROM sessions")
+        assert store.count("feedback.label") == 20
+    assert sessions == [
+        {"session": 1, "stored": 20, "duplicates": 0},
+        {"session": 2, "stored": 0, "duplicates": 20},
+    ]
+
+
+def test_damaged_and_foreign_files_get_a_clear_error(tmp_path: Path) -> None:
+    good = tmp_path / "good.sqlite"
+    with Store.create_or_append(good) as store:
+        store.append(record_of("k", step(i), encode(step(i)), 1.0) for i in range(3000))
+    truncated = tmp_path / "truncated.sqlite"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(CorruptStoreError, match="damaged"):
+        Store.open_readonly(truncated)
+    garbage = tmp_path / "garbage.sqlite"
+    garbage.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(NotAStoreError, match="not an SQLite file"):
+        Store.open_readonly(garbage)
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    with pytest.raises(NotAStoreError, match="empty"):
+        Store.open_readonly(empty)
+    foreign = tmp_path / "foreign.sqlite"
+    with contextlib.closing(sqlite3.connect(foreign)) as con:
+        con.execute("CREATE TABLE x (a)")
+        con.commit()
+    with pytest.raises(NotAStoreError, match="not a study store"):
+        Store.open_readonly(foreign)
+    with pytest.raises(NotAStoreError, match="not a study store"):
+        Store.create_or_append(foreign)
+    with pytest.raises(NotAStoreError, match="no such"):
+        Store.open_readonly(tmp_path / "missing.sqlite")
+
+
+# -- the service over in-process Zenoh --------------------------------------------------------
+
+
+@contextlib.contextmanager
+def recording(bus: Bus, path: Path) -> Iterator[Recorder]:
+    """A recorder on `bus`, listening, stopped (drained, closed) at the end."""
+    recorder = Recorder(bus, RecorderConfig(store=path, drain_s=0.2))
+    recorder.start()
+    time.sleep(0.2)  # the subscriber reaches the other sessions
+    try:
+        yield recorder
+    finally:
+        recorder.stop()
+
+
+@pytest.mark.zenoh
+def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_path: Path) -> None:
+    publisher = make_bus("test", "publisher")
+    n = 20
+    sent = [fresh(m) for _ in range(n) for m in EXAMPLES]
+    with recording(make_bus("recorder", "recorder"), tmp_path / "s.sqlite") as recorder:
+        for m in sent:
+            publisher.publish(key_of(m), m)
+        publisher.session.put("amps/t/robot/r0/step", b"{not json")
+        time.sleep(0.3)
+        assert recorder.flush(5)
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        counts = store.counts()
+        stored = [
+            decode_any(p.encode())
+            for _, _, key, _, p in store.iter_messages()
+            if key.startswith("amps/t/test/")
+        ]
+        rejected = store.payloads("error.rejected")
+    assert stored == sent  # n of every type, in order, each as sent
+    assert len({type(m) for m in stored}) == len(EXAMPLES)
+    assert counts["alive.join"] >= 2
+    assert any(r["key"] == "amps/t/robot/r0/step" for r in rejected)
+
+
+@pytest.mark.zenoh
+def test_recorder_asks_the_oracle_for_its_policy_when_a_robot_is_done(
+    make_bus: BusFactory, tmp_path: Path
+) -> None:
+    teacher = make_bus("teacher", "oracle")
+    policy = TeacherPolicy(
+        robot="r0",
+        teacher="oracle",
+        kind="cautious",
+        approved=[[0], [1]],
+        path=[0, 1],
+        relevant_states=[0],
+        expected_return=-1.0,
+        random_return=-50.0,
+    )
+    teacher.serve(
+        teacher.keys.teacher_policy("oracle", "*"), TeacherPolicyRequest, lambda _req, _key: policy
+    )
+    with recording(make_bus("recorder", "recorder"), tmp_path / "s.sqlite") as recorder:
+        done = RobotStatus(robot="r0", phase="done", episodes_done=1, episodes_total=1)
+        teacher.publish(teacher.keys.robot_status("r0"), done)
+        deadline = time.monotonic() + 5
+        while "r0" not in recorder.stats.policies and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        (row,) = store.rows("SELECT * FROM teacher_policies")
+    assert row["robot"] == "r0" and row["expected_return"] == -1.0
+    assert row["random_return"] == -50.0
+
+
+def recorder_process(path: Path, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.recorder",
+            "--study",
+            "t",
+            "--store",
+            str(path),
+            "--connect",
+            endpoint,
+            "--no-policies",
+        ],
+        cwd=ROOT,
+        stdout=log.open("ab"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def wait_alive(bus: Bus, name: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while name not in bus.alive(timeout=0.3):
+        assert time.monotonic() < deadline, f"{name} did not come up"
+        time.sleep(0.05)
+    time.sleep(0.2)
+
+
+def stored_label_ids(path: Path) -> list[str]:
+    with Store.open_readonly(path, check=False) as store:
+        return [r["label_id"] for r in store.rows("SELECT label_id FROM labels")]
+
+
+@pytest.mark.zenoh
+def test_recorder_killed_and_restarted_keeps_what_it_acknowledged(
+    make_bus: BusFactory, endpoint: str, tmp_path: Path
+) -> None:
+    bus = make_bus("test", "publisher")
+    path, log = tmp_path / "store.sqlite", tmp_path / "recorder.log"
+    total = 600
+    proc = recorder_process(path, endpoint, log)
+    try:
+        wait_alive(bus, "recorder/recorder")
+        for i in range(total // 2):
+            bus.publish(bus.keys.label("oracle", "r0"), label(i))
+            time.sleep(0.001)
+        deadline = time.monotonic() + 10
+        while len(stored_label_ids(path)) < total // 4 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        acknowledged = set(stored_label_ids(path))  # committed: a reader sees them
+        assert len(acknowledged) >= total // 4
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        assert acknowledged <= set(stored_label_ids(path))
+        proc = recorder_process(path, endpoint, log)
+        wait_alive(bus, "recorder/recorder")
+        # The sender retries everything (as a teacher without acknowledgements would).
+        for i in range(total):
+            bus.publish(bus.keys.label("oracle", "r0"), label(i))
+        time.sleep(0.5)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        proc.wait(20)
+    assert proc.returncode == 0, log.read_text()
+    ids = stored_label_ids(path)
+    assert len(ids) == len(set(ids)) == total
+    assert acknowledged <= set(ids)
+    with Store.open_readonly(path) as store:
+        sessions = store.rows("SELECT stopped_at, stored FROM sessions ORDER BY session")
+    assert len(sessions) == 2
+    assert sessions[0]["stopped_at"] is None and sessions[1]["stopped_at"] is not None
+
+
+# -- replay -----------------------------------------------------------------------------------
+
+
+def small_store(path: Path, gaps: list[float]) -> list[Message]:
+    sent: list[Message] = [label(i) for i in range(len(gaps))]
+    at = 100.0
+    with Store.create_or_append(path, study="t") as store:
+        for gap, m in zip(gaps, sent, strict=True):
+            at += gap
+            store.append([record_of("amps/t/teacher/oracle/label/r0", m, encode(m), at)])
+    return sent
+
+
+def test_replay_keeps_the_spacing_divided_by_the_speed(tmp_path: Path) -> None:
+    small_store(tmp_path / "s.sqlite", [0.0, 1.0, 3.0, 100.0])
+    waits: list[float] = []
+    now = [0.0]
+
+    def fake_sleep(seconds: float) -> None:
+        waits.append(seconds)
+        now[0] += seconds
+
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        result = replay(
+            store,
+            lambda _k, _p: True,
+            speed=2.0,
+            max_gap_s=5.0,
+            sleep=fake_sleep,
+            clock=lambda: now[0],
+        )
+    assert result.published == 4
+    assert waits == pytest.approx([0.5, 1.5, 5.0])
+    assert rekey("amps/old/robot/r0/step", "new") == "amps/new/robot/r0/step"
+
+
+@pytest.mark.zenoh
+def test_replay_republishes_a_recorded_study(make_bus: BusFactory, tmp_path: Path) -> None:
+    sent = small_store(tmp_path / "s.sqlite", [0.0] * 50)
+    player = make_bus("replay", "replay", study="t2")
+    watcher = make_bus("test", "watcher", study="t2")
+    got: list[tuple[Message, str]] = []
+    watcher.subscribe_any("amps/t2/**", lambda m, k: got.append((m, k)))
+    time.sleep(0.3)
+
+    def publish(key: str, payload: bytes) -> bool:
+        player.publish(key, decode_any(payload))
+        return True
+
+    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        result = replay(store, publish, speed=0, study="t2")
+    deadline = time.monotonic() + 5
+    while len(got) < len(sent) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert result.published == 50
+    assert [m for m, _ in got] == sent
+    assert {k for _, k in got} == {"amps/t2/teacher/oracle/label/r0"}
