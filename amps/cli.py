@@ -92,10 +92,9 @@ def _envs(_args: argparse.Namespace, _rest: list[str]) -> int:
 
     for env_id in list_environments():
         task = make_task(env_id)
-        print(
-            f"{env_id:<24} {task.n_states:>5} states  {task.n_actions} actions "
-            f"({', '.join(task.action_names)})"
-        )
+        names = task.action_names
+        shown = ", ".join(names if len(names) <= 8 else [*names[:5], "…"])
+        print(f"{env_id:<24} {task.n_states:>5} states  {task.n_actions:>3} actions ({shown})")
     return 0
 
 
