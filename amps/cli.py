@@ -205,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
         "oracle": "the headless teacher (the oracle service)",
         "trainer": "the feedback-model trainer (the trainer service)",
         "recorder": "record every message of a study (the recorder service)",
+        "console": "the teacher console (a terminal UI for a human teacher)",
     }
     for name, text in services.items():
         p = sub.add_parser(name, help=text, add_help=False)
@@ -215,8 +216,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if argv and argv[0] in ("sim", "learner", "oracle", "trainer", "recorder"):
-        cli = __import__(f"services.{argv[0]}.cli", fromlist=["main"])
+    modules = {
+        "sim": "sim",
+        "learner": "learner",
+        "oracle": "oracle",
+        "trainer": "trainer",
+        "recorder": "recorder",
+        "console": "teacher_console",
+    }
+    if argv and argv[0] in modules:
+        cli = __import__(f"services.{modules[argv[0]]}.cli", fromlist=["main"])
         result: int = cli.main(argv[1:], prog=f"amps {argv[0]}")
         return result
     args = parser.parse_args(argv)

@@ -13,6 +13,7 @@ import json
 import logging
 import shutil
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,7 +161,7 @@ class Launcher:
             )
             procs.start("sim", _python("services.sim", "--study", spec.study.id, *zenoh_flags))
             needed = {"sim/sim", "recorder/recorder"}
-            if spec.teacher is not None:
+            if spec.teacher is not None and spec.teacher.kind == "oracle":
                 procs.start(
                     "oracle",
                     _python(
@@ -205,8 +206,13 @@ class Launcher:
                 flags = ["--spec", str(path), "--checkpoints", str(run_dir / "checkpoints")]
                 flags += [*zenoh_flags, *(["-v"] if self.verbose else [])]
                 procs.start(f"learner-{robot.robot}", _python("services.learner", *flags))
-            self._watch(procs, [r.robot for r in robots], sum(r.episodes for r in robots))
-            self._fetch_policies(bus, [r.robot for r in robots])
+            names, total = [r.robot for r in robots], sum(r.episodes for r in robots)
+            if spec.teacher is not None and spec.teacher.kind == "human":
+                if not self._teach(procs, names, total, endpoint, run_dir):
+                    raise KeyboardInterrupt
+            else:
+                self._watch(procs, names, total)
+                self._fetch_policies(bus, names)
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
@@ -221,7 +227,49 @@ class Launcher:
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
 
-    def _watch(self, procs: ProcessGroup, robots: list[str], total: int) -> None:
+    def _teach(
+        self, procs: ProcessGroup, robots: list[str], total: int, endpoint: str, run_dir: Path
+    ) -> bool:
+        """A person teaches: the console in this terminal while the study runs behind it.
+        Returns False when the teacher quit the console before the study's end."""
+        from services.teacher_console.cli import run_console_foreground
+
+        assert self.spec.teacher is not None
+        done = threading.Event()
+        quit_watch = threading.Event()
+        failure: list[BaseException] = []
+        progress_log = (run_dir / "logs" / "progress.log").open("w", encoding="utf-8")
+        watcher_console = Console(file=progress_log, width=100)
+
+        def watch() -> None:
+            try:
+                self._watch(procs, robots, total, console=watcher_console, stop=quit_watch)
+            except BaseException as exc:  # re-raised in the launcher's thread below
+                failure.append(exc)
+            finally:
+                done.set()
+
+        watcher = threading.Thread(target=watch, name="study-watch", daemon=True)
+        watcher.start()
+        try:
+            run_console_foreground(self.spec.study.id, self.spec.teacher.name, endpoint, stop=done)
+        finally:
+            finished = done.is_set() and not failure
+            quit_watch.set()
+            watcher.join(timeout=5)
+            progress_log.close()
+        if failure and not isinstance(failure[0], KeyboardInterrupt):
+            raise failure[0]
+        return finished
+
+    def _watch(
+        self,
+        procs: ProcessGroup,
+        robots: list[str],
+        total: int,
+        console: Console | None = None,
+        stop: threading.Event | None = None,
+    ) -> None:
         learners = {f"learner-{r}" for r in robots}
         columns = (
             TextColumn("[bold]{task.description}"),
@@ -230,7 +278,7 @@ class Launcher:
             TextColumn("episodes · {task.fields[labels]} labels"),
             TimeElapsedColumn(),
         )
-        with Progress(*columns, console=self.console, transient=False) as bar:
+        with Progress(*columns, console=console or self.console, transient=False) as bar:
             task = bar.add_task(self.spec.study.id, total=total, labels=0)
             while True:
                 for child in procs.restart_killed(learners, MAX_RESTARTS):
@@ -242,7 +290,7 @@ class Launcher:
                 done = self.collector.episodes_done()
                 bar.update(task, completed=done, labels=self.collector.labels_given())
                 finished = all(procs.children[name].returncode() == 0 for name in learners)
-                if finished:
+                if finished or (stop is not None and stop.is_set()):
                     break
                 time.sleep(0.1)
             deadline = time.monotonic() + DRAIN_TIMEOUT_S

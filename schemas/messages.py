@@ -486,6 +486,33 @@ class TeacherPolicy(Message):
     """A uniformly random policy's expected return from the start (normalised return 0)."""
 
 
+class DistractorAnswer(Message):
+    """A teacher's answer to one problem of the distractor task (the other work of the study)."""
+
+    type: Literal["teacher.distractor"] = "teacher.distractor"
+    """Type tag: always "teacher.distractor"."""
+    answer_id: str = Field(default_factory=new_id)
+    """Unique id of this answer: an answer received twice is counted once."""
+    teacher: str
+    """The teacher who answered."""
+    problem: str
+    """The problem as shown, e.g. "37 + 48"."""
+    expected: int
+    """The right answer."""
+    answer: int
+    """The teacher's answer."""
+    correct: bool
+    """Whether the answer is right."""
+    started_at: float
+    """Wall clock when the problem was shown, seconds since the Unix epoch."""
+    answered_at: float
+    """Wall clock when the answer was given, seconds since the Unix epoch."""
+    teaching_s: float = Field(ge=0.0)
+    """Time between shown and answered that the teacher spent serving a robot's request."""
+    time_on_task_s: float = Field(ge=0.0)
+    """Time spent on the problem: answered_at - started_at - teaching_s."""
+
+
 # ------------------------------------------------------------------------------------------
 # The feedback model: what the learner tells the trainer, and the trainer's predictions.
 # ------------------------------------------------------------------------------------------
@@ -634,6 +661,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     TeacherStatus,
     TeacherPolicyRequest,
     TeacherPolicy,
+    DistractorAnswer,
     FeatureTable,
     ValueSnapshot,
     FeedbackPredictions,

@@ -36,6 +36,7 @@ WHERE: dict[str, tuple[str, str]] = {
     "teacher.status": (KEYS.teacher_status(TEACHER), "teacher publishes"),
     "teacher.policy.request": (KEYS.teacher_policy(TEACHER, ROBOT), "any → oracle (query)"),
     "teacher.policy": (KEYS.teacher_policy(TEACHER, ROBOT), "oracle → asker (reply)"),
+    "teacher.distractor": (KEYS.teacher(TEACHER, "distractor"), "teacher console publishes"),
     "robot.features": (KEYS.features(ROBOT), "learner publishes (once, at the start)"),
     "robot.values": (KEYS.values(ROBOT), "learner publishes (every few steps)"),
     "trainer.predictions": (KEYS.predictions("TRAINER", ROBOT), "trainer publishes"),

@@ -117,8 +117,9 @@ class LearnerParams(Strict):
 
 
 class TeacherSpec(Strict):
-    kind: Literal["oracle"] = "oracle"
-    """Who teaches: the headless oracle."""
+    kind: Literal["oracle", "human"] = "oracle"
+    """Who teaches: the headless oracle, or a person at the teacher console (the oracle-only
+    fields below are then ignored)."""
     name: str = "oracle"
     """The teacher's name on the bus."""
     policy: Literal["optimal", "cautious"] = "cautious"

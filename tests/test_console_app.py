@@ -1,0 +1,357 @@
+"""Pilot tests of the console: every key path, against a fake bus."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+from collections.abc import Callable, Coroutine
+from typing import Any, TypeVar
+
+from textual.widgets import DataTable
+
+from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
+    DistractorAnswer,
+    EnvRender,
+    EpisodeSummary,
+    FeedbackLabel,
+    FeedbackQuery,
+    Message,
+    RobotStatus,
+    TeacherStatus,
+)
+from services.teacher_console.app import BusConnection, BusEvent, HelpScreen, TeacherConsole
+from services.teacher_console.bridge import Sink
+from services.teacher_console.settings import ConsoleSettings
+
+M = TypeVar("M", bound=Message)
+GRID = ".........\n.#######.\n@.......G\nHHHHHHHHH"
+
+
+class FakePublisher:
+    """Stands in for the bridge: records what the console publishes, draws every state."""
+
+    def __init__(self, sink: Sink) -> None:
+        self.sink = sink
+        self.sent: list[Message] = []
+        self.connected = True
+        self.unsent = 0
+
+    def publish(self, message: Message) -> bool:
+        self.sent.append(message)
+        return True
+
+    def request_render(self, robot: str, state: int | None, token: int) -> None:
+        self.sink.render_arrived(token, EnvRender(robot=robot, state=state, text=GRID), "")
+
+    def of(self, cls: type[M]) -> list[M]:
+        return [m for m in self.sent if isinstance(m, cls)]
+
+
+def make_console(**settings: object) -> tuple[TeacherConsole, Callable[[], FakePublisher]]:
+    made: list[FakePublisher] = []
+
+    def link(sink: Sink) -> FakePublisher:
+        made.append(FakePublisher(sink))
+        return made[0]
+
+    conf = ConsoleSettings(study="t", teacher="ann", **settings)  # type: ignore[arg-type]
+    return TeacherConsole(conf, link), lambda: made[0]
+
+
+def request(
+    robot: str, n: int = 1, confidence: float = 0.4, wait_s: float = 30.0
+) -> AttentionRequest:
+    return AttentionRequest(
+        robot=robot, n_states=n, confidence=confidence, total_steps=7, wait_s=wait_s
+    )
+
+
+def query(robot: str, request_id: str | None = None, state: int = 18) -> FeedbackQuery:
+    return FeedbackQuery(
+        robot=robot,
+        episode=1,
+        step=2,
+        total_steps=7,
+        state=state,
+        action=2,
+        action_name="down",
+        request_id=request_id,
+    )
+
+
+def episode(robot: str, n: int, ret: float) -> EpisodeSummary:
+    return EpisodeSummary(
+        robot=robot,
+        condition="policy_shaping",
+        episode=n,
+        episodes_total=20,
+        return_=ret,
+        steps=9,
+        total_steps=9 * (n + 1),
+        hazards=0,
+        terminated=True,
+        queries=9,
+        labels_positive=3,
+        labels_negative=1,
+        wall_time_s=0.5,
+    )
+
+
+SIZE = (120, 40)
+
+
+def sync(test: Callable[..., Coroutine[Any, Any, None]]) -> Callable[..., None]:
+    """Run an async Pilot test on its own event loop (the suite has no asyncio plugin)."""
+
+    @functools.wraps(test)
+    def run(*args: Any, **kwargs: Any) -> None:
+        asyncio.run(test(*args, **kwargs))
+
+    return run
+
+
+async def type_answer(pilot: Any, value: int) -> None:
+    await pilot.press(*("minus" if ch == "-" else ch for ch in str(value)), "enter")
+
+
+async def feed(app: TeacherConsole, pilot: Any, *messages: Message) -> None:
+    for m in messages:
+        app.post_message(BusEvent(m))
+    await pilot.pause()
+
+
+@sync
+async def test_request_granted_labelled_and_released() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        r = request("r0", n=2)
+        await feed(app, pilot, r)
+        assert bus().of(TeacherStatus)[-1].queue_length == 1
+        await pilot.press("n")
+        (grant,) = bus().of(AttentionGrant)
+        assert grant.request_id == r.request_id and grant.teacher == "ann"
+        q1 = query("r0", r.request_id)
+        await feed(app, pilot, q1)
+        assert "state 1 of 2" in str(app.query_one("#active-title").render())
+        assert "down" in str(app.query_one("#proposal").render())
+        assert "@" in str(app.query_one("#picture").render())
+        await pilot.press("a", "a")  # pressed twice: one label
+        q2 = query("r0", r.request_id, state=9)
+        await feed(app, pilot, q2)
+        assert "state 2 of 2" in str(app.query_one("#active-title").render())
+        await pilot.press("d")
+        labels = bus().of(FeedbackLabel)
+        assert [(m.query_id, m.label) for m in labels] == [(q1.query_id, 1), (q2.query_id, -1)]
+        await feed(
+            app,
+            pilot,
+            AttentionRelease(request_id=r.request_id, robot="r0", by="r0", reason="done"),
+        )
+        assert app.state.active is None
+        status = bus().of(TeacherStatus)[-1]
+        assert status.serving is None and status.queue_length == 0
+
+
+@sync
+async def test_skip_active_request() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        r = request("r0")
+        await feed(app, pilot, r)
+        await pilot.press("n", "s")
+        (release,) = bus().of(AttentionRelease)
+        assert release.reason == "skipped" and release.by == "ann"
+        assert app.state.requests[r.request_id].status == "skipped"
+
+
+@sync
+async def test_skip_unrequested_query_gives_null_label() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        q = query("r1")
+        await feed(app, pilot, q)
+        await pilot.press("s", "s")
+        (label,) = bus().of(FeedbackLabel)
+        assert label.label is None and label.query_id == q.query_id
+
+
+@sync
+async def test_present_away_switch() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        r = request("r0")
+        await feed(app, pilot, r)
+        await pilot.press("n", "p")
+        (release,) = bus().of(AttentionRelease)
+        assert release.reason == "away"
+        assert bus().of(TeacherStatus)[-1].present is False
+        await feed(app, pilot, request("r1"), query("r2"))
+        await pilot.press("n", "a", "d")
+        assert len(bus().of(AttentionGrant)) == 1 and bus().of(FeedbackLabel) == []
+        assert "away" in app.hint.lower()
+        await pilot.press("p")
+        assert bus().of(TeacherStatus)[-1].present is True
+        await pilot.press("n")
+        assert len(bus().of(AttentionGrant)) == 2
+
+
+@sync
+async def test_start_away_and_auto_next() -> None:
+    app, bus = make_console(start_away=True, auto_next=True)
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, request("r0"))
+        assert bus().of(AttentionGrant) == []
+        await pilot.press("p")  # present: the waiting request is taken at once
+        assert len(bus().of(AttentionGrant)) == 1
+
+
+@sync
+async def test_watch_mode_labels_the_watched_robot() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        qa, qb = query("ra"), query("rb")
+        await feed(app, pilot, qa, qb)
+        await pilot.press("w", "w")  # ra, then rb
+        assert app.state.watching == "rb"
+        assert "watching" in str(app.query_one("#active-title").render())
+        await pilot.press("a")
+        qb2 = query("rb", state=5)
+        await feed(app, pilot, qb2)
+        await pilot.press("d")
+        labels = bus().of(FeedbackLabel)
+        assert [(m.robot, m.query_id, m.label) for m in labels] == [
+            ("rb", qb.query_id, 1),
+            ("rb", qb2.query_id, -1),
+        ]
+        await pilot.press("w")
+        assert app.state.watching is None
+
+
+@sync
+async def test_order_key_cycles_policy() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, request("r0", confidence=0.9), request("r1", confidence=0.1))
+        await pilot.press("o")
+        assert app.state.policy == "confidence"
+        assert [e.robot for e in app.state.queue()] == ["r1", "r0"]
+        await pilot.press("o", "o")
+        assert app.state.policy == "arrival"
+
+
+@sync
+async def test_help_screen_lists_every_key() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.press("question_mark")
+        assert isinstance(app.screen, HelpScreen)
+        keys = app.screen.query_one("#help-keys", DataTable)
+        assert keys.row_count >= 9
+        await pilot.press("escape")
+        assert not isinstance(app.screen, HelpScreen)
+        await pilot.press("f1")
+        assert isinstance(app.screen, HelpScreen)
+
+
+@sync
+async def test_distractor_answers_are_recorded() -> None:
+    app, bus = make_console(distractor_seed=3)
+    async with app.run_test(size=SIZE) as pilot:
+        expected = app.distractor.current.expected
+        await type_answer(pilot, expected)
+        await type_answer(pilot, app.distractor.current.expected + 1)
+        answers = bus().of(DistractorAnswer)
+        assert (answers[0].answer, answers[0].correct) == (expected, True)
+        assert answers[1].correct is False
+        assert app.distractor.stats.answered == len(answers)
+        assert "answered" in str(app.query_one("#score").render())
+
+
+@sync
+async def test_banner_on_lost_bus_keeps_queue() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, request("r0"))
+        assert not app.query_one("#banner").display
+        app.post_message(BusConnection(False))
+        await pilot.pause()
+        banner = app.query_one("#banner")
+        assert banner.display and "LOST" in str(banner.render())
+        app.post_message(BusConnection(True))
+        await pilot.pause()
+        assert not app.query_one("#banner").display
+        assert len(app.state.queue()) == 1
+
+
+@sync
+async def test_quit_goes_away_first() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, request("r0"))
+        await pilot.press("n", "ctrl+q")
+    assert bus().of(AttentionRelease)[0].reason == "away"
+    assert bus().of(TeacherStatus)[-1].present is False
+
+
+@sync
+async def test_robots_table_and_expired() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        r = request("r0", wait_s=0.1)
+        await feed(
+            app,
+            pilot,
+            episode("r0", 0, -9.0),
+            episode("r0", 1, -3.0),
+            RobotStatus(robot="r0", phase="running", episodes_done=2, episodes_total=20),
+            r,
+        )
+        await feed(
+            app,
+            pilot,
+            AttentionRelease(request_id=r.request_id, robot="r0", by="r0", reason="expired"),
+        )
+        await pilot.pause(0.3)
+        assert app.query_one("#expired", DataTable).row_count == 1
+        robots = app.query_one("#robots", DataTable)
+        assert robots.row_count == 1
+        row = robots.get_row_at(0)
+        assert row[0] == "r0" and row[2] == "2/20" and row[4] == "-3.0"
+
+
+@sync
+async def test_unknown_bus_messages_are_ignored() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        # a release and a query naming nothing known, a grant from another teacher
+        await feed(
+            app,
+            pilot,
+            AttentionRelease(request_id="nope", robot="r0", by="r0", reason="done"),
+            query("r0", request_id="nope"),
+            AttentionGrant(request_id="nope", robot="r0", teacher="bob"),
+            TeacherStatus(teacher="bob", present=True),
+        )
+        await pilot.press("a", "n", "s")
+        assert bus().of(FeedbackLabel) == [] and bus().of(AttentionGrant) == []
+
+
+@sync
+async def test_stop_event_closes_the_console() -> None:
+    import threading
+
+    stop = threading.Event()
+    made: list[FakePublisher] = []
+
+    def link(sink: Sink) -> FakePublisher:
+        made.append(FakePublisher(sink))
+        return made[0]
+
+    app = TeacherConsole(ConsoleSettings(study="t", teacher="ann"), link, stop=stop)
+    async with app.run_test(size=SIZE) as pilot:
+        stop.set()
+        await pilot.pause(0.6)
+    assert made[0].of(TeacherStatus)[-1].present is False
