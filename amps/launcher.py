@@ -54,7 +54,8 @@ STARTUP_TIMEOUT_S = 30.0
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
 MAX_RESTARTS = 3
-"""How often a learner killed by a signal is started again (it resumes from its checkpoint)."""
+"""How often a service killed by a signal is started again (a learner resumes from its
+checkpoint, the recorder appends to its store, the sim and the teacher start afresh)."""
 
 
 RECORDER_STOP_TIMEOUT_S = 15.0
@@ -284,6 +285,12 @@ class Launcher:
                 for child in procs.restart_killed(learners, MAX_RESTARTS):
                     bar.console.print(
                         f"[yellow]{child.name} was killed: restarted it from its checkpoint "
+                        f"({child.restarts} of {MAX_RESTARTS} restarts)[/]"
+                    )
+                services = set(procs.children) - learners
+                for child in procs.restart_killed(services, MAX_RESTARTS):
+                    bar.console.print(
+                        f"[yellow]{child.name} was killed: restarted it "
                         f"({child.restarts} of {MAX_RESTARTS} restarts)[/]"
                     )
                 procs.check(allowed_to_finish=learners)

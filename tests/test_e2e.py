@@ -198,3 +198,81 @@ def cmdline(pid: int) -> bytes:
         return (Path("/proc") / str(pid) / "cmdline").read_bytes()
     except OSError:
         return b""
+
+
+def pid_of(study_id: str, module: str) -> int | None:
+    for pid in processes_with(study_id):
+        if f"-m\0{module}\0".encode() in cmdline(pid):
+            return pid
+    return None
+
+
+def test_every_service_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
+    """kill -9 the sim, the oracle, the trainer and the recorder, one after another, mid-study:
+    the study completes, every robot's episodes are all there, every label counted once."""
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 400
+
+[teacher]
+policy = "cautious"
+
+[learner]
+label_timeout_s = 2.0
+attention_wait_s = 2.0
+
+[[robots]]
+condition = "policy_shaping"
+
+[[robots]]
+condition = "active_amps"
+""",
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    killed = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(runs.glob("*/*/checkpoints/*.npz")):
+            time.sleep(0.1)
+        for module in ("services.sim", "services.oracle", "services.trainer", "services.recorder"):
+            pid = pid_of(study_id, module)
+            if pid is None:
+                break
+            os.kill(pid, signal.SIGKILL)
+            killed.append(module)
+            restart_deadline = time.monotonic() + 30
+            while time.monotonic() < restart_deadline:
+                new = pid_of(study_id, module)
+                if new is not None and new != pid:
+                    break
+                time.sleep(0.1)
+            time.sleep(1.5)
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert len(killed) == 4, f"the study ended before every service was killed: {killed}"
+    assert proc.returncode == 0, out
+    assert out.count("was killed: restarted it") >= 4, out
+    [run_dir] = list((runs / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for robot in ("policy-shaping-0", "active-amps-0"):
+        episodes = [int(r["episode"]) for r in rows if r["robot"] == robot]
+        assert episodes == list(range(400)), robot
+    with (run_dir / "labels.csv").open() as f:
+        given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    assert counted == given

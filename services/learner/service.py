@@ -548,15 +548,35 @@ class Robot:
         query = query and self.teacher_present
         return self.take(episode, state, self.choose(state), query=query)
 
+    def recover_sim(self, why: Exception) -> None:
+        """The simulator went away (or restarted and forgot this robot): wait for it, and make
+        the robot's environment again. The episode it was in ends there."""
+        log.warning("robot %s: simulator lost (%s); waiting for it", self.name, why)
+        describe(self.bus, self.spec, wait_s=SIM_RECOVERY_WAIT_S)
+        log.info("robot %s: simulator back; the interrupted episode ends here", self.name)
+
     def run_episode(self, episode: int) -> None:
         started = time.monotonic()
         seed = self.spec.seed if episode == 0 else None
-        state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
         self.plan = None
         terminated = truncated = False
+        try:
+            state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
+        except (RequestTimeout, RemoteError) as exc:
+            if isinstance(exc, RemoteError) and exc.code not in SIM_LOST_CODES:
+                raise
+            self.recover_sim(exc)
+            state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
         fresh = True
         while not (terminated or truncated):
-            outcome = self.step(episode, state, fresh)
+            try:
+                outcome = self.step(episode, state, fresh)
+            except (RequestTimeout, RemoteError) as exc:
+                if isinstance(exc, RemoteError) and exc.code not in SIM_LOST_CODES:
+                    raise
+                self.recover_sim(exc)
+                truncated = True
+                break
             if outcome is None:
                 truncated = True
                 break
@@ -590,6 +610,10 @@ class Robot:
         self.save_checkpoint(episode + 1)
 
 
+SIM_LOST_CODES = frozenset({"unknown_robot", "not_started"})
+"""Error codes that mean the simulator restarted and no longer holds this robot's episode."""
+SIM_RECOVERY_WAIT_S = 120.0
+"""How long a robot waits for a lost simulator to come back before it gives up."""
 CLOCK_SKEW_S = 5.0
 """Margin on the teacher's clock when asking for the labels given since a checkpoint."""
 RANDOM_REQUEST_RATE = 0.1

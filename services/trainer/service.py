@@ -33,6 +33,8 @@ from schemas.messages import (
     FeatureTable,
     FeedbackLabel,
     FeedbackPredictions,
+    LabelsReply,
+    LabelsRequest,
     ModelReport,
     TeacherPolicy,
     TeacherPolicyRequest,
@@ -414,9 +416,26 @@ class Trainer:
             log.info(
                 "robot %s: %s policy of teacher %s fetched", entry.robot, policy.kind, self.teacher
             )
+            self._catch_up_labels(entry.robot)
             if entry.report_due:
                 with self._changed:
                     self._dirty.add(entry.robot)
+
+    def _catch_up_labels(self, robot: str) -> None:
+        """Learn from the labels the teacher gave before this trainer started (a restarted
+        trainer does not start from nothing); each label id is counted once (worker)."""
+        assert self.teacher is not None
+        key = self.bus.keys.labels_given(self.teacher, robot)
+        try:
+            reply = self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
+        except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
+            log.info("robot %s: no earlier labels from teacher %s (%s)", robot, self.teacher, exc)
+            return
+        label_key = self.bus.keys.label(self.teacher, robot)
+        for label in reply.labels:
+            self.on_label(label, label_key)
+        if reply.labels:
+            log.info("robot %s: %d earlier labels taken in", robot, len(reply.labels))
 
     @staticmethod
     def _check_policy(entry: RobotModel, policy: TeacherPolicy) -> str:
