@@ -28,7 +28,14 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
-        result = run_study_file(args.study, args.runs, verbose=args.verbose)
+        result = run_study_file(
+            args.study,
+            args.runs,
+            verbose=args.verbose,
+            host=args.host,
+            security=args.security,
+            insecure=args.insecure,
+        )
     except StudyFileError as exc:
         out.print(f"[red]error:[/] {exc}", highlight=False)
         return 2
@@ -129,6 +136,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--runs", type=Path, default=Path("runs"), help="where run folders go (default: runs/)"
     )
     p.add_argument("-v", "--verbose", action="store_true", help="services log debug messages")
+    p.add_argument("--host", metavar="NAME", help="run this host's share of a study across hosts")
+    p.add_argument(
+        "--security",
+        type=Path,
+        metavar="FOLDER",
+        help="this host's folder of `amps security init` (default: security/STUDY/hosts/HOST)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="across hosts without TLS, passwords or access control (loudly)",
+    )
     p.set_defaults(handler=_run)
 
     p = sub.add_parser("sweep", help="run a grid of studies in parallel, then tabulate them")

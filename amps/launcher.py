@@ -17,7 +17,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -44,6 +46,9 @@ from schemas.messages import (
     TeacherPolicyRequest,
 )
 from schemas.study import StudySpec, load_study
+
+if TYPE_CHECKING:
+    from amps.hosts import HostPlan
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
 from services.recorder.store import STORE_NAME
 
@@ -53,6 +58,8 @@ STARTUP_TIMEOUT_S = 30.0
 """How long the sim and the oracle get to come up."""
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
+ROUTER_START_S = 1.0
+"""Time the study's router gets to open its endpoints before the services connect."""
 MAX_RESTARTS = 3
 """How often a service killed by a signal is started again (a learner resumes from its
 checkpoint, the recorder appends to its store, the sim and the teacher start afresh)."""
@@ -114,6 +121,19 @@ def _wait_alive(bus: Bus, procs: ProcessGroup, needed: set[str], timeout: float)
         time.sleep(0.1)
 
 
+def _open_client(options: ZenohOptions, study: str, procs: ProcessGroup) -> Bus:
+    """The launcher's session through the study's router, retried while the router comes up."""
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while True:
+        procs.check()
+        try:
+            return Bus(options, study, "launcher", "launcher")
+        except zenoh.ZError as exc:
+            if time.monotonic() > deadline:
+                raise StudyFailed(f"cannot reach the study's router: {exc}") from None
+            time.sleep(0.5)
+
+
 class Launcher:
     """Runs one study: start, watch, stop, write."""
 
@@ -132,101 +152,144 @@ class Launcher:
         self.verbose = verbose
         self.collector = Collector()
 
-    def run(self) -> RunResult:
+    def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
+        """The command line of one service of the study, less its Zenoh flags."""
+        spec, study = self.spec, self.spec.study.id
+        if role == "recorder":
+            return _python(
+                "services.recorder", "--study", study, "--store", str(run_dir / STORE_NAME)
+            )
+        if role == "sim":
+            return _python("services.sim", "--study", study)
+        if role == "teacher":
+            assert spec.teacher is not None
+            teacher = spec.teacher.model_dump_json()
+            seed = str(spec.study.seed)
+            return _python("services.oracle", "--study", study, "--spec", teacher, "--seed", seed)
+        if role == "trainer":
+            trainer = spec.trainer
+            return _python(
+                "services.trainer",
+                "--study",
+                study,
+                "--name",
+                trainer.name,
+                "--classifier",
+                trainer.classifier,
+                "--options",
+                json.dumps(trainer.options),
+                "--threshold",
+                str(spec.learner.confidence_threshold),
+                *(["--teacher", spec.teacher.name] if spec.teacher else []),
+            )
+        if role == "robot":
+            robot = next(r for r in spec.robot_runs() if r.robot == name)
+            spec_dir = run_dir / "robots"
+            spec_dir.mkdir(exist_ok=True)
+            path = spec_dir / f"{name}.json"
+            path.write_text(robot.model_dump_json(indent=2), encoding="utf-8")
+            flags = ["--spec", str(path), "--checkpoints", str(run_dir / "checkpoints")]
+            return _python("services.learner", *flags, *(["-v"] if self.verbose else []))
+        raise ValueError(f"no service of role {role!r}")
+
+    def local_plan(self, endpoint: str) -> list[tuple[str, str, str, list[str]]]:
+        """Everything on this machine: (process name, role, name, Zenoh flags) per service."""
+        spec, flags = self.spec, ["--connect", endpoint]
+        plan = [("recorder", "recorder", "recorder", flags), ("sim", "sim", "sim", flags)]
+        if spec.teacher is not None and spec.teacher.kind == "oracle":
+            plan.append(("oracle", "teacher", spec.teacher.name, flags))
+        if spec.needs_trainer:
+            plan.append(("trainer", "trainer", spec.trainer.name, flags))
+        plan += [(f"learner-{r.robot}", "robot", r.robot, flags) for r in spec.robot_runs()]
+        return plan
+
+    def run(self, host: HostPlan | None = None) -> RunResult:
+        """Run the whole study here, or with `host`, this host's share of a study across hosts."""
         spec = self.spec
         run_dir = new_run_dir(self.runs_dir, spec.study.id)
         if self.study_file is not None:
             shutil.copy(self.study_file, run_dir / "study.toml")
         (run_dir / "study.json").write_text(spec.model_dump_json(indent=2), encoding="utf-8")
-        robots = spec.robot_runs()
-        endpoint = free_tcp_endpoint()
         procs = ProcessGroup(run_dir / "logs")
-        zenoh_flags = ["--connect", endpoint]
-        interrupted = False
-        bus = Bus(ZenohOptions(listen=[endpoint]), spec.study.id, "launcher", "launcher")
-        try:
-            keys = bus.keys
-            bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
-            bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
-            bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
-            procs.start(
-                "recorder",
-                _python(
-                    "services.recorder",
-                    "--study",
-                    spec.study.id,
-                    "--store",
-                    str(run_dir / STORE_NAME),
-                    *zenoh_flags,
-                ),
+        endpoint = free_tcp_endpoint()
+        if host is None:
+            plan = self.local_plan(endpoint)
+            bus: Bus | None = Bus(
+                ZenohOptions(listen=[endpoint]), spec.study.id, "launcher", "launcher"
             )
-            procs.start("sim", _python("services.sim", "--study", spec.study.id, *zenoh_flags))
-            needed = {"sim/sim", "recorder/recorder"}
-            if spec.teacher is not None and spec.teacher.kind == "oracle":
-                procs.start(
-                    "oracle",
-                    _python(
-                        "services.oracle",
-                        "--study",
-                        spec.study.id,
-                        "--spec",
-                        spec.teacher.model_dump_json(),
-                        "--seed",
-                        str(spec.study.seed),
-                        *zenoh_flags,
-                    ),
+            robots = spec.robot_runs()
+        else:
+            plan = [
+                (s.process_name, s.principal.role, s.principal.name, s.zenoh_flags)
+                for s in host.services
+            ]
+            bus = None
+            local = set(host.robots)
+            robots = [r for r in spec.robot_runs() if host.collects_results or r.robot in local]
+        interrupted = False
+        try:
+            if host is not None and host.router is not None and host.router.command:
+                procs.start("router", host.router.command)
+                time.sleep(ROUTER_START_S)
+            if host is not None and host.collects_results:
+                bus = _open_client(
+                    ZenohOptions(mode="client", config=host.launcher_config), spec.study.id, procs
                 )
-                needed.add(f"teacher/{spec.teacher.name}")
-            if spec.needs_trainer:
-                trainer = spec.trainer
-                procs.start(
-                    "trainer",
-                    _python(
-                        "services.trainer",
-                        "--study",
-                        spec.study.id,
-                        "--name",
-                        trainer.name,
-                        "--classifier",
-                        trainer.classifier,
-                        "--options",
-                        json.dumps(trainer.options),
-                        "--threshold",
-                        str(spec.learner.confidence_threshold),
-                        *(["--teacher", spec.teacher.name] if spec.teacher else []),
-                        *zenoh_flags,
-                    ),
-                )
-                needed.add(f"trainer/{trainer.name}")
-            _wait_alive(bus, procs, needed, STARTUP_TIMEOUT_S)
-            spec_dir = run_dir / "robots"
-            spec_dir.mkdir()
-            for robot in robots:
-                path = spec_dir / f"{robot.robot}.json"
-                path.write_text(robot.model_dump_json(indent=2), encoding="utf-8")
-                flags = ["--spec", str(path), "--checkpoints", str(run_dir / "checkpoints")]
-                flags += [*zenoh_flags, *(["-v"] if self.verbose else [])]
-                procs.start(f"learner-{robot.robot}", _python("services.learner", *flags))
-            names, total = [r.robot for r in robots], sum(r.episodes for r in robots)
-            if spec.teacher is not None and spec.teacher.kind == "human":
+            if bus is not None:
+                keys = bus.keys
+                bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
+                bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
+                bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+            needed = set()
+            for process, role, name, flags in plan:
+                if role == "robot":
+                    continue
+                procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
+                needed.add(f"{role}/{name}")
+            if bus is not None and host is None:
+                _wait_alive(bus, procs, needed, STARTUP_TIMEOUT_S)
+            for process, role, name, flags in plan:
+                if role == "robot":
+                    procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
+            names = [r.robot for r in robots]
+            total = sum(r.episodes for r in robots)
+            learners = {p for p, role, _, _ in plan if role == "robot"}
+            if spec.teacher is not None and spec.teacher.kind == "human" and host is None:
                 if not self._teach(procs, names, total, endpoint, run_dir):
                     raise KeyboardInterrupt
+            elif not learners:
+                self._serve_until_stopped(procs, total if bus is not None else None)
+                if bus is not None:
+                    self._fetch_policies(bus, names)
             else:
-                self._watch(procs, names, total)
-                self._fetch_policies(bus, names)
+                self._watch(procs, names, total, learners=learners)
+                if bus is not None:
+                    self._fetch_policies(bus, names)
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
         except ServiceDied as exc:
             _stop_recorder_last(procs)
-            bus.close()
+            if bus is not None:
+                bus.close()
             self._write(run_dir, partial=True)
             raise StudyFailed(str(exc)) from None
         finally:
             _stop_recorder_last(procs)
-        bus.close()
+        if bus is not None:
+            bus.close()
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
+
+    def _serve_until_stopped(self, procs: ProcessGroup, episodes: int | None) -> None:
+        """A host with services but no robots: keep them up until every robot of the study has
+        run its `episodes` (when this host collects the results), or Ctrl-C / SIGTERM."""
+        self.console.print("[bold]serving this host's share of the study; Ctrl-C to stop[/]")
+        while episodes is None or self.collector.episodes_done() < episodes:
+            for child in procs.restart_killed(set(procs.children), MAX_RESTARTS):
+                self.console.print(f"[yellow]{child.name} was killed: restarted it[/]")
+            procs.check()
+            time.sleep(0.2)
 
     def _teach(
         self, procs: ProcessGroup, robots: list[str], total: int, endpoint: str, run_dir: Path
@@ -270,8 +333,9 @@ class Launcher:
         total: int,
         console: Console | None = None,
         stop: threading.Event | None = None,
+        learners: set[str] | None = None,
     ) -> None:
-        learners = {f"learner-{r}" for r in robots}
+        learners = learners if learners is not None else {f"learner-{r}" for r in robots}
         columns = (
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -380,6 +444,40 @@ def print_table(console: Console, result: RunResult) -> None:
             console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
-def run_study_file(path: Path, runs_dir: Path, verbose: bool = False) -> RunResult:
-    spec = load_study(path)
-    return Launcher(spec, path, runs_dir, verbose=verbose).run()
+def run_study_file(
+    path: Path,
+    runs_dir: Path,
+    verbose: bool = False,
+    host: str | None = None,
+    security: Path | None = None,
+    insecure: bool = False,
+) -> RunResult:
+    """Run a study file: all of it on this machine, or with `host`, that host's share."""
+    if host is None:
+        return Launcher(load_study(path), path, runs_dir, verbose=verbose).run()
+    from amps.hosts import (
+        HostsError,
+        InsecureStudyError,
+        check_security,
+        default_security_dir,
+        load_study_with_hosts,
+        plan_host,
+        write_insecure_configs,
+    )
+
+    spec, hosts = load_study_with_hosts(path)
+    if hosts is None:
+        raise StudyFailed(f"{path}: --host needs a [hosts] table placing the study's services")
+    folder = security or default_security_dir(spec.study.id) / "hosts" / host
+    launcher = Launcher(spec, path, runs_dir, verbose=verbose)
+    try:
+        decision = check_security(spec, hosts, folder, insecure)
+        if decision.warning:
+            launcher.console.print(f"[bold red]{decision.warning}[/]", highlight=False)
+        if not decision.secure:
+            configs = runs_dir / spec.study.id / "zenoh-insecure"
+            folder = write_insecure_configs(spec, hosts, configs) / "hosts" / host
+        plan = plan_host(spec, hosts, host, folder, decision.secure)
+    except (InsecureStudyError, HostsError) as exc:
+        raise StudyFailed(str(exc)) from None
+    return launcher.run(plan)

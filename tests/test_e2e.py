@@ -276,3 +276,67 @@ condition = "active_amps"
         given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
     assert counted == given
+
+
+def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id: str) -> None:
+    """`amps security init`, then `amps run --host` on each host: TLS, passwords and access
+    control through the study's router; the router's host collects the results."""
+    from services.bus import free_tcp_endpoint
+
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 8
+[teacher]
+policy = "cautious"
+[[robots]]
+condition = "policy_shaping"
+count = 2
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {port}
+services = ["teacher", "sim", "recorder"]
+[hosts.robots]
+address = "127.0.0.1"
+robots = ["policy-shaping-*"]
+""",
+        encoding="utf-8",
+    )
+    sec = tmp_path / "security"
+    init = amps("security", "init", str(path), "--out", str(sec))
+    assert init.returncode == 0, init.stdout + init.stderr
+
+    def host(name: str) -> subprocess.Popen[str]:
+        runs, folder = str(tmp_path / f"runs-{name}"), str(sec / "hosts" / name)
+        argv = ["amps.cli", "run", str(path), "--host", name, "--runs", runs, "--security", folder]
+        return subprocess.Popen(
+            [sys.executable, "-m", *argv],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+
+    lab = host("lab")
+    robots = None
+    try:
+        time.sleep(3)
+        robots = host("robots")
+        robots_out, _ = robots.communicate(timeout=120)
+        lab_out, _ = lab.communicate(timeout=60)
+    finally:
+        for proc in (lab, robots):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert robots.returncode == 0, robots_out
+    assert lab.returncode == 0, lab_out
+    [run_dir] = list((tmp_path / "runs-lab" / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 16
+    assert sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows) > 0
