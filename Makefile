@@ -37,6 +37,7 @@ pytest: setup
 bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_bus
 	$(BIN)/python -m bench.bench_learner
+	$(BIN)/python -m bench.bench_active
 	$(BIN)/python -m bench.bench_feedback_model
 	$(BIN)/python -m bench.bench_trainer
 	MUJOCO_GL=egl $(BIN)/python -m bench.bench_blocks

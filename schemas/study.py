@@ -112,6 +112,9 @@ class LearnerParams(Strict):
     """How long the robot waits for a grant before it goes on learning and asks again later."""
     values_every: int = Field(default=25, ge=1)
     """Actions between two value snapshots sent to the trainer."""
+    pace_s: float = Field(default=0.0, ge=0.0)
+    """Seconds the robot waits after each action, so that a person can follow it (a human
+    teacher's study; the console's watch mode streams actions at this pace). 0: full speed."""
     amps_unjudged_bonus: float = Field(default=2.0, ge=1.0)
     """AMPS: while the teacher attends, actions it has not judged are this much more likely."""
 

@@ -483,6 +483,8 @@ class Robot:
                 self.stats.model_labels += 1
         self.apply_labels()
         self.stats.steps += 1
+        if self.params.pace_s > 0:
+            time.sleep(self.params.pace_s)
         if self.uses_model and self.clock % self.params.values_every == 0:
             self.publish_values()
         return outcome
