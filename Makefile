@@ -40,6 +40,8 @@ bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_active
 	$(BIN)/python -m bench.bench_feedback_model
 	$(BIN)/python -m bench.bench_trainer
+	$(BIN)/python -m bench.bench_recorder
+	$(BIN)/python -m bench.bench_console
 	MUJOCO_GL=egl $(BIN)/python -m bench.bench_blocks
 
 clean:  ## remove the virtualenv and caches (run folders stay)

@@ -64,6 +64,7 @@ class RunData:
     reports: list[dict[str, Any]]
     predictions: dict[str, dict[str, Any]]
     teacher_status: list[dict[str, Any]]
+    distractor: list[dict[str, Any]]
     start: float
     end: float
     settings: dict[str, Any] = field(default_factory=dict)
@@ -126,6 +127,9 @@ def load_run(path: Path, name: str) -> RunData:
             reports=store.rows("SELECT * FROM model_reports ORDER BY seq"),
             predictions=predictions,
             teacher_status=store.payloads("teacher.status"),
+            distractor=list(
+                {a["answer_id"]: a for a in store.payloads("teacher.distractor")}.values()
+            ),
             start=float(span["start"] or 0.0),
             end=float(span["end"] or 0.0),
             settings=study_settings(path.parent / "study.json"),
@@ -380,9 +384,12 @@ def teacher_time(run: RunData) -> list[dict[str, Any]]:
     teachers |= {s["teacher"] for s in run.teacher_status if s.get("teacher")}
     span = max(0.0, run.end - run.start)
     scores: dict[str, Any] = {}
-    for status in run.teacher_status:
-        if status.get("distractor_score") is not None:
-            scores[status["teacher"]] = status["distractor_score"]
+    for teacher in {a["teacher"] for a in run.distractor}:
+        answers = [a for a in run.distractor if a["teacher"] == teacher]
+        right = sum(1 for a in answers if a["correct"])
+        on_task = sum(float(a["time_on_task_s"]) for a in answers)
+        scores[teacher] = f"{right}/{len(answers)} right, {on_task:.0f} s on task"
+    teachers |= set(scores)
     rows = []
     for teacher in sorted(teachers):
         mine = [r for r in run.requests if r["teacher"] == teacher]
@@ -855,8 +862,9 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 "Attending: time between a grant and its release; waited for: a robot's "
                 "request pending while the teacher did not attend; free: the rest of the span "
                 "from the first to the last robot message. An oracle answers in no time, so "
-                "its effort is its labels and grants. The distractor score is shown when a "
-                "teacher's status carries one (a person at the console).",
+                "its effort is its labels and grants. The distractor score (problems answered "
+                "right of all answered, and the time spent on them) is shown when a person "
+                "taught at the console.",
             )
         )
     else:

@@ -38,6 +38,7 @@ ID_FIELDS: dict[str, str] = {
     "attention.request": "request_id",
     "attention.grant": "request_id",
     "attention.release": "request_id",
+    "teacher.distractor": "answer_id",
 }
 """Message types stored once per id, and the field that holds the id."""
 
