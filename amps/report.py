@@ -64,11 +64,12 @@ class RunData:
     reports: list[dict[str, Any]]
     predictions: dict[str, dict[str, Any]]
     teacher_status: list[dict[str, Any]]
-    distractor: list[dict[str, Any]]
     start: float
     end: float
     settings: dict[str, Any] = field(default_factory=dict)
     """The study's settings from ``study.json`` beside the store (flattened), to name groups."""
+    distractor: list[dict[str, Any]] = field(default_factory=list)
+    """The teacher's answers to the distractor task (a person at the console), once each."""
 
 
 def find_stores(path: Path) -> list[Path]:
