@@ -331,6 +331,8 @@ class FeedbackQuery(Message):
     """The action's name, for a human teacher."""
     request_id: str | None = None
     """The attention request this query belongs to, if any."""
+    condition: str = ""
+    """The robot's learning condition (an oracle's attention schedule may apply to some)."""
 
 
 FeedbackValue = Literal[1, -1]
@@ -405,6 +407,8 @@ class AttentionRequest(Message):
     """The robot's clock when it asked."""
     wait_s: float = Field(gt=0)
     """How long the robot will wait for a grant before it gives up and goes on learning."""
+    condition: str = ""
+    """The robot's learning condition (an oracle's attention schedule may apply to some)."""
 
 
 class AttentionGrant(Message):

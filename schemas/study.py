@@ -37,6 +37,9 @@ Condition = Literal[
 - random_requests: requests at random times at least t apart, without planning.
 """
 
+SCHEDULED: tuple[Condition, ...] = ("amps", "active_amps_no_requests")
+"""Conditions where the teacher decides when to attend (an oracle's schedule applies)."""
+
 CONDITIONS_WITH_TEACHER: frozenset[str] = frozenset(
     {"policy_shaping", "amps", "active_amps", "active_amps_no_requests", "random_requests"}
 )
@@ -144,10 +147,16 @@ class TeacherSpec(Strict):
     `away_actions`, and so on, starting present. None: always present."""
     away_actions: int = Field(default=0, ge=0)
     """Away stretch of the attention schedule."""
+    schedule_conditions: list[Condition] = Field(default_factory=lambda: list(SCHEDULED))
+    """The conditions whose robots the schedule applies to: those where the teacher decides
+    when to attend. A policy_shaping robot's teacher always attends, and an Active AMPS robot's
+    comes when summoned, unless their condition is listed here too."""
 
-    def attending(self, robot_clock: int) -> bool:
-        """Whether the teacher attends at this point of a robot's clock."""
+    def attending(self, robot_clock: int, condition: str = "") -> bool:
+        """Whether the teacher attends a robot of `condition` at this point of its clock."""
         if self.present_actions is None or self.away_actions == 0:
+            return True
+        if condition and condition not in self.schedule_conditions:
             return True
         return robot_clock % (self.present_actions + self.away_actions) < self.present_actions
 

@@ -134,10 +134,11 @@ def test_ctrl_c_stops_everything_and_keeps_partial_results(tmp_path: Path, study
         text=True,
     )
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(processes_with(study_id)) < 4:
+        deadline = time.monotonic() + 90
+        # Interrupt once the robots have finished an episode (they checkpoint after each).
+        while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
             time.sleep(0.2)
-        time.sleep(2.0)
+        time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:

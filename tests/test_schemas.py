@@ -204,7 +204,8 @@ def test_ids_are_unique() -> None:
 
 
 def test_another_major_version_is_a_clear_error() -> None:
-    data = encode(EnvStepRequest(robot="r0", action=1)).replace(b'"1.0"', b'"2.3"')
+    version = f'"{PROTOCOL_VERSION}"'.encode()
+    data = encode(EnvStepRequest(robot="r0", action=1)).replace(version, b'"2.3"')
     with pytest.raises(ProtocolVersionError, match=r"protocol 2\.3"):
         decode(data, EnvStepRequest)
     with pytest.raises(ProtocolVersionError):

@@ -280,7 +280,9 @@ class Robot:
         log.info("robot %s: %d labels given while it was down", self.name, len(fresh))
 
     # -- teaching ---------------------------------------------------------------------------
-    def ask(self, state: int, action: int, episode: int, step: int, request_id: str | None) -> None:
+    def ask(
+        self, state: int, action: int, episode: int, step: int, request_id: str | None
+    ) -> FeedbackLabel | None:
         """Send a feedback query about (state, action) and wait for its label (bounded)."""
         query = FeedbackQuery(
             robot=self.name,
@@ -291,6 +293,7 @@ class Robot:
             action=action,
             action_name=self.env.action_names[action],
             request_id=request_id,
+            condition=self.condition,
         )
         self.inbox.query_clock[query.query_id] = self.clock
         self.bus.publish(self.keys.query(self.name), query)
@@ -300,6 +303,7 @@ class Robot:
             log.debug("robot %s: no label for query %s", self.name, query.query_id)
         else:
             self.attending = label.attending
+        return label
 
     def apply_labels(self) -> None:
         self.inbox.drain()
@@ -401,6 +405,7 @@ class Robot:
             confidence=max(0.0, min(1.0, confidence)),
             total_steps=self.clock,
             wait_s=self.params.attention_wait_s,
+            condition=self.condition,
         )
         while not self._grants.empty():
             self._grants.get_nowait()
@@ -476,7 +481,7 @@ class Robot:
                 hazard=outcome.hazard,
             ),
         )
-        if self.uses_model and not query:
+        if self.uses_model and not query and request_id is None:
             label = self.belief.model_label(state, action, self.params.confidence_threshold)
             if label is not None:
                 self.agent.add_label(state, action, label, weight=self.params.model_label_weight)
@@ -496,8 +501,15 @@ class Robot:
             return None
         outcome = None
         for _ in range(self.params.n_states):
+            # The robot proposes its least confident action and asks about it first; an action
+            # the teacher disapproves of is not carried out: the robot acts by policy shaping
+            # instead, with the new label counted.
             action = self.belief.least_confident_action(state)
-            outcome = self.take(episode, state, action, query=True, request_id=request_id)
+            label = self.ask(state, action, episode, self.stats.steps, request_id)
+            self.apply_labels()
+            if label is not None and label.label == -1:
+                action = self.choose(state)
+            outcome = self.take(episode, state, action, query=False, request_id=request_id)
             state = outcome.state
             if outcome.terminated or outcome.truncated:
                 break

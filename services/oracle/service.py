@@ -122,7 +122,9 @@ class Oracle:
         self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
-        attending = query.request_id is not None or self.spec.attending(query.total_steps)
+        attending = query.request_id is not None or self.spec.attending(
+            query.total_steps, query.condition
+        )
         label = (
             self.teacher_for(query.robot).label(query.state, query.action) if attending else None
         )
@@ -149,7 +151,7 @@ class Oracle:
 
     def on_request(self, request: AttentionRequest) -> None:
         """Grant at once when free and attending at the robot's clock; queue when busy."""
-        if not self.spec.attending(request.total_steps):
+        if not self.spec.attending(request.total_steps, request.condition):
             self.bus.publish(
                 self.bus.keys.attention_release(request.robot),
                 AttentionRelease(
