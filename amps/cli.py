@@ -11,6 +11,7 @@ from pathlib import Path
 from rich.console import Console
 
 from schemas.study import StudyFileError, load_study
+from services.bus.service import stop_on_signals
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
 
@@ -26,6 +27,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import StudyFailed, print_table, run_study_file
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    stop_on_signals()  # SIGTERM stops a study like Ctrl-C: everything ended, partial results kept
     out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
         result = run_study_file(
@@ -61,6 +63,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     )
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    stop_on_signals()  # SIGTERM stops a study like Ctrl-C: everything ended, partial results kept
     out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
         sweep = load_sweep(args.sweep)
@@ -81,9 +84,12 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
 
 
 def _check(args: argparse.Namespace, _rest: list[str]) -> int:
-    out = Console()
+    from amps.launcher import check_environments
+
+    out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
         spec = load_study(args.study)
+        check_environments(spec, str(args.study))
     except StudyFileError as exc:
         out.print(f"[red]error:[/] {exc}", highlight=False)
         return 2

@@ -45,7 +45,7 @@ from schemas.messages import (
     TeacherPolicy,
     TeacherPolicyRequest,
 )
-from schemas.study import StudySpec, load_study
+from schemas.study import StudyFileError, StudySpec, load_study
 
 if TYPE_CHECKING:
     from amps.hosts import HostPlan
@@ -278,6 +278,7 @@ class Launcher:
             _stop_recorder_last(procs)
         if bus is not None:
             bus.close()
+        self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
 
@@ -444,6 +445,20 @@ def print_table(console: Console, result: RunResult) -> None:
             console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
+def check_environments(spec: StudySpec, source: str) -> None:
+    """Fail before anything starts when a robot's environment id is not one the sim can make."""
+    try:
+        from services.sim.envs.tasks import UnknownEnvironmentError, resolve_env_id
+    except ImportError:  # the sim extra is not installed here: the sim's host will say
+        return
+    ids = {run.env.id for run in spec.robot_runs()}
+    for env_id in sorted(ids):
+        try:
+            resolve_env_id(env_id)
+        except UnknownEnvironmentError as exc:
+            raise StudyFileError(f"{source}: env.id: {exc}") from None
+
+
 def run_study_file(
     path: Path,
     runs_dir: Path,
@@ -454,7 +469,9 @@ def run_study_file(
 ) -> RunResult:
     """Run a study file: all of it on this machine, or with `host`, that host's share."""
     if host is None:
-        return Launcher(load_study(path), path, runs_dir, verbose=verbose).run()
+        spec = load_study(path)
+        check_environments(spec, str(path))
+        return Launcher(spec, path, runs_dir, verbose=verbose).run()
     from amps.hosts import (
         HostsError,
         InsecureStudyError,

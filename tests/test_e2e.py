@@ -114,13 +114,56 @@ def test_bad_study_file_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_a_dying_service_is_named_with_its_log(tmp_path: Path, study_id: str) -> None:
-    path = study_file(tmp_path, study_id, 3, env="NoSuchEnv-v0")
+    path = study_file(tmp_path, study_id, 3)
+    text = path.read_text().replace(
+        'id = "amps/CautiousGrid-v0"', 'id = "amps/CautiousGrid-v0"\nkwargs = { wobble = 3 }'
+    )
+    path.write_text(text)
     result = amps("run", str(path), "--runs", str(tmp_path / "runs"))
     assert result.returncode == 1
     out = result.stdout
-    assert "study failed" in out and "learner-" in out and "NoSuchEnv-v0" in out
+    assert "study failed" in out and "learner-" in out and "wobble" in out
     assert "Traceback" not in out
     assert not processes_with(study_id)
+
+
+def test_an_unknown_environment_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    path = study_file(tmp_path, "badenv", 3, env="CliffWalkin-v9")
+    for argv in (["check", str(path)], ["run", str(path), "--runs", str(tmp_path / "runs")]):
+        result = amps(*argv)
+        assert result.returncode == 2
+        assert "env.id" in result.stdout and "CliffWalkin-v9" in result.stdout
+        assert "Traceback" not in result.stdout + result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sigterm_stops_a_study_like_ctrl_c(tmp_path: Path, study_id: str) -> None:
+    path = study_file(tmp_path, study_id, 100_000)
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, out
+    time.sleep(0.5)
+    assert not processes_with(study_id)
+    [run_dir] = list((runs / study_id).iterdir())
+    assert (run_dir / "episodes.csv").exists()
+    for log_file in (run_dir / "logs").glob("*.log"):
+        assert "Traceback" not in log_file.read_text(), log_file
 
 
 def test_ctrl_c_stops_everything_and_keeps_partial_results(tmp_path: Path, study_id: str) -> None:

@@ -19,6 +19,8 @@ def setup_logging(verbose: bool = False) -> None:
 
 
 def _interrupt(signum: int, _frame: FrameType | None) -> None:
+    # Once: a second SIGTERM while shutting down would interrupt the clean-up itself.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt(f"signal {signum}")
 
 

@@ -120,6 +120,12 @@ class StepOutcome:
     """The step was a hazardous event."""
 
 
+def resolve_env_id(env_id: str) -> str:
+    """The registered id an environment id stands for (aliases resolved); UnknownEnvironmentError
+    if there is none."""
+    return _resolve_env_id(env_id)
+
+
 def _resolve_env_id(env_id: str) -> str:
     for candidate in (env_id, *ID_ALIASES.get(env_id, ())):
         if candidate in gym.registry:
