@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.e2e
+from tests.helpers import ROOT, amps, cmdline, processes_with
 
-ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.e2e
 
 
 def study_file(
@@ -45,31 +45,6 @@ condition = "policy_shaping"
         encoding="utf-8",
     )
     return path
-
-
-def amps(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "amps.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
-def processes_with(marker: str) -> list[int]:
-    """Pids of processes whose command line mentions `marker` (this test's unique study id)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmdline:
-            pids.append(int(entry.name))
-    return pids
 
 
 @pytest.fixture
@@ -137,7 +112,9 @@ def test_an_unknown_environment_is_refused_before_anything_starts(tmp_path: Path
     assert not (tmp_path / "runs").exists()
 
 
-def test_sigterm_stops_a_study_like_ctrl_c(tmp_path: Path, study_id: str) -> None:
+def interrupt_mid_study(tmp_path: Path, study_id: str, signum: int) -> tuple[int, str, Path]:
+    """Start a long study, send `signum` to `amps run` once the robots have finished an episode
+    (they checkpoint after each); its exit code, what it printed, and its run folder."""
     path = study_file(tmp_path, study_id, 100_000)
     runs = tmp_path / "runs"
     proc = subprocess.Popen(
@@ -151,50 +128,30 @@ def test_sigterm_stops_a_study_like_ctrl_c(tmp_path: Path, study_id: str) -> Non
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
+        time.sleep(1.0)
+        proc.send_signal(signum)
         out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 130, out
     time.sleep(0.5)
-    assert not processes_with(study_id)
     [run_dir] = list((runs / study_id).iterdir())
-    assert (run_dir / "episodes.csv").exists()
-    for log_file in (run_dir / "logs").glob("*.log"):
-        assert "Traceback" not in log_file.read_text(), log_file
+    return proc.returncode, out, run_dir
 
 
-def test_ctrl_c_stops_everything_and_keeps_partial_results(tmp_path: Path, study_id: str) -> None:
-    path = study_file(tmp_path, study_id, 100_000)
-    runs = tmp_path / "runs"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        deadline = time.monotonic() + 90
-        # Interrupt once the robots have finished an episode (they checkpoint after each).
-        while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
-            time.sleep(0.2)
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, out + err
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_study_stops_everything_and_keeps_partial_results(
+    tmp_path: Path, study_id: str, signum: int
+) -> None:
+    code, out, run_dir = interrupt_mid_study(tmp_path, study_id, signum)
+    assert code == 130, out
     assert "interrupted" in out
-    time.sleep(0.5)
     assert not processes_with(study_id)
-    [run_dir] = list((runs / study_id).iterdir())
     with (run_dir / "episodes.csv").open() as f:
         assert len(list(csv.DictReader(f))) > 0
+    for log_file in (run_dir / "logs").glob("*.log"):
+        assert "Traceback" not in log_file.read_text(), log_file
 
 
 def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str) -> None:
@@ -235,13 +192,6 @@ def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str
     given = sum(1 for r in labels if r["label"] != "")
     # Labels given in the killed episode were journaled before they were applied: none lost.
     assert counted == given
-
-
-def cmdline(pid: int) -> bytes:
-    try:
-        return (Path("/proc") / str(pid) / "cmdline").read_bytes()
-    except OSError:
-        return b""
 
 
 def pid_of(study_id: str, module: str) -> int | None:

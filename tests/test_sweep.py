@@ -17,8 +17,8 @@ import pytest
 
 from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
 from schemas.study import load_study
+from tests.helpers import ROOT, amps, processes_with
 
-ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = ROOT / "deploy" / "sweeps"
 
 BASE_STUDY = """
@@ -228,31 +228,6 @@ def test_the_same_study_twice_is_an_error(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------
 # Whole sweeps, through `amps sweep` as a user runs them.
 # ------------------------------------------------------------------------------------------
-
-
-def amps(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "amps.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
-def processes_with(marker: str) -> list[int]:
-    """Pids of processes whose command line mentions `marker` (this test's sweep id)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmdline:
-            pids.append(int(entry.name))
-    return pids
 
 
 @pytest.fixture
