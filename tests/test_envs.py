@@ -279,3 +279,29 @@ def test_reachable_and_terminal_states() -> None:
     assert len(cliff.reachable_states()) == 48 - 10
     np.testing.assert_array_equal(cliff.terminal_states(), [47])
     assert cliff.states() == list(range(48))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"),
+    [
+        ("CliffWalking-v1", {}),
+        ("CliffWalking-v1", {"is_slippery": True}),
+        ("FrozenLake-v1", {}),
+        ("amps/CautiousGrid-v0", {"slip": 0.2}),
+    ],
+)
+def test_the_table_step_is_the_environments_own(env_id: str, kwargs: dict[str, object]) -> None:
+    """The sim's fast step draws from the env's table exactly as the env's own step does."""
+    fast = make_task(env_id, seed=3, **kwargs)
+    slow = make_task(env_id, seed=3, **kwargs)
+    slow._by_table = False
+    assert fast._by_table
+    assert fast.reset(seed=3) == slow.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        action = int(rng.integers(fast.n_actions))
+        a, b = fast.step(action), slow.step(action)
+        assert a == b
+        assert fast.render_text() == slow.render_text()
+        if a.terminated or a.truncated:
+            assert fast.reset() == slow.reset()

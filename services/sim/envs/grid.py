@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.toy_text.utils import categorical_sample
 
 UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
 ACTION_NAMES: tuple[str, ...] = ("up", "right", "down", "left")
@@ -149,8 +150,7 @@ class CautiousGridEnv(gym.Env[int, int]):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {self.nA}), got {action!r}")
         transitions = self.P[self.s][int(action)]
-        probs = np.array([t[0] for t in transitions])
-        index = int(self.np_random.choice(len(transitions), p=probs / probs.sum()))
+        index = categorical_sample([t[0] for t in transitions], self.np_random)
         prob, next_state, reward, terminated = transitions[index]
         hazard = self.is_hazard(self.s, next_state)
         self.s, self.lastaction = next_state, int(action)

@@ -120,6 +120,10 @@ class StepOutcome:
     """The step was a hazardous event."""
 
 
+TABLE_STEPPED: frozenset[str] = frozenset({"cliff", "frozenlake", "grid"})
+"""Kinds whose step is exactly a draw from their P table (see DiscreteTask._table_step)."""
+
+
 def resolve_env_id(env_id: str) -> str:
     """The registered id an environment id stands for (aliases resolved); UnknownEnvironmentError
     if there is none."""
@@ -279,6 +283,10 @@ class DiscreteTask:
         self._features.setflags(write=False)
         self.feature_dim = self._features.shape[1]
         self._hazard = self._hazard_rule()
+        self._steps = 0
+        self._by_table = (
+            self.kind in TABLE_STEPPED and getattr(env.unwrapped, "render_mode", None) != "human"
+        )
         if seed is not None:
             env.action_space.seed(seed)
 
@@ -316,6 +324,7 @@ class DiscreteTask:
             self._pending_seed = None
         observation, _ = self.env.reset(seed=seed)
         self.state = int(observation)
+        self._steps = 0
         if self._first_state is None:
             self._first_state = self.state
         self._active = True
@@ -335,12 +344,37 @@ class DiscreteTask:
                 "call reset() before step(), and again after an episode ends"
             )
         previous = self.state
-        observation, reward, terminated, truncated, info = self.env.step(int(action))
-        next_state, reward = int(observation), float(reward)
-        hazard = bool(info.get("hazard", self._hazard(previous, next_state, reward)))
+        if self._by_table:
+            next_state, reward, terminated = self._table_step(int(action))
+            self._steps += 1
+            limit = self.max_episode_steps
+            truncated = limit is not None and self._steps >= limit
+            hazard = self._hazard(previous, next_state, reward)
+        else:
+            observation, raw_reward, terminated, truncated, info = self.env.step(int(action))
+            next_state, reward = int(observation), float(raw_reward)
+            hazard = bool(info.get("hazard", self._hazard(previous, next_state, reward)))
         self.state = next_state
         self._active = not (terminated or truncated)
         return StepOutcome(next_state, reward, bool(terminated), bool(truncated), hazard)
+
+    def _table_step(self, action: int) -> tuple[int, float, bool]:
+        """The toy-text step, from the environment's own exact table: the same transitions and
+        the same draws from its random generator as its `step` (Gymnasium's categorical sample),
+        without the wrappers' and numpy's per-call cost. The environment's state is kept in
+        step, so it renders and resets as usual; the step limit is counted here."""
+        unwrapped: Any = self.env.unwrapped
+        transitions = unwrapped.P[unwrapped.s][action]
+        draw = float(unwrapped.np_random.random())
+        chosen, cumulative = transitions[-1], 0.0
+        for transition in transitions:
+            cumulative += transition[0]
+            if cumulative > draw:
+                chosen = transition
+                break
+        _, next_state, reward, terminated = chosen
+        unwrapped.s, unwrapped.lastaction = int(next_state), action
+        return int(next_state), float(reward), bool(terminated)
 
     def render_text(self, state: int | None = None) -> str:
         """The environment's text rendering of the current state, or of another given state."""
