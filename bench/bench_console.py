@@ -25,7 +25,7 @@ from services.teacher_console.bridge import Bridge, Publisher, Sink
 from services.teacher_console.settings import ConsoleSettings
 
 STUDY = "bench"
-TEACHER = "ann"
+TEACHER = "tutor"
 
 
 def percentile(values: list[float], q: float) -> float:

@@ -57,7 +57,7 @@ def make_console(**settings: object) -> tuple[TeacherConsole, Callable[[], FakeP
         made.append(FakePublisher(sink))
         return made[0]
 
-    conf = ConsoleSettings(study="t", teacher="ann", **settings)  # type: ignore[arg-type]
+    conf = ConsoleSettings(study="t", teacher="tutor", **settings)  # type: ignore[arg-type]
     return TeacherConsole(conf, link), lambda: made[0]
 
 
@@ -132,7 +132,7 @@ async def test_request_granted_labelled_and_released() -> None:
         assert bus().of(TeacherStatus)[-1].queue_length == 1
         await pilot.press("n")
         (grant,) = bus().of(AttentionGrant)
-        assert grant.request_id == r.request_id and grant.teacher == "ann"
+        assert grant.request_id == r.request_id and grant.teacher == "tutor"
         q1 = query("r0", r.request_id)
         await feed(app, pilot, q1)
         assert "state 1 of 2" in str(app.query_one("#active-title").render())
@@ -163,7 +163,7 @@ async def test_skip_active_request() -> None:
         await feed(app, pilot, r)
         await pilot.press("n", "s")
         (release,) = bus().of(AttentionRelease)
-        assert release.reason == "skipped" and release.by == "ann"
+        assert release.reason == "skipped" and release.by == "tutor"
         assert app.state.requests[r.request_id].status == "skipped"
 
 
@@ -332,8 +332,8 @@ async def test_unknown_bus_messages_are_ignored() -> None:
             pilot,
             AttentionRelease(request_id="nope", robot="r0", by="r0", reason="done"),
             query("r0", request_id="nope"),
-            AttentionGrant(request_id="nope", robot="r0", teacher="bob"),
-            TeacherStatus(teacher="bob", present=True),
+            AttentionGrant(request_id="nope", robot="r0", teacher="mentor"),
+            TeacherStatus(teacher="mentor", present=True),
         )
         await pilot.press("a", "n", "s")
         assert bus().of(FeedbackLabel) == [] and bus().of(AttentionGrant) == []
@@ -350,7 +350,7 @@ async def test_stop_event_closes_the_console() -> None:
         made.append(FakePublisher(sink))
         return made[0]
 
-    app = TeacherConsole(ConsoleSettings(study="t", teacher="ann"), link, stop=stop)
+    app = TeacherConsole(ConsoleSettings(study="t", teacher="tutor"), link, stop=stop)
     async with app.run_test(size=SIZE) as pilot:
         stop.set()
         await pilot.pause(0.6)

@@ -37,7 +37,7 @@ def query(robot: str, request_id: str | None = None, state: int = 3) -> Feedback
 
 def test_queue_orders() -> None:
     clock = Clock()
-    s = ConsoleState("ann", clock=clock)
+    s = ConsoleState("tutor", clock=clock)
     a = request("a", confidence=0.6)
     clock.now += 1
     b = request("b", confidence=0.1)
@@ -55,7 +55,7 @@ def test_queue_orders() -> None:
 
 
 def test_request_served_to_the_end() -> None:
-    s = ConsoleState("ann")
+    s = ConsoleState("tutor")
     r = request("a", n=2)
     s.on_request(r)
     (grant,) = s.take_next()
@@ -66,7 +66,7 @@ def test_request_served_to_the_end() -> None:
     assert s.on_query(q1)
     label = s.label(1, q1.query_id)
     assert isinstance(label, FeedbackLabel) and label.query_id == q1.query_id
-    assert label.label == 1 and label.teacher == "ann"
+    assert label.label == 1 and label.teacher == "tutor"
     assert s.label(1, q1.query_id) is None  # pressed twice: one label
     q2 = query("a", r.request_id, state=4)
     s.on_query(q2)
@@ -79,7 +79,7 @@ def test_request_served_to_the_end() -> None:
 
 def test_expiry_by_release_and_by_clock() -> None:
     clock = Clock()
-    s = ConsoleState("ann", clock=clock, grace_s=1.0)
+    s = ConsoleState("tutor", clock=clock, grace_s=1.0)
     r1, r2 = request("a", wait_s=5), request("b", wait_s=5)
     s.on_request(r1)
     s.on_request(r2)
@@ -94,13 +94,13 @@ def test_expiry_by_release_and_by_clock() -> None:
 
 
 def test_away_serves_nobody_and_gives_no_label() -> None:
-    s = ConsoleState("ann", auto_next=True)
+    s = ConsoleState("tutor", auto_next=True)
     r = request("a")
     out = s.on_request(r)
     assert isinstance(out[0], AttentionGrant)  # auto_next
     (release,) = s.set_present(False)
     assert isinstance(release, AttentionRelease) and release.reason == "away"
-    assert release.by == "ann"
+    assert release.by == "tutor"
     s.on_request(request("b"))
     assert s.take_next() == []
     q = query("c")
@@ -110,7 +110,7 @@ def test_away_serves_nobody_and_gives_no_label() -> None:
 
 
 def test_skip_paths() -> None:
-    s = ConsoleState("ann")
+    s = ConsoleState("tutor")
     r = request("a")
     s.on_request(r)
     (release,) = s.skip(None)  # nothing served: the head of the queue
@@ -124,7 +124,7 @@ def test_skip_paths() -> None:
 
 
 def test_watch_and_stray_queries() -> None:
-    s = ConsoleState("ann")
+    s = ConsoleState("tutor")
     s.on_query(query("a"))
     qb = query("b")
     s.on_query(qb)
@@ -138,12 +138,12 @@ def test_watch_and_stray_queries() -> None:
     # a request taken by another teacher leaves the queue
     r = request("c")
     s.on_request(r)
-    s.on_grant(AttentionGrant(request_id=r.request_id, robot="c", teacher="bob"))
+    s.on_grant(AttentionGrant(request_id=r.request_id, robot="c", teacher="mentor"))
     assert s.queue() == []
 
 
 def test_robots_at_a_glance() -> None:
-    s = ConsoleState("ann")
+    s = ConsoleState("tutor")
     for episode, ret in enumerate([-5.0, -1.0, 3.0]):
         s.on_episode(
             EpisodeSummary(
@@ -170,7 +170,7 @@ def test_robots_at_a_glance() -> None:
 
 def test_distractor_records_time_on_task() -> None:
     clock = Clock()
-    d = Distractor("ann", seed=1, clock=clock, wall=clock)
+    d = Distractor("tutor", seed=1, clock=clock, wall=clock)
     problem = d.current
     clock.now += 10.0
     record = d.answer(problem.expected, teaching_s=4.0)
@@ -179,5 +179,5 @@ def test_distractor_records_time_on_task() -> None:
     wrong = d.answer(d.current.expected + 1, teaching_s=4.0)
     assert not wrong.correct
     assert d.stats.answered == 2 and d.stats.correct == 1
-    again = Distractor("bob", seed=1, clock=clock, wall=clock)
+    again = Distractor("mentor", seed=1, clock=clock, wall=clock)
     assert again.current.text == problem.text  # same seed, same problems

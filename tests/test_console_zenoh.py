@@ -40,7 +40,7 @@ from tests.conftest import BusFactory
 
 pytestmark = pytest.mark.zenoh
 
-TEACHER = "ann"
+TEACHER = "tutor"
 SIZE = (120, 40)
 
 
@@ -314,7 +314,7 @@ def test_console_survives_garbage(make_bus: BusFactory) -> None:
         k.query("r0"),
         k.episode("r0"),
         k.robot_status("r0"),
-        k.grant("bob", "r0"),
+        k.grant("mentor", "r0"),
     ]
     junk = [
         b"",
