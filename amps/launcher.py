@@ -58,6 +58,9 @@ STARTUP_TIMEOUT_S = 30.0
 """How long the sim and the oracle get to come up."""
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
+LEASE_MS = 1000
+"""The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
+liveliness token withdrawn, within about a second."""
 ROUTER_START_S = 1.0
 """Time the study's router gets to open its endpoints before the services connect."""
 MAX_RESTARTS = 3
@@ -194,7 +197,7 @@ class Launcher:
 
     def local_plan(self, endpoint: str) -> list[tuple[str, str, str, list[str]]]:
         """Everything on this machine: (process name, role, name, Zenoh flags) per service."""
-        spec, flags = self.spec, ["--connect", endpoint]
+        spec, flags = self.spec, ["--connect", endpoint, "--lease-ms", str(LEASE_MS)]
         plan = [("recorder", "recorder", "recorder", flags), ("sim", "sim", "sim", flags)]
         if spec.teacher is not None and spec.teacher.kind == "oracle":
             plan.append(("oracle", "teacher", spec.teacher.name, flags))
@@ -215,7 +218,10 @@ class Launcher:
         if host is None:
             plan = self.local_plan(endpoint)
             bus: Bus | None = Bus(
-                ZenohOptions(listen=[endpoint]), spec.study.id, "launcher", "launcher"
+                ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
+                spec.study.id,
+                "launcher",
+                "launcher",
             )
             robots = spec.robot_runs()
         else:

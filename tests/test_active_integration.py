@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 
@@ -111,3 +112,38 @@ def test_active_amps_asks_is_granted_and_survives_the_trainer_going_down(
     counted = sum(e.labels_positive + e.labels_negative for e in episodes)  # type: ignore[attr-defined]
     assert counted == len(asked)
     assert sum(e.attention_requests for e in episodes) == len(requests)  # type: ignore[attr-defined]
+
+
+def test_a_teacher_away_for_good_deadlocks_no_robot(
+    make_bus: BusFactory, sim_service: object
+) -> None:
+    """No teacher answers at all (away for the whole run): every robot still runs to its end,
+    giving up on each request and query after its bounded wait."""
+    observer = make_bus("launcher", "observer")
+    episodes: list[EpisodeSummary] = []
+    releases: list[AttentionRelease] = []
+    observer.subscribe(observer.keys.episode("*"), EpisodeSummary, lambda m, _: episodes.append(m))
+    observer.subscribe(
+        observer.keys.attention_release("*"), AttentionRelease, lambda m, _: releases.append(m)
+    )
+    params = LearnerParams(label_timeout_s=0.02, attention_wait_s=0.05, t_schedule="constant")
+    runs = [
+        active_robot(5).model_copy(update={"learner": params}),
+        active_robot(5).model_copy(
+            update={"robot": "ps-0", "condition": "policy_shaping", "learner": params}
+        ),
+    ]
+    threads = [
+        threading.Thread(target=run_learner, args=(make_bus("learner", r.robot), r)) for r in runs
+    ]
+    started = time.monotonic()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not any(t.is_alive() for t in threads), "a robot waited for ever"
+    wait_for(lambda: len(episodes) == 10)
+    assert len(episodes) == 10
+    assert releases and all(r.reason == "expired" for r in releases)
+    assert all(e.labels_positive + e.labels_negative == 0 for e in episodes)
+    assert time.monotonic() - started < 120

@@ -45,6 +45,7 @@ class ZenohOptions:
             connect=list(args.connect or []),
             listen=list(args.listen or []),
             config=args.config,
+            lease_ms=getattr(args, "lease_ms", None),
         )
 
 
@@ -71,6 +72,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         metavar="ENDPOINT",
         help=f"endpoint to listen on, repeatable (default: {LOOPBACK_LISTEN} for peers)",
+    )
+    group.add_argument(
+        "--lease-ms",
+        type=int,
+        metavar="MS",
+        help="Zenoh link lease: peers notice a frozen process (and its liveliness token goes) "
+        "after about this long (Zenoh's default is 10000)",
     )
     group.add_argument(
         "-c",
