@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,3 +40,22 @@ def processes_with(marker: str) -> list[int]:
         if marker.encode() in cmdline(int(entry.name)):
             pids.append(int(entry.name))
     return pids
+
+
+@contextlib.contextmanager
+def running_amps(*args: str) -> Iterator[subprocess.Popen[str]]:
+    """`amps ARGS` started in the background (stdout and stderr together, as text); killed, by
+    its pid, if it is still running when the block ends — also when the test fails."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

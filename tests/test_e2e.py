@@ -7,7 +7,6 @@ import csv
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import ROOT, amps, cmdline, processes_with
+from tests.helpers import amps, cmdline, processes_with, running_amps
 
 pytestmark = pytest.mark.e2e
 
@@ -117,24 +116,13 @@ def interrupt_mid_study(tmp_path: Path, study_id: str, signum: int) -> tuple[int
     (they checkpoint after each); its exit code, what it printed, and its run folder."""
     path = study_file(tmp_path, study_id, 100_000)
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
             time.sleep(0.2)
         time.sleep(1.0)
         proc.send_signal(signum)
         out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     time.sleep(0.5)
     [run_dir] = list((runs / study_id).iterdir())
     return proc.returncode, out, run_dir
@@ -157,14 +145,7 @@ def test_an_interrupted_study_stops_everything_and_keeps_partial_results(
 def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str) -> None:
     path = study_file(tmp_path, study_id, 300)
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
         deadline = time.monotonic() + 60
         victim = None
         while victim is None and time.monotonic() < deadline:
@@ -175,13 +156,9 @@ def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str
             time.sleep(0.1)
         assert victim is not None, "the learner never checkpointed"
         os.kill(victim, signal.SIGKILL)
-        out, err = proc.communicate(timeout=180)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, out + err
-    assert "restarted it from its checkpoint" in out + err
+        out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, out
+    assert "restarted it from its checkpoint" in out
     [run_dir] = list((runs / study_id).iterdir())
     with (run_dir / "episodes.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
@@ -227,15 +204,8 @@ condition = "active_amps"
         encoding="utf-8",
     )
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
     killed = []
-    try:
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list(runs.glob("*/*/checkpoints/*.npz")):
             time.sleep(0.1)
@@ -253,10 +223,6 @@ condition = "active_amps"
                 time.sleep(0.1)
             time.sleep(1.5)
         out, _ = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert len(killed) == 4, f"the study ended before every service was killed: {killed}"
     assert proc.returncode == 0, out
     assert out.count("was killed: restarted it") >= 4, out
@@ -304,29 +270,15 @@ robots = ["policy-shaping-*"]
     init = amps("security", "init", str(path), "--out", str(sec))
     assert init.returncode == 0, init.stdout + init.stderr
 
-    def host(name: str) -> subprocess.Popen[str]:
+    def host(name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
         runs, folder = str(tmp_path / f"runs-{name}"), str(sec / "hosts" / name)
-        argv = ["amps.cli", "run", str(path), "--host", name, "--runs", runs, "--security", folder]
-        return subprocess.Popen(
-            [sys.executable, "-m", *argv],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+        return running_amps("run", str(path), "--host", name, "--runs", runs, "--security", folder)
 
-    lab = host("lab")
-    robots = None
-    try:
+    with host("lab") as lab:
         time.sleep(3)
-        robots = host("robots")
-        robots_out, _ = robots.communicate(timeout=120)
+        with host("robots") as robots:
+            robots_out, _ = robots.communicate(timeout=120)
         lab_out, _ = lab.communicate(timeout=60)
-    finally:
-        for proc in (lab, robots):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
     assert robots.returncode == 0, robots_out
     assert lab.returncode == 0, lab_out
     [run_dir] = list((tmp_path / "runs-lab" / study_id).iterdir())

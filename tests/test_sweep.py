@@ -6,8 +6,6 @@ import contextlib
 import csv
 import os
 import signal
-import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -17,7 +15,7 @@ import pytest
 
 from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
 from schemas.study import load_study
-from tests.helpers import ROOT, amps, processes_with
+from tests.helpers import ROOT, amps, processes_with, running_amps
 
 SWEEPS = ROOT / "deploy" / "sweeps"
 
@@ -349,25 +347,14 @@ condition = "policy_shaping"
         episodes=100_000,
     )
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "sweep", str(path), "--out", str(out)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
+    with running_amps("sweep", str(path), "--out", str(out)) as proc:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and len(list(out.glob("points/*/runs/*/*/robots"))) < 2:
             time.sleep(0.2)
         time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, stdout + stderr
+        stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stdout
     assert "interrupted" in stdout
     time.sleep(0.5)
     assert not processes_with(sweep_id)
