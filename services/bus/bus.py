@@ -235,6 +235,8 @@ def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
     for reply in replies:
         if reply.ok is None:
             detail = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else ""
+            if detail == "Timeout":  # Zenoh's own word: a queryable that did not answer in time
+                raise RequestTimeout(f"no answer in time on {key}: is its service running?")
             raise RemoteError(ErrorReply(code="internal", message=detail), key)
         message = decode_any(reply.ok.payload.to_bytes())
         if isinstance(message, ErrorReply):
