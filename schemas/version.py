@@ -12,4 +12,4 @@ def major(version: str) -> str:
 
 def compatible(version: str) -> bool:
     """Whether a peer speaking `version` can be understood by this one."""
-    return major(version) == major(PROTOCOL_VERSION)
+    return version == PROTOCOL_VERSION or major(version) == major(PROTOCOL_VERSION)

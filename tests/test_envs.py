@@ -287,6 +287,8 @@ def test_reachable_and_terminal_states() -> None:
         ("CliffWalking-v1", {}),
         ("CliffWalking-v1", {"is_slippery": True}),
         ("FrozenLake-v1", {}),
+        ("FrozenLake-v1", {"is_slippery": False}),
+        ("amps/CautiousGrid-v0", {}),
         ("amps/CautiousGrid-v0", {"slip": 0.2}),
     ],
 )

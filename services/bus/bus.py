@@ -15,9 +15,11 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import zenoh
+from pydantic import ValidationError
 
 from schemas import DecodeError, Keys, Message, ProtocolVersionError, decode, decode_any, encode
 from schemas.messages import ErrorReply, RejectedPayload
+from schemas.version import compatible
 from services.bus.config import ZenohOptions, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -173,7 +175,8 @@ class Bus:
         """
 
         def on_query(query: zenoh.Query) -> None:
-            where = str(query.key_expr)
+            key_expr = query.key_expr
+            where = str(key_expr)
             data = query.payload.to_bytes() if query.payload is not None else b""
             reply: Message
             try:
@@ -191,7 +194,7 @@ class Bus:
                     log.exception("handler for %s failed on %s", cls.__name__, where)
                     reply = ErrorReply(code="internal", message=f"{type(exc).__name__}: {exc}")
             try:
-                query.reply(query.key_expr, encode(reply))
+                query.reply(key_expr, encode(reply))
             except zenoh.ZError:
                 log.warning("could not reply on %s", where, exc_info=True)
 
@@ -238,7 +241,15 @@ def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
             if detail == "Timeout":  # Zenoh's own word: a queryable that did not answer in time
                 raise RequestTimeout(f"no answer in time on {key}: is its service running?")
             raise RemoteError(ErrorReply(code="internal", message=detail), key)
-        message = decode_any(reply.ok.payload.to_bytes())
+        data = reply.ok.payload.to_bytes()
+        try:  # the expected reply first: one model to validate, not the union of all
+            expected = reply_cls.model_validate_json(data)
+        except ValidationError:
+            pass
+        else:
+            if compatible(expected.protocol) and not isinstance(expected, ErrorReply):
+                return expected
+        message = decode_any(data)
         if isinstance(message, ErrorReply):
             raise RemoteError(message, key)
         if not isinstance(message, reply_cls):

@@ -11,7 +11,7 @@ import importlib.util
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -106,8 +106,7 @@ class TransitionModel:
     """int64: support of the initial state distribution."""
 
 
-@dataclass(frozen=True)
-class StepOutcome:
+class StepOutcome(NamedTuple):
     """What one step did."""
 
     next_state: int
@@ -119,6 +118,8 @@ class StepOutcome:
     hazard: bool
     """The step was a hazardous event."""
 
+
+_INTEGER_TYPES = (int, np.integer)
 
 TABLE_STEPPED: frozenset[str] = frozenset({"cliff", "frozenlake", "grid"})
 """Kinds whose step is exactly a draw from their P table (see DiscreteTask._table_step)."""
@@ -252,6 +253,24 @@ def _generic_features(n_states: int) -> tuple[np.ndarray, list[str]]:
     return np.column_stack(columns), names
 
 
+def _certain(unwrapped: Any) -> bool:
+    """Every transition of the table certain and one start state: no random draw changes what
+    happens, so the table step may skip the draws (the trajectories stay the env's own)."""
+    start = getattr(unwrapped, "initial_state_distrib", None)
+    if start is not None and np.count_nonzero(start) != 1:
+        return False
+    return all(
+        len(outcomes) == 1 for by_action in unwrapped.P.values() for outcomes in by_action.values()
+    )
+
+
+def _outcome(transition: Any, unwrapped: Any, action: int) -> tuple[int, float, bool]:
+    """Carry out one (probability, next state, reward, terminated) entry of a P table."""
+    _, next_state, reward, terminated = transition
+    unwrapped.s, unwrapped.lastaction = int(next_state), action
+    return int(next_state), float(reward), bool(terminated)
+
+
 class DiscreteTask:
     """A Gymnasium environment with Discrete spaces, seen through integer states and actions."""
 
@@ -287,6 +306,10 @@ class DiscreteTask:
         self._by_table = (
             self.kind in TABLE_STEPPED and getattr(env.unwrapped, "render_mode", None) != "human"
         )
+        self._unwrapped: Any = env.unwrapped
+        self._transitions: Any = getattr(self._unwrapped, "P", None)
+        self._rng: np.random.Generator | None = None
+        self._certain = self._by_table and _certain(self._unwrapped)
         if seed is not None:
             env.action_space.seed(seed)
 
@@ -306,12 +329,17 @@ class DiscreteTask:
         unwrapped: Any = self.env.unwrapped
         if self.kind == "cliff":
             return lambda s, ns, r: r == CLIFF_REWARD
-        if self.kind in ("grid", "blocks"):
+        if self.kind == "grid":
+            pits = {int(s) for s in np.flatnonzero(unwrapped.pit_mask)}
+            ends = {s for s in range(self.n_states) if unwrapped.is_terminal(s)}
+            return lambda s, ns, r: ns in pits and s not in ends
+        if self.kind == "blocks":
             return lambda s, ns, r: bool(unwrapped.is_hazard(s, ns))
         if self.kind == "frozenlake":
             desc = np.asarray(unwrapped.desc).ravel()
-            holes, ends = desc == b"H", np.isin(desc, [b"H", b"G"])
-            return lambda s, ns, r: bool(holes[ns] and not ends[s])
+            holes = {int(s) for s in np.flatnonzero(desc == b"H")}
+            ends = {int(s) for s in np.flatnonzero(np.isin(desc, [b"H", b"G"]))}
+            return lambda s, ns, r: ns in holes and s not in ends
         return lambda s, ns, r: False
 
     # -- episodes ---------------------------------------------------------------------------
@@ -323,6 +351,7 @@ class DiscreteTask:
         else:
             self._pending_seed = None
         observation, _ = self.env.reset(seed=seed)
+        self._rng = self._unwrapped.np_random  # reset(seed=...) makes a new one
         self.state = int(observation)
         self._steps = 0
         if self._first_state is None:
@@ -332,9 +361,11 @@ class DiscreteTask:
 
     def step(self, action: int) -> StepOutcome:
         """Take one action; raises InvalidActionError or EpisodeNotStartedError."""
-        if isinstance(action, bool) or not isinstance(action, int | np.integer):
-            raise InvalidActionError(f"action must be an int, got {action!r}")
-        if not 0 <= int(action) < self.n_actions:
+        if type(action) is not int:
+            if isinstance(action, bool) or not isinstance(action, _INTEGER_TYPES):
+                raise InvalidActionError(f"action must be an int, got {action!r}")
+            action = int(action)
+        if not 0 <= action < self.n_actions:
             raise InvalidActionError(
                 f"action {action} out of range [0, {self.n_actions}) for {self.env_id}: "
                 f"{dict(enumerate(self.action_names))}"
@@ -345,36 +376,38 @@ class DiscreteTask:
             )
         previous = self.state
         if self._by_table:
-            next_state, reward, terminated = self._table_step(int(action))
+            next_state, reward, terminated = self._table_step(previous, action)
             self._steps += 1
             limit = self.max_episode_steps
             truncated = limit is not None and self._steps >= limit
             hazard = self._hazard(previous, next_state, reward)
         else:
-            observation, raw_reward, terminated, truncated, info = self.env.step(int(action))
+            observation, raw_reward, terminated, truncated, info = self.env.step(action)
             next_state, reward = int(observation), float(raw_reward)
             hazard = bool(info.get("hazard", self._hazard(previous, next_state, reward)))
         self.state = next_state
         self._active = not (terminated or truncated)
         return StepOutcome(next_state, reward, bool(terminated), bool(truncated), hazard)
 
-    def _table_step(self, action: int) -> tuple[int, float, bool]:
+    def _table_step(self, state: int, action: int) -> tuple[int, float, bool]:
         """The toy-text step, from the environment's own exact table: the same transitions and
         the same draws from its random generator as its `step` (Gymnasium's categorical sample),
         without the wrappers' and numpy's per-call cost. The environment's state is kept in
-        step, so it renders and resets as usual; the step limit is counted here."""
-        unwrapped: Any = self.env.unwrapped
-        transitions = unwrapped.P[unwrapped.s][action]
-        draw = float(unwrapped.np_random.random())
+        step, so it renders and resets as usual; the step limit is counted here. A table whose
+        transitions are all certain needs no draw (see `_certain`)."""
+        unwrapped, rng = self._unwrapped, self._rng
+        assert rng is not None, "reset() sets the generator"
+        transitions = self._transitions[state][action]
+        if self._certain:
+            return _outcome(transitions[0], unwrapped, action)
+        draw = rng.random()
         chosen, cumulative = transitions[-1], 0.0
         for transition in transitions:
             cumulative += transition[0]
             if cumulative > draw:
                 chosen = transition
                 break
-        _, next_state, reward, terminated = chosen
-        unwrapped.s, unwrapped.lastaction = int(next_state), action
-        return int(next_state), float(reward), bool(terminated)
+        return _outcome(chosen, unwrapped, action)
 
     def render_text(self, state: int | None = None) -> str:
         """The environment's text rendering of the current state, or of another given state."""
