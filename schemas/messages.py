@@ -34,6 +34,9 @@ class Message(BaseModel):
 
     must_arrive: ClassVar[bool] = True
     """Published with congestion control BLOCK (never dropped) when true."""
+    resend_after_reconnect: ClassVar[bool] = False
+    """Sent again when a client's router comes back after a loss (see Bus): only for messages
+    every receiver takes once by their id."""
 
     protocol: str = PROTOCOL_VERSION
     """Protocol version of the sender, "major.minor"."""
@@ -245,8 +248,13 @@ class StepEvent(Message):
 class EpisodeSummary(Message):
     """The result of one finished episode of a robot."""
 
+    resend_after_reconnect: ClassVar[bool] = True
+
     type: Literal["robot.episode"] = "robot.episode"
     """Type tag: always "robot.episode"."""
+    summary_id: str = Field(default_factory=new_id)
+    """Unique id of this summary: one received twice (sent again after a lost link) is taken
+    once."""
     robot: RobotId
     """The robot."""
     condition: str
@@ -340,6 +348,8 @@ FeedbackValue = Literal[1, -1]
 
 class FeedbackLabel(Message):
     """A teacher's judgement of one (state, action): good (+1), bad (-1), or no answer."""
+
+    resend_after_reconnect: ClassVar[bool] = True
 
     type: Literal["feedback.label"] = "feedback.label"
     """Type tag: always "feedback.label"."""

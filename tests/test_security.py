@@ -236,7 +236,11 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
 
 
 def _open(path: Path) -> zenoh.Session:
-    return zenoh.open(zenoh_config_of(path))
+    """A session opened with `path`; a refused one fails after 2 s rather than the 30 s a
+    client otherwise waits for its router."""
+    conf = zenoh_config_of(path)
+    conf.insert_json5("connect/timeout_ms", "2000")
+    return zenoh.open(conf)
 
 
 def zenoh_config_of(path: Path) -> zenoh.Config:

@@ -8,9 +8,11 @@ key, and dropped: a service never dies of bad input.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import threading
-from collections import Counter
+import time
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -29,6 +31,16 @@ R = TypeVar("R", bound=Message)
 
 LOG_FIRST_REJECTS = 20
 """Rejected payloads logged one by one; after these, one line per hundred."""
+LINK_CHECK_S = 0.1
+"""How often a client looks whether it still has its router."""
+RESEND_WINDOW_S = 2.0
+"""Messages to send again after a lost router: those published this long before the loss was
+seen (they may have died inside the router), and every one published during it."""
+RESEND_AFTER_S = (1.0, 4.0)
+"""When to send them again, after the router is back: by then the other clients have
+reconnected and declared their subscriptions again (receivers take each message once)."""
+MAX_RETAINED = 100_000
+"""At most this many messages are kept for resending during a long loss (the oldest go)."""
 
 
 class RemoteError(RuntimeError):
@@ -65,10 +77,18 @@ class Bus:
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._entities: list[Any] = []
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, name))
+        self._closed = threading.Event()
+        self._resend: _Resender | None = None
+        if _mode(conf) == "client":
+            self._resend = _Resender(self)
+            self._resend.start()
 
     # -- lifecycle --------------------------------------------------------------------------
     def close(self) -> None:
         """Undeclare everything and close the session (publications sent so far are flushed)."""
+        self._closed.set()
+        if self._resend is not None:
+            self._resend.join()
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
         self.session.close()
@@ -114,8 +134,12 @@ class Bus:
             return pub
 
     def publish(self, key: str, message: Message) -> None:
-        """Publish `message` on `key`; BLOCK congestion control when the message must arrive."""
-        self._publisher(key, message.must_arrive).put(encode(message))
+        """Publish `message` on `key`; BLOCK congestion control when the message must arrive.
+        A client keeps what it may have to send again should its router be lost."""
+        payload = encode(message)
+        self._publisher(key, message.must_arrive).put(payload)
+        if self._resend is not None and message.resend_after_reconnect:
+            self._resend.retain(key, message.must_arrive, payload)
 
     def subscribe(
         self, key: str, cls: type[M], handler: Callable[[M, str], None]
@@ -256,3 +280,76 @@ def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
             raise DecodeError(f"{key}: expected {reply_cls.__name__}, got {type(message).__name__}")
         return message
     raise RequestTimeout(f"no answer on {key}: is the service that answers it running?")
+
+
+def _mode(conf: zenoh.Config) -> str:
+    try:
+        return str(json.loads(conf.get_json("mode")))
+    except (ValueError, zenoh.ZError):
+        return "peer"
+
+
+class _Resender(threading.Thread):
+    """A client's watch on its router. Zenoh reconnects a client to a restarted router by
+    itself, but drops what is published while there is none: when the router is back, the
+    messages that may have been lost (`RESEND_WINDOW_S`) are published again."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__(name=f"bus-link-{bus.name}", daemon=True)
+        self.bus = bus
+        self._lock = threading.Lock()
+        self._retained: deque[tuple[float, str, bool, bytes]] = deque(maxlen=MAX_RETAINED)
+        self._lost_at: float | None = None
+        self.losses = 0
+        self.resent = 0
+
+    def retain(self, key: str, must_arrive: bool, payload: bytes) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._retained.append((now, key, must_arrive, payload))
+            if self._lost_at is None:
+                while self._retained and self._retained[0][0] < now - RESEND_WINDOW_S:
+                    self._retained.popleft()
+
+    def _routers(self) -> set[str]:
+        try:
+            return {str(z) for z in self.bus.session.info.routers_zid()}
+        except zenoh.ZError:
+            return set()
+
+    def run(self) -> None:
+        routers = self._routers()
+        while not self.bus._closed.wait(LINK_CHECK_S):
+            now = self._routers()
+            if routers and not now:
+                with self._lock:
+                    self._lost_at = time.monotonic()
+                self.losses += 1
+                log.warning("%s/%s lost its router: waiting for it", self.bus.role, self.bus.name)
+            elif now and now != routers and self._lost_at is not None:
+                with self._lock:
+                    since = self._lost_at - RESEND_WINDOW_S
+                    again = [r for r in self._retained if r[0] >= since]
+                    self._lost_at = None
+                log.warning(
+                    "%s/%s has its router again: sending %d messages again",
+                    self.bus.role,
+                    self.bus.name,
+                    len(again),
+                )
+                for delay in RESEND_AFTER_S:
+                    timer = threading.Timer(delay, self._send, args=(again,))
+                    timer.daemon = True
+                    timer.start()
+            routers = now
+
+    def _send(self, records: list[tuple[float, str, bool, bytes]]) -> None:
+        if self.bus._closed.is_set():
+            return
+        for _, key, must_arrive, payload in records:
+            try:
+                self.bus._publisher(key, must_arrive).put(payload)
+            except zenoh.ZError:
+                log.debug("could not send %s again", key, exc_info=True)
+                return
+            self.resent += 1

@@ -93,6 +93,12 @@ def _set(conf: zenoh.Config, key: str, value: object) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
+CLIENT_CONNECT_TIMEOUT_MS = 30_000
+"""How long a client waits for its router when it starts."""
+CLIENT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How often a client tries its router again (Zenoh's default backs off to 4 s)."""
+
+
 def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     """A Zenoh configuration from the flags, with multicast scouting off and explicit endpoints.
 
@@ -119,6 +125,13 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         _set(conf, "listen/endpoints", _default_listen(options.mode))
     if options.lease_ms is not None:
         _set(conf, "transport/link/tx/lease", options.lease_ms)
+    if json.loads(conf.get_json("mode")) == "client":
+        # Zenoh's client gives up at once when its router is not up yet; ours waits for it, and
+        # comes back within about a second of a restarted router.
+        if json.loads(conf.get_json("connect/timeout_ms")) is None:
+            _set(conf, "connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS)
+        if json.loads(conf.get_json("connect/retry")) is None:
+            _set(conf, "connect/retry", CLIENT_RETRY)
     return conf
 
 

@@ -34,6 +34,7 @@ SQLITE_HEADER = b"SQLite format 3\x00"
 
 ID_FIELDS: dict[str, str] = {
     "feedback.label": "label_id",
+    "robot.episode": "summary_id",
     "feedback.query": "query_id",
     "attention.request": "request_id",
     "attention.grant": "request_id",

@@ -102,6 +102,7 @@ class RobotGlance:
     waited_s: float = 0.0
     """Time this robot waited in requests that have ended."""
     total_steps: int = 0
+    last_summary_id: str | None = None
 
 
 @dataclass
@@ -234,6 +235,11 @@ class ConsoleState:
 
     def on_episode(self, summary: EpisodeSummary) -> None:
         g = self.glance(summary.robot)
+        if summary.summary_id == g.last_summary_id or (
+            g.episode is not None and summary.episode < g.episode
+        ):
+            return  # an older one, or the same one sent again after a lost link
+        g.last_summary_id = summary.summary_id
         g.condition = summary.condition
         g.episode = summary.episode
         g.episodes_total = summary.episodes_total
