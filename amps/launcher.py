@@ -8,16 +8,18 @@ results into a fresh run folder.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import logging
 import shutil
 import sys
+import termios
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from rich.console import Console
@@ -83,8 +85,39 @@ def _stop_recorder_last(procs: ProcessGroup) -> None:
             procs.stop("recorder", timeout=RECORDER_STOP_TIMEOUT_S)
 
 
+CONSOLE = "console"
+"""The teacher console's process name."""
+
+
 class StudyFailed(RuntimeError):
     """The study could not run to its end; the message says why."""
+
+
+class TeacherQuit(Exception):
+    """The teacher closed the console before the study's end."""
+
+
+_TERMINAL_RESET = "\x1b[?1049l\x1b[?25h\x1b[?1000l\x1b[?1002l\x1b[?1003l\x1b[?1006l\x1b[?2004l"
+"""Leave the alternate screen, show the cursor, stop mouse reports and bracketed paste."""
+
+
+def terminal_state() -> list[Any] | None:
+    """This terminal's settings, to put back after a screen program (None when not a tty)."""
+    try:
+        return termios.tcgetattr(sys.stdin.fileno())
+    except (termios.error, OSError, ValueError):
+        return None
+
+
+def restore_terminal(saved: list[Any] | None) -> None:
+    """Put the terminal back as it was, also after a screen program was killed (kill -9
+    leaves it in raw mode on the alternate screen)."""
+    if saved is None:
+        return
+    with contextlib.suppress(termios.error, OSError, ValueError):
+        termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, saved)
+        sys.stdout.write(_TERMINAL_RESET)
+        sys.stdout.flush()
 
 
 @dataclass
@@ -301,37 +334,35 @@ class Launcher:
     def _teach(
         self, procs: ProcessGroup, robots: list[str], total: int, endpoint: str, run_dir: Path
     ) -> bool:
-        """A person teaches: the console in this terminal while the study runs behind it.
-        Returns False when the teacher quit the console before the study's end."""
-        from services.teacher_console.cli import run_console_foreground
-
+        """A person teaches: the console on this terminal (its own process, started again if
+        it is killed) while the study runs behind it. Returns False when the teacher quit the
+        console before the study's end."""
         assert self.spec.teacher is not None
-        done = threading.Event()
-        quit_watch = threading.Event()
-        failure: list[BaseException] = []
+        argv = _python(
+            "services.teacher_console",
+            "--study",
+            self.spec.study.id,
+            "--name",
+            self.spec.teacher.name,
+            "--log",
+            str(run_dir / "logs" / "console.log"),
+            "--connect",
+            endpoint,
+        )
         progress_log = (run_dir / "logs" / "progress.log").open("w", encoding="utf-8")
         watcher_console = Console(file=progress_log, width=100)
-
-        def watch() -> None:
-            try:
-                self._watch(procs, robots, total, console=watcher_console, stop=quit_watch)
-            except BaseException as exc:  # re-raised in the launcher's thread below
-                failure.append(exc)
-            finally:
-                done.set()
-
-        watcher = threading.Thread(target=watch, name="study-watch", daemon=True)
-        watcher.start()
+        saved = terminal_state()
         try:
-            run_console_foreground(self.spec.study.id, self.spec.teacher.name, endpoint, stop=done)
+            procs.start(CONSOLE, argv, terminal=True)
+            self._watch(procs, robots, total, console=watcher_console, teacher_console=CONSOLE)
+        except TeacherQuit:
+            return False
         finally:
-            finished = done.is_set() and not failure
-            quit_watch.set()
-            watcher.join(timeout=5)
+            if CONSOLE in procs.children:
+                procs.stop(CONSOLE)
+            restore_terminal(saved)
             progress_log.close()
-        if failure and not isinstance(failure[0], KeyboardInterrupt):
-            raise failure[0]
-        return finished
+        return True
 
     def _watch(
         self,
@@ -341,6 +372,7 @@ class Launcher:
         console: Console | None = None,
         stop: threading.Event | None = None,
         learners: set[str] | None = None,
+        teacher_console: str | None = None,
     ) -> None:
         learners = learners if learners is not None else {f"learner-{r}" for r in robots}
         columns = (
@@ -364,6 +396,8 @@ class Launcher:
                         f"[yellow]{child.name} was killed: restarted it "
                         f"({child.restarts} of {MAX_RESTARTS} restarts)[/]"
                     )
+                if teacher_console and procs.children[teacher_console].returncode() == 0:
+                    raise TeacherQuit
                 procs.check(allowed_to_finish=learners)
                 done = self.collector.episodes_done()
                 bar.update(task, completed=done, labels=self.collector.labels_given())

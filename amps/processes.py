@@ -32,6 +32,8 @@ class Child:
     log_file: IO[bytes]
     argv: list[str]
     restarts: int = 0
+    terminal: bool = False
+    """Runs on the launcher's terminal (see ProcessGroup.start)."""
 
     @property
     def pid(self) -> int:
@@ -71,20 +73,23 @@ class ProcessGroup:
         self.children: dict[str, Child] = {}
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
 
-    def start(self, name: str, argv: list[str]) -> Child:
+    def start(self, name: str, argv: list[str], terminal: bool = False) -> Child:
+        """Start `argv` as `name`, its output in the log folder; with `terminal`, on this
+        process's terminal instead (a screen program such as the teacher console, which keeps
+        its own log)."""
         log_path = self.log_dir / f"{name.replace(':', '-')}.log"
         log_file = log_path.open("ab")
         process = subprocess.Popen(
             argv,
-            stdin=subprocess.DEVNULL,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
+            stdin=None if terminal else subprocess.DEVNULL,
+            stdout=None if terminal else log_file,
+            stderr=None if terminal else subprocess.STDOUT,
             env=self.env,
-            start_new_session=True,
+            start_new_session=not terminal,  # the terminal's own keeps its keys and resizes
             preexec_fn=_die_with_parent,
         )
         previous = self.children.get(name)
-        child = Child(name, process, log_path, log_file, argv)
+        child = Child(name, process, log_path, log_file, argv, terminal=terminal)
         if previous is not None:
             previous.log_file.close()
             child.restarts = previous.restarts + 1
@@ -99,7 +104,7 @@ class ProcessGroup:
             child = self.children[name]
             code = child.returncode()
             if code is not None and code < 0 and child.restarts < max_restarts:
-                restarted.append(self.start(name, child.argv))
+                restarted.append(self.start(name, child.argv, terminal=child.terminal))
         return restarted
 
     def check(self, allowed_to_finish: set[str] | None = None) -> None:

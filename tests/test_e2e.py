@@ -162,7 +162,7 @@ def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str
     [run_dir] = list((runs / study_id).iterdir())
     with (run_dir / "episodes.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
-    assert [int(r["episode"]) for r in rows] == list(range(300))
+    assert [int(r["episode"]) for r in rows] == list(range(100))
     with (run_dir / "labels.csv").open() as f:
         labels = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
@@ -286,3 +286,209 @@ robots = ["policy-shaping-*"]
         rows = list(csv.DictReader(f))
     assert len(rows) == 16
     assert sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows) > 0
+
+
+def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
+    """kill -9 the study's router (TLS, access control) mid-study: `amps run --host` starts it
+    again, every client reconnects, the study completes, and every label is counted once by
+    the learners, in the results and in the store."""
+    from services.bus import free_tcp_endpoint
+    from services.recorder.store import STORE_NAME, Store, StoreError
+
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 100
+[teacher]
+policy = "cautious"
+delay_s = 0.002
+[learner]
+label_timeout_s = 2.0
+[[robots]]
+condition = "policy_shaping"
+count = 2
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {port}
+services = ["teacher", "sim", "recorder"]
+[hosts.robots]
+address = "127.0.0.1"
+robots = ["policy-shaping-*"]
+""",
+        encoding="utf-8",
+    )
+    sec = tmp_path / "security"
+    init = amps("security", "init", str(path), "--out", str(sec))
+    assert init.returncode == 0, init.stdout + init.stderr
+
+    def host(name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
+        runs, folder = str(tmp_path / f"runs-{name}"), str(sec / "hosts" / name)
+        return running_amps("run", str(path), "--host", name, "--runs", runs, "--security", folder)
+
+    def router_pid() -> int | None:
+        for pid in processes_with(str(sec)):
+            if b"-m\0amps.router\0" in cmdline(pid):
+                return pid
+        return None
+
+    def episodes_stored() -> int:
+        stores = list((tmp_path / "runs-lab").glob(f"{study_id}/*/{STORE_NAME}"))
+        if not stores:
+            return 0
+        try:
+            with Store.open_readonly(stores[0]) as store:
+                return store.count("robot.episode")
+        except StoreError:  # not created yet
+            return 0
+
+    with host("lab") as lab:
+        time.sleep(3)
+        with host("robots") as robots:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and episodes_stored() < 20:
+                time.sleep(0.2)
+            victim = router_pid()
+            assert victim is not None
+            os.kill(victim, signal.SIGKILL)
+            restart_deadline = time.monotonic() + 30
+            while time.monotonic() < restart_deadline and router_pid() in (None, victim):
+                time.sleep(0.1)
+            assert router_pid() not in (None, victim), "the router was not started again"
+            robots_out, _ = robots.communicate(timeout=180)
+        lab_out, _ = lab.communicate(timeout=60)
+    assert robots.returncode == 0, robots_out
+    assert lab.returncode == 0, lab_out
+    assert "router was killed: restarted it" in lab_out, lab_out
+    [run_dir] = list((tmp_path / "runs-lab" / study_id).iterdir())
+    with (run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for robot in ("policy-shaping-0", "policy-shaping-1"):
+        assert [int(r["episode"]) for r in rows if r["robot"] == robot] == list(range(100))
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    with (run_dir / "labels.csv").open() as f:
+        given = {r["label_id"] for r in csv.DictReader(f) if r["label"] != ""}
+    with Store.open_readonly(run_dir / STORE_NAME) as store:
+        stored = {
+            r["label_id"] for r in store.rows("SELECT label_id FROM labels WHERE label IS NOT NULL")
+        }
+    assert counted == len(given) == len(stored) > 0
+    assert stored == given
+
+
+def test_the_console_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
+    """A person teaches through the console on a terminal (a pty here, the keys sent to it);
+    kill -9 of the console mid-study: the launcher starts it again on the same terminal, the
+    study completes, and every label given is counted once by the learners and in the store."""
+    import fcntl
+    import pty
+    import struct
+    import sys
+    import termios
+    import threading
+
+    from services.recorder.store import STORE_NAME, Store, StoreError
+    from tests.helpers import ROOT
+
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 4
+[teacher]
+kind = "human"
+name = "tutor"
+[learner]
+label_timeout_s = 1.0
+[[robots]]
+condition = "policy_shaping"
+count = 2
+""",
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    env = {**os.environ, "AMPS_CONSOLE_AUTO_NEXT": "true", "AMPS_CONSOLE_DISTRACTOR": "false"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
+        cwd=ROOT,
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=env,
+        start_new_session=True,
+    )
+    os.close(slave)
+    screen = bytearray()
+    done = threading.Event()
+
+    def read_screen() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                return
+            if not chunk:
+                return
+            screen.extend(chunk)
+
+    def press_approve() -> None:  # the teacher approves whatever is shown, ten times a second
+        while not done.wait(0.1):
+            with contextlib.suppress(OSError):
+                os.write(master, b"a")
+
+    def stored_labels() -> set[str]:
+        stores = list(runs.glob(f"{study_id}/*/{STORE_NAME}"))
+        try:
+            with Store.open_readonly(stores[0]) as store:
+                rows = store.rows("SELECT label_id FROM labels WHERE label IS NOT NULL")
+        except (IndexError, StoreError):
+            return set()
+        return {r["label_id"] for r in rows}
+
+    def console_pid() -> int | None:
+        return pid_of(study_id, "services.teacher_console")
+
+    threads = [threading.Thread(target=f, daemon=True) for f in (read_screen, press_approve)]
+    for t in threads:
+        t.start()
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and len(stored_labels()) < 5:
+            time.sleep(0.2)
+        assert len(stored_labels()) >= 5, screen[-2000:].decode(errors="replace")
+        victim = console_pid()
+        assert victim is not None
+        os.kill(victim, signal.SIGKILL)
+        restart_deadline = time.monotonic() + 30
+        while time.monotonic() < restart_deadline and console_pid() in (None, victim):
+            time.sleep(0.1)
+        assert console_pid() not in (None, victim), "the console was not started again"
+        labels_before = len(stored_labels())
+        proc.wait(timeout=240)
+    finally:
+        done.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+    text = screen.decode(errors="replace")
+    assert proc.returncode == 0, text[-3000:]
+    [run_dir] = list((runs / study_id).iterdir())
+    assert "console was killed: restarted it" in (run_dir / "logs" / "progress.log").read_text()
+    with (run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for robot in ("policy-shaping-0", "policy-shaping-1"):
+        assert [int(r["episode"]) for r in rows if r["robot"] == robot] == list(range(4))
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    with (run_dir / "labels.csv").open() as f:
+        given = {r["label_id"] for r in csv.DictReader(f) if r["label"] != ""}
+    stored = stored_labels()
+    assert len(stored) > labels_before, "the restarted console gave no label"
+    assert counted == len(given) == len(stored)
+    assert stored == given

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import threading
 from pathlib import Path
 from typing import Any
@@ -102,21 +103,6 @@ def run_console(
     return 0
 
 
-def run_console_foreground(
-    study_id: str,
-    teacher_name: str,
-    endpoint: str,
-    stop: threading.Event | None = None,
-    **settings: Any,
-) -> int:
-    """For the study launcher: the console in this terminal, connected to the launcher's
-    loopback endpoint, while the other services run in the background; it closes when `stop`
-    is set (the study is over)."""
-    options = ZenohOptions(connect=[endpoint])
-    console_settings = ConsoleSettings(study=study_id, teacher=teacher_name, **settings)
-    return run_console(console_settings, options, stop=stop)
-
-
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
     args = parser.parse_args(argv)
@@ -133,7 +119,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         settings = settings_from_args(args)
     except (ValidationError, ValueError) as exc:
         raise SystemExit(f"console options: {exc}") from None
+    stop = threading.Event()  # SIGTERM (the study launcher at the study's end): leave cleanly
+    signal.signal(signal.SIGTERM, lambda _signum, _frame: stop.set())
     try:
-        return run_console(settings, ZenohOptions.from_args(args))
+        return run_console(settings, ZenohOptions.from_args(args), stop=stop)
     except KeyboardInterrupt:
         return 130
