@@ -162,7 +162,7 @@ def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str
     [run_dir] = list((runs / study_id).iterdir())
     with (run_dir / "episodes.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
-    assert [int(r["episode"]) for r in rows] == list(range(100))
+    assert [int(r["episode"]) for r in rows] == list(range(300))
     with (run_dir / "labels.csv").open() as f:
         labels = [r for r in csv.DictReader(f) if r["robot"] == "policy-shaping-0"]
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
