@@ -200,7 +200,7 @@ class Robot:
     def connect(self) -> None:
         k, name = self.keys, self.name
         if self.uses_teacher:
-            self.bus.subscribe(k.label("*", name), FeedbackLabel, self.inbox.on_label)
+            self.bus.subscribe(k.label("*", name), FeedbackLabel, self._on_label)
             self.bus.subscribe(k.grant("*", name), AttentionGrant, self._on_grant)
             self.bus.subscribe(k.attention_release(name), AttentionRelease, self._on_release)
             self.bus.subscribe(k.teacher_status("*"), TeacherStatus, self._on_status)
@@ -208,6 +208,20 @@ class Robot:
             trainer = self.spec.trainer or "*"
             self.bus.subscribe(k.predictions(trainer, name), FeedbackPredictions, self._on_pred)
             self.publish_features()
+
+    def fits(self, label: FeedbackLabel) -> bool:
+        """Whether the label's state and action are this robot's (else applying it would fail)."""
+        return label.state < self.env.n_states and label.action < self.env.n_actions
+
+    def _on_label(self, label: FeedbackLabel, key: str) -> None:
+        if not self.fits(label):
+            self.bus.reject(
+                key,
+                f"label for state {label.state}, action {label.action}: outside "
+                f"{self.env.n_states} states x {self.env.n_actions} actions",
+            )
+            return
+        self.inbox.on_label(label, key)
 
     def _on_grant(self, grant: AttentionGrant, _key: str) -> None:
         self._grants.put(grant)
@@ -222,9 +236,10 @@ class Robot:
 
     def _on_pred(self, msg: FeedbackPredictions, key: str) -> None:
         shape = (self.env.n_states, self.env.n_actions)
-        if len(msg.p) != shape[0] or any(len(row) != shape[1] for row in msg.p):
-            self.bus.reject(key, f"predictions are not {shape[0]} x {shape[1]}")
-            return
+        for table in (msg.p, msg.kappa):
+            if len(table) != shape[0] or any(len(row) != shape[1] for row in table):
+                self.bus.reject(key, f"predictions are not {shape[0]} x {shape[1]}")
+                return
         self._predictions = msg
 
     def publish_features(self) -> None:
@@ -273,7 +288,12 @@ class Robot:
         except (RequestTimeout, RemoteError) as exc:
             log.warning("robot %s: could not catch up on labels: %s", self.name, exc)
             return
-        fresh = [lab for lab in reply.labels if lab.label_id not in self.inbox.seen]
+        for label in reply.labels:
+            if not self.fits(label):
+                self.bus.reject(key, f"label for state {label.state}, action {label.action}")
+        fresh = [
+            lab for lab in reply.labels if lab.label_id not in self.inbox.seen and self.fits(lab)
+        ]
         for label in fresh:
             self.inbox.arrived.put(label)
         self.apply_labels()
