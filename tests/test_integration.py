@@ -189,3 +189,30 @@ def test_garbage_on_every_key_the_oracle_and_learner_hear(study) -> None:  # typ
     assert len(episodes) == 4
     assert np.abs(agents["ps-0"].delta).sum() > 0
     assert all(lab.label is not None for lab in labels)
+
+
+def test_the_oracles_ledger_keeps_each_robots_last_labels(
+    study,  # type: ignore[no-untyped-def]
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What the teacher gave is there to ask for (a restarted robot or trainer catches up), but
+    only each robot's last LEDGER_PER_ROBOT labels: a long study's oracle does not grow."""
+    import services.oracle.service as oracle_service
+    from schemas.messages import LabelsReply, LabelsRequest
+
+    monkeypatch.setattr(oracle_service, "LEDGER_PER_ROBOT", 10)
+    make_bus, labels, _episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0))
+    try:
+        run_robots(make_bus, [robot("ps-0", episodes=2)])
+        wait_for(lambda: len(labels) > 10)
+        asker = make_bus("trainer", "t")
+        reply = asker.request(
+            asker.keys.labels_given("oracle", "ps-0"),
+            LabelsRequest(robot="ps-0", since=0.0),
+            LabelsReply,
+        )
+    finally:
+        stop.set()
+        thread.join(5)
+    assert [lab.label_id for lab in reply.labels] == [lab.label_id for lab in labels[-10:]]

@@ -127,3 +127,51 @@ def test_kill_9_mid_study_and_resume(tmp_path: Path, endpoint: str, make_bus: Bu
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def test_label_bookkeeping_stays_bounded() -> None:
+    """A long study's learner remembers only its recent label and query ids (they come twice
+    only within seconds), so its memory and its checkpoints stay the same size."""
+    from services.learner.service import RECENT_IDS, BoundedClock, RecentIds
+
+    seen = RecentIds()
+    for i in range(3 * RECENT_IDS):
+        seen.add(f"id-{i}")
+        seen.add(f"id-{i}")  # twice: kept once
+    assert len(seen) == RECENT_IDS
+    assert f"id-{3 * RECENT_IDS - 1}" in seen and "id-0" not in seen
+    assert next(iter(seen)) == f"id-{2 * RECENT_IDS}"
+    seen.discard(f"id-{3 * RECENT_IDS - 1}")
+    assert f"id-{3 * RECENT_IDS - 1}" not in seen and len(seen) == RECENT_IDS - 1
+    clock = BoundedClock()
+    for i in range(2 * RECENT_IDS):
+        clock[f"q-{i}"] = i
+    assert len(clock) == RECENT_IDS and "q-0" not in clock and clock[f"q-{2 * RECENT_IDS - 1}"]
+
+
+def test_a_checkpoint_of_the_earlier_layout_still_loads(tmp_path: Path) -> None:
+    """Checkpoints once held their metadata as a numpy string; they still resume."""
+    import json
+
+    store = CheckpointStore(tmp_path, "ps-0")
+    meta = {
+        "spec": "k",
+        "episodes_done": 3,
+        "clock": 30,
+        "transitions": [[0, 1, 2, 4]],
+        "known": [0, 2],
+        "t": 1,
+        "since_request": 0,
+        "snapshots": 0,
+        "labels_seen": ["a", "b"],
+        "pending_labels": [],
+        "agent_rng": {},
+        "robot_rng": {},
+    }
+    zeros = np.zeros((2, 2))
+    np.savez(
+        store.path, q=zeros, delta=zeros, judged=zeros.astype(int), meta=np.array(json.dumps(meta))
+    )
+    ckpt = store.load("k")
+    assert ckpt is not None and ckpt.episodes_done == 3 and ckpt.labels_seen == ["a", "b"]
+    store.close()

@@ -85,7 +85,11 @@ class CheckpointStore:
         tmp = self.path.with_suffix(".tmp.npz")
         with tmp.open("wb") as f:
             np.savez(
-                f, q=ckpt.q, delta=ckpt.delta, judged=ckpt.judged, meta=np.array(json.dumps(meta))
+                f,
+                q=ckpt.q,
+                delta=ckpt.delta,
+                judged=ckpt.judged,
+                meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
             )
             f.flush()
             os.fsync(f.fileno())
@@ -100,7 +104,9 @@ class CheckpointStore:
             return None
         try:
             with np.load(self.path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
+                raw = data["meta"]
+                # UTF-8 bytes; checkpoints of earlier versions hold a numpy string
+                meta = json.loads(raw.tobytes() if raw.dtype == np.uint8 else str(raw))
                 q, delta, judged = data["q"], data["delta"], data["judged"]
         except (OSError, ValueError, KeyError) as exc:
             raise CheckpointError(f"checkpoint {self.path} is unreadable: {exc}") from None

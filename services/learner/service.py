@@ -11,6 +11,8 @@ import heapq
 import logging
 import queue
 import time
+from collections import OrderedDict, deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,14 +54,60 @@ SIM_WAIT_S = 30.0
 """How long a learner waits for the simulator to come up."""
 
 
+RECENT_IDS = 2_000
+"""Label and query ids a learner remembers: a label comes twice only within seconds (sent
+again after a lost router, or given again to a restarted robot since its last checkpoint)."""
+
+
+class RecentIds:
+    """The last `keep` ids added, for `in` tests, in bounded memory."""
+
+    def __init__(self, ids: Iterable[str] = (), keep: int = RECENT_IDS) -> None:
+        self._order: deque[str] = deque(maxlen=keep)
+        self._ids: set[str] = set()
+        for label_id in ids:
+            self.add(label_id)
+
+    def __contains__(self, label_id: object) -> bool:
+        return label_id in self._ids
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._order)
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def add(self, label_id: str) -> None:
+        if label_id in self._ids:
+            return
+        if len(self._order) == self._order.maxlen:
+            self._ids.discard(self._order[0])
+        self._order.append(label_id)
+        self._ids.add(label_id)
+
+    def discard(self, label_id: str) -> None:
+        if label_id in self._ids:
+            self._ids.discard(label_id)
+            self._order.remove(label_id)
+
+
+class BoundedClock(OrderedDict[str, int]):
+    """The robot's clock when each recent query was sent; the oldest go beyond RECENT_IDS."""
+
+    def __setitem__(self, key: str, value: int) -> None:
+        super().__setitem__(key, value)
+        if len(self) > RECENT_IDS:
+            self.popitem(last=False)
+
+
 @dataclass
 class LabelInbox:
     """Labels from the teacher, each counted once, applied when their delay has passed."""
 
-    seen: set[str] = field(default_factory=set)
+    seen: RecentIds = field(default_factory=RecentIds)
     arrived: queue.Queue[FeedbackLabel] = field(default_factory=queue.Queue)
     due: list[tuple[int, int, FeedbackLabel]] = field(default_factory=list)
-    query_clock: dict[str, int] = field(default_factory=dict)
+    query_clock: BoundedClock = field(default_factory=BoundedClock)
     duplicates: int = 0
     _order: int = 0
 
@@ -73,7 +121,7 @@ class LabelInbox:
         self.seen.add(label.label_id)
         if label.label is None:
             return True
-        asked_at = self.query_clock.get(label.query_id or "", -1)
+        asked_at = self.query_clock.pop(label.query_id or "", -1)
         due_at = asked_at + label.delay_actions if asked_at >= 0 else -1
         self._order += 1
         heapq.heappush(self.due, (due_at, self._order, label))
@@ -365,7 +413,7 @@ class Robot:
                 t=self.threshold.t,
                 since_request=self.since_request,
                 snapshots=self.snapshots,
-                labels_seen=sorted(self.inbox.seen),
+                labels_seen=list(self.inbox.seen),
                 pending_labels=[lab.model_dump(mode="json") for _, _, lab in self.inbox.due],
                 agent_rng=dict(self.agent.rng.bit_generator.state),
                 robot_rng=dict(self.rng.bit_generator.state),
@@ -393,7 +441,7 @@ class Robot:
                 self.model.counts[(s, a)][s2] = n
             self.known = set(ckpt.known)
             self.threshold.t = ckpt.t
-            self.inbox.seen = set(ckpt.labels_seen)
+            self.inbox.seen = RecentIds(ckpt.labels_seen)
             for raw in ckpt.pending_labels:
                 pending = FeedbackLabel.model_validate(raw)
                 self.inbox.seen.discard(pending.label_id)

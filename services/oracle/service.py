@@ -13,9 +13,11 @@ import queue
 import threading
 import time
 import zlib
+from collections import deque
 
 import numpy as np
 
+from schemas import decode, encode
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -44,6 +46,9 @@ from services.oracle.teacher import (
 
 log = logging.getLogger(__name__)
 
+LEDGER_PER_ROBOT = 2_000
+"""Labels kept per robot for those who ask what was given (a restarted learner asks for those
+since its last checkpoint, a restarted trainer for all): the last ones, so memory stays flat."""
 STATUS_PERIOD_S = 2.0
 DEFAULT_HORIZON = 200
 """Episode length assumed for expected returns when the environment sets no step limit."""
@@ -77,7 +82,8 @@ class Oracle:
         self.serving: AttentionRequest | None = None
         self.pending: list[AttentionRequest] = []
         self.grants = 0
-        self.given: dict[str, list[FeedbackLabel]] = {}
+        self.given: dict[str, deque[tuple[float, bytes]]] = {}
+        """Each robot's last LEDGER_PER_ROBOT labels, encoded (sent_at, payload): small."""
         self.policies: dict[str, tuple[TeacherPolicy, float, float]] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
@@ -199,7 +205,8 @@ class Oracle:
             if self.spec.delay_s > 0 and label.attending:
                 time.sleep(self.spec.delay_s)
             with self._lock:
-                self.given.setdefault(query.robot, []).append(label)
+                ledger = self.given.setdefault(query.robot, deque(maxlen=LEDGER_PER_ROBOT))
+                ledger.append((label.sent_at, encode(label)))
             self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
             self.labels_given += label.label is not None
 
@@ -219,7 +226,8 @@ class Oracle:
 
     def labels_since(self, req: LabelsRequest, _key: str) -> Message:
         with self._lock:
-            labels = [lab for lab in self.given.get(req.robot, []) if lab.sent_at >= req.since]
+            found = [raw for sent, raw in self.given.get(req.robot, ()) if sent >= req.since]
+        labels = [decode(raw, FeedbackLabel) for raw in found]
         return LabelsReply(robot=req.robot, teacher=self.spec.name, labels=labels)
 
     def status(self) -> TeacherStatus:
