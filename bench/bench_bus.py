@@ -97,7 +97,12 @@ def main() -> None:
         ratio = p50 / b50
         verdict = "meets" if ratio <= 1.5 else "misses"
         print(f"our overhead (p50 protocol / p50 bare): {ratio:.2f}x — {verdict} the 1.5x target")
-        print(f"sim step / bare: {o50 / b50:.2f}x (the environment's own step included)")
+        sim_ratio = o50 / b50
+        verdict = "meets" if sim_ratio <= 1.5 else "misses"
+        print(
+            f"sim step (p50 sim step / p50 bare): {sim_ratio:.2f}x — {verdict} the 1.5x target "
+            "(the environment's own step included)"
+        )
     finally:
         server.terminate()
         server.wait(timeout=10)

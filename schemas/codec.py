@@ -27,7 +27,8 @@ _ANY: TypeAdapter[Any] = TypeAdapter(_ANY_MESSAGE)
 
 def encode(message: Message) -> bytes:
     """The message as UTF-8 JSON."""
-    return message.model_dump_json(by_alias=True).encode()
+    # The model's own serializer: model_dump_json's JSON, without its wrapper and re-encoding.
+    return message.__pydantic_serializer__.to_json(message, by_alias=True)
 
 
 def _check_version(data: bytes) -> None:
@@ -58,8 +59,8 @@ def _summarise(exc: ValidationError) -> str:
 
 def decode(data: bytes, cls: type[M]) -> M:
     """Decode a payload as `cls`, raising DecodeError (or ProtocolVersionError) with a reason."""
-    try:
-        message = cls.model_validate_json(data)
+    try:  # the model's own validator: model_validate_json, without its wrapper
+        message: M = cls.__pydantic_validator__.validate_json(data)
     except ValidationError as exc:
         _check_version(data)
         raise DecodeError(f"not a valid {cls.__name__}: {_summarise(exc)}") from None

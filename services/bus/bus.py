@@ -267,11 +267,12 @@ def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
             raise RemoteError(ErrorReply(code="internal", message=detail), key)
         data = reply.ok.payload.to_bytes()
         try:  # the expected reply first: one model to validate, not the union of all
-            expected = reply_cls.model_validate_json(data)
+            expected = reply_cls.__pydantic_validator__.validate_json(data)
         except ValidationError:
             pass
         else:
-            if compatible(expected.protocol) and not isinstance(expected, ErrorReply):
+            # (`is` on the class: isinstance on a pydantic model runs Python code)
+            if reply_cls is not ErrorReply and compatible(expected.protocol):
                 return expected
         message = decode_any(data)
         if isinstance(message, ErrorReply):

@@ -74,12 +74,7 @@ class Simulator:
 
     def _slot(self, robot: str) -> Slot | ErrorReply:
         slot = self.slots.get(robot)
-        if slot is None:
-            return ErrorReply(
-                code="unknown_robot",
-                message=f"robot {robot!r} has no environment here: send describe first",
-            )
-        return slot
+        return _unknown_robot(robot) if slot is None else slot
 
     def describe(self, req: EnvDescribeRequest) -> Message:
         with self._lock:
@@ -126,9 +121,9 @@ class Simulator:
         return EnvResetReply(robot=req.robot, state=state)
 
     def step(self, req: EnvStepRequest) -> Message:
-        slot = self._slot(req.robot)
-        if isinstance(slot, ErrorReply):
-            return slot
+        slot = self.slots.get(req.robot)  # the hot path: no helper, no isinstance on a model
+        if slot is None:
+            return _unknown_robot(req.robot)
         with slot.lock:
             try:
                 out = slot.task.step(req.action)
@@ -183,6 +178,13 @@ class Simulator:
             start_states=m.start_states.tolist(),
             max_episode_steps=slot.task.max_episode_steps,
         )
+
+
+def _unknown_robot(robot: str) -> ErrorReply:
+    return ErrorReply(
+        code="unknown_robot",
+        message=f"robot {robot!r} has no environment here: send describe first",
+    )
 
 
 def _checked(
