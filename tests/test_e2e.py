@@ -238,20 +238,25 @@ condition = "active_amps"
     assert counted == given
 
 
-def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id: str) -> None:
-    """`amps security init`, then `amps run --host` on each host: TLS, passwords and access
-    control through the study's router; the router's host collects the results."""
-    from services.bus import free_tcp_endpoint
+class TwoHosts:
+    """A study across two hosts on loopback: "lab" (router, teacher, sim, recorder; it collects
+    the results) and "robots" (two policy-shaping robots), with its security made by `amps
+    security init`."""
 
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
-    path = tmp_path / "study.toml"
-    path.write_text(
-        f"""
+    def __init__(self, tmp_path: Path, study_id: str, episodes: int, extra: str = "") -> None:
+        from services.bus import free_tcp_endpoint
+
+        port = free_tcp_endpoint().rsplit(":", 1)[1]
+        self.tmp_path, self.study_id = tmp_path, study_id
+        self.path = tmp_path / "study.toml"
+        self.path.write_text(
+            f"""
 [study]
 id = "{study_id}"
-episodes = 8
+episodes = {episodes}
 [teacher]
 policy = "cautious"
+{extra}
 [[robots]]
 condition = "policy_shaping"
 count = 2
@@ -264,25 +269,37 @@ services = ["teacher", "sim", "recorder"]
 address = "127.0.0.1"
 robots = ["policy-shaping-*"]
 """,
-        encoding="utf-8",
-    )
-    sec = tmp_path / "security"
-    init = amps("security", "init", str(path), "--out", str(sec))
-    assert init.returncode == 0, init.stdout + init.stderr
+            encoding="utf-8",
+        )
+        self.security = tmp_path / "security"
+        init = amps("security", "init", str(self.path), "--out", str(self.security))
+        assert init.returncode == 0, init.stdout + init.stderr
 
-    def host(name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
-        runs, folder = str(tmp_path / f"runs-{name}"), str(sec / "hosts" / name)
-        return running_amps("run", str(path), "--host", name, "--runs", runs, "--security", folder)
+    def host(self, name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
+        """`amps run --host NAME` in the background (stopped by pid when the block ends)."""
+        runs = str(self.tmp_path / f"runs-{name}")
+        folder = str(self.security / "hosts" / name)
+        return running_amps(
+            "run", str(self.path), "--host", name, "--runs", runs, "--security", folder
+        )
 
-    with host("lab") as lab:
+    def run_dir(self) -> Path:
+        [run_dir] = list((self.tmp_path / "runs-lab" / self.study_id).iterdir())
+        return run_dir
+
+
+def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id: str) -> None:
+    """`amps security init`, then `amps run --host` on each host: TLS, passwords and access
+    control through the study's router; the router's host collects the results."""
+    study = TwoHosts(tmp_path, study_id, episodes=8)
+    with study.host("lab") as lab:
         time.sleep(3)
-        with host("robots") as robots:
+        with study.host("robots") as robots:
             robots_out, _ = robots.communicate(timeout=120)
         lab_out, _ = lab.communicate(timeout=60)
     assert robots.returncode == 0, robots_out
     assert lab.returncode == 0, lab_out
-    [run_dir] = list((tmp_path / "runs-lab" / study_id).iterdir())
-    with (run_dir / "episodes.csv").open() as f:
+    with (study.run_dir() / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 16
     assert sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows) > 0
@@ -292,42 +309,12 @@ def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str)
     """kill -9 the study's router (TLS, access control) mid-study: `amps run --host` starts it
     again, every client reconnects, the study completes, and every label is counted once by
     the learners, in the results and in the store."""
-    from services.bus import free_tcp_endpoint
     from services.recorder.store import STORE_NAME, Store, StoreError
 
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
-    path = tmp_path / "study.toml"
-    path.write_text(
-        f"""
-[study]
-id = "{study_id}"
-episodes = 100
-[teacher]
-policy = "cautious"
-delay_s = 0.002
-[learner]
-label_timeout_s = 2.0
-[[robots]]
-condition = "policy_shaping"
-count = 2
-[hosts.lab]
-address = "127.0.0.1"
-router = true
-router_port = {port}
-services = ["teacher", "sim", "recorder"]
-[hosts.robots]
-address = "127.0.0.1"
-robots = ["policy-shaping-*"]
-""",
-        encoding="utf-8",
+    study = TwoHosts(
+        tmp_path, study_id, episodes=100, extra="delay_s = 0.002\n[learner]\nlabel_timeout_s = 2.0"
     )
-    sec = tmp_path / "security"
-    init = amps("security", "init", str(path), "--out", str(sec))
-    assert init.returncode == 0, init.stdout + init.stderr
-
-    def host(name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
-        runs, folder = str(tmp_path / f"runs-{name}"), str(sec / "hosts" / name)
-        return running_amps("run", str(path), "--host", name, "--runs", runs, "--security", folder)
+    sec, host = study.security, study.host
 
     def router_pid() -> int | None:
         for pid in processes_with(str(sec)):
@@ -363,7 +350,7 @@ robots = ["policy-shaping-*"]
     assert robots.returncode == 0, robots_out
     assert lab.returncode == 0, lab_out
     assert "router was killed: restarted it" in lab_out, lab_out
-    [run_dir] = list((tmp_path / "runs-lab" / study_id).iterdir())
+    run_dir = study.run_dir()
     with (run_dir / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     for robot in ("policy-shaping-0", "policy-shaping-1"):
