@@ -199,28 +199,32 @@ class Bus:
         """
 
         def on_query(query: zenoh.Query) -> None:
-            key_expr = query.key_expr
-            where = str(key_expr)
-            data = query.payload.to_bytes() if query.payload is not None else b""
-            reply: Message
+            # `with`: the query is finished when the reply is sent, even if something (a logged
+            # traceback, say) still holds it; the asker waits for that end.
+            with query:
+                key_expr = query.key_expr
+                where = str(key_expr)
+                data = query.payload.to_bytes() if query.payload is not None else b""
+                reply = encode(_answer(data, where))
+                try:
+                    query.reply(key_expr, reply)
+                except zenoh.ZError:
+                    log.warning("could not reply on %s", where, exc_info=True)
+
+        def _answer(data: bytes, where: str) -> Message:
             try:
                 request = decode(data, cls)
             except ProtocolVersionError as exc:
                 self.reject(where, str(exc))
-                reply = ErrorReply(code="version", message=str(exc))
+                return ErrorReply(code="version", message=str(exc))
             except DecodeError as exc:
                 self.reject(where, str(exc))
-                reply = ErrorReply(code="bad_request", message=str(exc))
-            else:
-                try:
-                    reply = handler(request, where)
-                except Exception as exc:
-                    log.exception("handler for %s failed on %s", cls.__name__, where)
-                    reply = ErrorReply(code="internal", message=f"{type(exc).__name__}: {exc}")
+                return ErrorReply(code="bad_request", message=str(exc))
             try:
-                query.reply(key_expr, encode(reply))
-            except zenoh.ZError:
-                log.warning("could not reply on %s", where, exc_info=True)
+                return handler(request, where)
+            except Exception as exc:
+                log.exception("handler for %s failed on %s", cls.__name__, where)
+                return ErrorReply(code="internal", message=f"{type(exc).__name__}: {exc}")
 
         queryable = self.session.declare_queryable(key, on_query)
         self._entities.append(queryable)
