@@ -18,6 +18,7 @@ import pytest
 import zenoh
 from textual.widgets import DataTable
 
+from schemas import DecodeError, decode_any
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -37,6 +38,7 @@ from services.teacher_console.app import TeacherConsole
 from services.teacher_console.bridge import Bridge, Publisher, Sink
 from services.teacher_console.settings import ConsoleSettings
 from tests.conftest import BusFactory
+from tests.test_fuzz import PER_KEY, payloads, spray
 
 pytestmark = pytest.mark.zenoh
 
@@ -303,7 +305,21 @@ def test_skip_reaches_the_robot(make_bus: BusFactory) -> None:
     assert [r.reason for r in robot.released if r.by == TEACHER] == ["skipped"]
 
 
+def undecodable(rng: random.Random, n: int) -> list[bytes]:
+    """`n` payloads that are no message of the protocol at all."""
+    found: list[bytes] = []
+    while len(found) < n:
+        for payload in payloads(rng, n):
+            try:
+                decode_any(payload)
+            except DecodeError:
+                found.append(payload)
+    return found[:n]
+
+
 def test_console_survives_garbage(make_bus: BusFactory) -> None:
+    """Garbage on every key the console hears, 10,000 payloads and more per key: each one
+    rejected and counted, nothing on screen, and the console still teaches."""
     teacher_bus = make_bus("teacher", TEACHER)
     app, bridges = console(teacher_bus)
     robot = FakeRobot(make_bus("learner", "r0"), "r0")
@@ -326,6 +342,8 @@ def test_console_survives_garbage(make_bus: BusFactory) -> None:
         b'{"protocol": "1.0", "type": "feedback.query", "robot": "r0", "state": 1e999}',
         b"x" * 100_000,
     ]
+    # and 10,000 random or broken ones per key, none of them any message of the protocol
+    junk += undecodable(random.Random(11), PER_KEY)
     outcome: list[tuple[str, list[int | None]]] = []
 
     async def drive() -> None:
@@ -333,11 +351,10 @@ def test_console_survives_garbage(make_bus: BusFactory) -> None:
             await wait_until(pilot, lambda: app.connected)
             await pilot.pause(0.3)
             for key in keys:
-                for payload in junk:
-                    robot.bus.session.put(
-                        key, payload, congestion_control=zenoh.CongestionControl.BLOCK
-                    )
-            await wait_until(pilot, lambda: teacher_bus.rejected_total >= len(keys) * len(junk))
+                spray(robot.bus, key, junk)
+            expected = len(keys) * len(junk)
+            await wait_until(pilot, lambda: teacher_bus.rejected_total >= expected, timeout=60)
+            assert teacher_bus.rejected_total == expected
             assert app.state.requests == {} and app.state.robots == {}
             t = threading.Thread(target=lambda: outcome.append(robot.ask(1, 0.2, 20.0)))
             t.start()
