@@ -93,7 +93,6 @@ def spray(sender: Bus, key: str, data: list[bytes]) -> None:
 def test_ten_thousand_bad_payloads_per_key(
     make_bus: BusFactory, sim_service: tuple[Bus, object]
 ) -> None:
-    sim_bus, _ = sim_service
     stop = threading.Event()
     oracle_bus = make_bus("teacher", "oracle")
     trainer_bus = make_bus("trainer", "trainer")
@@ -130,12 +129,6 @@ def test_ten_thousand_bad_payloads_per_key(
             # Every payload that does not decode is rejected (and one that decodes but makes no
             # sense, like a label for a state the robot does not have, may be rejected too).
             assert undecodable <= bus.rejected[key] - before <= PER_KEY, key
-        # Queries to the sim: each bad one answered with an error reply.
-        sim_key = k.sim("r0", "step")
-        for payload in payloads(rng, 2_000):
-            replies = list(vandal.session.get(sim_key, payload=payload, timeout=5.0))
-            assert replies and b'"error"' in replies[0].ok.payload.to_bytes()  # type: ignore[union-attr]
-        assert sim_bus.rejected_total >= 2_000
         # Everyone still answers.
         desc = vandal.request(
             k.sim("r0", "describe"),
@@ -460,3 +453,78 @@ def test_recorder_takes_ten_thousand_bad_payloads_per_key(
     per_key = {row["key"]: row["n"] for row in rows}
     assert {key: per_key.get(key, 0) for key in keys} == expected
     assert label_row["label"] == -1 and label_row["state"] == 2
+
+
+IN_FLIGHT = 200
+"""Bad queries the sim test keeps outstanding at once."""
+
+
+def ask_all(bus: Bus, key: str, data: list[bytes]) -> list[bytes]:
+    """Send every payload as a query on `key`, IN_FLIGHT at a time; the replies' payloads."""
+    slots = threading.Semaphore(IN_FLIGHT)
+    lock = threading.Lock()
+    answers: list[bytes] = []
+    done = threading.Event()
+
+    def on_reply(reply: zenoh.Reply) -> None:
+        body = reply.ok.payload.to_bytes() if reply.ok is not None else b"zenoh error"
+        with lock:
+            answers.append(body)
+            if len(answers) == len(data):
+                done.set()
+
+    deadline = time.monotonic() + 90  # bounded in time as well as in count
+    for payload in data:
+        assert slots.acquire(timeout=max(0.0, deadline - time.monotonic())), key
+        handler = zenoh.handlers.Callback(on_reply, slots.release)
+        bus.session.get(key, payload=payload, handler=handler, timeout=10.0)
+    assert done.wait(max(1.0, deadline - time.monotonic())), f"{key}: {len(answers)} answers"
+    return answers
+
+
+def test_the_sim_answers_ten_thousand_bad_queries_per_key(
+    make_bus: BusFactory, sim_service: tuple[Bus, object]
+) -> None:
+    """10,000 random and malformed queries on each of the sim's keys (describe, reset, step,
+    render, model), up to IN_FLIGHT at a time: every one answered (an error reply for each
+    that is no request of that key), each undecodable one counted, and the sim still steps."""
+    from schemas.messages import (
+        EnvModelRequest,
+        EnvRenderRequest,
+        EnvResetRequest,
+        EnvStepReply,
+        EnvStepRequest,
+    )
+
+    sim_bus, _ = sim_service
+    vandal = make_bus("vandal", "vandal")
+    k = vandal.keys
+    time.sleep(0.3)
+    rng = random.Random(5)
+    served: list[tuple[str, type[Message]]] = [
+        ("describe", EnvDescribeRequest),
+        ("reset", EnvResetRequest),
+        ("step", EnvStepRequest),
+        ("render", EnvRenderRequest),
+        ("model", EnvModelRequest),
+    ]
+    for what, cls in served:
+        key = k.sim("r0", what)
+        data = payloads(rng, PER_KEY)
+        undecodable = sum(1 for payload in data if not decodes(payload, cls))
+        before = sim_bus.rejected[key]
+        answers = ask_all(vandal, key, data)
+        errors = sum(1 for body in answers if b'"type":"error"' in body)
+        assert errors >= undecodable, key
+        assert b"zenoh error" not in answers, key
+        assert sim_bus.rejected[key] - before == undecodable, key
+    # The sim still serves a robot.
+    desc = vandal.request(
+        k.sim("r9", "describe"),
+        EnvDescribeRequest(robot="r9", env_id="amps/CautiousGrid-v0"),
+        EnvDescription,
+    )
+    assert desc.n_states > 0
+    vandal.request(k.sim("r9", "reset"), EnvResetRequest(robot="r9"), Message)
+    step = vandal.request(k.sim("r9", "step"), EnvStepRequest(robot="r9", action=1), EnvStepReply)
+    assert 0 <= step.state < desc.n_states
