@@ -64,7 +64,7 @@ def decode(data: bytes, cls: type[M]) -> M:
     except ValidationError as exc:
         _check_version(data)
         raise DecodeError(f"not a valid {cls.__name__}: {_summarise(exc)}") from None
-    if not compatible(message.protocol):
+    if message.protocol != PROTOCOL_VERSION and not compatible(message.protocol):
         _check_version(data)
     return message
 
