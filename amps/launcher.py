@@ -17,6 +17,7 @@ import sys
 import termios
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -279,8 +280,13 @@ class Launcher:
                 bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
                 bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
                 bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+            person = spec.teacher is not None and spec.teacher.kind == "human"
+            console_flags = ["--connect", endpoint] if host is None else None
             needed = set()
             for process, role, name, flags in plan:
+                if role == "teacher" and person:  # a person: the console, in this terminal
+                    console_flags = flags
+                    continue
                 if role == "robot":
                     continue
                 procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
@@ -293,8 +299,10 @@ class Launcher:
             names = [r.robot for r in robots]
             total = sum(r.episodes for r in robots)
             learners = {p for p, role, _, _ in plan if role == "robot"}
-            if spec.teacher is not None and spec.teacher.kind == "human" and host is None:
-                if not self._teach(procs, names, total, endpoint, run_dir):
+            if person and console_flags is not None:
+                # across hosts, the study's end is known where the results are collected
+                done = None if host is None else self._all_episodes_in(total, bus is not None)
+                if not self._teach(procs, names, total, console_flags, run_dir, learners, done):
                     raise KeyboardInterrupt
             elif not learners:
                 self._serve_until_stopped(procs, total if bus is not None else None)
@@ -331,12 +339,24 @@ class Launcher:
             procs.check()
             time.sleep(0.2)
 
+    def _all_episodes_in(self, total: int, collecting: bool) -> Callable[[], bool]:
+        """The study is over when every robot's episodes are in (never known on a host that
+        does not collect the results: there the teacher ends it by quitting the console)."""
+        return lambda: collecting and self.collector.episodes_done() >= total
+
     def _teach(
-        self, procs: ProcessGroup, robots: list[str], total: int, endpoint: str, run_dir: Path
+        self,
+        procs: ProcessGroup,
+        robots: list[str],
+        total: int,
+        zenoh_flags: list[str],
+        run_dir: Path,
+        learners: set[str],
+        done: Callable[[], bool] | None = None,
     ) -> bool:
         """A person teaches: the console on this terminal (its own process, started again if
-        it is killed) while the study runs behind it. Returns False when the teacher quit the
-        console before the study's end."""
+        it is killed) while the study runs behind it, until the learners are done (or `done`
+        says the study is over). Returns False when the teacher quit the console before."""
         assert self.spec.teacher is not None
         argv = _python(
             "services.teacher_console",
@@ -346,15 +366,22 @@ class Launcher:
             self.spec.teacher.name,
             "--log",
             str(run_dir / "logs" / "console.log"),
-            "--connect",
-            endpoint,
+            *zenoh_flags,
         )
         progress_log = (run_dir / "logs" / "progress.log").open("w", encoding="utf-8")
         watcher_console = Console(file=progress_log, width=100)
         saved = terminal_state()
         try:
             procs.start(CONSOLE, argv, terminal=True)
-            self._watch(procs, robots, total, console=watcher_console, teacher_console=CONSOLE)
+            self._watch(
+                procs,
+                robots,
+                total,
+                console=watcher_console,
+                learners=learners,
+                teacher_console=CONSOLE,
+                done=done,
+            )
         except TeacherQuit:
             return False
         finally:
@@ -373,6 +400,7 @@ class Launcher:
         stop: threading.Event | None = None,
         learners: set[str] | None = None,
         teacher_console: str | None = None,
+        done: Callable[[], bool] | None = None,
     ) -> None:
         learners = learners if learners is not None else {f"learner-{r}" for r in robots}
         columns = (
@@ -399,9 +427,12 @@ class Launcher:
                 if teacher_console and procs.children[teacher_console].returncode() == 0:
                     raise TeacherQuit
                 procs.check(allowed_to_finish=learners)
-                done = self.collector.episodes_done()
-                bar.update(task, completed=done, labels=self.collector.labels_given())
-                finished = all(procs.children[name].returncode() == 0 for name in learners)
+                episodes = self.collector.episodes_done()
+                bar.update(task, completed=episodes, labels=self.collector.labels_given())
+                if done is not None:
+                    finished = done()
+                else:
+                    finished = all(procs.children[name].returncode() == 0 for name in learners)
                 if finished or (stop is not None and stop.is_set()):
                     break
                 time.sleep(0.1)

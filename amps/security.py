@@ -154,7 +154,8 @@ def role_ingress(keys: Keys, principal: Principal) -> list[tuple[list[str], list
             (["put", "delete"], [f"{root}/teacher/{name}/**"]),
             # a teacher that is away releases a robot's attention request on the robot's key
             (["put"], [keys.attention_release("*")]),
-            (["query"], [f"{root}/sim/*/model"]),
+            # the oracle reads the true model; a person's console shows the robots' states
+            (["query"], [f"{root}/sim/*/model", f"{root}/sim/*/render"]),
             (["declare_queryable", "reply"], [f"{root}/teacher/{name}/**"]),
         ]
     elif principal.role == "trainer":

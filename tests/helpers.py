@@ -59,3 +59,73 @@ def running_amps(*args: str) -> Iterator[subprocess.Popen[str]]:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+class Teacher:
+    """`amps ARGS` on a terminal of its own (a pty), with a person at it who approves whatever
+    the console shows, ten times a second; what it draws is kept in `screen`."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+        import fcntl
+        import pty
+        import struct
+        import termios
+        import threading
+
+        self.master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+        console = {"AMPS_CONSOLE_AUTO_NEXT": "true", "AMPS_CONSOLE_DISTRACTOR": "false"}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "amps.cli", *args],
+            cwd=ROOT,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env={**os.environ, **console, **(env or {})},
+            start_new_session=True,
+        )
+        os.close(slave)
+        self.screen = bytearray()
+        self._done = threading.Event()
+        self._threads = [
+            threading.Thread(target=f, daemon=True) for f in (self._read, self._approve)
+        ]
+        for t in self._threads:
+            t.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not chunk:
+                return
+            self.screen.extend(chunk)
+
+    def _approve(self) -> None:
+        while not self._done.wait(0.1):
+            with contextlib.suppress(OSError):
+                os.write(self.master, b"a")
+
+    def text(self, last: int = 3000) -> str:
+        return bytes(self.screen[-last:]).decode(errors="replace")
+
+    def close(self) -> None:
+        """Stop pressing keys; kill `amps` by its pid if it still runs; close the terminal."""
+        self._done.set()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        with contextlib.suppress(OSError):
+            os.close(self.master)
+
+
+@contextlib.contextmanager
+def teaching(*args: str) -> Iterator[Teacher]:
+    """A Teacher at `amps ARGS`, always closed when the block ends (also when a test fails)."""
+    teacher = Teacher(*args)
+    try:
+        yield teacher
+    finally:
+        teacher.close()

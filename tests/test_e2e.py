@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import amps, cmdline, processes_with, running_amps
+from tests.helpers import amps, cmdline, processes_with, running_amps, teaching
 
 pytestmark = pytest.mark.e2e
 
@@ -366,21 +366,8 @@ def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str)
     assert stored == given
 
 
-def test_the_console_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
-    """A person teaches through the console on a terminal (a pty here, the keys sent to it);
-    kill -9 of the console mid-study: the launcher starts it again on the same terminal, the
-    study completes, and every label given is counted once by the learners and in the store."""
-    import fcntl
-    import pty
-    import struct
-    import sys
-    import termios
-    import threading
-
-    from services.recorder.store import STORE_NAME, Store, StoreError
-    from tests.helpers import ROOT
-
-    path = tmp_path / "study.toml"
+def human_study(path: Path, study_id: str, hosts: str = "") -> Path:
+    """A study taught by a person ("tutor"): two policy-shaping robots, 4 episodes."""
     path.write_text(
         f"""
 [study]
@@ -394,88 +381,102 @@ label_timeout_s = 1.0
 [[robots]]
 condition = "policy_shaping"
 count = 2
-""",
+{hosts}""",
         encoding="utf-8",
     )
-    runs = tmp_path / "runs"
-    master, slave = pty.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    env = {**os.environ, "AMPS_CONSOLE_AUTO_NEXT": "true", "AMPS_CONSOLE_DISTRACTOR": "false"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", "run", str(path), "--runs", str(runs)],
-        cwd=ROOT,
-        stdin=slave,
-        stdout=slave,
-        stderr=slave,
-        env=env,
-        start_new_session=True,
-    )
-    os.close(slave)
-    screen = bytearray()
-    done = threading.Event()
+    return path
 
-    def read_screen() -> None:
-        while True:
-            try:
-                chunk = os.read(master, 65536)
-            except OSError:
-                return
-            if not chunk:
-                return
-            screen.extend(chunk)
 
-    def press_approve() -> None:  # the teacher approves whatever is shown, ten times a second
-        while not done.wait(0.1):
-            with contextlib.suppress(OSError):
-                os.write(master, b"a")
+def stored_label_ids(runs: Path, study_id: str) -> set[str]:
+    """The label ids in a run's store (none while it is not there yet)."""
+    from services.recorder.store import STORE_NAME, Store, StoreError
 
-    def stored_labels() -> set[str]:
-        stores = list(runs.glob(f"{study_id}/*/{STORE_NAME}"))
-        try:
-            with Store.open_readonly(stores[0]) as store:
-                rows = store.rows("SELECT label_id FROM labels WHERE label IS NOT NULL")
-        except (IndexError, StoreError):
-            return set()
-        return {r["label_id"] for r in rows}
-
-    def console_pid() -> int | None:
-        return pid_of(study_id, "services.teacher_console")
-
-    threads = [threading.Thread(target=f, daemon=True) for f in (read_screen, press_approve)]
-    for t in threads:
-        t.start()
+    stores = list(runs.glob(f"{study_id}/*/{STORE_NAME}"))
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and len(stored_labels()) < 5:
-            time.sleep(0.2)
-        assert len(stored_labels()) >= 5, screen[-2000:].decode(errors="replace")
-        victim = console_pid()
-        assert victim is not None
-        os.kill(victim, signal.SIGKILL)
-        restart_deadline = time.monotonic() + 30
-        while time.monotonic() < restart_deadline and console_pid() in (None, victim):
-            time.sleep(0.1)
-        assert console_pid() not in (None, victim), "the console was not started again"
-        labels_before = len(stored_labels())
-        proc.wait(timeout=240)
-    finally:
-        done.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        os.close(master)
-    text = screen.decode(errors="replace")
-    assert proc.returncode == 0, text[-3000:]
-    [run_dir] = list((runs / study_id).iterdir())
-    assert "console was killed: restarted it" in (run_dir / "logs" / "progress.log").read_text()
+        with Store.open_readonly(stores[0]) as store:
+            rows = store.rows("SELECT label_id FROM labels WHERE label IS NOT NULL")
+    except (IndexError, StoreError):
+        return set()
+    return {r["label_id"] for r in rows}
+
+
+def check_labels_once(run_dir: Path, robots: int, episodes: int) -> None:
+    """Every robot's episodes are there; every label is counted once by the learners, in the
+    results and in the store."""
     with (run_dir / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
-    for robot in ("policy-shaping-0", "policy-shaping-1"):
-        assert [int(r["episode"]) for r in rows if r["robot"] == robot] == list(range(4))
+    for i in range(robots):
+        robot = f"policy-shaping-{i}"
+        assert [int(r["episode"]) for r in rows if r["robot"] == robot] == list(range(episodes))
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
     with (run_dir / "labels.csv").open() as f:
         given = {r["label_id"] for r in csv.DictReader(f) if r["label"] != ""}
-    stored = stored_labels()
-    assert len(stored) > labels_before, "the restarted console gave no label"
-    assert counted == len(given) == len(stored)
+    stored = stored_label_ids(run_dir.parent.parent, run_dir.parent.name)
+    assert counted == len(given) == len(stored) > 0
     assert stored == given
+
+
+def test_the_console_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
+    """A person teaches through the console on a terminal (a pty here, the keys sent to it);
+    kill -9 of the console mid-study: the launcher starts it again on the same terminal, the
+    study completes, and every label given is counted once by the learners and in the store."""
+    path = human_study(tmp_path / "study.toml", study_id)
+    runs = tmp_path / "runs"
+    with teaching("run", str(path), "--runs", str(runs)) as teacher:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and len(stored_label_ids(runs, study_id)) < 5:
+            time.sleep(0.2)
+        assert len(stored_label_ids(runs, study_id)) >= 5, teacher.text()
+        victim = pid_of(study_id, "services.teacher_console")
+        assert victim is not None
+        os.kill(victim, signal.SIGKILL)
+        restart_deadline = time.monotonic() + 30
+        while time.monotonic() < restart_deadline and pid_of(
+            study_id, "services.teacher_console"
+        ) in (None, victim):
+            time.sleep(0.1)
+        assert pid_of(study_id, "services.teacher_console") not in (None, victim)
+        labels_before = len(stored_label_ids(runs, study_id))
+        teacher.proc.wait(timeout=240)
+    assert teacher.proc.returncode == 0, teacher.text()
+    [run_dir] = list((runs / study_id).iterdir())
+    assert "console was killed: restarted it" in (run_dir / "logs" / "progress.log").read_text()
+    assert len(stored_label_ids(runs, study_id)) > labels_before, "no label after the restart"
+    check_labels_once(run_dir, robots=2, episodes=4)
+
+
+def test_a_person_teaches_robots_on_another_host(tmp_path: Path, study_id: str) -> None:
+    """The teacher's host (with the router, the sim and the recorder) opens the console in its
+    terminal; the robots run on another host; TLS, passwords and access control on. The
+    console shows the robots' states (the teacher may ask the sim for renders) and its labels
+    reach them; the console closes when every robot is done."""
+    from services.bus import free_tcp_endpoint
+
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    hosts = f"""
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {port}
+services = ["teacher", "sim", "recorder"]
+[hosts.robots]
+address = "127.0.0.1"
+robots = ["policy-shaping-*"]
+"""
+    path = human_study(tmp_path / "study.toml", study_id, hosts)
+    sec = tmp_path / "security"
+    init = amps("security", "init", str(path), "--out", str(sec))
+    assert init.returncode == 0, init.stdout + init.stderr
+    lab_runs, robot_runs = tmp_path / "runs-lab", tmp_path / "runs-robots"
+    lab_args = ["run", str(path), "--host", "lab", "--runs", str(lab_runs)]
+    with teaching(*lab_args, "--security", str(sec / "hosts" / "lab")) as teacher:
+        time.sleep(3)
+        robot_args = ["run", str(path), "--host", "robots", "--runs", str(robot_runs)]
+        with running_amps(*robot_args, "--security", str(sec / "hosts" / "robots")) as robots:
+            robots_out, _ = robots.communicate(timeout=180)
+        teacher.proc.wait(timeout=60)
+    assert robots.returncode == 0, robots_out
+    assert teacher.proc.returncode == 0, teacher.text()
+    [run_dir] = list((lab_runs / study_id).iterdir())
+    check_labels_once(run_dir, robots=2, episodes=4)
+    assert b"HHHHHHHHH" in teacher.screen, "the console drew no robot's state (render denied?)"
