@@ -346,6 +346,10 @@ class HostPlan:
     launcher_config: Path | None = None
     """On the router's host: the configuration the launcher's own session (which collects the
     results) opens with."""
+    wait_for: list[str] = field(default_factory=list)
+    """The study's services (``role/name`` of their liveliness tokens, wherever they run) this
+    host's robots wait for before their first episode: the sim, the teacher, the trainer, the
+    recorder and the results collector."""
 
     @property
     def collects_results(self) -> bool:
@@ -398,6 +402,11 @@ def plan_host(
         router,
         services,
         zenoh_dir / config_name(launcher) if launcher else None,
+        [
+            f"{security.BUS_ROLE[p.role]}/{p.name}"
+            for p in security.study_principals(spec, placement.by_user)
+            if p.role != "robot" and p.host is not None
+        ],
     )
     missing = [
         str(path)

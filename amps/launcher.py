@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import io
 import json
 import logging
 import shutil
@@ -75,15 +76,22 @@ RECORDER_STOP_TIMEOUT_S = 15.0
 """How long the recorder gets to drain and close its store once everything else has stopped."""
 
 
-def _stop_recorder_last(procs: ProcessGroup) -> None:
-    """Stop every service, then the recorder (it drains on SIGTERM): it keeps the last messages."""
+def _stop_recorder_last(procs: ProcessGroup, bus: Bus | None = None) -> None:
+    """Stop every service, then the recorder (it drains on SIGTERM: it keeps the last
+    messages), then close the launcher's `bus`, and the study's router last of all."""
     recorder = procs.children.pop("recorder", None)
+    router = procs.children.pop("router", None)
     try:
         procs.stop_all()
     finally:
         if recorder is not None:
             procs.children["recorder"] = recorder
             procs.stop("recorder", timeout=RECORDER_STOP_TIMEOUT_S)
+        if bus is not None:
+            bus.close()
+        if router is not None:
+            procs.children["router"] = router
+            procs.stop("router")
 
 
 CONSOLE = "console"
@@ -127,6 +135,8 @@ class RunResult:
     summary: list[dict[str, object]]
     table: list[dict[str, object]]
     interrupted: bool = False
+    collected: bool = True
+    """False on a host of a study across hosts that does not collect the results."""
 
 
 def new_run_dir(base: Path, study_id: str) -> Path:
@@ -259,8 +269,14 @@ class Launcher:
             )
             robots = spec.robot_runs()
         else:
+            waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
             plan = [
-                (s.process_name, s.principal.role, s.principal.name, s.zenoh_flags)
+                (
+                    s.process_name,
+                    s.principal.role,
+                    s.principal.name,
+                    [*s.zenoh_flags, *(waits if s.principal.role == "robot" else [])],
+                )
                 for s in host.services
             ]
             bus = None
@@ -301,48 +317,78 @@ class Launcher:
             learners = {p for p, role, _, _ in plan if role == "robot"}
             if person and console_flags is not None:
                 # across hosts, the study's end is known where the results are collected
-                done = None if host is None else self._all_episodes_in(total, bus is not None)
+                done = None if host is None else self._study_over(total, bus)
                 if not self._teach(procs, names, total, console_flags, run_dir, learners, done):
+                    self.console.print("[yellow]the teacher quit the console before the end[/]")
                     raise KeyboardInterrupt
             elif not learners:
-                self._serve_until_stopped(procs, total if bus is not None else None)
+                self._serve_until_stopped(procs, self._study_over(total, bus))
                 if bus is not None:
                     self._fetch_policies(bus, names)
             else:
-                self._watch(procs, names, total, learners=learners)
+                # without the results here, there is no progress to show but this host's own
+                quiet = Console(file=io.StringIO()) if bus is None else None
+                self._watch(
+                    procs,
+                    names,
+                    total,
+                    console=quiet,
+                    learners=learners,
+                    collecting=bus is not None,
+                )
                 if bus is not None:
                     self._fetch_policies(bus, names)
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
         except ServiceDied as exc:
-            _stop_recorder_last(procs)
-            if bus is not None:
-                bus.close()
+            _stop_recorder_last(procs, bus)
             self._write(run_dir, partial=True)
             raise StudyFailed(str(exc)) from None
         finally:
-            _stop_recorder_last(procs)
-        if bus is not None:
-            bus.close()
+            _stop_recorder_last(procs, bus)
+        if host is not None and not host.collects_results:
+            return RunResult(run_dir, [], [], interrupted, collected=False)
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
 
-    def _serve_until_stopped(self, procs: ProcessGroup, episodes: int | None) -> None:
-        """A host with services but no robots: keep them up until every robot of the study has
-        run its `episodes` (when this host collects the results), or Ctrl-C / SIGTERM."""
+    def _serve_until_stopped(self, procs: ProcessGroup, over: Callable[[], bool]) -> None:
+        """A host with services but no robots: keep them up until the study is `over` (known
+        where the results are collected), or Ctrl-C / SIGTERM."""
         self.console.print("[bold]serving this host's share of the study; Ctrl-C to stop[/]")
-        while episodes is None or self.collector.episodes_done() < episodes:
+        while not over():
             for child in procs.restart_killed(set(procs.children), MAX_RESTARTS):
                 self.console.print(f"[yellow]{child.name} was killed: restarted it[/]")
             procs.check()
             time.sleep(0.2)
+        self._warn_missing(self.collector.episodes_done())
 
-    def _all_episodes_in(self, total: int, collecting: bool) -> Callable[[], bool]:
-        """The study is over when every robot's episodes are in (never known on a host that
-        does not collect the results: there the teacher ends it by quitting the console)."""
-        return lambda: collecting and self.collector.episodes_done() >= total
+    def _warn_missing(self, done: int) -> None:
+        total = sum(r.episodes for r in self.spec.robot_runs())
+        if done < total:
+            log.warning(
+                "%d episode summaries did not arrive (no robot is up any more)", total - done
+            )
+
+    def _study_over(self, total: int, bus: Bus | None) -> Callable[[], bool]:
+        """Where the results are collected: the study is over when every robot's episodes are
+        in, or when robots were seen and none has been up for DRAIN_TIMEOUT_S (what did not
+        arrive is then reported missing). Never known on a host without the results."""
+        gone_since: list[float] = []
+
+        def over() -> bool:
+            if bus is None:
+                return False
+            if self.collector.episodes_done() >= total:
+                return True
+            if not self.collector.episodes_done() or bus.alive("learner", timeout=0.2):
+                gone_since.clear()
+                return False
+            gone_since[:] = gone_since or [time.monotonic()]
+            return time.monotonic() - gone_since[0] > DRAIN_TIMEOUT_S
+
+        return over
 
     def _teach(
         self,
@@ -401,6 +447,7 @@ class Launcher:
         learners: set[str] | None = None,
         teacher_console: str | None = None,
         done: Callable[[], bool] | None = None,
+        collecting: bool = True,
     ) -> None:
         learners = learners if learners is not None else {f"learner-{r}" for r in robots}
         columns = (
@@ -436,6 +483,8 @@ class Launcher:
                 if finished or (stop is not None and stop.is_set()):
                     break
                 time.sleep(0.1)
+            if not collecting:
+                return
             deadline = time.monotonic() + DRAIN_TIMEOUT_S
             while self.collector.episodes_done() < total and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -475,6 +524,13 @@ class Launcher:
 
 
 def print_table(console: Console, result: RunResult) -> None:
+    if not result.collected:
+        console.print(
+            "this host's share of the study is done; the results are collected and written on "
+            f"the router's host (this host's logs: {result.run_dir / 'logs'})",
+            soft_wrap=True,
+        )
+        return
     table = Table(title="Results per condition", title_justify="left")
     table.add_column("condition", no_wrap=True)
     for column in ("robots", "final return", "AUC", "episodes to teacher's path", "agreement"):
@@ -490,7 +546,7 @@ def print_table(console: Console, result: RunResult) -> None:
             "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
             str(row["episodes_to_teacher_path"]),
             "n/a" if agreement is None else f"{agreement:.0%}",
-            f"{row['labels']:.0f}",
+            f"{row['labels']:.1f}",
             f"{row['hazards']:.1f}",
         )
     console.print(table)

@@ -289,20 +289,20 @@ robots = ["policy-shaping-*"]
 
 
 def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id: str) -> None:
-    """`amps security init`, then `amps run --host` on each host: TLS, passwords and access
-    control through the study's router; the router's host collects the results."""
+    """`amps security init`, then `amps run --host` on both hosts at once: TLS, passwords and
+    access control through the study's router. The robots wait for the teacher, the sim, the
+    recorder and the results collector, so nothing is lost however the hosts start; the
+    router's host collects and writes the results, the robots' host says where they are."""
     study = TwoHosts(tmp_path, study_id, episodes=8)
-    with study.host("lab") as lab:
-        time.sleep(3)
-        with study.host("robots") as robots:
-            robots_out, _ = robots.communicate(timeout=120)
+    with study.host("robots") as robots, study.host("lab") as lab:
+        robots_out, _ = robots.communicate(timeout=120)
         lab_out, _ = lab.communicate(timeout=60)
     assert robots.returncode == 0, robots_out
     assert lab.returncode == 0, lab_out
-    with (study.run_dir() / "episodes.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == 16
-    assert sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows) > 0
+    assert "results are collected and written on the router's host" in robots_out, robots_out
+    assert "lost its router" not in lab_out, lab_out
+    check_labels_once(study.run_dir(), robots=2, episodes=8)
+    assert not list((tmp_path / "runs-robots").glob("*/*/episodes.csv"))
 
 
 def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:

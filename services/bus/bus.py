@@ -85,7 +85,10 @@ class Bus:
 
     # -- lifecycle --------------------------------------------------------------------------
     def close(self) -> None:
-        """Undeclare everything and close the session (publications sent so far are flushed)."""
+        """Undeclare everything and close the session (publications sent so far are flushed);
+        a second call does nothing."""
+        if self._closed.is_set():
+            return
         self._closed.set()
         if self._resend is not None:
             self._resend.join()

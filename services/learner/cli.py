@@ -13,7 +13,7 @@ from schemas.study import RobotRun, format_validation_error
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.learner.checkpoint import CheckpointError
-from services.learner.service import report_failure, run
+from services.learner.service import PEERS_WAIT_S, report_failure, run, wait_for_services
 
 log = logging.getLogger("services.learner")
 
@@ -48,6 +48,15 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         type=Path,
         metavar="DIR",
         help="keep a checkpoint per episode here, and resume from it when restarted",
+    )
+    parser.add_argument(
+        "--wait-for",
+        metavar="ROLE/NAME",
+        action="append",
+        default=[],
+        help="start only once this service of the study is up (by its liveliness token; "
+        f"repeatable; given up after {PEERS_WAIT_S:.0f} s): what `amps run --host` passes on a "
+        "robot host, so that no episode runs before the teacher and the results are listening",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
@@ -88,6 +97,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     stop_on_signals()
     with Bus(ZenohOptions.from_args(args), spec.study, "learner", spec.robot) as bus:
         try:
+            wait_for_services(bus, set(args.wait_for))
             run(bus, spec, args.checkpoints)
         except (RequestTimeout, RemoteError, CheckpointError) as exc:
             log.error("robot %s stopped: %s", spec.robot, exc)

@@ -52,6 +52,26 @@ log = logging.getLogger(__name__)
 
 SIM_WAIT_S = 30.0
 """How long a learner waits for the simulator to come up."""
+PEERS_WAIT_S = 120.0
+"""How long a learner waits for the services it was told to wait for (`--wait-for`)."""
+
+
+def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S) -> None:
+    """Return once every `role/name` in `needed` has its liveliness token up; RequestTimeout
+    naming those still missing after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    missing = set(needed)
+    while missing:
+        missing = needed - bus.alive(timeout=0.5)
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise RequestTimeout(
+                f"not up after {timeout:.0f} s: {', '.join(sorted(missing))} "
+                "(is the host that runs them started?)"
+            )
+        log.info("robot %s waits for %s", bus.name, ", ".join(sorted(missing)))
+        time.sleep(0.5)
 
 
 RECENT_IDS = 2_000
