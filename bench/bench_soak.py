@@ -30,7 +30,8 @@ after ``--max-minutes``.
 What it prints:
 
 1. Memory: each process's VmRSS (/proc/PID/status) when the summaries first add up to
-   ``--warmup`` of the steps (5 %: after the start-up and the first episodes), and at the end,
+   ``--warmup`` of the steps (5 %), every robot has finished an episode and 20 s have gone
+   (the start-up's own allocations are not growth), and at the end,
    before anything is stopped; growth over 10 % is flagged. Also the peak (VmHWM) and the RSS at
    every tenth of the run, to tell a plateau from a steady climb.
 2. Messages lost, per robot up to its last checkpoint (the episodes and steps it says it had
@@ -107,6 +108,10 @@ HOST = "soak-host"
 ADDRESS = "127.0.0.1"
 GROWTH_TARGET = 0.10
 """Memory growth from the warm-up point to the end above which a process is flagged."""
+WARMUP_MIN_S = 20.0
+"""The warm-up point is never earlier than this after the start."""
+SHORT_RUN_S = 300.0
+"""A run this short after its warm-up point gives no verdict on memory growth."""
 STARTUP_TIMEOUT_S = 60.0
 DRAIN_S = 3.0
 """After the robots have stopped: time for their last messages to reach the collector and the
@@ -655,7 +660,14 @@ def watch(soak: Soak, procs: ProcessGroup, learners: set[str], console: Console)
             procs.check(allowed_to_finish=learners)
             steps, episodes, labels = collector.totals()
             bar.update(task, completed=min(steps, target), episodes=episodes, labels=labels)
-            if soak.warm_at is None and steps >= warm_target:
+            # warm: the share of the steps done, every robot through an episode, WARMUP_MIN_S
+            # gone (the start-up's own allocations are not growth)
+            warm = (
+                steps >= warm_target
+                and len(collector.episodes) >= len(learners)
+                and time.monotonic() - started >= WARMUP_MIN_S
+            )
+            if soak.warm_at is None and warm:
                 soak.warm_at, soak.warm_steps = time.time(), steps
                 with collector.lock:
                     collector.warm = True
@@ -1001,7 +1013,7 @@ def report(soak: Soak, console: Console) -> None:
         console.print(
             f"{condition} robots' checkpoints at the end: {ckpt_size / 2**20:,.2f} MiB each, "
             f"rewritten after every one of their {rewrites:,.0f} episodes (mean): at most "
-            f"{ckpt_size * rewrites * len(robots) / 2**30:,.1f} GiB written for the "
+            f"{ckpt_size * rewrites * len(robots) / 2**20:,.0f} MiB written for the "
             f"{len(robots)} of them"
         )
     for when, load in soak.load.items():
@@ -1022,6 +1034,12 @@ def report(soak: Soak, console: Console) -> None:
         + (f"[red]{len(over)} over[/]: {', '.join(over)}" if over else "[green]all within[/]"),
         soft_wrap=True,
     )
+    if soak.warm_at is not None and time.time() - soak.warm_at < SHORT_RUN_S:
+        console.print(
+            f"[yellow]a short run ({time.time() - soak.warm_at:.0f} s after the warm-up point): "
+            "growth this early is the start-up's, not a verdict; the full soak measures it[/]",
+            soft_wrap=True,
+        )
     windowed_by = (
         "the summaries it sent (its last one received; no checkpoints)"
         if args.no_checkpoints
