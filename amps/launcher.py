@@ -16,7 +16,6 @@ import logging
 import shutil
 import sys
 import termios
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -152,20 +151,6 @@ def new_run_dir(base: Path, study_id: str) -> Path:
 
 def _python(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
-
-
-def _wait_alive(bus: Bus, procs: ProcessGroup, needed: set[str], timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        procs.check()
-        missing = needed - bus.alive(timeout=0.5)
-        if not missing:
-            return
-        if time.monotonic() > deadline:
-            raise StudyFailed(
-                f"services not up after {timeout:.0f} s: {', '.join(sorted(missing))}"
-            )
-        time.sleep(0.1)
 
 
 def _open_client(options: ZenohOptions, study: str, procs: ProcessGroup) -> Bus:
@@ -308,7 +293,12 @@ class Launcher:
                 procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
                 needed.add(f"{role}/{name}")
             if bus is not None and host is None:
-                _wait_alive(bus, procs, needed, STARTUP_TIMEOUT_S)
+                missing = bus.wait_alive(needed, STARTUP_TIMEOUT_S, between=procs.check)
+                if missing:
+                    raise StudyFailed(
+                        f"services not up after {STARTUP_TIMEOUT_S:.0f} s: "
+                        + ", ".join(sorted(missing))
+                    )
             for process, role, name, flags in plan:
                 if role == "robot":
                     procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
@@ -362,14 +352,12 @@ class Launcher:
                 self.console.print(f"[yellow]{child.name} was killed: restarted it[/]")
             procs.check()
             time.sleep(0.2)
-        self._warn_missing(self.collector.episodes_done())
+        self._warn_missing(sum(r.episodes for r in self.spec.robot_runs()))
 
-    def _warn_missing(self, done: int) -> None:
-        total = sum(r.episodes for r in self.spec.robot_runs())
-        if done < total:
-            log.warning(
-                "%d episode summaries did not arrive (no robot is up any more)", total - done
-            )
+    def _warn_missing(self, total: int) -> None:
+        missing = total - self.collector.episodes_done()
+        if missing > 0:
+            log.warning("%d episode summaries did not arrive", missing)
 
     def _study_over(self, total: int, bus: Bus | None) -> Callable[[], bool]:
         """Where the results are collected: the study is over when every robot's episodes are
@@ -443,7 +431,6 @@ class Launcher:
         robots: list[str],
         total: int,
         console: Console | None = None,
-        stop: threading.Event | None = None,
         learners: set[str] | None = None,
         teacher_console: str | None = None,
         done: Callable[[], bool] | None = None,
@@ -480,7 +467,7 @@ class Launcher:
                     finished = done()
                 else:
                     finished = all(procs.children[name].returncode() == 0 for name in learners)
-                if finished or (stop is not None and stop.is_set()):
+                if finished:
                     break
                 time.sleep(0.1)
             if not collecting:
@@ -489,9 +476,7 @@ class Launcher:
             while self.collector.episodes_done() < total and time.monotonic() < deadline:
                 time.sleep(0.05)
             bar.update(task, completed=self.collector.episodes_done())
-        missing = total - self.collector.episodes_done()
-        if missing:
-            log.warning("%d episode summaries did not arrive", missing)
+        self._warn_missing(total)
 
     def _fetch_policies(self, bus: Bus, robots: list[str]) -> None:
         if self.spec.teacher is None:

@@ -255,6 +255,20 @@ class Bus:
         return send
 
     # -- liveliness -------------------------------------------------------------------------
+    def wait_alive(
+        self, needed: set[str], timeout: float, between: Callable[[], None] | None = None
+    ) -> set[str]:
+        """Wait until every `role/name` in `needed` is up (calling `between` on each round);
+        returns those still missing after `timeout` seconds (empty: all up)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            if between is not None:
+                between()
+            missing = needed - self.alive(timeout=0.5) if needed else set()
+            if not missing or time.monotonic() > deadline:
+                return missing
+            time.sleep(0.1)
+
     def alive(self, role: str = "*", name: str = "*", timeout: float = 1.0) -> set[str]:
         """The `role/name` of every service of the study that is up now."""
         found = set()
@@ -308,8 +322,6 @@ class _Resender(threading.Thread):
         self._lock = threading.Lock()
         self._retained: deque[tuple[float, str, bool, bytes]] = deque(maxlen=MAX_RETAINED)
         self._lost_at: float | None = None
-        self.losses = 0
-        self.resent = 0
 
     def retain(self, key: str, must_arrive: bool, payload: bytes) -> None:
         now = time.monotonic()
@@ -332,7 +344,6 @@ class _Resender(threading.Thread):
             if routers and not now:
                 with self._lock:
                     self._lost_at = time.monotonic()
-                self.losses += 1
                 log.warning("%s/%s lost its router: waiting for it", self.bus.role, self.bus.name)
             elif now and now != routers and self._lost_at is not None:
                 with self._lock:
@@ -360,4 +371,3 @@ class _Resender(threading.Thread):
             except zenoh.ZError:
                 log.debug("could not send %s again", key, exc_info=True)
                 return
-            self.resent += 1

@@ -59,19 +59,14 @@ PEERS_WAIT_S = 120.0
 def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S) -> None:
     """Return once every `role/name` in `needed` has its liveliness token up; RequestTimeout
     naming those still missing after `timeout` seconds."""
-    deadline = time.monotonic() + timeout
-    missing = set(needed)
-    while missing:
-        missing = needed - bus.alive(timeout=0.5)
-        if not missing:
-            return
-        if time.monotonic() > deadline:
-            raise RequestTimeout(
-                f"not up after {timeout:.0f} s: {', '.join(sorted(missing))} "
-                "(is the host that runs them started?)"
-            )
-        log.info("robot %s waits for %s", bus.name, ", ".join(sorted(missing)))
-        time.sleep(0.5)
+    if needed:
+        log.info("robot %s waits for %s", bus.name, ", ".join(sorted(needed)))
+    missing = bus.wait_alive(needed, timeout)
+    if missing:
+        raise RequestTimeout(
+            f"not up after {timeout:.0f} s: {', '.join(sorted(missing))} "
+            "(is the host that runs them started?)"
+        )
 
 
 RECENT_IDS = 2_000
@@ -277,19 +272,21 @@ class Robot:
             self.bus.subscribe(k.predictions(trainer, name), FeedbackPredictions, self._on_pred)
             self.publish_features()
 
-    def fits(self, label: FeedbackLabel) -> bool:
-        """Whether the label's state and action are this robot's (else applying it would fail)."""
-        return label.state < self.env.n_states and label.action < self.env.n_actions
+    def fits(self, label: FeedbackLabel, key: str) -> bool:
+        """Whether the label's state and action are this robot's (applying it would fail
+        otherwise); one that does not fit is rejected and counted."""
+        if label.state < self.env.n_states and label.action < self.env.n_actions:
+            return True
+        self.bus.reject(
+            key,
+            f"label for state {label.state}, action {label.action}: outside "
+            f"{self.env.n_states} states x {self.env.n_actions} actions",
+        )
+        return False
 
     def _on_label(self, label: FeedbackLabel, key: str) -> None:
-        if not self.fits(label):
-            self.bus.reject(
-                key,
-                f"label for state {label.state}, action {label.action}: outside "
-                f"{self.env.n_states} states x {self.env.n_actions} actions",
-            )
-            return
-        self.inbox.on_label(label, key)
+        if self.fits(label, key):
+            self.inbox.on_label(label, key)
 
     def _on_grant(self, grant: AttentionGrant, _key: str) -> None:
         self._grants.put(grant)
@@ -356,11 +353,10 @@ class Robot:
         except (RequestTimeout, RemoteError) as exc:
             log.warning("robot %s: could not catch up on labels: %s", self.name, exc)
             return
-        for label in reply.labels:
-            if not self.fits(label):
-                self.bus.reject(key, f"label for state {label.state}, action {label.action}")
         fresh = [
-            lab for lab in reply.labels if lab.label_id not in self.inbox.seen and self.fits(lab)
+            lab
+            for lab in reply.labels
+            if self.fits(lab, key) and lab.label_id not in self.inbox.seen
         ]
         for label in fresh:
             self.inbox.arrived.put(label)

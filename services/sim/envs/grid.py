@@ -82,6 +82,9 @@ class CautiousGridEnv(gym.Env[int, int]):
         self.wall_mask: np.ndarray = (tiles == "#").ravel()
         self.pit_mask: np.ndarray = (tiles == "H").ravel()
         self.goal_mask: np.ndarray = (tiles == "G").ravel()
+        # plain sets for the per-step checks (indexing a numpy mask costs more)
+        self._pits = frozenset(np.flatnonzero(self.pit_mask).tolist())
+        self._ends = frozenset(np.flatnonzero(self.pit_mask | self.goal_mask).tolist())
         self.start_state = int(np.flatnonzero((tiles == "S").ravel())[0])
         self.initial_state_distrib = np.zeros(self.nS)
         self.initial_state_distrib[self.start_state] = 1.0
@@ -136,7 +139,7 @@ class CautiousGridEnv(gym.Env[int, int]):
 
     def is_hazard(self, state: int, next_state: int) -> bool:
         """True when the move from ``state`` to ``next_state`` falls into a pit."""
-        return bool(self.pit_mask[next_state] and not self.is_terminal(state))
+        return next_state in self._pits and state not in self._ends
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

@@ -329,11 +329,7 @@ class DiscreteTask:
         unwrapped: Any = self.env.unwrapped
         if self.kind == "cliff":
             return lambda s, ns, r: r == CLIFF_REWARD
-        if self.kind == "grid":
-            pits = {int(s) for s in np.flatnonzero(unwrapped.pit_mask)}
-            ends = {s for s in range(self.n_states) if unwrapped.is_terminal(s)}
-            return lambda s, ns, r: ns in pits and s not in ends
-        if self.kind == "blocks":
+        if self.kind in ("grid", "blocks"):
             return lambda s, ns, r: bool(unwrapped.is_hazard(s, ns))
         if self.kind == "frozenlake":
             desc = np.asarray(unwrapped.desc).ravel()
