@@ -9,14 +9,13 @@ Files written:
   reach the teacher's path, labels, attention requests, ...);
 - ``learning_curve.png``: return per episode, mean over each condition's robots, with a band.
 
-The measures are defined in docs/measures.md. Normalised return is
-(R - R_random) / (R_teacher - R_random): 0 is a uniformly random policy, 1 the teacher's.
+Every number is computed by ``amps/measures.py`` (definitions: docs/measures.md); this module
+collects the messages, lays the numbers out as rows and draws the plots.
 """
 
 from __future__ import annotations
 
 import csv
-import math
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -25,10 +24,47 @@ from typing import Any
 
 import numpy as np
 
+from amps.measures import (
+    COUNTS,
+    FINAL_SHARE,
+    EpisodeMeasures,
+    RobotMeasures,
+    agreement,
+    area_under_curve,
+    curve_band,
+    episodes_to_path,
+    mean_std,
+    measure_episode,
+    normalised_return,
+    on_path,
+    smooth,
+    summarise_condition,
+    summarise_robot,
+)
 from schemas.messages import EpisodeSummary, FeedbackLabel, RobotStatus, TeacherPolicy
 
-FINAL_SHARE = 0.1
-"""Final return = mean return over this last share of the episodes (at least one)."""
+__all__ = [
+    "EPISODE_FIELDS",
+    "FINAL_SHARE",
+    "LABEL_FIELDS",
+    "SUMMARY_FIELDS",
+    "Collector",
+    "agreement",
+    "area_under_curve",
+    "condition_table",
+    "episode_rows",
+    "episodes_to_path",
+    "label_rows",
+    "mean_std",
+    "normalised_return",
+    "on_path",
+    "plot_learning_curves",
+    "plot_normalised_curves",
+    "smooth",
+    "summary_row",
+    "summary_rows",
+    "write_csv",
+]
 
 EPISODE_FIELDS = [
     "robot",
@@ -68,6 +104,10 @@ SUMMARY_FIELDS = [
     "model_labels",
 ]
 
+MEASURES_KEY = "_measures"
+"""An episode row's unrounded measures (not written to the CSV), so that summary_rows computes
+from the same numbers as `amps report` does; rows read back from episodes.csv do without."""
+
 
 @dataclass
 class Collector:
@@ -106,59 +146,6 @@ class Collector:
             return [self.episodes[robot][k] for k in sorted(self.episodes[robot])]
 
 
-def _approved_sets(policy: TeacherPolicy) -> list[set[int]]:
-    return [set(actions) for actions in policy.approved]
-
-
-def agreement(greedy: list[int], policy: TeacherPolicy, approved: list[set[int]]) -> float:
-    """Share of the teacher's relevant states where the greedy action is one it approves."""
-    states = policy.relevant_states
-    if not states:
-        return 1.0
-    return sum(greedy[s] in approved[s] for s in states) / len(states)
-
-
-def on_path(greedy: list[int], policy: TeacherPolicy, approved: list[set[int]]) -> bool:
-    """Whether the greedy action is approved in every non-final state of the teacher's path."""
-    return all(greedy[s] in approved[s] for s in policy.path[:-1])
-
-
-def episodes_to_path(flags: list[bool]) -> int | None:
-    """Episodes until the greedy policy follows the teacher's path and keeps to it to the end
-    (1-based count), or None if it does not end on it."""
-    if not flags or not flags[-1]:
-        return None
-    first = len(flags)
-    while first > 0 and flags[first - 1]:
-        first -= 1
-    return first + 1
-
-
-def normalised_return(value: float, teacher_return: float, random_return: float) -> float | None:
-    """(R - R_random) / (R_teacher - R_random): 0 = a uniformly random policy, 1 = the teacher's
-    policy. None when the two reference returns coincide (nothing to scale by)."""
-    span = teacher_return - random_return
-    if abs(span) < 1e-9:
-        return None
-    return (value - random_return) / span
-
-
-def area_under_curve(normalised: list[float]) -> float | None:
-    """Area under the learning curve: the mean normalised return over the episodes, so 1.0 is
-    the teacher's policy from the first episode and 0.0 a random policy throughout."""
-    if not normalised:
-        return None
-    return float(np.mean(normalised))
-
-
-def mean_std(values: list[float]) -> tuple[float, float] | None:
-    """Mean and population standard deviation, or None for no values."""
-    if not values:
-        return None
-    data = np.asarray(values, dtype=float)
-    return float(data.mean()), float(data.std())
-
-
 def _number(value: Any) -> float | None:
     """A CSV cell as a float: None for the empty cell of a measure that does not apply."""
     if value in ("", None):
@@ -166,59 +153,108 @@ def _number(value: Any) -> float | None:
     return float(value)
 
 
+def _flag(value: Any) -> bool | None:
+    """A CSV cell as a bool ("True"/"False" read back), None if empty."""
+    if value in ("", None):
+        return None
+    if isinstance(value, str):
+        return value.strip().lower() == "true"
+    return bool(value)
+
+
+def _cell(value: float | None, digits: int) -> float | str:
+    return "" if value is None else round(value, digits)
+
+
 def episode_rows(collector: Collector) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for robot in sorted(collector.episodes):
         policy = collector.policies.get(robot)
-        approved = _approved_sets(policy) if policy else []
         for ep in collector.robot_episodes(robot):
+            m = measure_episode(ep, policy)
             row = ep.model_dump(by_alias=True, include=set(EPISODE_FIELDS) | {"return_"})
-            row["agreement"] = row["on_teacher_path"] = row["normalised_return"] = ""
-            if policy is not None:
-                scaled = normalised_return(ep.return_, policy.expected_return, policy.random_return)
-                row["normalised_return"] = "" if scaled is None else round(scaled, 4)
-            if policy is not None and ep.greedy_policy is not None:
-                row["agreement"] = round(agreement(ep.greedy_policy, policy, approved), 4)
-                row["on_teacher_path"] = on_path(ep.greedy_policy, policy, approved)
+            row["normalised_return"] = _cell(m.normalised_return, 4)
+            row["agreement"] = _cell(m.agreement, 4)
+            row["on_teacher_path"] = "" if m.on_teacher_path is None else m.on_teacher_path
+            row[MEASURES_KEY] = m
             rows.append(row)
     return rows
+
+
+def _episode_of_row(row: dict[str, Any]) -> EpisodeMeasures:
+    """An episode row's measures: kept from episode_rows, or read from its cells."""
+    kept = row.get(MEASURES_KEY)
+    if isinstance(kept, EpisodeMeasures):
+        return kept
+    return EpisodeMeasures(
+        episode=int(row.get("episode") or 0),
+        return_=float(row["return"]),
+        normalised_return=_number(row.get("normalised_return")),
+        agreement=_number(row.get("agreement")),
+        on_teacher_path=_flag(row.get("on_teacher_path")),
+        **{name: int(row.get(name) or 0) for name in COUNTS},
+    )
+
+
+def summary_row(m: RobotMeasures) -> dict[str, Any]:
+    """A robot's measures as a row of summary.csv (rounded; blank where nothing to measure;
+    episodes_to_teacher_path None: measured, but not on the path at the end)."""
+    return {
+        "robot": m.robot,
+        "condition": m.condition,
+        "episodes": m.episodes,
+        "final_return": round(m.final_return, 3),
+        "mean_return": round(m.mean_return, 3),
+        "episodes_to_teacher_path": m.episodes_to_teacher_path if m.path_measured else "",
+        "final_agreement": _cell(m.final_agreement, 4),
+        "labels": m.labels,
+        "queries": m.queries,
+        "hazards": m.hazards,
+        "steps": m.steps,
+        "auc": _cell(m.auc, 4),
+        "final_normalised_return": _cell(m.final_normalised_return, 4),
+        "attention_requests": m.attention_requests,
+        "model_labels": m.model_labels,
+    }
 
 
 def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         by_robot[row["robot"]].append(row)
-    out = []
-    for robot, eps in by_robot.items():
-        returns = [float(r["return"]) for r in eps]
-        tail = max(1, math.ceil(len(eps) * FINAL_SHARE))
-        flags = [r["on_teacher_path"] is True for r in eps]
-        has_policy = eps[-1]["agreement"] != ""
-        scaled = [x for x in (_number(r.get("normalised_return")) for r in eps) if x is not None]
-        auc = area_under_curve(scaled) if len(scaled) == len(eps) else None
-        final_scaled = (
-            float(np.mean(scaled[-tail:])) if len(scaled) == len(eps) and scaled else None
+    return [
+        summary_row(
+            summarise_robot(robot, str(eps[0]["condition"]), [_episode_of_row(r) for r in eps])
         )
-        out.append(
-            {
-                "robot": robot,
-                "condition": eps[0]["condition"],
-                "episodes": len(eps),
-                "final_return": round(float(np.mean(returns[-tail:])), 3),
-                "mean_return": round(float(np.mean(returns)), 3),
-                "episodes_to_teacher_path": episodes_to_path(flags) if has_policy else "",
-                "final_agreement": eps[-1]["agreement"],
-                "labels": sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in eps),
-                "queries": sum(int(r["queries"]) for r in eps),
-                "hazards": sum(int(r["hazards"]) for r in eps),
-                "steps": sum(int(r["steps"]) for r in eps),
-                "auc": "" if auc is None else round(auc, 4),
-                "final_normalised_return": "" if final_scaled is None else round(final_scaled, 4),
-                "attention_requests": sum(int(r.get("attention_requests") or 0) for r in eps),
-                "model_labels": sum(int(r.get("model_labels") or 0) for r in eps),
-            }
-        )
-    return out
+        for robot, eps in by_robot.items()
+    ]
+
+
+def _robot_of_row(row: dict[str, Any]) -> RobotMeasures:
+    """A summary row (as summary_row made it, or read back from summary.csv) as measures."""
+    reached = row.get("episodes_to_teacher_path")
+
+    def count(name: str) -> int:
+        return int(row.get(name) or 0)
+
+    return RobotMeasures(
+        robot=str(row["robot"]),
+        condition=str(row["condition"]),
+        episodes=count("episodes"),
+        final_return=float(row["final_return"]),
+        mean_return=float(row.get("mean_return") or 0.0),
+        auc=_number(row.get("auc")),
+        final_normalised_return=_number(row.get("final_normalised_return")),
+        episodes_to_teacher_path=None if reached in ("", None) else int(reached),
+        path_measured=reached != "",
+        final_agreement=_number(row.get("final_agreement")),
+        labels=count("labels"),
+        queries=count("queries"),
+        hazards=count("hazards"),
+        steps=count("steps"),
+        attention_requests=count("attention_requests"),
+        model_labels=count("model_labels"),
+    )
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
@@ -235,59 +271,31 @@ def label_rows(collector: Collector) -> list[dict[str, Any]]:
 
 def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per condition: robots, mean final return, area under the learning curve (mean and std
-    across robots; None without a teacher policy), episodes to the teacher's path, final
-    agreement, and mean labels, attention requests, model labels and hazards per robot."""
-    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    across robots; None unless every robot has one), episodes to the teacher's path, final
+    agreement (None unless every robot has one), and mean labels, attention requests, model
+    labels and hazards per robot."""
+    groups: dict[str, list[RobotMeasures]] = defaultdict(list)
     for row in summary:
-        groups[row["condition"]].append(row)
+        groups[str(row["condition"])].append(_robot_of_row(row))
     table = []
     for condition, robots in groups.items():
-        reached = [r["episodes_to_teacher_path"] for r in robots]
-        numeric = [int(x) for x in reached if x not in ("", None)]
-        aucs = [x for x in (_number(r.get("auc")) for r in robots) if x is not None]
-        auc = mean_std(aucs) if len(aucs) == len(robots) else None
+        c = summarise_condition(robots)
         table.append(
             {
                 "condition": condition,
-                "robots": len(robots),
-                "final_return": float(np.mean([r["final_return"] for r in robots])),
-                "episodes_to_teacher_path": _reached(numeric, len(robots))
-                if robots[0]["episodes_to_teacher_path"] != ""
-                else "n/a",
-                "final_agreement": (
-                    float(np.mean([float(r["final_agreement"]) for r in robots]))
-                    if robots[0]["final_agreement"] != ""
-                    else None
-                ),
-                "auc": None if auc is None else auc[0],
-                "auc_std": None if auc is None else auc[1],
-                "labels": float(np.mean([r["labels"] for r in robots])),
-                "attention_requests": float(
-                    np.mean([r.get("attention_requests", 0) for r in robots])
-                ),
-                "model_labels": float(np.mean([r.get("model_labels", 0) for r in robots])),
-                "hazards": float(np.mean([r["hazards"] for r in robots])),
+                "robots": c.robots,
+                "final_return": c.final_return[0],
+                "episodes_to_teacher_path": c.reached_text(),
+                "final_agreement": None if c.final_agreement is None else c.final_agreement[0],
+                "auc": None if c.auc is None else c.auc[0],
+                "auc_std": None if c.auc is None else c.auc[1],
+                "labels": c.labels[0],
+                "attention_requests": c.attention_requests[0],
+                "model_labels": c.model_labels[0],
+                "hazards": c.hazards[0],
             }
         )
     return table
-
-
-def _reached(episodes: list[int], robots: int) -> str:
-    if not episodes:
-        return f"never (0/{robots})"
-    return f"{np.median(episodes):.0f} ({len(episodes)}/{robots})"
-
-
-def smooth(values: np.ndarray, window: int) -> np.ndarray:
-    """Trailing moving average (shorter at the start)."""
-    if window <= 1:
-        return values
-    cumsum = np.cumsum(np.insert(values, 0, 0.0))
-    out = np.empty_like(values)
-    for i in range(len(values)):
-        lo = max(0, i + 1 - window)
-        out[i] = (cumsum[i + 1] - cumsum[lo]) / (i + 1 - lo)
-    return out
 
 
 def plot_learning_curves(
@@ -309,16 +317,14 @@ def plot_learning_curves(
         1, 2, figsize=(11, 4.5), dpi=110, gridspec_kw={"width_ratios": [2, 1]}
     )
     for condition, robots in sorted(curves.items()):
-        length = min(len(r) for r in robots.values())
-        data = np.array([r[:length] for r in robots.values()])
-        window = max(1, length // 25)
-        smoothed = np.array([smooth(r, window) for r in data])
-        mean, std = smoothed.mean(axis=0), smoothed.std(axis=0)
-        x = np.arange(1, length + 1)
-        (line,) = ax.plot(x, mean, label=f"{condition} ({len(robots)} robots)")
-        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        band = curve_band(list(robots.values()))
+        (line,) = ax.plot(band.x, band.mean, label=f"{condition} ({len(robots)} robots)")
+        ax.fill_between(
+            band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
+        )
+        length = len(band.x)
         falls = np.array([h[:length] for h in hazards[condition].values()]).cumsum(axis=1)
-        ax_h.plot(x, falls.mean(axis=0), color=line.get_color(), label=condition)
+        ax_h.plot(band.x, falls.mean(axis=0), color=line.get_color(), label=condition)
     if reference is not None:
         ax.axhline(reference, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
     ax.set_xlabel("episode")
@@ -340,7 +346,7 @@ def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -
     0 is a random policy, 1 the teacher's. Writes nothing (returns False) if no row has one."""
     curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for row in rows:
-        value = _number(row.get("normalised_return"))
+        value = _episode_of_row(row).normalised_return
         if value is not None:
             curves[row["condition"]][row["robot"]].append(value)
     if not curves:
@@ -352,14 +358,15 @@ def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     for condition, robots in sorted(curves.items()):
-        length = min(len(r) for r in robots.values())
-        data = np.array([r[:length] for r in robots.values()])
-        smoothed = np.array([smooth(r, max(1, length // 25)) for r in data])
-        mean, std = smoothed.mean(axis=0), smoothed.std(axis=0)
-        x = np.arange(1, length + 1)
-        auc = float(data.mean())
-        (line,) = ax.plot(x, mean, label=f"{condition} (AUC {auc:.2f}, {len(robots)} robots)")
-        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        band = curve_band(list(robots.values()))
+        aucs = [area_under_curve(list(c)) for c in band.raw]
+        auc = float(np.mean([a for a in aucs if a is not None]))
+        (line,) = ax.plot(
+            band.x, band.mean, label=f"{condition} (AUC {auc:.2f}, {len(robots)} robots)"
+        )
+        ax.fill_between(
+            band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
+        )
     ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy (1)")
     ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy (0)")
     ax.set_xlabel("episode")

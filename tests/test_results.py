@@ -118,7 +118,7 @@ def test_agreement_is_the_share_of_relevant_states_with_an_approved_greedy_actio
     assert agreement([0, 1, 0, 0], POLICY, approved) == pytest.approx(2 / 3)  # 2 allows both
     assert on_path(GOOD, POLICY, approved) and not on_path(BAD, POLICY, approved)
     empty = POLICY.model_copy(update={"relevant_states": []})
-    assert agreement(BAD, empty, approved) == 1.0
+    assert agreement(BAD, empty, approved) is None  # nothing to measure: blank, not 100%
 
 
 def test_episode_rows_carry_normalised_return_and_agreement() -> None:
@@ -185,7 +185,8 @@ def test_summary_reads_back_from_csv(tmp_path: Path) -> None:
     with path.open() as f:
         read = list(csv.DictReader(f))
     read_back = summary_rows(read)
-    assert read_back[0]["auc"] == summary_rows(rows)[0]["auc"] == 0.5
+    assert read_back == summary_rows(rows)
+    assert read_back[0]["auc"] == 0.5 and read_back[0]["episodes_to_teacher_path"] == 2
 
 
 def test_plots_are_written(tmp_path: Path) -> None:
