@@ -5,13 +5,11 @@ process's memory. A run folder holds one store; a sweep folder holds run folders
 aggregates over all of them. Written into the folder (or ``--out``): ``report.md``,
 ``report.html``, ``report.json`` (the headline numbers) and ``figures/*.png``.
 
-Definitions:
-- return is normalised, where every robot has its teacher's policy stored, as
-  (R - random) / (teacher - random): 0 is a random policy, 1 the teacher's; else raw;
-- AUC: mean (normalised) return over a robot's episodes (area under its learning curve / episodes);
-- final return: mean over the last 10% of the episodes;
-- teacher effort: labels the teacher gave the robot (answered queries, from the store);
-- waits: request -> grant (or -> release when never granted); attending: grant -> release.
+Every measure (normalised return, AUC, final return, agreement, episodes to the teacher's path,
+labels, hazards, mean ± std, smoothing, the Pareto front) is computed by ``amps/measures.py``, as
+for the results `amps run` writes (docs/measures.md), from the stored episode summaries and
+teacher policies. Only the report's own numbers are computed here: waits (request -> grant, or
+-> release when never granted), the teacher's time (grant -> release), the feedback model's.
 """
 
 from __future__ import annotations
@@ -22,16 +20,26 @@ import json
 import math
 import sys
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from amps.measures import (
+    RobotMeasures,
+    curve_band,
+    labels_given,
+    mean_std,
+    mean_std_of_all,
+    measure_episode,
+    normalised_curve,
+    pareto_front,
+    summarise_condition,
+    summarise_robot,
+)
 from services.recorder.store import STORE_NAME, Store, StoreError
 
-FINAL_SHARE = 0.1
-"""Final return: mean over this last share of the episodes (at least one)."""
 MAX_TIMELINE_ROBOTS = 24
 MAX_TIMELINE_RUNS = 4
 CALIBRATION_BINS = 10
@@ -197,7 +205,8 @@ def load_runs(path: Path) -> list[RunData]:
 
 @dataclass
 class RobotResult:
-    """One robot's learning run, summarised."""
+    """One robot's learning run: its measures (amps/measures.py) and what only the store has
+    (attention requests granted, waits)."""
 
     run: str
     robot: str
@@ -205,94 +214,82 @@ class RobotResult:
     group: str
     returns: list[float]
     curve: list[float]
+    """Normalised return per episode if every robot of the report has one, else raw return."""
     normalised: bool
-    final_return: float
-    auc: float
-    hazards: int
-    labels: int
-    queries: int
-    requests: int
-    granted: int
+    measures: RobotMeasures
+    granted: int = 0
     waits: list[float] = field(default_factory=list)
-    agreement: float | None = None
 
+    @property
+    def auc(self) -> float | None:
+        return self.measures.auc
 
-def final_mean(values: list[float]) -> float:
-    tail = max(1, math.ceil(len(values) * FINAL_SHARE))
-    return float(np.mean(values[-tail:]))
+    @property
+    def final_return(self) -> float:
+        return self.measures.final_return
 
+    @property
+    def labels(self) -> int:
+        """Teacher labels the robot received (from its episode summaries)."""
+        return self.measures.labels
 
-def agreement(greedy: list[int], policy: dict[str, Any]) -> float | None:
-    """Share of the teacher's relevant states where the greedy action is approved."""
-    states = policy.get("relevant_states") or []
-    approved = policy.get("approved") or []
-    if not states or len(greedy) < len(approved):
-        return None
-    return sum(greedy[s] in approved[s] for s in states) / len(states)
+    @property
+    def hazards(self) -> int:
+        return self.measures.hazards
 
+    @property
+    def agreement(self) -> float | None:
+        return self.measures.final_agreement
 
-def normaliser(policy: dict[str, Any] | None) -> tuple[float, float] | None:
-    """(random return, teacher's return) when they differ enough to scale by."""
-    if policy is None:
-        return None
-    low, high = float(policy.get("random_return", 0.0)), float(policy["expected_return"])
-    return (low, high) if abs(high - low) > 1e-9 else None
+    @property
+    def performance(self) -> float:
+        """AUC if every robot of the report is normalised, else mean raw return."""
+        auc = self.measures.auc
+        return auc if self.normalised and auc is not None else self.measures.mean_return
 
 
 def robot_results(runs: list[RunData]) -> list[RobotResult]:
-    """Every robot of every run; returns normalised only if every robot can be."""
+    """Every robot of every run; curves normalised only if every robot's can be."""
     names = group_names(runs)
-    everyone_normalised = all(
-        normaliser(run.policies.get(ep["robot"])) is not None for run in runs for ep in run.episodes
-    )
-    results = []
+    measured = []
     for run in runs:
         by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for ep in run.episodes:
-            by_robot[ep["robot"]].append(ep)
-        labels: dict[str, int] = defaultdict(int)
+            summary = dict(ep, greedy_policy=run.greedy.get((ep["robot"], int(ep["episode"]))))
+            by_robot[ep["robot"]].append(summary)
+        labels: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for lab in run.labels:
-            if lab["label"] is not None:
-                labels[lab["robot"]] += 1
-        queries: dict[str, int] = defaultdict(int)
-        for q in run.queries:
-            queries[q["robot"]] += 1
+            labels[lab["robot"]].append(lab)
         requests: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for req in run.requests:
             requests[req["robot"]].append(req)
         for robot, eps in sorted(by_robot.items()):
-            eps.sort(key=lambda e: e["episode"])
-            returns = [float(e["return"]) for e in eps]
-            curve = returns
-            scale = normaliser(run.policies.get(robot)) if everyone_normalised else None
-            if scale is not None:
-                low, high = scale
-                curve = [(r - low) / (high - low) for r in returns]
-            condition = str(eps[0]["condition"])
-            group = f"{condition} ({names[run.name]})" if names[run.name] else condition
+            eps.sort(key=lambda e: int(e["episode"]))
             policy = run.policies.get(robot)
-            last_greedy = run.greedy.get((robot, int(eps[-1]["episode"])))
-            reqs = requests.get(robot, [])
-            results.append(
-                RobotResult(
-                    run=run.name,
-                    robot=robot,
-                    condition=condition,
-                    group=group,
-                    returns=returns,
-                    curve=curve,
-                    normalised=scale is not None,
-                    final_return=final_mean(returns),
-                    auc=float(np.mean(curve)),
-                    hazards=sum(int(e["hazards"]) for e in eps),
-                    labels=labels.get(robot, 0),
-                    queries=queries.get(robot, 0),
-                    requests=len(reqs),
-                    granted=sum(r["granted_at"] is not None for r in reqs),
-                    waits=[w for w in (request_wait(r) for r in reqs) if w is not None],
-                    agreement=(agreement(last_greedy, policy) if policy and last_greedy else None),
-                )
+            episodes = [measure_episode(e, policy) for e in eps]
+            condition = str(eps[0]["condition"])
+            m = summarise_robot(robot, condition, episodes, labels_given(labels.get(robot, [])))
+            measured.append((run, robot, episodes, m, requests.get(robot, [])))
+    everyone_normalised = all(m.auc is not None for _, _, _, m, _ in measured)
+    results = []
+    for run, robot, episodes, m, reqs in measured:
+        returns = [e.return_ for e in episodes]
+        curve = normalised_curve(episodes) if everyone_normalised else None
+        group = f"{m.condition} ({names[run.name]})" if names[run.name] else m.condition
+        results.append(
+            RobotResult(
+                run=run.name,
+                robot=robot,
+                condition=m.condition,
+                group=group,
+                returns=returns,
+                curve=returns if curve is None else curve,
+                normalised=curve is not None,
+                measures=m,
+                granted=sum(r["granted_at"] is not None for r in reqs),
+                waits=[w for w in (request_wait(r) for r in reqs) if w is not None],
             )
+        )
     return results
 
 
@@ -302,27 +299,6 @@ def request_wait(req: dict[str, Any]) -> float | None:
     return None if end is None else max(0.0, float(end) - float(req["requested_at"]))
 
 
-def pareto_front(points: list[tuple[float, float]]) -> list[int]:
-    """Indices of the points no other point beats: effort (x) no higher and performance (y) no
-    lower, one of them strictly. Sorted by effort."""
-    front = []
-    for i, (x, y) in enumerate(points):
-        dominated = any(
-            (ox <= x and oy >= y) and (ox < x or oy > y)
-            for j, (ox, oy) in enumerate(points)
-            if j != i
-        )
-        if not dominated:
-            front.append(i)
-    return sorted(front, key=lambda i: (points[i][0], -points[i][1]))
-
-
-def mean_std(values: list[float]) -> tuple[float, float] | None:
-    if not values:
-        return None
-    return float(np.mean(values)), float(np.std(values))
-
-
 def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
     """The headline numbers per condition: mean and std across robots (seeds)."""
     groups: dict[str, list[RobotResult]] = defaultdict(list)
@@ -330,21 +306,27 @@ def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
         groups[r.group].append(r)
     rows = []
     for group, rs in sorted(groups.items()):
+        c = summarise_condition([r.measures for r in rs])
         waits = [w for r in rs for w in r.waits]
-        agreements = [r.agreement for r in rs if r.agreement is not None]
         rows.append(
             {
                 "condition": group,
-                "robots": len(rs),
+                "robots": c.robots,
                 "runs": len({r.run for r in rs}),
-                "episodes": int(np.mean([len(r.returns) for r in rs])),
-                "auc": mean_std([r.auc for r in rs]),
-                "final_return": mean_std([r.final_return for r in rs]),
-                "labels": mean_std([float(r.labels) for r in rs]),
-                "queries": mean_std([float(r.queries) for r in rs]),
-                "requests": mean_std([float(r.requests) for r in rs]),
-                "hazards": mean_std([float(r.hazards) for r in rs]),
-                "agreement": mean_std(agreements) if len(agreements) == len(rs) else None,
+                "episodes": int(c.episodes),
+                "auc": c.auc,
+                "mean_return": c.mean_return,
+                "performance": mean_std([r.performance for r in rs]),
+                "final_return": c.final_return,
+                "final_normalised_return": c.final_normalised_return,
+                "episodes_to_teacher_path": c.reached_text(),
+                "labels": c.labels,
+                "labels_given": mean_std_of_all([r.measures.labels_given for r in rs]),
+                "queries": c.queries,
+                "requests": c.attention_requests,
+                "model_labels": c.model_labels,
+                "hazards": c.hazards,
+                "agreement": c.final_agreement,
                 "median_wait_s": float(np.median(waits)) if waits else None,
             }
         )
@@ -459,16 +441,6 @@ def _pyplot() -> Any:
     return plt
 
 
-def smooth(values: np.ndarray, window: int) -> np.ndarray:
-    """Trailing moving average (shorter at the start)."""
-    if window <= 1:
-        return values
-    cumsum = np.cumsum(np.insert(values, 0, 0.0))
-    idx = np.arange(1, len(values) + 1)
-    lo = np.maximum(0, idx - window)
-    return (cumsum[idx] - cumsum[lo]) / (idx - lo)
-
-
 def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
@@ -476,13 +448,11 @@ def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
     for r in results:
         groups[r.group].append(r)
     for group, rs in sorted(groups.items()):
-        length = min(len(r.curve) for r in rs)
-        window = max(1, length // 25)
-        data = np.array([smooth(np.array(r.curve[:length]), window) for r in rs])
-        mean, std = data.mean(axis=0), data.std(axis=0)
-        x = np.arange(1, length + 1)
-        (line,) = ax.plot(x, mean, label=f"{group} ({len(rs)} robots)")
-        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        band = curve_band([r.curve for r in rs])
+        (line,) = ax.plot(band.x, band.mean, label=f"{group} ({len(rs)} robots)")
+        ax.fill_between(
+            band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
+        )
     normalised = bool(results) and results[0].normalised
     if normalised:
         ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
@@ -502,15 +472,15 @@ def plot_effort(results: list[RobotResult], front: list[int], path: Path) -> Non
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
     groups = sorted({r.group for r in results})
     for group in groups:
-        pts = [(r.labels, r.auc) for r in results if r.group == group]
+        pts = [(r.labels, r.performance) for r in results if r.group == group]
         ax.scatter([p[0] for p in pts], [p[1] for p in pts], label=group, alpha=0.8)
     if front:
         xs = [results[i].labels for i in front]
-        ys = [results[i].auc for i in front]
+        ys = [results[i].performance for i in front]
         ax.step(xs, ys, where="post", color="black", linewidth=1, label="Pareto front")
         ax.scatter(xs, ys, facecolors="none", edgecolors="black", s=120, linewidths=1.2)
-    ax.set_xlabel("teacher effort: labels given to the robot")
-    ax.set_ylabel("AUC (" + ("normalised" if results[0].normalised else "raw") + " return)")
+    ax.set_xlabel("teacher effort: teacher labels the robot received")
+    ax.set_ylabel("AUC (normalised return)" if results[0].normalised else "mean return")
     ax.set_title("teacher effort against robot performance (one point per robot)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
@@ -747,22 +717,25 @@ def build_report(source: Path, out: Path | None = None) -> Report:
         blocks.append(
             (
                 "p",
-                "Mean ± std across robots (seeds). AUC: mean "
+                "Mean ± std across robots (seeds); the measures of docs/measures.md. "
                 + (
-                    "normalised return (0 random, 1 the teacher's policy)"
+                    "AUC: mean normalised return (0 random, 1 the teacher's policy)"
                     if normalised
-                    else "raw return (no teacher policy stored for every robot)"
+                    else "Mean return: raw (no teacher policy stored for every robot, no AUC)"
                 )
-                + "; final return: mean of the last 10% of episodes (raw); labels: labels the "
-                "teacher gave; wait: median seconds from request to grant.",
+                + "; final return: mean of the last 10% of episodes (raw); to path: median "
+                "episode from which the greedy policy keeps to the teacher's path (robots that "
+                "got there); labels: teacher labels the robots received; wait: median seconds "
+                "from request to grant.",
             )
         )
         header = [
             "condition",
             "robots",
             "episodes",
-            "AUC",
+            "AUC" if normalised else "mean return",
             "final return",
+            "to path",
             "labels",
             "queries",
             "requests",
@@ -775,8 +748,9 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 row["condition"],
                 str(row["robots"]),
                 str(row["episodes"]),
-                _fmt(row["auc"], 3),
+                _fmt(row["auc"] if normalised else row["mean_return"], 3),
                 _fmt(row["final_return"]),
+                row["episodes_to_teacher_path"],
                 _fmt(row["labels"], 1),
                 _fmt(row["queries"], 1),
                 _fmt(row["requests"], 1),
@@ -796,7 +770,7 @@ def build_report(source: Path, out: Path | None = None) -> Report:
             ("img", ("figures/learning_curves.png", "learning curves")),
         ]
 
-        front = pareto_front([(float(r.labels), r.auc) for r in results])
+        front = pareto_front([(float(r.labels), r.performance) for r in results])
         path = figures / "effort_performance.png"
         plot_effort(results, front, path)
         files.append(path)
@@ -918,10 +892,7 @@ def build_report(source: Path, out: Path | None = None) -> Report:
         json.dumps(
             {
                 "conditions": conditions,
-                "robots": [
-                    {k: v for k, v in vars(r).items() if k not in ("returns", "curve", "waits")}
-                    for r in results
-                ],
+                "robots": [robot_numbers(r) for r in results],
                 "teachers": teachers,
             },
             indent=2,
@@ -929,6 +900,17 @@ def build_report(source: Path, out: Path | None = None) -> Report:
         encoding="utf-8",
     )
     return Report(out, [md, page, numbers, *files], conditions, results, teachers)
+
+
+def robot_numbers(r: RobotResult) -> dict[str, Any]:
+    """A robot's numbers for report.json: its measures, and its requests granted."""
+    return {
+        "run": r.run,
+        "group": r.group,
+        "normalised": r.normalised,
+        **asdict(r.measures),
+        "granted": r.granted,
+    }
 
 
 def model_table(

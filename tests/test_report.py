@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from amps.measures import pareto_front
 from amps.report import (
     RunData,
     build_report,
-    pareto_front,
     subtract,
     teacher_time,
     union_length,
@@ -117,10 +117,15 @@ def test_report_of_a_recorded_study_matches_its_store(
     with Store.open_readonly(run_dir / "store.sqlite") as store:
         for r in report.robots:
             (row,) = store.rows(
+                "SELECT sum(labels_positive + labels_negative) AS n FROM episodes WHERE robot = ?",
+                (r.robot,),
+            )
+            assert r.labels == row["n"]  # labels the robot received, from its summaries
+            (row,) = store.rows(
                 "SELECT count(*) AS n FROM labels WHERE robot = ? AND label IS NOT NULL",
                 (r.robot,),
             )
-            assert r.labels == row["n"]
+            assert r.measures.labels_given == row["n"]
             returns = [
                 e["return"]
                 for e in store.rows(
@@ -152,7 +157,7 @@ def test_report_of_a_recorded_study_matches_its_store(
     assert oracle["granted"] == 1
     assert oracle["attending_s"] == pytest.approx(req["released_at"] - req["granted_at"])
     assert oracle["waiting_s"] == pytest.approx(req["granted_at"] - req["requested_at"])
-    assert oracle["labels"] == sum(r.labels for r in ps)
+    assert oracle["labels"] == sum(r.measures.labels_given or 0 for r in ps)
     numbers = json.loads((run_dir / "report.json").read_text())
     assert numbers["conditions"][0]["robots"] == 2
 
