@@ -9,9 +9,14 @@ import pytest
 
 from services.learner.core import (
     PolicyShapingAgent,
+    ShapingForm,
     boltzmann_probs,
     feedback_probs,
+    log_sigmoid,
+    log_sigmoid_scalar,
     logit,
+    sample_index,
+    shaped_log_scores,
     shaped_probs,
 )
 
@@ -139,3 +144,123 @@ def test_bad_parameters_are_refused() -> None:
         PolicyShapingAgent(n_states=1, n_actions=1, alpha=0.0)
     with pytest.raises(ValueError, match="consistency"):
         PolicyShapingAgent(n_states=1, n_actions=1, consistency=1.0)
+
+
+# The agent's pure-Python per-step path against the numpy formulas above.
+
+EXTREME_C = [1e-12, 0.1, 0.5, 0.9, 1 - 1e-12]
+
+
+def random_agent(
+    rng: np.random.Generator, n_actions: int, c: float, form: ShapingForm
+) -> PolicyShapingAgent:
+    agent = PolicyShapingAgent(
+        n_states=3,
+        n_actions=n_actions,
+        tau=float(rng.choice([0.01, 0.5, 3.0])),
+        consistency=c,
+        form=form,
+        seed=0,
+    )
+    agent.q[:] = rng.normal(0, 50, agent.q.shape)
+    scale = rng.choice([1.0, 30.0, 1e6])
+    agent.delta[:] = np.round(rng.normal(0, 1, agent.q.shape) * scale)
+    agent.delta[0] = 0.0  # a row without labels
+    agent.delta[1, 0] = 0.0
+    return agent
+
+
+@pytest.mark.parametrize("form", ["per_action", "single_optimal"])
+@pytest.mark.parametrize("c", EXTREME_C)
+def test_fast_probs_equal_the_reference(c: float, form: ShapingForm) -> None:
+    rng = np.random.default_rng(11)
+    for n_actions in (1, 2, 4, 6, 27):
+        for _ in range(20):
+            agent = random_agent(rng, n_actions, c, form)
+            for s in range(agent.n_states):
+                ref = shaped_probs(agent.q[s], agent.delta[s], agent.tau, c, form)
+                got = agent.probs(s)
+                assert got.dtype == np.float64 and got.shape == (n_actions,)
+                np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-300)
+                scores = shaped_log_scores(agent.q[s], agent.delta[s], agent.tau, c, form)
+                assert agent.greedy_action(s) == int(np.argmax(scores))
+            assert agent.greedy_policy().tolist() == [agent.greedy_action(s) for s in range(3)]
+
+
+@pytest.mark.parametrize(
+    "z", [-1e308, -1e6, -745.0, -40.0, -1.0, -1e-300, 0.0, 1e-300, 2.5, 40.0, 1e6]
+)
+def test_scalar_log_sigmoid_equals_the_reference(z: float) -> None:
+    assert log_sigmoid_scalar(z) == pytest.approx(float(log_sigmoid(np.array(z))), rel=1e-12)
+
+
+def test_probs_see_writes_to_delta_and_a_new_consistency() -> None:
+    agent = PolicyShapingAgent(n_states=2, n_actions=3, tau=1.0, consistency=0.9, seed=0)
+    agent.add_label(0, 1, 1)
+    before = agent.probs(0)
+    agent.delta[:] = [[0.0, 0.0, 3.0], [1.0, 0.0, 0.0]]  # as a checkpoint restores it
+    np.testing.assert_allclose(agent.probs(0), shaped_probs(agent.q[0], agent.delta[0], 1.0, 0.9))
+    assert not np.allclose(agent.probs(0), before)
+    agent.consistency = 0.6
+    np.testing.assert_allclose(agent.probs(0), shaped_probs(agent.q[0], agent.delta[0], 1.0, 0.6))
+    agent.form = "single_optimal"
+    np.testing.assert_allclose(
+        agent.probs(1), shaped_probs(agent.q[1], agent.delta[1], 1.0, 0.6, "single_optimal")
+    )
+
+
+@pytest.mark.parametrize("labelled", [False, True])
+def test_sampling_frequencies_match_probs(labelled: bool) -> None:
+    agent = PolicyShapingAgent(n_states=1, n_actions=5, tau=0.7, consistency=0.8, seed=5)
+    agent.q[0] = [0.0, 0.5, -0.3, 1.0, 0.2]
+    if labelled:
+        agent.delta[0] = [2.0, -1.0, 0.0, -3.0, 1.0]
+    n = 40_000
+    counts = np.bincount([agent.act(0) for _ in range(n)], minlength=5)
+    p = agent.probs(0)
+    # Within 4.5 standard deviations per action.
+    assert np.all(np.abs(counts / n - p) <= 4.5 * np.sqrt(p * (1 - p) / n))
+
+
+def test_a_checkpointed_rng_state_repeats_the_actions() -> None:
+    agent = PolicyShapingAgent(n_states=2, n_actions=4, seed=9)
+    agent.add_label(1, 2, 1)
+    [agent.act(1) for _ in range(10)]
+    saved = dict(agent.rng.bit_generator.state)
+    first = [agent.act(s % 2) for s in range(50)]
+    agent.rng.bit_generator.state = saved
+    assert [agent.act(s % 2) for s in range(50)] == first
+
+
+def test_one_uniform_draw_per_action() -> None:
+    agent = PolicyShapingAgent(n_states=1, n_actions=4, seed=2)
+    check = np.random.default_rng(2)
+    for _ in range(20):
+        agent.act(0)
+        check.random()
+    assert agent.rng.random() == check.random()
+
+
+def test_inverse_cdf_sampling_edges() -> None:
+    assert sample_index([1.0, 0.0, 1.0], 0.0) == 0
+    assert sample_index([0.0, 0.0, 1.0], 0.0) == 2
+    assert sample_index([1.0, 0.0, 1.0], 0.5) == 2
+    assert sample_index([1.0, 1.0, 0.0], 1 - 2**-53) == 1, "rounding never picks a 0 weight"
+    with pytest.raises(ValueError, match="positive"):
+        sample_index([0.0, 0.0], 0.3)
+    with pytest.raises(ValueError, match="finite"):
+        sample_index([1.0, math.nan], 0.3)
+
+
+def test_per_step_methods_check_their_arguments() -> None:
+    agent = PolicyShapingAgent(n_states=2, n_actions=2)
+    for call in (agent.act, agent.probs, agent.greedy_action):
+        with pytest.raises(IndexError, match="state -1 is out of range"):
+            call(-1)
+    with pytest.raises(IndexError, match="action 2 is out of range"):
+        agent.update(0, 2, 0.0, 1, False)
+    with pytest.raises(IndexError, match="state 2 is out of range"):
+        agent.update(0, 1, 0.0, 2, False)
+    agent.tau = 0.0
+    with pytest.raises(ValueError, match="temperature"):
+        agent.act(0)

@@ -1,6 +1,6 @@
 """Q-learning with Boltzmann exploration and policy shaping: the learner's algorithm core.
 
-Pure numpy, no Zenoh: the service around it talks to the bus. DESIGN.md section 3 is the
+No Zenoh: the service around it talks to the bus. DESIGN.md section 3 is the
 specification. Notation: Q(s, a) learned values, Δ(s, a) = #positive - #negative labels, C the
 assumed consistency of the teacher's feedback, τ the Boltzmann temperature.
 
@@ -12,10 +12,15 @@ Everything is computed in log space, so C near 0 or 1 and large |Δ| neither ove
 by zero. Griffith et al.'s form for one optimal action per state,
 Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a} Δj, simplifies to softmax(Δ · logit C): the factor (1-C)^ΣΔ is the
 same for every action and cancels (the single_optimal form).
+
+The module's functions are the numpy reference. The agent's per-step methods work on one row in
+pure Python (with 4 to 27 actions numpy's per-call cost would dominate) and sample by inverse CDF
+on one uniform draw; its whole-table methods use numpy.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -102,6 +107,48 @@ def shaped_probs(
     return softmax(shaped_log_scores(q_row, delta_row, tau, consistency, form))
 
 
+_LOG2 = math.log(2.0)
+_LOG_PC_CACHE = 4096  # distinct values of Δ kept; beyond, the table starts again
+
+
+def log_sigmoid_scalar(z: float) -> float:
+    """log(sigmoid(z)) for one float, the same branches as `log_sigmoid` (exp never overflows)."""
+    if z > 0:
+        return -math.log1p(math.exp(-z))
+    if z < 0:
+        return z - math.log1p(math.exp(z))
+    return -_LOG2 if z == 0 else z  # z is NaN
+
+
+def feedback_log_row(
+    delta_row: list[float], consistency: float, form: ShapingForm = "per_action"
+) -> list[float]:
+    """`feedback_log_weights` of one row, in pure Python."""
+    lc = logit(consistency)
+    if form == "per_action":
+        return [log_sigmoid_scalar(d * lc) for d in delta_row]
+    if form == "single_optimal":
+        return [d * lc for d in delta_row]
+    raise ValueError(f"unknown shaping form {form!r}: use per_action or single_optimal")
+
+
+def sample_index(weights: list[float], u: float) -> int:
+    """The first index whose cumulative weight exceeds u · Σ weights (inverse CDF, 0 ≤ u < 1);
+    an action of weight 0 is never chosen."""
+    x = u * sum(weights)
+    for i, w in enumerate(weights):
+        x -= w
+        if x < 0:
+            return i
+    if x != x:
+        raise ValueError(f"the action weights are not finite: {weights}")
+    # Rounding left x ≥ 0: the last action of positive weight.
+    for i in range(len(weights) - 1, -1, -1):
+        if weights[i] > 0:
+            return i
+    raise ValueError(f"no action has a positive finite weight: {weights}")
+
+
 @dataclass
 class PolicyShapingAgent:
     """Tabular Q-learning with Boltzmann exploration, shaped by the teacher's labels.
@@ -121,6 +168,10 @@ class PolicyShapingAgent:
     q: FloatArray = field(init=False)
     delta: FloatArray = field(init=False)
     rng: np.random.Generator = field(init=False)
+    _log_pc: dict[float, float] = field(init=False, default_factory=dict, repr=False, compare=False)
+    _log_pc_for: tuple[float, str] | None = field(
+        init=False, default=None, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         if self.n_states < 1 or self.n_actions < 1:
@@ -142,44 +193,117 @@ class PolicyShapingAgent:
         if action is not None and not 0 <= action < self.n_actions:
             raise IndexError(f"action {action} is out of range 0..{self.n_actions - 1}")
 
+    def _check_params(self) -> None:
+        if self.tau <= 0:
+            raise ValueError(f"the temperature τ must be positive, not {self.tau}")
+        logit(self.consistency)
+
+    def _log_pc_table(self) -> dict[float, float]:
+        """log Pr_c by value of Δ for the current C and form, filled as values are met."""
+        if self._log_pc_for != (self.consistency, self.form):
+            feedback_log_row([], self.consistency, self.form)  # validates both
+            self._log_pc = {}
+            self._log_pc_for = (self.consistency, self.form)
+        return self._log_pc
+
+    def _log_pc_row(self, drow: list[float]) -> list[float]:
+        """log Pr_c of a row of Δ (the table's misses computed and kept)."""
+        table = self._log_pc_table()
+        try:
+            return [table[d] for d in drow]
+        except KeyError:
+            if len(table) > _LOG_PC_CACHE:
+                table.clear()
+            for d, f in zip(drow, feedback_log_row(drow, self.consistency, self.form), strict=True):
+                table[d] = f
+            return [table[d] for d in drow]
+
+    def log_scores(self, state: int) -> list[float]:
+        """`shaped_log_scores` of the state's row (up to a constant), as a list."""
+        if not 0 <= state < self.n_states:
+            self._check(state)
+        tau = self.tau
+        if not (tau > 0 and 0.0 < self.consistency < 1.0):
+            self._check_params()
+        qrow = self.q[state].tolist()
+        drow = self.delta[state].tolist()
+        if not any(drow):  # log Pr_c is the same for every action
+            return [x / tau for x in qrow]
+        return [x / tau + f for x, f in zip(qrow, self._log_pc_row(drow), strict=True)]
+
+    def weights(self, state: int) -> list[float]:
+        """Pr(a) up to a constant (the largest is 1), as a list."""
+        scores = self.log_scores(state)
+        m = max(scores)
+        exp = math.exp
+        return [exp(x - m) for x in scores]
+
     def probs(self, state: int) -> FloatArray:
         """The shaped action distribution Pr(a) in `state`."""
-        self._check(state)
-        return shaped_probs(self.q[state], self.delta[state], self.tau, self.consistency, self.form)
+        w = np.array(self.weights(state))
+        return w / w.sum()
 
     def act(self, state: int) -> int:
-        """Sample an action from the shaped distribution."""
-        p = self.probs(state)
-        return int(self.rng.choice(self.n_actions, p=p))
+        """Sample an action from the shaped distribution (one uniform draw, inverse CDF)."""
+        # `weights` inlined: this runs once a step.
+        if not 0 <= state < self.n_states:
+            self._check(state)
+        tau = self.tau
+        if not (tau > 0 and 0.0 < self.consistency < 1.0):
+            self._check_params()
+        qrow = self.q[state].tolist()
+        drow = self.delta[state].tolist()
+        exp = math.exp
+        w: list[float] = []
+        append = w.append
+        if any(drow):
+            scores = [x / tau + f for x, f in zip(qrow, self._log_pc_row(drow), strict=True)]
+            m = max(scores)
+            for x in scores:
+                append(exp(x - m))
+        else:
+            m = max(qrow)
+            for x in qrow:
+                append(exp((x - m) / tau))
+        u = self.rng.random()
+        x = u * sum(w)
+        for i, wi in enumerate(w):
+            x -= wi
+            if x < 0:
+                return i
+        return sample_index(w, u)
 
     def update(
         self, state: int, action: int, reward: float, next_state: int, terminated: bool
     ) -> float:
         """One Q-learning update; returns the TD error. A terminal next state is not
         bootstrapped (a truncated episode is: its next state is not terminal)."""
-        self._check(state, action)
-        self._check(next_state)
-        target = reward if terminated else reward + self.gamma * float(np.max(self.q[next_state]))
-        td = target - self.q[state, action]
-        self.q[state, action] += self.alpha * td
+        if not (0 <= state < self.n_states and 0 <= action < self.n_actions):
+            self._check(state, action)
+        if not 0 <= next_state < self.n_states:
+            self._check(next_state)
+        q = self.q
+        target = reward if terminated else reward + self.gamma * max(q[next_state].tolist())
+        old = q.item(state, action)
+        td = target - old
+        q[state, action] = old + self.alpha * td
         return float(td)
 
     def add_label(self, state: int, action: int, label: int, weight: float = 1.0) -> None:
         """Count a label: Δ(s, a) += weight · label, label +1 (good) or -1 (bad)."""
-        self._check(state, action)
+        if not (0 <= state < self.n_states and 0 <= action < self.n_actions):
+            self._check(state, action)
         if label not in (1, -1):
             raise ValueError(f"a label is +1 or -1, not {label!r}")
         if not 0 < weight <= 1:
             raise ValueError(f"a label's weight must lie in (0, 1], not {weight}")
-        self.delta[state, action] += weight * label
+        delta = self.delta
+        delta[state, action] = delta.item(state, action) + weight * label
 
     def greedy_action(self, state: int) -> int:
-        """The most probable action of the shaped policy."""
-        self._check(state)
-        scores = shaped_log_scores(
-            self.q[state], self.delta[state], self.tau, self.consistency, self.form
-        )
-        return int(np.argmax(scores))
+        """The most probable action of the shaped policy (the first of equals, as argmax)."""
+        scores = self.log_scores(state)
+        return scores.index(max(scores))
 
     def greedy_policy(self) -> NDArray[np.int64]:
         """The most probable shaped action in every state."""
