@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.learner.active import FeedbackBelief, LearnedModel, TimeThreshold, amps_probs
+from services.learner.active import (
+    FeedbackBelief,
+    LearnedModel,
+    TimeThreshold,
+    amps_act,
+    amps_probs,
+)
+from services.learner.core import PolicyShapingAgent, shaped_log_scores, softmax
 
 
 def test_constant_schedule_stays() -> None:
@@ -123,3 +130,84 @@ def test_amps_without_attention_keeps_to_approved_actions() -> None:
     assert p.tolist() == [0.0, 1.0, 0.0]
     none_approved = amps_probs(q, np.zeros(3), np.zeros(3, dtype=np.int64), False, 1.0, 0.9)
     assert none_approved.sum() == pytest.approx(1.0) and none_approved[0] > 0.9
+
+
+def reference_amps_probs(q, delta, judged, attending, tau, c, bonus=2.0):  # type: ignore[no-untyped-def]
+    """The numpy formula amps_probs computes."""
+    scores = shaped_log_scores(q, delta, tau, c)
+    if attending:
+        scores = scores + np.where(judged == 0, np.log(bonus), 0.0)
+    elif np.any(delta > 0):
+        scores = np.where(delta > 0, scores, -np.inf)
+    return softmax(scores)
+
+
+@pytest.mark.parametrize("attending", [True, False])
+@pytest.mark.parametrize("c", [1e-12, 0.7, 1 - 1e-12])
+def test_amps_probs_equal_the_numpy_formula(attending: bool, c: float) -> None:
+    rng = np.random.default_rng(4)
+    for n_actions in (1, 4, 6, 27):
+        for _ in range(30):
+            q = rng.normal(0, 20, n_actions)
+            delta = np.round(rng.normal(0, 1, n_actions) * rng.choice([1.0, 1e5]))
+            judged = rng.integers(0, 2, n_actions)
+            tau = float(rng.choice([0.05, 1.0]))
+            got = amps_probs(q, delta, judged, attending, tau, c, 3.0)
+            ref = reference_amps_probs(q, delta, judged, attending, tau, c, 3.0)
+            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-300)
+
+
+@pytest.mark.parametrize("attending", [True, False])
+def test_amps_act_samples_amps_probs(attending: bool) -> None:
+    agent = PolicyShapingAgent(n_states=2, n_actions=4, tau=1.0, consistency=0.8, seed=8)
+    agent.q[1] = [0.3, 0.0, -0.2, 0.5]
+    agent.delta[1] = [1.0, -1.0, 2.0, 0.0]
+    judged = np.array([1, 1, 0, 0])
+    p = amps_probs(agent.q[1], agent.delta[1], judged, attending, 1.0, 0.8)
+    n = 30_000
+    counts = np.bincount([amps_act(agent, 1, judged, attending) for _ in range(n)], minlength=4)
+    assert np.all(counts[p == 0] == 0)
+    assert np.all(np.abs(counts / n - p) <= 4.5 * np.sqrt(p * (1 - p) / n))
+
+
+def test_amps_act_shapes_in_the_per_action_form_for_any_agent() -> None:
+    agent = PolicyShapingAgent(n_states=1, n_actions=3, form="single_optimal", seed=1)
+    agent.delta[0] = [0.0, 2.0, 0.0]
+    p = amps_probs(agent.q[0], agent.delta[0], np.zeros(3, dtype=np.int64), False, 0.5, 0.9)
+    assert p.tolist() == [0.0, 1.0, 0.0]
+    assert {amps_act(agent, 0, [0, 0, 0], False) for _ in range(50)} == {1}
+    with pytest.raises(IndexError, match="state 1 is out of range"):
+        amps_act(agent, 1, [0, 0, 0], True)
+
+
+def test_belief_lookups_equal_numpy_over_random_tables() -> None:
+    rng = np.random.default_rng(6)
+    for n_actions in (1, 4, 6):
+        belief = FeedbackBelief(30, n_actions)
+        for seq in range(20):
+            # Coarse values, so that ties between states and actions are common.
+            kappa = np.round(rng.random((30, n_actions)), 1)
+            p = rng.random((30, n_actions))
+            belief.update(p, kappa, seq)
+            known = np.sort(rng.choice(30, size=int(rng.integers(1, 30)), replace=False))
+            lowest = kappa[known].min(axis=1)
+            i = int(np.argmin(lowest))
+            assert belief.least_confident(known) == (int(known[i]), float(lowest[i]))
+            for c in (0.05, 0.3, 0.95):
+                assert belief.unsure_somewhere(known, c) == bool(np.any(kappa[known] < c))
+            for s in range(30):
+                assert belief.least_confident_action(s) == int(np.argmin(kappa[s]))
+                for a in range(n_actions):
+                    expected = None
+                    if kappa[s, a] >= 0.5 and kappa[s, a] > 0:
+                        expected = 1 if p[s, a] >= 0.5 else -1
+                    assert belief.model_label(s, a, 0.5) == expected
+    assert not FeedbackBelief(2, 2).unsure_somewhere(np.array([], dtype=np.int64), 0.5)
+
+
+def test_model_counts_transitions() -> None:
+    model = LearnedModel(n_states=3, n_actions=2)
+    for nxt in (1, 2, 1, 1):
+        model.record(0, 1, nxt)
+    assert model.counts[(0, 1)] == {1: 3, 2: 1}
+    assert model.likely_next(0, 1) == 1

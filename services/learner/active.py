@@ -1,6 +1,6 @@
 """The Active AMPS controller and the AMPS action choice: the rest of the learner's core.
 
-Pure numpy, no Zenoh. DESIGN.md section 3 is the specification; in short, at every step:
+No Zenoh. DESIGN.md section 3 is the specification; in short, at every step:
 
 1. If some known state has κ(s, a) < c for some a, and at least t actions have passed since the
    last request: pick the least confident state, walk to it along a path planned on a transition
@@ -21,13 +21,20 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from services.learner.core import FloatArray, shaped_log_scores, softmax
+from services.learner.core import (
+    FloatArray,
+    PolicyShapingAgent,
+    log_sigmoid_scalar,
+    logit,
+    sample_index,
+)
 
 Schedule = Literal["constant", "increasing"]
 
@@ -62,8 +69,11 @@ class LearnedModel:
     counts: dict[tuple[int, int], dict[int, int]] = field(default_factory=lambda: defaultdict(dict))
 
     def record(self, state: int, action: int, next_state: int) -> None:
-        successors = self.counts[(state, action)]
-        successors[next_state] = successors.get(next_state, 0) + 1
+        successors = self.counts[state, action]
+        try:
+            successors[next_state] += 1
+        except KeyError:
+            successors[next_state] = 1
 
     def likely_next(self, state: int, action: int) -> int | None:
         successors = self.counts.get((state, action))
@@ -132,22 +142,43 @@ class FeedbackBelief:
         """The known state with the lowest confidence over its actions, and that confidence."""
         if len(known) == 0:
             raise ValueError("no known states yet")
-        lowest = self.kappa[known].min(axis=1)
-        i = int(np.argmin(lowest))
-        return int(known[i]), float(lowest[i])
+        rows = self.kappa.take(known, axis=0)
+        # The first lowest entry in row order lies in the first row of lowest minimum.
+        j = int(rows.argmin())
+        return int(known[j // rows.shape[1]]), rows.item(j)
 
     def least_confident_action(self, state: int) -> int:
-        return int(np.argmin(self.kappa[state]))
+        row = self.kappa[state].tolist()
+        return row.index(min(row))
 
     def unsure_somewhere(self, known: NDArray[np.int64], c: float) -> bool:
         """Whether some known (s, a) has κ < c."""
-        return len(known) > 0 and bool(np.any(self.kappa[known] < c))
+        return len(known) > 0 and bool(self.kappa.take(known, axis=0).min() < c)
 
     def model_label(self, state: int, action: int, c: float) -> int | None:
         """φ's label for (s, a) where it is confident (κ ≥ c), else None."""
-        if self.kappa[state, action] < c or self.kappa[state, action] <= 0:
+        kappa = self.kappa.item(state, action)
+        if kappa < c or kappa <= 0:
             return None
-        return 1 if self.p[state, action] >= 0.5 else -1
+        return 1 if self.p.item(state, action) >= 0.5 else -1
+
+
+def _amps_weights(
+    scores: list[float],
+    delta_row: list[float],
+    judged_row: Sequence[int],
+    attending: bool,
+    unjudged_bonus: float,
+) -> list[float]:
+    """AMPS's rule on the shaped log scores of a row; weights, the largest 1."""
+    if attending:
+        bonus = math.log(unjudged_bonus)
+        scores = [x + bonus if j == 0 else x for x, j in zip(scores, judged_row, strict=True)]
+    elif any(d > 0 for d in delta_row):
+        scores = [x if d > 0 else -math.inf for x, d in zip(scores, delta_row, strict=True)]
+    m = max(scores)
+    exp = math.exp
+    return [exp(x - m) for x in scores]
 
 
 def amps_probs(
@@ -165,11 +196,39 @@ def amps_probs(
     `unjudged_bonus` times more likely (explore where a label can be had). Without it, the robot
     keeps to the actions the teacher approved (Δ > 0) where there are any.
     """
-    scores = shaped_log_scores(q_row, delta_row, tau, consistency)
-    if attending:
-        scores = scores + np.where(judged_row == 0, math.log(unjudged_bonus), 0.0)
-    else:
-        approved = np.asarray(delta_row) > 0
-        if approved.any():
-            scores = np.where(approved, scores, -np.inf)
-    return softmax(scores)
+    if tau <= 0:
+        raise ValueError(f"the temperature τ must be positive, not {tau}")
+    lc = logit(consistency)
+    q = np.asarray(q_row, dtype=np.float64).tolist()
+    delta = np.asarray(delta_row, dtype=np.float64).tolist()
+    scores = [x / tau + log_sigmoid_scalar(d * lc) for x, d in zip(q, delta, strict=True)]
+    judged = np.asarray(judged_row).tolist()
+    w = np.array(_amps_weights(scores, delta, judged, attending, unjudged_bonus))
+    return w / w.sum()
+
+
+def amps_act(
+    agent: PolicyShapingAgent,
+    state: int,
+    judged_row: NDArray[np.int64] | Sequence[int],
+    attending: bool,
+    unjudged_bonus: float = 2.0,
+) -> int:
+    """Sample from amps_probs(agent.q[state], agent.delta[state], judged_row, attending,
+    agent.tau, agent.consistency, unjudged_bonus) with one uniform draw of the agent's rng."""
+    scores = agent.log_scores(state)  # checks the state and the parameters
+    if agent.form != "per_action":  # amps_probs shapes in the per_action form, whatever the agent's
+        p = amps_probs(
+            agent.q[state],
+            agent.delta[state],
+            np.asarray(judged_row),
+            attending,
+            agent.tau,
+            agent.consistency,
+            unjudged_bonus,
+        )
+        return sample_index(p.tolist(), agent.rng.random())
+    delta = agent.delta[state].tolist()
+    judged = judged_row.tolist() if isinstance(judged_row, np.ndarray) else judged_row
+    w = _amps_weights(scores, delta, judged, attending, unjudged_bonus)
+    return sample_index(w, agent.rng.random())
