@@ -1,7 +1,18 @@
-"""The measures of docs/measures.md (amps/measures.py) on small hand-made records."""
+"""The measures of docs/measures.md (amps/measures.py) on small hand-made records, and on a real
+study: summary.csv (amps run) and `amps report` (the store) give the same numbers."""
 
 from __future__ import annotations
 
+import contextlib
+import csv
+import dataclasses
+import json
+import os
+import signal
+import uuid
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -9,6 +20,7 @@ import pytest
 
 from amps.measures import (
     Policy,
+    RobotMeasures,
     agreement,
     area_under_curve,
     curve_band,
@@ -28,7 +40,10 @@ from amps.measures import (
     summarise_condition,
     teacher_policy,
 )
+from amps.results import SUMMARY_FIELDS, condition_table, summary_row
 from schemas.messages import EpisodeSummary, FeedbackLabel, TeacherPolicy
+from services.recorder.store import STORE_NAME, Store
+from tests.helpers import amps, processes_with
 
 # A line of 4 states, 2 actions (0 left, 1 right); the teacher approves "right" in states 0-1,
 # both in 2; 3 is the goal. R_teacher = 10, R_random = -10.
@@ -250,3 +265,101 @@ def test_curve_band_cuts_to_the_shortest_robot() -> None:
     assert band.x.tolist() == [1, 2]
     assert band.mean.tolist() == [1.0, 2.0] and band.std.tolist() == [1.0, 1.0]
     assert band.raw.shape == (2, 2)
+
+
+STUDY = """
+[study]
+id = "{study_id}"
+episodes = 30
+
+[env]
+id = "amps/CautiousGrid-v0"
+
+[teacher]
+policy = "cautious"
+present_actions = 100
+away_actions = 100
+
+[[robots]]
+condition = "q_learning"
+count = 2
+
+[[robots]]
+condition = "policy_shaping"
+count = 2
+
+[[robots]]
+condition = "amps"
+count = 2
+"""
+
+
+@pytest.fixture
+def study_id() -> Iterator[str]:
+    sid = f"measures-{uuid.uuid4().hex[:8]}"
+    yield sid
+    for pid in processes_with(sid):  # only processes this test started, found by its own id
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def whole_in_store(run_dir: Path) -> dict[str, bool]:
+    """Per robot: whether the store holds every episode it ran and its teacher policy (the store
+    can lose messages, a known issue of its own)."""
+    with Store.open_readonly(run_dir / STORE_NAME) as store:
+        stored = {
+            r["robot"]: r["n"]
+            for r in store.rows("SELECT robot, count(*) AS n FROM episodes GROUP BY robot")
+        }
+        policies = {r["robot"] for r in store.rows("SELECT robot FROM teacher_policies")}
+    with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
+        ran: dict[str, int] = {}
+        for row in csv.DictReader(f):
+            ran[row["robot"]] = ran.get(row["robot"], 0) + 1
+    return {robot: stored.get(robot) == n and robot in policies for robot, n in ran.items()}
+
+
+@pytest.mark.e2e
+def test_summary_csv_and_amps_report_agree_on_a_real_study(tmp_path: Path, study_id: str) -> None:
+    path = tmp_path / "study.toml"
+    path.write_text(STUDY.format(study_id=study_id), encoding="utf-8")
+    result = amps("run", str(path), "--runs", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    [run_dir] = list((tmp_path / "runs" / study_id).iterdir())
+    report = amps("report", str(run_dir))
+    assert report.returncode == 0, report.stdout + report.stderr
+
+    with (run_dir / "summary.csv").open(encoding="utf-8") as f:
+        summary = {row["robot"]: row for row in csv.DictReader(f)}
+    numbers = json.loads((run_dir / "report.json").read_text(encoding="utf-8"))
+    reported = {r["robot"]: r for r in numbers["robots"]}
+    whole = whole_in_store(run_dir)
+    assert set(summary) == set(whole) and len(summary) == 6
+    compared = [robot for robot, ok in whole.items() if ok]
+    if len(compared) < len(whole):
+        warnings.warn(
+            f"store lost messages of {sorted(set(whole) - set(compared))}: not compared",
+            stacklevel=1,
+        )
+    assert compared, "the store lost messages of every robot"
+    fields = {f.name for f in dataclasses.fields(RobotMeasures)}
+    for robot in compared:
+        measures = RobotMeasures(**{k: v for k, v in reported[robot].items() if k in fields})
+        from_store = {k: "" if v is None else str(v) for k, v in summary_row(measures).items()}
+        assert from_store == {k: summary[robot][k] for k in SUMMARY_FIELDS}, robot
+        assert summary[robot]["auc"] != ""
+
+    # The table `amps run` prints and the report's agree per condition (the former averages
+    # summary.csv's rounded numbers).
+    table = {row["condition"]: row for row in condition_table(list(summary.values()))}
+    for row in numbers["conditions"]:
+        robots = [r for r in compared if summary[r]["condition"] == row["condition"]]
+        if len(robots) < row["robots"]:
+            continue
+        mine = table[row["condition"]]
+        assert row["auc"][0] == pytest.approx(mine["auc"], abs=1e-4)
+        assert row["final_return"][0] == pytest.approx(mine["final_return"], abs=1e-3)
+        assert row["agreement"][0] == pytest.approx(mine["final_agreement"], abs=1e-4)
+        assert row["labels"][0] == mine["labels"]
+        assert row["hazards"][0] == mine["hazards"]
+        assert row["episodes_to_teacher_path"] == mine["episodes_to_teacher_path"]

@@ -189,6 +189,21 @@ def test_summary_reads_back_from_csv(tmp_path: Path) -> None:
     assert read_back[0]["auc"] == 0.5 and read_back[0]["episodes_to_teacher_path"] == 2
 
 
+def test_condition_table_reads_summary_csv_back(tmp_path: Path) -> None:
+    """From summary.csv, a blank episodes to the teacher's path is "never" where the greedy
+    policy was measured, "n/a" where there was none (no teacher policy)."""
+    eps = [episode("ps-0", 0, 10.0, BAD), episode("q-0", 0, 0.0, condition="q_learning")]
+    summary = summary_rows(episode_rows(collector(eps[:1])))
+    summary += summary_rows(episode_rows(collector(eps[1:], policies=False)))
+    path = tmp_path / "summary.csv"
+    write_csv(path, SUMMARY_FIELDS, summary)
+    with path.open() as f:
+        read = list(csv.DictReader(f))
+    assert condition_table(read) == condition_table(summary)
+    paths = {r["condition"]: r["episodes_to_teacher_path"] for r in condition_table(read)}
+    assert paths == {"policy_shaping": "never (0/1)", "q_learning": "n/a"}
+
+
 def test_plots_are_written(tmp_path: Path) -> None:
     eps = [episode(r, n, float(n), GOOD) for r in ("a", "b") for n in range(5)]
     rows = episode_rows(collector(eps))
