@@ -10,42 +10,60 @@ from __future__ import annotations
 import tomllib
 from ipaddress import ip_address
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from schemas.keys import check_id
 
-Condition = Literal[
-    "q_learning",
-    "policy_shaping",
-    "amps",
-    "active_amps",
-    "active_amps_no_requests",
-    "random_requests",
-]
-"""The paper's conditions (its section IV):
 
-- q_learning: never any attention;
-- policy_shaping: the teacher judges every action (always attends);
-- amps: the teacher decides when to attend (its attention schedule); with attention the robot
-  explores actions the teacher has not judged, without it favours approved ones;
-- active_amps: the robot asks for attention where its feedback model is unsure, at least t
-  actions apart, planning its way to the least confident state;
-- active_amps_no_requests: no requests and no planning; while the teacher happens to attend, the
-  robot takes the least confident action;
-- random_requests: requests at random times at least t apart, without planning.
-"""
+def _known_condition(name: str) -> str:
+    # The decision core declares the conditions (services/learner/conditions.py); it is pure
+    # Python and numpy, so a study file can be checked wherever schemas is installed.
+    from services.learner.conditions import REGISTRY
 
-SCHEDULED: tuple[Condition, ...] = ("amps", "active_amps_no_requests")
-"""Conditions where the teacher decides when to attend (an oracle's schedule applies)."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown condition {name!r}; known: {', '.join(sorted(REGISTRY))}")
+    return name
 
-CONDITIONS_WITH_TEACHER: frozenset[str] = frozenset(
-    {"policy_shaping", "amps", "active_amps", "active_amps_no_requests", "random_requests"}
-)
-CONDITIONS_WITH_MODEL: frozenset[str] = frozenset(
-    {"active_amps", "active_amps_no_requests", "random_requests"}
-)
+
+Condition = Annotated[str, AfterValidator(_known_condition)]
+"""A learning condition, by the name its class registers in services/learner/conditions.py
+(`amps conditions` lists them): q_learning, policy_shaping, amps, active_amps,
+active_amps_no_requests, random_requests, and any added there."""
+
+
+def _traits(name: str) -> Any:
+    from services.learner.conditions import condition_class
+
+    return condition_class(name)
+
+
+def uses_teacher(condition: str) -> bool:
+    """Whether robots of this condition talk to a teacher."""
+    return bool(_traits(condition).uses_teacher)
+
+
+def uses_model(condition: str) -> bool:
+    """Whether robots of this condition use the feedback model (a trainer)."""
+    return bool(_traits(condition).uses_model)
+
+
+def scheduled_conditions() -> list[str]:
+    """Conditions where the teacher decides when to attend (an oracle's schedule applies)."""
+    from services.learner.conditions import REGISTRY
+
+    return [name for name, cls in REGISTRY.items() if cls.scheduled]
+
+
 ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
 
 
@@ -147,7 +165,7 @@ class TeacherSpec(Strict):
     `away_actions`, and so on, starting present. None: always present."""
     away_actions: int = Field(default=0, ge=0)
     """Away stretch of the attention schedule."""
-    schedule_conditions: list[Condition] = Field(default_factory=lambda: list(SCHEDULED))
+    schedule_conditions: list[Condition] = Field(default_factory=scheduled_conditions)
     """The conditions whose robots the schedule applies to: those where the teacher decides
     when to attend. A policy_shaping robot's teacher always attends, and an Active AMPS robot's
     comes when summoned, unless their condition is listed here too."""
@@ -221,6 +239,9 @@ class RobotRun(Strict):
     """The teacher's name, when the condition uses one."""
     trainer: str | None = None
     """The feedback-model trainer's name, when the condition uses one."""
+    repeatable: bool = False
+    """Wait for every label and for the model's predictions of the labels so far before each
+    decision, so that a seeded run repeats exactly (oracle studies; see robot.py)."""
 
 
 ROUTER_PORT = 7447
@@ -292,7 +313,7 @@ class StudySpec(Strict):
 
     @model_validator(mode="after")
     def _check(self) -> StudySpec:
-        needs_teacher = [g.condition for g in self.robots if g.condition in CONDITIONS_WITH_TEACHER]
+        needs_teacher = [g.condition for g in self.robots if uses_teacher(g.condition)]
         if needs_teacher and self.teacher is None:
             raise ValueError(
                 f"condition {needs_teacher[0]!r} needs a teacher: add a [teacher] table"
@@ -310,8 +331,14 @@ class StudySpec(Strict):
         return self
 
     @property
+    def repeatable(self) -> bool:
+        """Whether the study repeats exactly for a seed: its teacher (if any) is the oracle,
+        whose time is the robots' actions; a person teaches in wall-clock time."""
+        return self.teacher is None or self.teacher.kind == "oracle"
+
+    @property
     def needs_trainer(self) -> bool:
-        return any(g.condition in CONDITIONS_WITH_MODEL for g in self.robots)
+        return any(uses_model(g.condition) for g in self.robots)
 
     def robot_runs(self) -> list[RobotRun]:
         runs: list[RobotRun] = []
@@ -330,11 +357,10 @@ class StudySpec(Strict):
                         episodes=group.episodes or self.study.episodes,
                         seed=self.study.seed + len(runs),
                         teacher=self.teacher.name
-                        if self.teacher and group.condition in CONDITIONS_WITH_TEACHER
+                        if self.teacher and uses_teacher(group.condition)
                         else None,
-                        trainer=self.trainer.name
-                        if group.condition in CONDITIONS_WITH_MODEL
-                        else None,
+                        trainer=self.trainer.name if uses_model(group.condition) else None,
+                        repeatable=self.repeatable,
                     )
                 )
         return runs

@@ -13,6 +13,7 @@ from schemas.study import RobotRun, format_validation_error
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.learner.checkpoint import CheckpointError
+from services.learner.conditions import REGISTRY
 from services.learner.service import PEERS_WAIT_S, report_failure, run, wait_for_services
 
 log = logging.getLogger("services.learner")
@@ -33,9 +34,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--robot", help="robot id (with no --spec)")
     parser.add_argument(
         "--condition",
-        choices=["q_learning", "policy_shaping"],
+        choices=sorted(REGISTRY),
         default="q_learning",
-        help="learning condition (with no --spec; default: q_learning)",
+        help="learning condition (with no --spec; default: q_learning; `amps conditions` "
+        "describes them)",
     )
     parser.add_argument(
         "--env", default="amps/CautiousGrid-v0", help="Gymnasium environment id (with no --spec)"
@@ -81,7 +83,8 @@ def load_spec(args: argparse.Namespace) -> RobotRun:
         "learner": {},
         "episodes": args.episodes,
         "seed": args.seed,
-        "teacher": args.teacher if args.condition != "q_learning" else None,
+        "teacher": args.teacher if REGISTRY[args.condition].uses_teacher else None,
+        "trainer": "trainer" if REGISTRY[args.condition].uses_model else None,
     }
     try:
         return RobotRun.model_validate(raw)

@@ -1,24 +1,19 @@
 """The learner service: one robot learning in the simulator, taught over the bus.
 
-It describes and resets its environment through the sim's queryables, acts by policy shaping,
-publishes a step event per action and a summary per episode, and in the policy_shaping condition
-asks its teacher to judge every action.
+The robot itself (`robot.py`) and its condition's rule (`conditions.py`) know no bus; this module
+gives it its ports over Zenoh: the sim's queryables for its environment, the teacher's keys for
+queries, labels and attention, the trainer's for the feedback model, and the study's keys for
+step events, episode summaries and status.
 """
 
 from __future__ import annotations
 
-import heapq
 import logging
 import queue
+import threading
 import time
-from collections import OrderedDict, deque
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from schemas import Keys
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -36,17 +31,28 @@ from schemas.messages import (
     FeedbackQuery,
     LabelsReply,
     LabelsRequest,
-    ReleaseReason,
     RobotStatus,
     StepEvent,
     TeacherStatus,
     ValueSnapshot,
 )
-from schemas.study import CONDITIONS_WITH_MODEL, CONDITIONS_WITH_TEACHER, RobotRun
+from schemas.study import RobotRun
 from services.bus import Bus, RemoteError, RequestTimeout
-from services.learner.active import FeedbackBelief, LearnedModel, TimeThreshold, amps_probs
-from services.learner.checkpoint import Checkpoint, CheckpointStore
+from services.learner.checkpoint import CheckpointStore
 from services.learner.core import PolicyShapingAgent
+from services.learner.robot import (
+    RECENT_IDS,
+    REPEATABLE_WAIT_S,
+    BoundedClock,
+    EnvLost,
+    LabelInbox,
+    Ports,
+    RecentIds,
+    Transition,
+)
+from services.learner.robot import Robot as RobotCore
+
+__all__ = ["RECENT_IDS", "BoundedClock", "RecentIds", "Robot", "describe", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +60,18 @@ SIM_WAIT_S = 30.0
 """How long a learner waits for the simulator to come up."""
 PEERS_WAIT_S = 120.0
 """How long a learner waits for the services it was told to wait for (`--wait-for`)."""
+SIM_LOST_CODES = frozenset({"unknown_robot", "not_started"})
+"""Error codes that mean the simulator restarted and no longer holds this robot's episode."""
+SIM_RECOVERY_WAIT_S = 120.0
+"""How long a robot waits for a lost simulator to come back before it gives up."""
+CLOCK_SKEW_S = 5.0
+"""Margin on the teacher's clock when asking for the labels given since a checkpoint."""
+RESEND_EVERY_S = 2.0
+"""Repeatable mode: while waiting for predictions, the features and last values go again this
+often (a restarted trainer needs them)."""
+MISMATCH_GRACE_S = 10.0
+"""Repeatable mode: predictions of the last snapshot built on another count of labels for this
+long mean the trainer lost or gained labels (it restarted): the robot stops waiting."""
 
 
 def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S) -> None:
@@ -67,110 +85,6 @@ def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S)
             f"not up after {timeout:.0f} s: {', '.join(sorted(missing))} "
             "(is the host that runs them started?)"
         )
-
-
-RECENT_IDS = 2_000
-"""Label and query ids a learner remembers: a label comes twice only within seconds (sent
-again after a lost router, or given again to a restarted robot since its last checkpoint)."""
-
-
-class RecentIds:
-    """The last `keep` ids added, for `in` tests, in bounded memory."""
-
-    def __init__(self, ids: Iterable[str] = (), keep: int = RECENT_IDS) -> None:
-        self._order: deque[str] = deque(maxlen=keep)
-        self._ids: set[str] = set()
-        for label_id in ids:
-            self.add(label_id)
-
-    def __contains__(self, label_id: object) -> bool:
-        return label_id in self._ids
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._order)
-
-    def __len__(self) -> int:
-        return len(self._order)
-
-    def add(self, label_id: str) -> None:
-        if label_id in self._ids:
-            return
-        if len(self._order) == self._order.maxlen:
-            self._ids.discard(self._order[0])
-        self._order.append(label_id)
-        self._ids.add(label_id)
-
-    def discard(self, label_id: str) -> None:
-        if label_id in self._ids:
-            self._ids.discard(label_id)
-            self._order.remove(label_id)
-
-
-class BoundedClock(OrderedDict[str, int]):
-    """The robot's clock when each recent query was sent; the oldest go beyond RECENT_IDS."""
-
-    def __setitem__(self, key: str, value: int) -> None:
-        super().__setitem__(key, value)
-        if len(self) > RECENT_IDS:
-            self.popitem(last=False)
-
-
-@dataclass
-class LabelInbox:
-    """Labels from the teacher, each counted once, applied when their delay has passed."""
-
-    seen: RecentIds = field(default_factory=RecentIds)
-    arrived: queue.Queue[FeedbackLabel] = field(default_factory=queue.Queue)
-    due: list[tuple[int, int, FeedbackLabel]] = field(default_factory=list)
-    query_clock: BoundedClock = field(default_factory=BoundedClock)
-    duplicates: int = 0
-    _order: int = 0
-
-    def on_label(self, label: FeedbackLabel, _key: str) -> None:
-        self.arrived.put(label)
-
-    def _accept(self, label: FeedbackLabel) -> bool:
-        if label.label_id in self.seen:
-            self.duplicates += 1
-            return False
-        self.seen.add(label.label_id)
-        if label.label is None:
-            return True
-        asked_at = self.query_clock.pop(label.query_id or "", -1)
-        due_at = asked_at + label.delay_actions if asked_at >= 0 else -1
-        self._order += 1
-        heapq.heappush(self.due, (due_at, self._order, label))
-        return True
-
-    def wait_for(self, query_id: str, timeout: float) -> FeedbackLabel | None:
-        """Take in labels until the one answering `query_id` has come (returned), or `timeout`
-        passes (None)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            try:
-                label = self.arrived.get(timeout=remaining)
-            except queue.Empty:
-                return None
-            if self._accept(label) and label.query_id == query_id:
-                return label
-
-    def drain(self) -> None:
-        """Take in whatever labels have arrived, without waiting."""
-        while True:
-            try:
-                self._accept(self.arrived.get_nowait())
-            except queue.Empty:
-                return
-
-    def pop_due(self, clock: int) -> list[FeedbackLabel]:
-        """The labels whose time has come at the robot's clock `clock`."""
-        ready = []
-        while self.due and self.due[0][0] <= clock:
-            ready.append(heapq.heappop(self.due)[2])
-        return ready
 
 
 def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescription:
@@ -191,22 +105,224 @@ def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescript
             time.sleep(0.2)
 
 
-@dataclass
-class EpisodeStats:
-    """What one episode counts, for its summary."""
+class BusEnv:
+    """The robot's environment in the sim service."""
 
-    ret: float = 0.0
-    steps: int = 0
-    hazards: int = 0
-    queries: int = 0
-    positive: int = 0
-    negative: int = 0
-    model_labels: int = 0
-    requests: int = 0
+    def __init__(self, bus: Bus, spec: RobotRun) -> None:
+        self.bus, self.spec = bus, spec
+        self._reset = bus.requester(bus.keys.sim(spec.robot, "reset"), EnvResetReply)
+        self._step = bus.requester(bus.keys.sim(spec.robot, "step"), EnvStepReply)
+
+    @staticmethod
+    def _lost(exc: RequestTimeout | RemoteError) -> EnvLost:
+        if isinstance(exc, RemoteError) and exc.code not in SIM_LOST_CODES:
+            raise exc
+        return EnvLost(str(exc))
+
+    def reset(self, seed: int | None) -> int:
+        try:
+            return self._reset(EnvResetRequest(robot=self.spec.robot, seed=seed)).state
+        except (RequestTimeout, RemoteError) as exc:
+            raise self._lost(exc) from exc
+
+    def step(self, action: int) -> Transition:
+        try:
+            out = self._step(EnvStepRequest(robot=self.spec.robot, action=action))
+        except (RequestTimeout, RemoteError) as exc:
+            raise self._lost(exc) from exc
+        return Transition(out.state, out.reward, out.terminated, out.truncated, out.hazard)
+
+    def recover(self, why: Exception) -> None:
+        """The simulator went away (or restarted and forgot this robot): wait for it, and make
+        the robot's environment again. The episode it was in ends there."""
+        log.warning("robot %s: simulator lost (%s); waiting for it", self.spec.robot, why)
+        describe(self.bus, self.spec, wait_s=SIM_RECOVERY_WAIT_S)
+        log.info("robot %s: simulator back; the interrupted episode ends here", self.spec.robot)
 
 
-class Robot:
-    """One robot's learning loop: every condition of the paper's evaluation."""
+class BusTeacher:
+    """The robot's teacher on the bus: queries out, grants and status in."""
+
+    def __init__(self, bus: Bus, spec: RobotRun) -> None:
+        self.bus, self.spec = bus, spec
+        self.grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
+        self.teacher_present = True
+
+    def connect(self, on_label: object) -> None:
+        k, name = self.bus.keys, self.spec.robot
+        self.bus.subscribe(k.label("*", name), FeedbackLabel, on_label)  # type: ignore[arg-type]
+        self.bus.subscribe(k.grant("*", name), AttentionGrant, self._on_grant)
+        self.bus.subscribe(k.attention_release(name), AttentionRelease, self._on_release)
+        self.bus.subscribe(k.teacher_status("*"), TeacherStatus, self._on_status)
+
+    def _on_grant(self, grant: AttentionGrant, _key: str) -> None:
+        self.grants.put(grant)
+
+    def _on_release(self, release: AttentionRelease, _key: str) -> None:
+        if release.by != self.spec.robot:
+            self.grants.put(release)
+
+    def _on_status(self, status: TeacherStatus, _key: str) -> None:
+        if self.spec.teacher in (None, status.teacher):
+            self.teacher_present = status.present
+
+    def present(self) -> bool:
+        return self.teacher_present
+
+    def send_query(self, query: FeedbackQuery) -> None:
+        self.bus.publish(self.bus.keys.query(self.spec.robot), query)
+
+    def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
+        while not self.grants.empty():
+            self.grants.get_nowait()
+        self.bus.publish(self.bus.keys.attention_request(self.spec.robot), request)
+        deadline = time.monotonic() + wait_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                answer = self.grants.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if answer.request_id != request.request_id:
+                continue
+            if isinstance(answer, AttentionGrant):
+                return True
+            log.debug(
+                "robot %s: request %s ended: %s", request.robot, answer.request_id, answer.reason
+            )
+            return False
+        self.release(
+            AttentionRelease(
+                request_id=request.request_id,
+                robot=request.robot,
+                by=request.robot,
+                reason="expired",
+            )
+        )
+        return False
+
+    def release(self, release: AttentionRelease) -> None:
+        self.bus.publish(self.bus.keys.attention_release(self.spec.robot), release)
+
+
+class BusModel:
+    """The robot's feedback model in the trainer service."""
+
+    def __init__(self, bus: Bus, spec: RobotRun, shape: tuple[int, int]) -> None:
+        self.bus, self.spec, self.shape = bus, spec, shape
+        self.latest: FeedbackPredictions | None = None
+        self.taken_seq = -1
+        self.features: FeatureTable | None = None
+        self.snapshot: ValueSnapshot | None = None
+        self.waiting = True
+        self._changed = threading.Condition()
+
+    def connect(self) -> None:
+        trainer = self.spec.trainer or "*"
+        key = self.bus.keys.predictions(trainer, self.spec.robot)
+        self.bus.subscribe(key, FeedbackPredictions, self._on_predictions)
+
+    def _on_predictions(self, msg: FeedbackPredictions, key: str) -> None:
+        rows, cols = self.shape
+        for table in (msg.p, msg.kappa):
+            if len(table) != rows or any(len(row) != cols for row in table):
+                self.bus.reject(key, f"predictions are not {rows} x {cols}")
+                return
+        with self._changed:
+            if self.latest is None or msg.seq > self.latest.seq:
+                self.latest = msg
+            self._changed.notify_all()
+
+    def send_features(self, table: FeatureTable) -> None:
+        self.features = table
+        self.bus.publish(self.bus.keys.features(self.spec.robot), table)
+
+    def send_values(self, snapshot: ValueSnapshot) -> None:
+        self.snapshot = snapshot
+        self.bus.publish(self.bus.keys.values(self.spec.robot), snapshot)
+
+    def _resend(self) -> None:
+        if self.features is not None:
+            self.bus.publish(self.bus.keys.features(self.spec.robot), self.features)
+        if self.snapshot is not None:
+            self.bus.publish(self.bus.keys.values(self.spec.robot), self.snapshot)
+
+    def predictions(self, labels: int, values_seq: int, wait: bool) -> FeedbackPredictions | None:
+        if not (wait and self.waiting):
+            with self._changed:
+                msg = self.latest
+            if msg is None or msg.seq <= self.taken_seq:
+                return None
+            self.taken_seq = msg.seq
+            return msg
+        start = time.monotonic()
+        resend_at = start + RESEND_EVERY_S
+        mismatch_since: float | None = None
+        with self._changed:
+            while True:
+                msg = self.latest
+                if msg is not None and (msg.labels_used, msg.values_seq) == (labels, values_seq):
+                    self.taken_seq = msg.seq
+                    return msg
+                now = time.monotonic()
+                if msg is not None and msg.values_seq == values_seq:
+                    mismatch_since = mismatch_since or now
+                else:
+                    mismatch_since = None
+                lost = mismatch_since is not None and now - mismatch_since > MISMATCH_GRACE_S
+                if lost or now - start > REPEATABLE_WAIT_S:
+                    break
+                if now >= resend_at:
+                    resend_at = now + RESEND_EVERY_S
+                    self._resend()
+                self._changed.wait(0.25)
+        self.waiting = False
+        log.warning(
+            "robot %s: the feedback model's predictions for %d labels and snapshot %d did not "
+            "come within %.0f s (the trainer restarted or is overloaded): going on with the "
+            "latest, and this run may not repeat exactly",
+            self.spec.robot,
+            labels,
+            values_seq,
+            time.monotonic() - start,
+        )
+        self.taken_seq = msg.seq if msg is not None else -1
+        return msg
+
+
+class BusEvents:
+    """Step events and episode summaries on the study's keys."""
+
+    def __init__(self, bus: Bus, robot: str) -> None:
+        self.bus, self.robot = bus, robot
+        self.step_key = bus.keys.step_event(robot)
+        self.episode_key = bus.keys.episode(robot)
+
+    def step_event(
+        self, episode: int, step: int, clock: int, state: int, action: int, out: Transition
+    ) -> None:
+        self.bus.publish(
+            self.step_key,
+            StepEvent(
+                robot=self.robot,
+                episode=episode,
+                step=step,
+                total_steps=clock,
+                state=state,
+                action=action,
+                reward=out.reward,
+                next_state=out.state,
+                terminated=out.terminated,
+                truncated=out.truncated,
+                hazard=out.hazard,
+            ),
+        )
+
+    def episode(self, summary: EpisodeSummary) -> None:
+        self.bus.publish(self.episode_key, summary)
+
+
+class Robot(RobotCore):
+    """A robot whose ports are the bus."""
 
     def __init__(
         self,
@@ -215,62 +331,28 @@ class Robot:
         env: EnvDescription,
         store: CheckpointStore | None = None,
     ) -> None:
-        self.bus, self.spec, self.env, self.store = bus, spec, env, store
-        self.keys: Keys = bus.keys
-        self.name = spec.robot
-        self.params = p = spec.learner
-        self.condition = spec.condition
-        self.agent = PolicyShapingAgent(
-            n_states=env.n_states,
-            n_actions=env.n_actions,
-            alpha=p.alpha,
-            gamma=p.gamma,
-            tau=p.tau,
-            consistency=p.consistency,
-            form=p.shaping_form,
-            q_init=p.q_init,
-            seed=spec.seed,
-        )
-        self.rng = np.random.default_rng([spec.seed, 1])
-        self.inbox = LabelInbox()
-        self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
-        self.belief = FeedbackBelief(env.n_states, env.n_actions)
-        self.model = LearnedModel(env.n_states, env.n_actions)
-        self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap)
-        self.known: set[int] = set()
-        self.unreachable: set[int] = set()
-        self.plan: tuple[int, list[int]] | None = None
-        self.clock = 0
-        self.since_request = 0
-        self.snapshots = 0
-        self.attending = True
-        self.teacher_present = True
-        self.stats = EpisodeStats()
-        self.resumed_since: float | None = None
-        self._predictions: FeedbackPredictions | None = None
-        self._grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
-        self.uses_teacher = self.condition in CONDITIONS_WITH_TEACHER
-        self.uses_model = self.condition in CONDITIONS_WITH_MODEL
-        if self.uses_model and env.features is None:
-            raise ValueError(
-                f"condition {self.condition} needs the environment's states listed with their "
-                f"features; {env.env_id} does not list them"
-            )
-        self.reset = bus.requester(self.keys.sim(self.name, "reset"), EnvResetReply)
-        self.step_env = bus.requester(self.keys.sim(self.name, "step"), EnvStepReply)
+        from services.learner.conditions import condition_class
 
-    # -- wiring -----------------------------------------------------------------------------
+        self.bus = bus
+        condition = condition_class(spec.condition)
+        self.bus_teacher = BusTeacher(bus, spec) if condition.uses_teacher else None
+        self.bus_model = (
+            BusModel(bus, spec, (env.n_states, env.n_actions)) if condition.uses_model else None
+        )
+        ports = Ports(
+            env=BusEnv(bus, spec),
+            teacher=self.bus_teacher,
+            model=self.bus_model,
+            events=BusEvents(bus, spec.robot),
+        )
+        super().__init__(spec, env, ports, LabelInbox(), store)
+
     def connect(self) -> None:
-        k, name = self.keys, self.name
-        if self.uses_teacher:
-            self.bus.subscribe(k.label("*", name), FeedbackLabel, self._on_label)
-            self.bus.subscribe(k.grant("*", name), AttentionGrant, self._on_grant)
-            self.bus.subscribe(k.attention_release(name), AttentionRelease, self._on_release)
-            self.bus.subscribe(k.teacher_status("*"), TeacherStatus, self._on_status)
-        if self.uses_model:
-            trainer = self.spec.trainer or "*"
-            self.bus.subscribe(k.predictions(trainer, name), FeedbackPredictions, self._on_pred)
-            self.publish_features()
+        if self.bus_teacher is not None:
+            self.bus_teacher.connect(self._on_label)
+        if self.bus_model is not None:
+            self.bus_model.connect()
+            self.start_model()
 
     def fits(self, label: FeedbackLabel, key: str) -> bool:
         """Whether the label's state and action are this robot's (applying it would fail
@@ -288,65 +370,11 @@ class Robot:
         if self.fits(label, key):
             self.inbox.on_label(label, key)
 
-    def _on_grant(self, grant: AttentionGrant, _key: str) -> None:
-        self._grants.put(grant)
-
-    def _on_release(self, release: AttentionRelease, _key: str) -> None:
-        if release.by != self.name:
-            self._grants.put(release)
-
-    def _on_status(self, status: TeacherStatus, _key: str) -> None:
-        if self.spec.teacher in (None, status.teacher):
-            self.teacher_present = status.present
-
-    def _on_pred(self, msg: FeedbackPredictions, key: str) -> None:
-        shape = (self.env.n_states, self.env.n_actions)
-        for table in (msg.p, msg.kappa):
-            if len(table) != shape[0] or any(len(row) != shape[1] for row in table):
-                self.bus.reject(key, f"predictions are not {shape[0]} x {shape[1]}")
-                return
-        self._predictions = msg
-
-    def publish_features(self) -> None:
-        assert self.env.features is not None
-        self.bus.publish(
-            self.keys.features(self.name),
-            FeatureTable(
-                robot=self.name,
-                n_actions=self.env.n_actions,
-                feature_names=self.env.feature_names,
-                features=self.env.features,
-            ),
-        )
-
-    def publish_values(self) -> None:
-        self.snapshots += 1
-        if self.snapshots % 10 == 0:
-            self.publish_features()
-        self.bus.publish(
-            self.keys.values(self.name),
-            ValueSnapshot(
-                robot=self.name,
-                seq=self.snapshots,
-                total_steps=self.clock,
-                values=self.agent.values().tolist(),
-                known_states=sorted(self.known),
-            ),
-        )
-
-    def refresh_belief(self) -> None:
-        msg = self._predictions
-        if msg is not None and msg.seq > self.belief.seq:
-            try:
-                self.belief.update(np.array(msg.p), np.array(msg.kappa), msg.seq)
-            except ValueError as exc:
-                log.warning("robot %s: predictions dropped: %s", self.name, exc)
-
     def catch_up_labels(self) -> None:
         """After a restart: take the labels the teacher gave while this robot was down."""
         if self.resumed_since is None or not self.uses_teacher or self.spec.teacher is None:
             return
-        key = self.keys.labels_given(self.spec.teacher, self.name)
+        key = self.bus.keys.labels_given(self.spec.teacher, self.name)
         since = self.resumed_since - CLOCK_SKEW_S
         try:
             reply = self.bus.request(key, LabelsRequest(robot=self.name, since=since), LabelsReply)
@@ -362,360 +390,6 @@ class Robot:
             self.inbox.arrived.put(label)
         self.apply_labels()
         log.info("robot %s: %d labels given while it was down", self.name, len(fresh))
-
-    # -- teaching ---------------------------------------------------------------------------
-    def ask(
-        self, state: int, action: int, episode: int, step: int, request_id: str | None
-    ) -> FeedbackLabel | None:
-        """Send a feedback query about (state, action) and wait for its label (bounded)."""
-        query = FeedbackQuery(
-            robot=self.name,
-            episode=episode,
-            step=step,
-            total_steps=self.clock,
-            state=state,
-            action=action,
-            action_name=self.env.action_names[action],
-            request_id=request_id,
-            condition=self.condition,
-        )
-        self.inbox.query_clock[query.query_id] = self.clock
-        self.bus.publish(self.keys.query(self.name), query)
-        self.stats.queries += 1
-        label = self.inbox.wait_for(query.query_id, self.params.label_timeout_s)
-        if label is None:
-            log.debug("robot %s: no label for query %s", self.name, query.query_id)
-        else:
-            self.attending = label.attending
-        return label
-
-    def apply_labels(self) -> None:
-        self.inbox.drain()
-        for label in self.inbox.pop_due(self.clock):
-            assert label.label is not None
-            if self.store is not None:
-                self.store.journal(label.label_id, label.state, label.action, label.label)
-            self.apply_label(label.state, label.action, label.label)
-
-    def apply_label(self, state: int, action: int, label: int) -> None:
-        self.agent.add_label(state, action, label)
-        self.judged[state, action] += 1
-        self.stats.positive += label > 0
-        self.stats.negative += label < 0
-
-    # -- checkpoints ------------------------------------------------------------------------
-    @property
-    def spec_key(self) -> str:
-        """What a checkpoint must match to be resumed: the spec, less the episode count (a run
-        may be resumed with more episodes)."""
-        return self.spec.model_dump_json(exclude={"episodes"})
-
-    def save_checkpoint(self, episodes_done: int) -> None:
-        if self.store is None:
-            return
-        transitions = [
-            (s, a, s2, n) for (s, a), succ in self.model.counts.items() for s2, n in succ.items()
-        ]
-        self.store.save(
-            Checkpoint(
-                spec=self.spec_key,
-                episodes_done=episodes_done,
-                clock=self.clock,
-                q=self.agent.q,
-                delta=self.agent.delta,
-                judged=self.judged,
-                transitions=transitions,
-                known=sorted(self.known),
-                t=self.threshold.t,
-                since_request=self.since_request,
-                snapshots=self.snapshots,
-                labels_seen=list(self.inbox.seen),
-                pending_labels=[lab.model_dump(mode="json") for _, _, lab in self.inbox.due],
-                agent_rng=dict(self.agent.rng.bit_generator.state),
-                robot_rng=dict(self.rng.bit_generator.state),
-                extra={"saved_at": time.time()},
-            )
-        )
-
-    def restore(self) -> int:
-        """Resume from the checkpoint and journal, if any; returns the episodes already done."""
-        if self.store is None:
-            return 0
-        ckpt = self.store.load(self.spec_key)
-        done = 0
-        if ckpt is not None:
-            done = ckpt.episodes_done
-            self.clock, self.since_request, self.snapshots = (
-                ckpt.clock,
-                ckpt.since_request,
-                ckpt.snapshots,
-            )
-            self.agent.q[:] = ckpt.q
-            self.agent.delta[:] = ckpt.delta
-            self.judged[:] = ckpt.judged
-            for s, a, s2, n in ckpt.transitions:
-                self.model.counts[(s, a)][s2] = n
-            self.known = set(ckpt.known)
-            self.threshold.t = ckpt.t
-            self.inbox.seen = RecentIds(ckpt.labels_seen)
-            for raw in ckpt.pending_labels:
-                pending = FeedbackLabel.model_validate(raw)
-                self.inbox.seen.discard(pending.label_id)
-                self.inbox.arrived.put(pending)
-            self.agent.rng.bit_generator.state = ckpt.agent_rng
-            self.rng.bit_generator.state = ckpt.robot_rng
-        replayed = 0
-        for entry in self.store.journal_entries():
-            if entry.label_id in self.inbox.seen:
-                continue
-            self.inbox.seen.add(entry.label_id)
-            self.apply_label(entry.state, entry.action, entry.label)
-            replayed += 1
-        if ckpt is not None or replayed:
-            self.resumed_since = float(ckpt.extra.get("saved_at", 0.0)) if ckpt else 0.0
-            log.info(
-                "robot %s: resumed after episode %d (%d labels from the journal)",
-                self.name,
-                done,
-                replayed,
-            )
-        return done
-
-    def request_attention(self, state: int, confidence: float) -> str | None:
-        """Ask for the teacher's attention; the request id when granted, None when not."""
-        request = AttentionRequest(
-            robot=self.name,
-            n_states=self.params.n_states,
-            confidence=max(0.0, min(1.0, confidence)),
-            total_steps=self.clock,
-            wait_s=self.params.attention_wait_s,
-            condition=self.condition,
-        )
-        while not self._grants.empty():
-            self._grants.get_nowait()
-        self.bus.publish(self.keys.attention_request(self.name), request)
-        self.stats.requests += 1
-        self.since_request = 0
-        deadline = time.monotonic() + self.params.attention_wait_s
-        while (remaining := deadline - time.monotonic()) > 0:
-            try:
-                answer = self._grants.get(timeout=remaining)
-            except queue.Empty:
-                break
-            if answer.request_id != request.request_id:
-                continue
-            if isinstance(answer, AttentionGrant):
-                return request.request_id
-            log.debug("robot %s: request %s ended: %s", self.name, answer.request_id, answer.reason)
-            return None
-        self.release(request.request_id, "expired")
-        return None
-
-    def release(self, request_id: str, reason: ReleaseReason) -> None:
-        self.bus.publish(
-            self.keys.attention_release(self.name),
-            AttentionRelease(request_id=request_id, robot=self.name, by=self.name, reason=reason),
-        )
-
-    # -- acting -----------------------------------------------------------------------------
-    def choose(self, state: int) -> int:
-        """The action by the condition's own rule (no planning)."""
-        if self.condition == "amps":
-            probs = amps_probs(
-                self.agent.q[state],
-                self.agent.delta[state],
-                self.judged[state],
-                self.attending and self.teacher_present,
-                self.agent.tau,
-                self.agent.consistency,
-                self.params.amps_unjudged_bonus,
-            )
-            return int(self.agent.rng.choice(len(probs), p=probs))
-        if self.condition == "active_amps_no_requests" and self.attending and self.teacher_present:
-            return self.belief.least_confident_action(state)
-        return self.agent.act(state)
-
-    def take(
-        self, episode: int, state: int, action: int, query: bool, request_id: str | None = None
-    ) -> EnvStepReply:
-        """Carry out one action: step, learn, tell the bus, ask or let the model label."""
-        if query:
-            self.ask(state, action, episode, self.stats.steps, request_id)
-        outcome = self.step_env(EnvStepRequest(robot=self.name, action=action))
-        self.agent.update(state, action, outcome.reward, outcome.state, outcome.terminated)
-        self.model.record(state, action, outcome.state)
-        self.known.add(state)
-        self.clock += 1
-        self.since_request += 1
-        self.stats.ret += outcome.reward
-        self.stats.hazards += int(outcome.hazard)
-        self.bus.publish(
-            self.keys.step_event(self.name),
-            StepEvent(
-                robot=self.name,
-                episode=episode,
-                step=self.stats.steps,
-                total_steps=self.clock,
-                state=state,
-                action=action,
-                reward=outcome.reward,
-                next_state=outcome.state,
-                terminated=outcome.terminated,
-                truncated=outcome.truncated,
-                hazard=outcome.hazard,
-            ),
-        )
-        if self.uses_model and not query and request_id is None:
-            label = self.belief.model_label(state, action, self.params.confidence_threshold)
-            if label is not None:
-                self.agent.add_label(state, action, label, weight=self.params.model_label_weight)
-                self.stats.model_labels += 1
-        self.apply_labels()
-        self.stats.steps += 1
-        if self.params.pace_s > 0:
-            time.sleep(self.params.pace_s)
-        if self.uses_model and self.clock % self.params.values_every == 0:
-            self.publish_values()
-        return outcome
-
-    def attention_block(self, episode: int, state: int, confidence: float) -> EnvStepReply | None:
-        """Request attention here; once granted, n queries on the least confident actions."""
-        request_id = self.request_attention(state, confidence)
-        if request_id is None:
-            return None
-        outcome = None
-        for _ in range(self.params.n_states):
-            # The robot proposes its least confident action and asks about it first; an action
-            # the teacher disapproves of is not carried out: the robot acts by policy shaping
-            # instead, with the new label counted.
-            action = self.belief.least_confident_action(state)
-            label = self.ask(state, action, episode, self.stats.steps, request_id)
-            self.apply_labels()
-            if label is not None and label.label == -1:
-                action = self.choose(state)
-            outcome = self.take(episode, state, action, query=False, request_id=request_id)
-            state = outcome.state
-            if outcome.terminated or outcome.truncated:
-                break
-        self.release(request_id, "done")
-        self.threshold.increase()
-        self.unreachable.clear()
-        return outcome
-
-    def active_step(self, episode: int, state: int, fresh: bool) -> EnvStepReply | None:
-        """One decision of Active AMPS; None means: end the episode (no path to the target)."""
-        c = self.params.confidence_threshold
-        if self.plan is None and self.since_request >= self.threshold.t:
-            known = np.array(sorted(self.known - self.unreachable | {state}), dtype=np.int64)
-            if self.belief.unsure_somewhere(known, c):
-                target, _ = self.belief.least_confident(known)
-                path = self.model.path(state, target)
-                if path is not None:
-                    self.plan = (target, path)
-                elif fresh:
-                    self.unreachable.add(target)
-                else:
-                    return None
-        if self.plan is not None:
-            target, path = self.plan
-            if state == target or not path:
-                self.plan = None
-                confidence = float(self.belief.kappa[state].min())
-                outcome = self.attention_block(episode, state, confidence)
-                if outcome is not None:
-                    return outcome
-                return self.take(episode, state, self.choose(state), query=False)
-            action = path.pop(0)
-            expected = self.model.likely_next(state, action)
-            outcome = self.take(episode, state, action, query=False)
-            if outcome.state != expected:
-                self.plan = None
-            return outcome
-        return self.take(episode, state, self.choose(state), query=False)
-
-    def step(self, episode: int, state: int, fresh: bool) -> EnvStepReply | None:
-        self.refresh_belief()
-        if self.condition == "active_amps":
-            return self.active_step(episode, state, fresh)
-        due = self.condition == "random_requests" and self.since_request >= self.threshold.t
-        if due and self.rng.random() < RANDOM_REQUEST_RATE:
-            outcome = self.attention_block(episode, state, float(self.belief.kappa[state].min()))
-            if outcome is not None:
-                return outcome
-        query = self.condition in ("policy_shaping", "amps", "active_amps_no_requests")
-        query = query and self.teacher_present
-        return self.take(episode, state, self.choose(state), query=query)
-
-    def recover_sim(self, why: Exception) -> None:
-        """The simulator went away (or restarted and forgot this robot): wait for it, and make
-        the robot's environment again. The episode it was in ends there."""
-        log.warning("robot %s: simulator lost (%s); waiting for it", self.name, why)
-        describe(self.bus, self.spec, wait_s=SIM_RECOVERY_WAIT_S)
-        log.info("robot %s: simulator back; the interrupted episode ends here", self.name)
-
-    def run_episode(self, episode: int) -> None:
-        started = time.monotonic()
-        seed = self.spec.seed if episode == 0 else None
-        self.plan = None
-        terminated = truncated = False
-        try:
-            state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
-        except (RequestTimeout, RemoteError) as exc:
-            if isinstance(exc, RemoteError) and exc.code not in SIM_LOST_CODES:
-                raise
-            self.recover_sim(exc)
-            state = self.reset(EnvResetRequest(robot=self.name, seed=seed)).state
-        fresh = True
-        while not (terminated or truncated):
-            try:
-                outcome = self.step(episode, state, fresh)
-            except (RequestTimeout, RemoteError) as exc:
-                if isinstance(exc, RemoteError) and exc.code not in SIM_LOST_CODES:
-                    raise
-                self.recover_sim(exc)
-                truncated = True
-                break
-            if outcome is None:
-                truncated = True
-                break
-            terminated, truncated = outcome.terminated, outcome.truncated
-            state = outcome.state
-            fresh = False
-        self.bus.publish(
-            self.keys.episode(self.name),
-            EpisodeSummary(
-                robot=self.name,
-                condition=self.condition,
-                episode=episode,
-                episodes_total=self.spec.episodes,
-                return_=self.stats.ret,
-                steps=self.stats.steps,
-                total_steps=self.clock,
-                hazards=self.stats.hazards,
-                terminated=terminated,
-                queries=self.stats.queries,
-                labels_positive=self.stats.positive,
-                labels_negative=self.stats.negative,
-                model_labels=self.stats.model_labels,
-                attention_requests=self.stats.requests,
-                greedy_policy=self.agent.greedy_policy().tolist()
-                if self.env.states_listable
-                else None,
-                wall_time_s=time.monotonic() - started,
-            ),
-        )
-        self.stats = EpisodeStats()
-        self.save_checkpoint(episode + 1)
-
-
-SIM_LOST_CODES = frozenset({"unknown_robot", "not_started"})
-"""Error codes that mean the simulator restarted and no longer holds this robot's episode."""
-SIM_RECOVERY_WAIT_S = 120.0
-"""How long a robot waits for a lost simulator to come back before it gives up."""
-CLOCK_SKEW_S = 5.0
-"""Margin on the teacher's clock when asking for the labels given since a checkpoint."""
-RANDOM_REQUEST_RATE = 0.1
-"""random_requests: once t actions have passed, the chance per action of a request."""
 
 
 def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShapingAgent:
@@ -739,11 +413,16 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
             robot=robot, phase="running", episodes_done=first, episodes_total=spec.episodes
         ),
     )
-    log.info("robot %s: %s on %s, %d episodes", robot, spec.condition, env.env_id, spec.episodes)
-    for episode in range(first, spec.episodes):
-        learner.run_episode(episode)
-    if store is not None:
-        store.close()
+    mode = "repeatable" if learner.repeatable else "wall-clock"
+    log.info(
+        "robot %s: %s on %s, %d episodes (%s)",
+        robot,
+        spec.condition,
+        env.env_id,
+        spec.episodes,
+        mode,
+    )
+    agent = learner.run(first)
     bus.publish(
         status,
         RobotStatus(
@@ -756,7 +435,7 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
         learner.clock,
         learner.inbox.duplicates,
     )
-    return learner.agent
+    return agent
 
 
 def report_failure(bus: Bus, spec: RobotRun, detail: str) -> None:

@@ -12,10 +12,7 @@ import logging
 import queue
 import threading
 import time
-import zlib
 from collections import deque
-
-import numpy as np
 
 from schemas import decode, encode
 from schemas.messages import (
@@ -32,17 +29,11 @@ from schemas.messages import (
     TeacherPolicyRequest,
     TeacherStatus,
 )
-from schemas.messages import TeacherPolicy as TeacherPolicyMessage
 from schemas.study import TeacherSpec
 from services.bus import Bus
-from services.oracle.teacher import (
-    OracleTeacher,
-    TabularModel,
-    TeacherPolicy,
-    policy_return,
-    random_policy_return,
-    teacher_policy,
-)
+from services.oracle import desk
+from services.oracle.desk import RobotPolicy
+from services.oracle.teacher import OracleTeacher
 
 log = logging.getLogger(__name__)
 
@@ -50,23 +41,6 @@ LEDGER_PER_ROBOT = 2_000
 """Labels kept per robot for those who ask what was given (a restarted learner asks for those
 since its last checkpoint, a restarted trainer for all): the last ones, so memory stays flat."""
 STATUS_PERIOD_S = 2.0
-DEFAULT_HORIZON = 200
-"""Episode length assumed for expected returns when the environment sets no step limit."""
-
-
-def tabular_model(msg: EnvModel) -> TabularModel:
-    return TabularModel(
-        n_states=msg.n_states,
-        n_actions=msg.n_actions,
-        state=np.asarray(msg.state, dtype=np.int64),
-        action=np.asarray(msg.action, dtype=np.int64),
-        prob=np.asarray(msg.prob, dtype=np.float64),
-        next_state=np.asarray(msg.next_state, dtype=np.int64),
-        reward=np.asarray(msg.reward, dtype=np.float64),
-        terminated=np.asarray(msg.terminated, dtype=bool),
-        hazard=np.asarray(msg.hazard, dtype=bool),
-        start_states=np.asarray(msg.start_states, dtype=np.int64),
-    )
 
 
 class Oracle:
@@ -80,46 +54,29 @@ class Oracle:
             queue.Queue()
         )
         self.serving: AttentionRequest | None = None
-        self.pending: list[AttentionRequest] = []
         self.grants = 0
         self.given: dict[str, deque[tuple[float, bytes]]] = {}
         """Each robot's last LEDGER_PER_ROBOT labels, encoded (sent_at, payload): small."""
-        self.policies: dict[str, tuple[TeacherPolicy, float, float]] = {}
+        self.policies: dict[str, RobotPolicy] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
         self._lock = threading.Lock()
 
-    def policy_for(self, robot: str) -> tuple[TeacherPolicy, float, float]:
-        """The teacher policy for a robot's environment, its expected return and a random
-        policy's (cached)."""
+    def policy_for(self, robot: str) -> RobotPolicy:
+        """The teacher policy for a robot's environment (cached)."""
         with self._lock:
             if robot not in self.policies:
                 model_msg = self.bus.request(
                     self.bus.keys.sim(robot, "model"), EnvModelRequest(robot=robot), EnvModel
                 )
-                model = tabular_model(model_msg)
-                horizon = model_msg.max_episode_steps or DEFAULT_HORIZON
-                policy = teacher_policy(
-                    model,
-                    self.spec.policy,
-                    gamma=self.spec.gamma,
-                    risk_penalty=self.spec.risk_penalty,
-                )
-                self.policies[robot] = (
-                    policy,
-                    policy_return(model, policy.greedy, horizon=horizon),
-                    random_policy_return(model, horizon=horizon),
-                )
+                self.policies[robot] = RobotPolicy(model_msg, self.spec)
                 log.info("robot %s: %s teacher policy ready", robot, self.spec.policy)
             return self.policies[robot]
 
     def teacher_for(self, robot: str) -> OracleTeacher:
         if robot not in self.teachers:
-            policy, _, _ = self.policy_for(robot)
-            rng = np.random.default_rng([self.seed, zlib.crc32(robot.encode())])
-            self.teachers[robot] = OracleTeacher(
-                policy, self.spec.consistency, self.spec.likelihood, rng
-            )
+            policy = self.policy_for(robot).policy
+            self.teachers[robot] = desk.labelling_teacher(policy, self.spec, self.seed, robot)
         return self.teachers[robot]
 
     def on_message(
@@ -128,62 +85,25 @@ class Oracle:
         self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
-        attending = query.request_id is not None or self.spec.attending(
-            query.total_steps, query.condition
-        )
-        label = (
-            self.teacher_for(query.robot).label(query.state, query.action) if attending else None
-        )
-        return FeedbackLabel(
-            query_id=query.query_id,
-            robot=query.robot,
-            teacher=self.spec.name,
-            state=query.state,
-            action=query.action,
-            label=label,
-            delay_actions=self.spec.delay_actions,
-            attending=attending,
-        )
-
-    def grant(self, request: AttentionRequest) -> None:
-        self.serving = request
-        self.grants += 1
-        self.bus.publish(
-            self.bus.keys.grant(self.spec.name, request.robot),
-            AttentionGrant(
-                request_id=request.request_id, robot=request.robot, teacher=self.spec.name
-            ),
-        )
+        return desk.answer(self.spec, self.teacher_for(query.robot), query)
 
     def on_request(self, request: AttentionRequest) -> None:
-        """Grant at once when free and attending at the robot's clock; queue when busy."""
-        if not self.spec.attending(request.total_steps, request.condition):
-            self.bus.publish(
-                self.bus.keys.attention_release(request.robot),
-                AttentionRelease(
-                    request_id=request.request_id,
-                    robot=request.robot,
-                    by=self.spec.name,
-                    reason="away",
-                ),
-            )
-        elif self.serving is None:
-            self.grant(request)
+        """Grant at once when attending at the robot's clock (each robot has the oracle's
+        attention in its own time); else say it is away."""
+        decision = desk.decide(self.spec, request)
+        if isinstance(decision, AttentionGrant):
+            self.serving = request
+            self.grants += 1
+            self.bus.publish(self.bus.keys.grant(self.spec.name, request.robot), decision)
         else:
-            self.pending.append(request)
+            self.bus.publish(self.bus.keys.attention_release(request.robot), decision)
 
     def on_release(self, release: AttentionRelease) -> None:
-        """The robot is done with (or gave up) a request: serve the next one still waiting."""
+        """The robot is done with (or gave up) a request."""
         if release.by == self.spec.name:
             return
-        self.pending = [r for r in self.pending if r.request_id != release.request_id]
         if self.serving is not None and self.serving.request_id == release.request_id:
             self.serving = None
-            now = time.time()
-            while self.pending and self.serving is None:
-                nxt = self.pending.pop(0)
-                if nxt.sent_at + nxt.wait_s > now:
-                    self.grant(nxt)
 
     def serve_queries(self) -> None:
         """Answer queries one at a time, in arrival order, until a None arrives."""
@@ -211,18 +131,7 @@ class Oracle:
             self.labels_given += label.label is not None
 
     def describe_policy(self, req: TeacherPolicyRequest, _key: str) -> Message:
-        policy, expected, random = self.policy_for(req.robot)
-        approved = [np.flatnonzero(row).tolist() for row in policy.approved]
-        return TeacherPolicyMessage(
-            robot=req.robot,
-            teacher=self.spec.name,
-            kind=policy.kind,
-            approved=approved,
-            path=[int(s) for s in policy.path],
-            relevant_states=[int(s) for s in policy.relevant_states],
-            expected_return=expected,
-            random_return=random,
-        )
+        return self.policy_for(req.robot).message(req.robot, self.spec.name)
 
     def labels_since(self, req: LabelsRequest, _key: str) -> Message:
         with self._lock:
@@ -236,7 +145,7 @@ class Oracle:
             teacher=self.spec.name,
             present=True,
             serving=serving.robot if serving else None,
-            queue_length=self.queries.qsize() + len(self.pending),
+            queue_length=self.queries.qsize(),
         )
 
 

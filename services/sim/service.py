@@ -18,8 +18,6 @@ from typing import Any, TypeVar
 from schemas import Message, keys
 from schemas.messages import (
     EnvDescribeRequest,
-    EnvDescription,
-    EnvModel,
     EnvModelRequest,
     EnvRender,
     EnvRenderRequest,
@@ -37,6 +35,7 @@ from services.sim.envs import (
     UnknownEnvironmentError,
     make_task,
 )
+from services.sim.messages import description_of, model_of
 
 log = logging.getLogger(__name__)
 
@@ -97,20 +96,7 @@ class Simulator:
                 slot = Slot(task=task, env_id=req.env_id, env_kwargs=dict(req.env_kwargs))
                 self.slots[req.robot] = slot
                 log.info("robot %s: created %s", req.robot, req.env_id)
-        task = slot.task
-        states = task.states()
-        return EnvDescription(
-            robot=req.robot,
-            env_id=slot.env_id,
-            n_states=task.n_states,
-            n_actions=task.n_actions,
-            action_names=list(task.action_names),
-            feature_names=list(task.feature_names),
-            features=task.feature_matrix().tolist() if states is not None else None,
-            states_listable=states is not None,
-            start_states=[int(s) for s in task.model().start_states],
-            max_episode_steps=task.max_episode_steps,
-        )
+        return description_of(slot.task, req.robot, slot.env_id)
 
     def reset(self, req: EnvResetRequest) -> Message:
         slot = self._slot(req.robot)
@@ -163,21 +149,7 @@ class Simulator:
         slot = self._slot(req.robot)
         if isinstance(slot, ErrorReply):
             return slot
-        m = slot.task.model()
-        return EnvModel(
-            robot=req.robot,
-            n_states=m.n_states,
-            n_actions=m.n_actions,
-            state=m.state.tolist(),
-            action=m.action.tolist(),
-            prob=m.prob.tolist(),
-            next_state=m.next_state.tolist(),
-            reward=m.reward.tolist(),
-            terminated=m.terminated.tolist(),
-            hazard=m.hazard.tolist(),
-            start_states=m.start_states.tolist(),
-            max_episode_steps=slot.task.max_episode_steps,
-        )
+        return model_of(slot.task, req.robot)
 
 
 def _unknown_robot(robot: str) -> ErrorReply:

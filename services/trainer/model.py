@@ -700,6 +700,39 @@ class FeedbackModel:
         return p, np.clip(kappa, 0.0, 1.0)
 
 
+@dataclass(frozen=True)
+class Label:
+    """A teacher label as φ learns it: its state, action and sign, and the value its state had
+    when the label arrived."""
+
+    state: int
+    action: int
+    value: float
+    sign: int
+
+
+PREDICTION_DECIMALS = 6
+"""p and κ are rounded to this many decimals (the trainer publishes them so)."""
+
+
+def learn_and_predict(
+    model: FeedbackModel, features: FloatArray, labels: list[Label], values: FloatArray
+) -> tuple[FloatArray, FloatArray, list[str]]:
+    """Add `labels` to `model`, refit if there were any, and predict p and κ over every state
+    (rounded): one robot's refresh, as the trainer service and the in-process engine do it.
+    Returns (p, κ, the reasons of labels that could not be used)."""
+    problems = []
+    for label in labels:
+        try:
+            model.add_label(features[label.state], label.value, label.action, label.sign)
+        except InvalidLabelError as exc:
+            problems.append(str(exc))
+    if labels:
+        model.fit()
+    p, kappa = model.predict(features, values)
+    return np.round(p, PREDICTION_DECIMALS), np.round(kappa, PREDICTION_DECIMALS), problems
+
+
 # -- measures ---------------------------------------------------------------------------------
 
 

@@ -44,9 +44,10 @@ from schemas.study import TrainerSpec
 from services.bus import Bus, RemoteError, RequestTimeout
 from services.trainer.model import (
     FeedbackModel,
-    InvalidLabelError,
+    Label,
     accuracy_and_calibration,
     confident_share,
+    learn_and_predict,
 )
 
 log = logging.getLogger(__name__)
@@ -61,8 +62,6 @@ POLICY_RETRY_S = (1.0, 30.0)
 """First and longest wait before asking the teacher for its policy again (doubling)."""
 IDLE_WAKE_S = 0.5
 """The worker wakes at least this often (to see the stop flag and policy retries)."""
-DECIMALS = 6
-"""p and κ are published rounded to this many decimals (halves the payload)."""
 
 FloatArray = NDArray[np.float64]
 
@@ -77,16 +76,6 @@ def check_options(spec: TrainerSpec) -> None:
         FeedbackModel(1, 1, classifier=spec.classifier, **spec.options)
     except TypeError as exc:  # an option of the wrong type
         raise ValueError(f"invalid classifier option: {exc}") from None
-
-
-@dataclass
-class Label:
-    """A teacher label accepted for training, with the value its state had when it arrived."""
-
-    state: int
-    action: int
-    value: float
-    sign: int
 
 
 @dataclass
@@ -315,18 +304,12 @@ class Trainer:
             values, values_seq = entry.values, entry.values_seq
             known = entry.known_states
         start = time.perf_counter()
-        for label in labels:
-            try:
-                entry.model.add_label(
-                    entry.features[label.state], label.value, label.action, label.sign
-                )
-            except InvalidLabelError as exc:
-                log.warning("robot %s: label not used: %s", robot, exc)
+        p, kappa, problems = learn_and_predict(entry.model, entry.features, labels, values)
+        for problem in problems:
+            log.warning("robot %s: label not used: %s", robot, problem)
         if labels:
-            entry.model.fit()
             self.fits += 1
             entry.report_due = True
-        p, kappa = entry.model.predict(entry.features, values)
         if labels:
             entry.fit_ms = (time.perf_counter() - start) * 1e3
         message = FeedbackPredictions(
@@ -336,8 +319,8 @@ class Trainer:
             values_seq=values_seq,
             labels_used=entry.model.n_labels,
             classifier=self.spec.classifier,
-            p=np.round(p, DECIMALS).tolist(),
-            kappa=np.round(kappa, DECIMALS).tolist(),
+            p=p.tolist(),
+            kappa=kappa.tolist(),
         )
         self.bus.publish(self.bus.keys.predictions(self.spec.name, robot), message)
         entry.seq += 1

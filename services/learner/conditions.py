@@ -1,0 +1,258 @@
+"""The decision core: one class per learning condition, registered by name.
+
+A condition decides, at every step of a robot (`services/learner/robot.py`), which action to
+take, whether to ask the teacher about it, when to request the teacher's attention and about
+what, and whether the feedback model's confident labels stand in for the teacher's. It reads the
+robot's state (Q and Δ in `robot.agent`, the model's beliefs in `robot.belief`, the judged pairs,
+the transitions seen, the time threshold) and acts through `robot.take`, `robot.ask` and
+`robot.request_attention`; it knows nothing of the bus.
+
+A new condition is a subclass of `Condition` with a `name`, its traits (`uses_teacher`,
+`uses_model`, `scheduled`) and a docstring, decorated with `@register`: study files accept it by
+that name, and both engines run it. The paper's conditions (its section IV) are below.
+
+The paper's Algorithm 1 reads ``if min(confidence) > c then ask``: reversed. Its text (and this
+code) asks when some (s, a) is *below* c, and stops asking once φ is confident everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from services.learner.active import amps_probs
+
+if TYPE_CHECKING:
+    from services.learner.robot import Robot, Transition
+
+RANDOM_REQUEST_RATE = 0.1
+"""random_requests: once t actions have passed, the chance per action of a request."""
+
+
+class Condition:
+    """A learning condition's rule. The base acts by policy shaping and never asks."""
+
+    name: ClassVar[str] = ""
+    uses_teacher: ClassVar[bool] = False
+    """Whether the robot talks to a teacher (queries, attention requests)."""
+    uses_model: ClassVar[bool] = False
+    """Whether the robot uses the feedback model φ (its features, values and predictions)."""
+    scheduled: ClassVar[bool] = False
+    """Whether the teacher decides when to attend (an oracle's present/away schedule applies)."""
+
+    def __init__(self, robot: Robot) -> None:
+        self.robot = robot
+
+    def start_episode(self) -> None:
+        """Called before each episode."""
+
+    def choose(self, state: int) -> int:
+        """The action by the condition's own rule (no planning)."""
+        return self.robot.agent.act(state)
+
+    def queries_every_action(self) -> bool:
+        """Whether this step's action is put to the teacher."""
+        return False
+
+    def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
+        """One decision; None ends the episode."""
+        return self.robot.take(
+            episode, state, self.choose(state), query=self.queries_every_action()
+        )
+
+    def attention_block(self, episode: int, state: int, confidence: float) -> Transition | None:
+        """Request attention here; once granted, n queries on the least confident actions."""
+        robot = self.robot
+        request_id = robot.request_attention(confidence)
+        if request_id is None:
+            return None
+        out = None
+        for _ in range(robot.params.n_states):
+            # The robot proposes its least confident action and asks about it first; an action
+            # the teacher disapproves of is not carried out: the robot acts by its rule
+            # instead, with the new label counted.
+            action = robot.belief.least_confident_action(state)
+            label = robot.ask(state, action, episode, robot.stats.steps, request_id)
+            robot.apply_labels()
+            if label is not None and label.label == -1:
+                action = self.choose(state)
+            out = robot.take(episode, state, action, query=False, request_id=request_id)
+            state = out.state
+            if out.terminated or out.truncated:
+                break
+        robot.release(request_id, "done")
+        robot.threshold.increase()
+        self.after_block()
+        return out
+
+    def after_block(self) -> None:
+        """Called after an attention block."""
+
+
+REGISTRY: dict[str, type[Condition]] = {}
+"""Every condition by name."""
+
+
+def register(cls: type[Condition]) -> type[Condition]:
+    """Make a condition known by its name (to study files and both engines)."""
+    if not cls.name or cls.name in REGISTRY:
+        raise ValueError(f"a condition needs a name of its own, not {cls.name!r}")
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+def condition_class(name: str) -> type[Condition]:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown condition {name!r}; known: {', '.join(sorted(REGISTRY))}"
+        ) from None
+
+
+def describe(name: str) -> str:
+    """The first paragraph of a condition's docstring."""
+    doc = condition_class(name).__doc__ or ""
+    return " ".join(doc.strip().split("\n\n")[0].split())
+
+
+@register
+class QLearning(Condition):
+    """Never any attention: Q-learning with Boltzmann exploration alone."""
+
+    name = "q_learning"
+
+
+@register
+class PolicyShaping(Condition):
+    """The teacher judges every action (always attends)."""
+
+    name = "policy_shaping"
+    uses_teacher = True
+
+    def queries_every_action(self) -> bool:
+        return self.robot.teacher_present()
+
+
+@register
+class Amps(Condition):
+    """The teacher decides when to attend (its attention schedule); with attention the robot
+    explores actions the teacher has not judged, without it keeps to approved ones."""
+
+    name = "amps"
+    uses_teacher = True
+    scheduled = True
+
+    def choose(self, state: int) -> int:
+        robot = self.robot
+        agent = robot.agent
+        probs = amps_probs(
+            agent.q[state],
+            agent.delta[state],
+            robot.judged[state],
+            robot.attending and robot.teacher_present(),
+            agent.tau,
+            agent.consistency,
+            robot.params.amps_unjudged_bonus,
+        )
+        return int(agent.rng.choice(len(probs), p=probs))
+
+    def queries_every_action(self) -> bool:
+        return self.robot.teacher_present()
+
+
+@register
+class ActiveAmps(Condition):
+    """The robot asks for attention where its feedback model is unsure, at least t actions
+    apart, walking to the least confident state on a model of transitions it learned; where the
+    model is confident its label stands in for the teacher's.
+
+    "Known states" are the states the robot has acted in. Listing every state instead would
+    include walls and terminal cells that no action reaches, and the planner would chase them.
+    """
+
+    name = "active_amps"
+    uses_teacher = True
+    uses_model = True
+
+    def __init__(self, robot: Robot) -> None:
+        super().__init__(robot)
+        self.plan: tuple[int, list[int]] | None = None
+        self.unreachable: set[int] = set()
+
+    def start_episode(self) -> None:
+        self.plan = None
+
+    def after_block(self) -> None:
+        self.unreachable.clear()
+
+    def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
+        robot = self.robot
+        belief = robot.belief
+        c = robot.params.confidence_threshold
+        if self.plan is None and robot.since_request >= robot.threshold.t:
+            known = np.array(sorted(robot.known - self.unreachable | {state}), dtype=np.int64)
+            if belief.unsure_somewhere(known, c):
+                target, _ = belief.least_confident(known)
+                path = robot.model.path(state, target)
+                if path is not None:
+                    self.plan = (target, path)
+                elif fresh:
+                    self.unreachable.add(target)
+                else:
+                    return None
+        if self.plan is not None:
+            target, path = self.plan
+            if state == target or not path:
+                self.plan = None
+                confidence = float(belief.kappa[state].min())
+                out = self.attention_block(episode, state, confidence)
+                if out is not None:
+                    return out
+                return robot.take(episode, state, self.choose(state), query=False)
+            action = path.pop(0)
+            expected = robot.model.likely_next(state, action)
+            out = robot.take(episode, state, action, query=False)
+            if out.state != expected:
+                self.plan = None
+            return out
+        return robot.take(episode, state, self.choose(state), query=False)
+
+
+@register
+class ActiveAmpsNoRequests(Condition):
+    """No requests and no planning; while the teacher happens to attend (its schedule), the
+    robot takes its least confident action."""
+
+    name = "active_amps_no_requests"
+    uses_teacher = True
+    uses_model = True
+    scheduled = True
+
+    def choose(self, state: int) -> int:
+        robot = self.robot
+        if robot.attending and robot.teacher_present():
+            return robot.belief.least_confident_action(state)
+        return robot.agent.act(state)
+
+    def queries_every_action(self) -> bool:
+        return self.robot.teacher_present()
+
+
+@register
+class RandomRequests(Condition):
+    """Requests at random times at least t actions apart, without planning."""
+
+    name = "random_requests"
+    uses_teacher = True
+    uses_model = True
+
+    def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
+        robot = self.robot
+        due = robot.since_request >= robot.threshold.t
+        if due and robot.rng.random() < RANDOM_REQUEST_RATE:
+            out = self.attention_block(episode, state, float(robot.belief.kappa[state].min()))
+            if out is not None:
+                return out
+        return robot.take(episode, state, self.choose(state), query=False)

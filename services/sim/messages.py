@@ -1,0 +1,41 @@
+"""A task's description and true model as the protocol's messages (no bus): what the sim
+service answers, and what the in-process engine hands the same cores."""
+
+from __future__ import annotations
+
+from schemas.messages import EnvDescription, EnvModel
+from services.sim.envs import DiscreteTask
+
+
+def description_of(task: DiscreteTask, robot: str, env_id: str) -> EnvDescription:
+    states = task.states()
+    return EnvDescription(
+        robot=robot,
+        env_id=env_id,
+        n_states=task.n_states,
+        n_actions=task.n_actions,
+        action_names=list(task.action_names),
+        feature_names=list(task.feature_names),
+        features=task.feature_matrix().tolist() if states is not None else None,
+        states_listable=states is not None,
+        start_states=[int(s) for s in task.model().start_states],
+        max_episode_steps=task.max_episode_steps,
+    )
+
+
+def model_of(task: DiscreteTask, robot: str) -> EnvModel:
+    m = task.model()
+    return EnvModel(
+        robot=robot,
+        n_states=m.n_states,
+        n_actions=m.n_actions,
+        state=m.state.tolist(),
+        action=m.action.tolist(),
+        prob=m.prob.tolist(),
+        next_state=m.next_state.tolist(),
+        reward=m.reward.tolist(),
+        terminated=m.terminated.tolist(),
+        hazard=m.hazard.tolist(),
+        start_states=m.start_states.tolist(),
+        max_episode_steps=task.max_episode_steps,
+    )
