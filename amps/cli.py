@@ -14,6 +14,8 @@ from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
+ENGINES = ("processes", "inprocess")
+"""How a study runs: its services as separate processes over Zenoh, or its cores in one."""
 
 
 def _positive_int(text: str) -> int:
@@ -37,6 +39,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
             host=args.host,
             security=args.security,
             insecure=args.insecure,
+            engine=args.engine,
         )
     except StudyFileError as exc:
         out.print(f"[red]error:[/] {exc}", highlight=False)
@@ -76,10 +79,11 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
         return 0
     parallel = args.parallel or default_parallel()
     out.print(
-        f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time, in {folder}",
+        f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time "
+        f"({args.engine} engine), in {folder}",
         highlight=False,
     )
-    result = run_sweep(sweep, folder, parallel, Console(stderr=True))
+    result = run_sweep(sweep, folder, parallel, Console(stderr=True), engine=args.engine)
     return report(out, sweep, result)
 
 
@@ -108,6 +112,16 @@ def _envs(_args: argparse.Namespace, _rest: list[str]) -> int:
         names = task.action_names
         shown = ", ".join(names if len(names) <= 8 else [*names[:5], "…"])
         print(f"{env_id:<24} {task.n_states:>5} states  {task.n_actions:>3} actions ({shown})")
+    return 0
+
+
+def _conditions(_args: argparse.Namespace, _rest: list[str]) -> int:
+    from services.learner.conditions import REGISTRY, describe
+
+    for name, cls in sorted(REGISTRY.items()):
+        traits = [t for t in ("uses_teacher", "uses_model", "scheduled") if getattr(cls, t)]
+        print(f"{name:<24} {', '.join(traits) or '-'}")
+        print(f"    {describe(name)}")
     return 0
 
 
@@ -142,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--runs", type=Path, default=Path("runs"), help="where run folders go (default: runs/)"
     )
     p.add_argument("-v", "--verbose", action="store_true", help="services log debug messages")
+    p.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="processes",
+        help="processes: every service its own process over Zenoh (default); inprocess: the "
+        "same cores in this one process, no bus (oracle studies; same numbers, much faster)",
+    )
     p.add_argument("--host", metavar="NAME", help="run this host's share of a study across hosts")
     p.add_argument(
         "--security",
@@ -172,6 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, help="output folder (default: runs/sweeps/<sweep id>/)")
     p.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="inprocess",
+        help="how each point's study runs: inprocess (default: one process per point, no bus; "
+        "the same numbers as processes, many times faster) or processes (each service its "
+        "own process over Zenoh, as `amps run` does by default)",
+    )
+    p.add_argument(
         "--dry-run",
         action="store_true",
         help="validate the sweep file and list its points (and which have finished); run nothing",
@@ -186,6 +215,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="list the environments the simulator serves")
     p.description = "List the environments the simulator serves, with their sizes."
     p.set_defaults(handler=_envs)
+
+    p = sub.add_parser("conditions", help="list the learning conditions a study can run")
+    p.description = (
+        "List the learning conditions (services/learner/conditions.py), with their traits: "
+        "uses_teacher (queries and attention), uses_model (the feedback model), scheduled (the "
+        "teacher's present/away schedule applies)."
+    )
+    p.set_defaults(handler=_conditions)
 
     p = sub.add_parser("protocol", help="print the protocol reference (Markdown)")
     p.description = "Print the wire protocol reference, generated from the message models."

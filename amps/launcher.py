@@ -20,11 +20,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import zenoh
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from amps.processes import ProcessGroup, ServiceDied
@@ -56,6 +63,9 @@ from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tc
 from services.recorder.store import STORE_NAME
 
 log = logging.getLogger(__name__)
+
+Engine = Literal["processes", "inprocess"]
+"""How a study runs: its services as separate processes over Zenoh, or its cores in this one."""
 
 STARTUP_TIMEOUT_S = 30.0
 """How long the sim and the oracle get to come up."""
@@ -235,13 +245,17 @@ class Launcher:
         plan += [(f"learner-{r.robot}", "robot", r.robot, flags) for r in spec.robot_runs()]
         return plan
 
+    def prepare_run_dir(self) -> Path:
+        run_dir = new_run_dir(self.runs_dir, self.spec.study.id)
+        if self.study_file is not None:
+            shutil.copy(self.study_file, run_dir / "study.toml")
+        (run_dir / "study.json").write_text(self.spec.model_dump_json(indent=2), encoding="utf-8")
+        return run_dir
+
     def run(self, host: HostPlan | None = None) -> RunResult:
         """Run the whole study here, or with `host`, this host's share of a study across hosts."""
         spec = self.spec
-        run_dir = new_run_dir(self.runs_dir, spec.study.id)
-        if self.study_file is not None:
-            shutil.copy(self.study_file, run_dir / "study.toml")
-        (run_dir / "study.json").write_text(spec.model_dump_json(indent=2), encoding="utf-8")
+        run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
         endpoint = free_tcp_endpoint()
         if host is None:
@@ -339,6 +353,57 @@ class Launcher:
             _stop_recorder_last(procs, bus)
         if host is not None and not host.collects_results:
             return RunResult(run_dir, [], [], interrupted, collected=False)
+        self.console.print("writing the results…")
+        summary, table = self._write(run_dir, partial=interrupted)
+        return RunResult(run_dir, summary, table, interrupted)
+
+    def run_inprocess(self) -> RunResult:
+        """Run the whole study in this process (amps/inprocess.py): the same cores, no bus."""
+        from amps.inprocess import Engine, StoreWriter
+
+        spec = self.spec
+        if spec.teacher is not None and spec.teacher.kind != "oracle":
+            raise StudyFailed(
+                "--engine inprocess runs oracle studies only: a person teaches over the bus "
+                "(use --engine processes)"
+            )
+        run_dir = self.prepare_run_dir()
+        store = StoreWriter(run_dir / STORE_NAME, spec.study.id)
+        engine = Engine(spec, store)
+        runs = spec.robot_runs()
+        total = sum(r.episodes for r in runs)
+        interrupted = False
+        progress = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("episodes"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=self.console,
+            transient=False,
+        )
+
+        def on_episode(summary: EpisodeSummary) -> None:
+            self.collector.on_episode(summary, "")
+            progress.advance(task_id)
+
+        try:
+            with progress:
+                task_id = progress.add_task(f"{spec.study.id} (in process)", total=total)
+                for run in runs:
+                    progress.update(task_id, description=f"{spec.study.id}: {run.robot}")
+                    robot = engine.run_robot(run, on_episode)
+                    if robot.ports.teacher is not None:
+                        given = getattr(robot.ports.teacher, "given", [])
+                        for label in given:
+                            self.collector.on_label(label, "")
+        except KeyboardInterrupt:
+            interrupted = True
+            self.console.print("[yellow]interrupted: writing what has finished[/]")
+        finally:
+            store.close()
+        self.collector.policies.update(engine.policies)
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
@@ -578,12 +643,17 @@ def run_study_file(
     host: str | None = None,
     security: Path | None = None,
     insecure: bool = False,
+    engine: Engine = "processes",
 ) -> RunResult:
-    """Run a study file: all of it on this machine, or with `host`, that host's share."""
+    """Run a study file: all of it on this machine (as separate processes over Zenoh, or in
+    this process), or with `host`, that host's share."""
     if host is None:
         spec = load_study(path)
         check_environments(spec, str(path))
-        return Launcher(spec, path, runs_dir, verbose=verbose).run()
+        launcher = Launcher(spec, path, runs_dir, verbose=verbose)
+        return launcher.run_inprocess() if engine == "inprocess" else launcher.run()
+    if engine == "inprocess":
+        raise StudyFailed("--engine inprocess runs a study on one machine: leave out --host")
     from amps.hosts import (
         HostsError,
         InsecureStudyError,

@@ -406,6 +406,9 @@ class SweepRunner:
     out: Path
     parallel: int
     console: Console
+    engine: str = "inprocess"
+    """How each point runs (`amps run --engine`): the in-process engine by default, since an
+    oracle study gives the same numbers either way and runs many times faster in one process."""
     outcomes: dict[str, Outcome] = field(default_factory=dict)
     interrupted: bool = False
 
@@ -440,7 +443,10 @@ class SweepRunner:
         (folder / "point.json").write_text(json.dumps(info, indent=2), encoding="utf-8")
         log = (folder / "amps-run.log").open("wb")
         before = self._runs(point)
-        argv = [sys.executable, "-m", "amps.cli", "run", str(study), "--runs", str(folder / "runs")]
+        argv = [
+            *(sys.executable, "-m", "amps.cli", "run", str(study)),
+            *("--runs", str(folder / "runs"), "--engine", self.engine),
+        ]
         process = subprocess.Popen(
             argv,
             cwd=ROOT,
@@ -854,12 +860,14 @@ def default_out(sweep: Sweep) -> Path:
     return Path("runs") / "sweeps" / sweep.meta.id
 
 
-def run_sweep(sweep: Sweep, out: Path, parallel: int, console: Console) -> SweepResult:
+def run_sweep(
+    sweep: Sweep, out: Path, parallel: int, console: Console, engine: str = "inprocess"
+) -> SweepResult:
     """Run the sweep's unfinished points, then write results.csv, sweep_summary.csv, sweep.png."""
     out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.toml").write_text(sweep.path.read_text(encoding="utf-8"), encoding="utf-8")
-    runner = SweepRunner(sweep, out, max(1, parallel), console)
+    runner = SweepRunner(sweep, out, max(1, parallel), console, engine=engine)
     outcomes = runner.run()
     rows = result_rows(sweep, outcomes, out)
     write_csv(out / "results.csv", result_fields(sweep), rows)

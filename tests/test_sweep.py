@@ -344,12 +344,14 @@ condition = "q_learning"
 [[sweep.points]]
 condition = "policy_shaping"
 """,
-        episodes=100_000,
+        episodes=10_000_000,
     )
     out = tmp_path / "out"
     with running_amps("sweep", str(path), "--out", str(out)) as proc:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(list(out.glob("points/*/runs/*/*/robots"))) < 2:
+        while (
+            time.monotonic() < deadline and len(list(out.glob("points/*/runs/*/*/study.json"))) < 2
+        ):
             time.sleep(0.2)
         time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
