@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -209,12 +211,21 @@ def test_probs_see_writes_to_delta_and_a_new_consistency() -> None:
     )
 
 
-@pytest.mark.parametrize("labelled", [False, True])
-def test_sampling_frequencies_match_probs(labelled: bool) -> None:
-    agent = PolicyShapingAgent(n_states=1, n_actions=5, tau=0.7, consistency=0.8, seed=5)
+@pytest.mark.parametrize(
+    ("form", "delta"),
+    [
+        ("per_action", None),
+        ("per_action", [2.0, -1.0, 0.0, -3.0, 1.0]),
+        ("per_action", [-400.0, -401.0, -399.0, -400.5, -402.0]),  # every Pr_c below 1e-300
+        ("single_optimal", [2.0, -1.0, 0.0, -3.0, 1.0]),
+        ("single_optimal", [400.0, 399.0, 0.0, 401.0, 1.0]),
+    ],
+)
+def test_sampling_frequencies_match_probs(form: ShapingForm, delta: list[float] | None) -> None:
+    agent = PolicyShapingAgent(n_states=1, n_actions=5, tau=0.7, consistency=0.8, form=form, seed=5)
     agent.q[0] = [0.0, 0.5, -0.3, 1.0, 0.2]
-    if labelled:
-        agent.delta[0] = [2.0, -1.0, 0.0, -3.0, 1.0]
+    if delta is not None:
+        agent.delta[0] = delta
     n = 40_000
     counts = np.bincount([agent.act(0) for _ in range(n)], minlength=5)
     p = agent.probs(0)
@@ -264,3 +275,27 @@ def test_per_step_methods_check_their_arguments() -> None:
     agent.tau = 0.0
     with pytest.raises(ValueError, match="temperature"):
         agent.act(0)
+
+
+def test_a_nan_value_is_refused_when_sampling() -> None:
+    agent = PolicyShapingAgent(n_states=1, n_actions=3, seed=0)
+    agent.q[0, 1] = math.nan
+    with pytest.raises(ValueError, match="not finite"):
+        agent.act(0)
+    agent.add_label(0, 2, 1)
+    with pytest.raises(ValueError, match="not finite"):
+        agent.act(0)
+
+
+def test_a_copied_or_reassigned_agent_acts_on_its_own_tables() -> None:
+    agent = PolicyShapingAgent(n_states=2, n_actions=3, tau=1.0, seed=4)
+    agent.add_label(0, 1, 1)
+    for twin in (copy.deepcopy(agent), pickle.loads(pickle.dumps(agent))):
+        twin.q[0] = [0.0, 0.0, 50.0]
+        assert twin.greedy_action(0) == 2 and agent.greedy_action(0) == 1
+        np.testing.assert_allclose(twin.probs(0), shaped_probs(twin.q[0], twin.delta[0], 1.0, 0.9))
+    agent.q = np.array([[0.0, 0.0, 50.0], [0.0, 0.0, 0.0]])
+    agent.delta = np.zeros((2, 3))
+    assert agent.act(0) == 2 and agent.greedy_action(0) == 2
+    agent.update(1, 0, 1.0, 0, False)
+    assert agent.q[1, 0] == pytest.approx(0.5 * (1.0 + 0.95 * 50.0))

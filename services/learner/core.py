@@ -21,8 +21,9 @@ on one uniform draw; its whole-table methods use numpy.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -109,6 +110,8 @@ def shaped_probs(
 
 _LOG2 = math.log(2.0)
 _LOG_PC_CACHE = 4096  # distinct values of Δ kept; beyond, the table starts again
+# A sum of weights above this leaves any weight that underflowed below 1e-28 of it.
+_TINY = 1e-280
 
 
 def log_sigmoid_scalar(z: float) -> float:
@@ -149,6 +152,16 @@ def sample_index(weights: list[float], u: float) -> int:
     raise ValueError(f"no action has a positive finite weight: {weights}")
 
 
+def _last_rise(cum: list[float]) -> int:
+    """The last index of positive weight, given cumulative weights (u · Σ rounded up to Σ)."""
+    if not math.isfinite(cum[-1]):
+        raise ValueError(f"the action weights are not finite: {cum}")
+    for i in range(len(cum) - 1, 0, -1):
+        if cum[i] > cum[i - 1]:
+            return i
+    return 0
+
+
 @dataclass
 class PolicyShapingAgent:
     """Tabular Q-learning with Boltzmann exploration, shaped by the teacher's labels.
@@ -168,9 +181,11 @@ class PolicyShapingAgent:
     q: FloatArray = field(init=False)
     delta: FloatArray = field(init=False)
     rng: np.random.Generator = field(init=False)
+    # Caches: log Pr_c by value of Δ, and the rows of q and Δ as views (cheaper to index).
     _log_pc: dict[float, float] = field(init=False, default_factory=dict, repr=False, compare=False)
-    _log_pc_for: tuple[float, str] | None = field(
-        init=False, default=None, repr=False, compare=False
+    _q_rows: list[FloatArray] = field(init=False, default_factory=list, repr=False, compare=False)
+    _delta_rows: list[FloatArray] = field(
+        init=False, default_factory=list, repr=False, compare=False
     )
 
     def __post_init__(self) -> None:
@@ -198,25 +213,35 @@ class PolicyShapingAgent:
             raise ValueError(f"the temperature τ must be positive, not {self.tau}")
         logit(self.consistency)
 
-    def _log_pc_table(self) -> dict[float, float]:
-        """log Pr_c by value of Δ for the current C and form, filled as values are met."""
-        if self._log_pc_for != (self.consistency, self.form):
-            feedback_log_row([], self.consistency, self.form)  # validates both
-            self._log_pc = {}
-            self._log_pc_for = (self.consistency, self.form)
-        return self._log_pc
+    def __setattr__(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+        # The per-step caches follow what they derive from.
+        if name == "q" or name == "delta":
+            object.__setattr__(self, f"_{name}_rows", list(value))
+        elif name == "consistency" or name == "form":
+            object.__setattr__(self, "_log_pc", {})
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        del state["_q_rows"], state["_delta_rows"]  # views: a copy would not follow q and Δ
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.__dict__["_q_rows"] = list(self.q)
+        self.__dict__["_delta_rows"] = list(self.delta)
 
     def _log_pc_row(self, drow: list[float]) -> list[float]:
-        """log Pr_c of a row of Δ (the table's misses computed and kept)."""
-        table = self._log_pc_table()
+        """log Pr_c of a row of Δ, from the table by value of Δ (misses computed and kept)."""
+        table = self._log_pc
         try:
             return [table[d] for d in drow]
         except KeyError:
+            row = feedback_log_row(drow, self.consistency, self.form)  # checks C and the form
             if len(table) > _LOG_PC_CACHE:
                 table.clear()
-            for d, f in zip(drow, feedback_log_row(drow, self.consistency, self.form), strict=True):
-                table[d] = f
-            return [table[d] for d in drow]
+            table.update(zip(drow, row, strict=True))
+            return row
 
     def log_scores(self, state: int) -> list[float]:
         """`shaped_log_scores` of the state's row (up to a constant), as a list."""
@@ -225,11 +250,12 @@ class PolicyShapingAgent:
         tau = self.tau
         if not (tau > 0 and 0.0 < self.consistency < 1.0):
             self._check_params()
-        qrow = self.q[state].tolist()
-        drow = self.delta[state].tolist()
+        qrow = self._q_rows[state].tolist()
+        drow = self._delta_rows[state].tolist()
         if not any(drow):  # log Pr_c is the same for every action
             return [x / tau for x in qrow]
-        return [x / tau + f for x, f in zip(qrow, self._log_pc_row(drow), strict=True)]
+        fb = self._log_pc_row(drow)
+        return [x / tau + f for x, f in zip(qrow, fb, strict=True)]
 
     def weights(self, state: int) -> list[float]:
         """Pr(a) up to a constant (the largest is 1), as a list."""
@@ -245,47 +271,51 @@ class PolicyShapingAgent:
 
     def act(self, state: int) -> int:
         """Sample an action from the shaped distribution (one uniform draw, inverse CDF)."""
-        # `weights` inlined: this runs once a step.
+        # `weights` in one pass, as cumulative sums, where it can: this runs once a step.
         if not 0 <= state < self.n_states:
             self._check(state)
         tau = self.tau
-        if not (tau > 0 and 0.0 < self.consistency < 1.0):
+        if not tau > 0:
             self._check_params()
-        qrow = self.q[state].tolist()
-        drow = self.delta[state].tolist()
+        qrow = self._q_rows[state].tolist()
+        drow = self._delta_rows[state].tolist()
         exp = math.exp
-        w: list[float] = []
-        append = w.append
-        if any(drow):
-            scores = [x / tau + f for x, f in zip(qrow, self._log_pc_row(drow), strict=True)]
-            m = max(scores)
-            for x in scores:
-                append(exp(x - m))
+        m = max(qrow)
+        acc = 0.0
+        if not any(drow):  # log Pr_c is the same for every action
+            cum = [acc := acc + exp((x - m) / tau) for x in qrow]
+        elif self.form == "per_action":
+            # log Pr_c ≤ 0, so shifting by max Q/τ alone cannot overflow.
+            table = self._log_pc
+            try:
+                pairs = zip(qrow, drow, strict=False)  # rows of one length
+                cum = [acc := acc + exp((x - m) / tau + table[d]) for x, d in pairs]
+            except KeyError:
+                acc = 0.0
+                pairs = zip(qrow, self._log_pc_row(drow), strict=False)
+                cum = [acc := acc + exp((x - m) / tau + f) for x, f in pairs]
+            if not acc > _TINY:  # Pr_c tiny for every action: shift by the top score instead
+                return sample_index(self.weights(state), self.rng.random())
         else:
-            m = max(qrow)
-            for x in qrow:
-                append(exp((x - m) / tau))
-        u = self.rng.random()
-        x = u * sum(w)
-        for i, wi in enumerate(w):
-            x -= wi
-            if x < 0:
-                return i
-        return sample_index(w, u)
+            return sample_index(self.weights(state), self.rng.random())
+        i = bisect_right(cum, self.rng.random() * acc)
+        return i if i < len(cum) else _last_rise(cum)
 
     def update(
         self, state: int, action: int, reward: float, next_state: int, terminated: bool
     ) -> float:
         """One Q-learning update; returns the TD error. A terminal next state is not
         bootstrapped (a truncated episode is: its next state is not terminal)."""
-        if not (0 <= state < self.n_states and 0 <= action < self.n_actions):
+        n = self.n_states
+        if not (0 <= state < n and 0 <= action < self.n_actions and 0 <= next_state < n):
             self._check(state, action)
-        if not 0 <= next_state < self.n_states:
             self._check(next_state)
         q = self.q
-        target = reward if terminated else reward + self.gamma * max(q[next_state].tolist())
         old = q.item(state, action)
-        td = target - old
+        if terminated:
+            td = reward - old
+        else:
+            td = reward + self.gamma * max(self._q_rows[next_state].tolist()) - old
         q[state, action] = old + self.alpha * td
         return float(td)
 
