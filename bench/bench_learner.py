@@ -1,14 +1,20 @@
-"""The learner's in-process speed on CliffWalking: policy-shaping steps per second.
+"""The learner core's speed on CliffWalking against a minimal pure-Python loop, in steps/s.
 
-    .venv/bin/python -m bench.bench_learner [--steps 50000]
+    .venv/bin/python -m bench.bench_learner [--steps 30000] [--repeats 5]
 
-The loop is the learner's own: choose an action from the shaped distribution, step the
-environment, update Q; with a teacher, also a label per step from the oracle's core, in process.
+Both loops choose an action from the Boltzmann distribution shaped by the labels, step the task
+(`make_task`'s own `step`), update Q and, with a teacher, take a label per step from the oracle's
+core. (a) is written here with lists of lists, math.exp and random.random; (b) is
+`PolicyShapingAgent`. The runs alternate (a, b, a, b, ...) and each figure is the median over
+the repeats, since the machine may be shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import random
+import statistics
 import time
 
 import numpy as np
@@ -17,34 +23,100 @@ from services.learner.core import PolicyShapingAgent
 from services.oracle.teacher import OracleTeacher, TabularModel, teacher_policy
 from services.sim.envs import make_task
 
+ENV = "CliffWalking-v1"
+ALPHA, GAMMA, TAU, C = 0.5, 0.95, 0.5, 0.9
 
-def run(steps: int, with_teacher: bool) -> float:
-    task = make_task("CliffWalking-v1", seed=0)
-    agent = PolicyShapingAgent(task.n_states, task.n_actions, tau=0.5, seed=0)
-    teacher = None
-    if with_teacher:
-        policy = teacher_policy(TabularModel.from_object(task.model()), "cautious")
-        teacher = OracleTeacher(policy, 0.9, 1.0, np.random.default_rng(0))
+
+def make_teacher(with_teacher: bool, model: object) -> OracleTeacher | None:
+    if not with_teacher:
+        return None
+    policy = teacher_policy(TabularModel.from_object(model), "cautious")
+    return OracleTeacher(policy, 0.9, 1.0, np.random.default_rng(0))
+
+
+def minimal(steps: int, with_teacher: bool) -> float:
+    """(a): the loop in plain Python."""
+    task = make_task(ENV, seed=0)
+    teacher = make_teacher(with_teacher, task.model())
+    n_states, n_actions = task.n_states, task.n_actions
+    q = [[0.0] * n_actions for _ in range(n_states)]
+    d = [[0.0] * n_actions for _ in range(n_states)]
+    lc = math.log(C / (1 - C))
+    draw = random.Random(0).random
+    exp, step = math.exp, task.step
     state = task.reset(seed=0)
     t0 = time.perf_counter()
     for _ in range(steps):
-        action = agent.act(state)
-        out = task.step(action)
-        agent.update(state, action, out.reward, out.next_state, out.terminated)
+        qs, ds = q[state], d[state]
+        m = max(qs)
+        if teacher is None:
+            w = [exp((x - m) / TAU) for x in qs]
+        else:
+            w = []
+            for x, y in zip(qs, ds, strict=True):
+                z = y * lc
+                if z >= 0:
+                    f = 1.0 / (1.0 + exp(-z))
+                else:
+                    e = exp(z)
+                    f = e / (1.0 + e)
+                w.append(exp((x - m) / TAU) * f)
+        u = draw() * sum(w)
+        action = 0
+        for wa in w:
+            u -= wa
+            if u < 0:
+                break
+            action += 1
+        action = min(action, n_actions - 1)
+        out = step(action)
+        target = out.reward if out.terminated else out.reward + GAMMA * max(q[out.next_state])
+        qs[action] += ALPHA * (target - qs[action])
         if teacher is not None:
             label = teacher.label(state, action)
             if label is not None:
-                agent.add_label(state, action, label)
+                ds[action] += label
+        state = task.reset() if out.terminated or out.truncated else out.next_state
+    return steps / (time.perf_counter() - t0)
+
+
+def learner(steps: int, with_teacher: bool) -> float:
+    """(b): the same loop with the learner's core."""
+    task = make_task(ENV, seed=0)
+    teacher = make_teacher(with_teacher, task.model())
+    agent = PolicyShapingAgent(
+        task.n_states, task.n_actions, alpha=ALPHA, gamma=GAMMA, tau=TAU, consistency=C, seed=0
+    )
+    act, update, add_label, step = agent.act, agent.update, agent.add_label, task.step
+    state = task.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        action = act(state)
+        out = step(action)
+        update(state, action, out.reward, out.next_state, out.terminated)
+        if teacher is not None:
+            label = teacher.label(state, action)
+            if label is not None:
+                add_label(state, action, label)
         state = task.reset() if out.terminated or out.truncated else out.next_state
     return steps / (time.perf_counter() - t0)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=50_000)
+    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    print(f"Q-learning, in process:                 {run(args.steps, False):9,.0f} steps/s")
-    print(f"policy shaping + oracle core, in process: {run(args.steps, True):7,.0f} steps/s")
+    print(f"{ENV}, {args.steps:,} steps a run, median of {args.repeats} interleaved runs")
+    print(f"{'loop':34s} {'(a) minimal':>12s} {'(b) learner':>12s} {'(b)/(a)':>8s}")
+    for name, with_teacher in (("Q-learning", False), ("policy shaping + oracle label", True)):
+        a: list[float] = []
+        b: list[float] = []
+        for _ in range(args.repeats):
+            a.append(minimal(args.steps, with_teacher))
+            b.append(learner(args.steps, with_teacher))
+        ma, mb = statistics.median(a), statistics.median(b)
+        print(f"{name:34s} {ma:12,.0f} {mb:12,.0f} {mb / ma:7.2f}x")
 
 
 if __name__ == "__main__":
