@@ -11,8 +11,9 @@ from services.learner.active import (
     TimeThreshold,
     amps_act,
     amps_probs,
+    amps_weights,
 )
-from services.learner.core import PolicyShapingAgent, shaped_log_scores, softmax
+from services.learner.core import PolicyShapingAgent, ShapingForm
 
 
 def test_constant_schedule_stays() -> None:
@@ -132,29 +133,21 @@ def test_amps_without_attention_keeps_to_approved_actions() -> None:
     assert none_approved.sum() == pytest.approx(1.0) and none_approved[0] > 0.9
 
 
-def reference_amps_probs(q, delta, judged, attending, tau, c, bonus=2.0):  # type: ignore[no-untyped-def]
-    """The numpy formula amps_probs computes."""
-    scores = shaped_log_scores(q, delta, tau, c)
-    if attending:
-        scores = scores + np.where(judged == 0, np.log(bonus), 0.0)
-    elif np.any(delta > 0):
-        scores = np.where(delta > 0, scores, -np.inf)
-    return softmax(scores)
-
-
+@pytest.mark.parametrize("form", ["per_action", "single_optimal"])
 @pytest.mark.parametrize("attending", [True, False])
 @pytest.mark.parametrize("c", [1e-12, 0.7, 1 - 1e-12])
-def test_amps_probs_equal_the_numpy_formula(attending: bool, c: float) -> None:
+def test_amps_weights_equal_amps_probs(attending: bool, c: float, form: ShapingForm) -> None:
     rng = np.random.default_rng(4)
     for n_actions in (1, 4, 6, 27):
         for _ in range(30):
-            q = rng.normal(0, 20, n_actions)
-            delta = np.round(rng.normal(0, 1, n_actions) * rng.choice([1.0, 1e5]))
-            judged = rng.integers(0, 2, n_actions)
             tau = float(rng.choice([0.05, 1.0]))
-            got = amps_probs(q, delta, judged, attending, tau, c, 3.0)
-            ref = reference_amps_probs(q, delta, judged, attending, tau, c, 3.0)
-            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-300)
+            agent = PolicyShapingAgent(1, n_actions, tau=tau, consistency=c, form=form)
+            agent.q[0] = rng.normal(0, 20, n_actions)
+            agent.delta[0] = np.round(rng.normal(0, 1, n_actions) * rng.choice([0.0, 1.0, 1e5]))
+            judged = rng.integers(0, 2, n_actions)
+            w = np.array(amps_weights(agent, 0, judged, attending, 3.0))
+            ref = amps_probs(agent.q[0], agent.delta[0], judged, attending, tau, c, 3.0)
+            np.testing.assert_allclose(w / w.sum(), ref, rtol=1e-9, atol=1e-300)
 
 
 @pytest.mark.parametrize("attending", [True, False])

@@ -34,6 +34,8 @@ from services.learner.core import (
     log_sigmoid_scalar,
     logit,
     sample_index,
+    shaped_log_scores,
+    softmax,
 )
 
 Schedule = Literal["constant", "increasing"]
@@ -163,24 +165,6 @@ class FeedbackBelief:
         return 1 if self.p.item(state, action) >= 0.5 else -1
 
 
-def _amps_weights(
-    scores: list[float],
-    delta_row: list[float],
-    judged_row: Sequence[int],
-    attending: bool,
-    unjudged_bonus: float,
-) -> list[float]:
-    """AMPS's rule on the shaped log scores of a row; weights, the largest 1."""
-    if attending:
-        bonus = math.log(unjudged_bonus)
-        scores = [x + bonus if j == 0 else x for x, j in zip(scores, judged_row, strict=True)]
-    elif any(d > 0 for d in delta_row):
-        scores = [x if d > 0 else -math.inf for x, d in zip(scores, delta_row, strict=True)]
-    m = max(scores)
-    exp = math.exp
-    return [exp(x - m) for x in scores]
-
-
 def amps_probs(
     q_row: FloatArray,
     delta_row: FloatArray,
@@ -194,17 +178,44 @@ def amps_probs(
 
     With the teacher's attention, actions the teacher has not judged in this state are
     `unjudged_bonus` times more likely (explore where a label can be had). Without it, the robot
-    keeps to the actions the teacher approved (Δ > 0) where there are any.
+    keeps to the actions the teacher approved (Δ > 0) where there are any. `amps_act` samples
+    it faster.
     """
-    if tau <= 0:
-        raise ValueError(f"the temperature τ must be positive, not {tau}")
-    lc = logit(consistency)
-    q = np.asarray(q_row, dtype=np.float64).tolist()
-    delta = np.asarray(delta_row, dtype=np.float64).tolist()
-    scores = [x / tau + log_sigmoid_scalar(d * lc) for x, d in zip(q, delta, strict=True)]
-    judged = np.asarray(judged_row).tolist()
-    w = np.array(_amps_weights(scores, delta, judged, attending, unjudged_bonus))
-    return w / w.sum()
+    scores = shaped_log_scores(q_row, delta_row, tau, consistency)
+    if attending:
+        scores = scores + np.where(judged_row == 0, math.log(unjudged_bonus), 0.0)
+    else:
+        approved = np.asarray(delta_row) > 0
+        if approved.any():
+            scores = np.where(approved, scores, -np.inf)
+    return softmax(scores)
+
+
+def amps_weights(
+    agent: PolicyShapingAgent,
+    state: int,
+    judged_row: NDArray[np.int64] | Sequence[int],
+    attending: bool,
+    unjudged_bonus: float = 2.0,
+) -> list[float]:
+    """amps_probs(agent.q[state], agent.delta[state], judged_row, attending, agent.tau,
+    agent.consistency, unjudged_bonus) up to a constant (the largest is 1), in pure Python."""
+    scores = agent.log_scores(state)  # checks the state and the parameters
+    if agent.form != "per_action":  # amps_probs shapes in the per_action form, whatever the agent's
+        lc = logit(agent.consistency)
+        rows = zip(agent.q[state].tolist(), agent.delta[state].tolist(), strict=True)
+        scores = [x / agent.tau + log_sigmoid_scalar(d * lc) for x, d in rows]
+    if attending:
+        bonus = math.log(unjudged_bonus)
+        judged = judged_row.tolist() if isinstance(judged_row, np.ndarray) else judged_row
+        scores = [x + bonus if j == 0 else x for x, j in zip(scores, judged, strict=True)]
+    else:
+        delta = agent.delta[state].tolist()
+        if any(d > 0 for d in delta):
+            scores = [x if d > 0 else -math.inf for x, d in zip(scores, delta, strict=True)]
+    m = max(scores)
+    exp = math.exp
+    return [exp(x - m) for x in scores]
 
 
 def amps_act(
@@ -214,21 +225,6 @@ def amps_act(
     attending: bool,
     unjudged_bonus: float = 2.0,
 ) -> int:
-    """Sample from amps_probs(agent.q[state], agent.delta[state], judged_row, attending,
-    agent.tau, agent.consistency, unjudged_bonus) with one uniform draw of the agent's rng."""
-    scores = agent.log_scores(state)  # checks the state and the parameters
-    if agent.form != "per_action":  # amps_probs shapes in the per_action form, whatever the agent's
-        p = amps_probs(
-            agent.q[state],
-            agent.delta[state],
-            np.asarray(judged_row),
-            attending,
-            agent.tau,
-            agent.consistency,
-            unjudged_bonus,
-        )
-        return sample_index(p.tolist(), agent.rng.random())
-    delta = agent.delta[state].tolist()
-    judged = judged_row.tolist() if isinstance(judged_row, np.ndarray) else judged_row
-    w = _amps_weights(scores, delta, judged, attending, unjudged_bonus)
+    """An action drawn from `amps_weights` by inverse CDF on one uniform draw of agent.rng."""
+    w = amps_weights(agent, state, judged_row, attending, unjudged_bonus)
     return sample_index(w, agent.rng.random())
