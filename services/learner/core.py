@@ -254,8 +254,12 @@ class PolicyShapingAgent:
         drow = self._delta_rows[state].tolist()
         if not any(drow):  # log Pr_c is the same for every action
             return [x / tau for x in qrow]
-        fb = self._log_pc_row(drow)
-        return [x / tau + f for x, f in zip(qrow, fb, strict=True)]
+        table = self._log_pc
+        try:
+            return [x / tau + table[d] for x, d in zip(qrow, drow, strict=False)]
+        except KeyError:
+            fb = self._log_pc_row(drow)
+            return [x / tau + f for x, f in zip(qrow, fb, strict=True)]
 
     def weights(self, state: int) -> list[float]:
         """Pr(a) up to a constant (the largest is 1), as a list."""
