@@ -5,8 +5,8 @@
 Both loops choose an action from the Boltzmann distribution shaped by the labels, step the task
 (`make_task`'s own `step`), update Q and, with a teacher, take a label per step from the oracle's
 core. (a) is written here with lists of lists, math.exp and random.random; (b) is
-`PolicyShapingAgent`. The runs alternate (a, b, a, b, ...) and each figure is the median over
-the repeats, since the machine may be shared.
+`PolicyShapingAgent`. The runs alternate (a, b, a, b, ...), since the machine may be shared:
+each figure is the median over the repeats, the ratio the median of each pair's ratio.
 """
 
 from __future__ import annotations
@@ -104,8 +104,8 @@ def learner(steps: int, with_teacher: bool) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=30_000)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=9)
     args = parser.parse_args()
     print(f"{ENV}, {args.steps:,} steps a run, median of {args.repeats} interleaved runs")
     print(f"{'loop':34s} {'(a) minimal':>12s} {'(b) learner':>12s} {'(b)/(a)':>8s}")
@@ -115,8 +115,9 @@ def main() -> None:
         for _ in range(args.repeats):
             a.append(minimal(args.steps, with_teacher))
             b.append(learner(args.steps, with_teacher))
+        ratio = statistics.median(y / x for x, y in zip(a, b, strict=True))
         ma, mb = statistics.median(a), statistics.median(b)
-        print(f"{name:34s} {ma:12,.0f} {mb:12,.0f} {mb / ma:7.2f}x")
+        print(f"{name:34s} {ma:12,.0f} {mb:12,.0f} {ratio:7.2f}x")
 
 
 if __name__ == "__main__":
