@@ -1,8 +1,8 @@
 """Q-learning with Boltzmann exploration and policy shaping: the learner's algorithm core.
 
-No Zenoh: the service around it talks to the bus. DESIGN.md section 3 is the
-specification. Notation: Q(s, a) learned values, Δ(s, a) = #positive - #negative labels, C the
-assumed consistency of the teacher's feedback, τ the Boltzmann temperature.
+No Zenoh: the service around it talks to the bus. DESIGN.md section 3 is the specification.
+Notation: Q(s, a) learned values, Δ(s, a) = #positive - #negative labels, C the assumed
+consistency of the teacher's feedback, τ the Boltzmann temperature.
 
     Pr_q(a) = softmax(Q(s, ·) / τ)(a)
     Pr_c(a) = C^Δ / (C^Δ + (1-C)^Δ) = sigmoid(Δ · logit C)      (per_action form)
