@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from services.learner.active import amps_probs
+from services.learner.active import amps_act
 
 if TYPE_CHECKING:
     from services.learner.robot import Robot, Transition
@@ -146,17 +146,9 @@ class Amps(Condition):
 
     def choose(self, state: int) -> int:
         robot = self.robot
-        agent = robot.agent
-        probs = amps_probs(
-            agent.q[state],
-            agent.delta[state],
-            robot.judged[state],
-            robot.attending and robot.teacher_present(),
-            agent.tau,
-            agent.consistency,
-            robot.params.amps_unjudged_bonus,
-        )
-        return int(agent.rng.choice(len(probs), p=probs))
+        attending = robot.attending and robot.teacher_present()
+        bonus = robot.params.amps_unjudged_bonus
+        return amps_act(robot.agent, state, robot.judged[state], attending, bonus)
 
     def queries_every_action(self) -> bool:
         return self.robot.teacher_present()

@@ -56,7 +56,6 @@ from typing import Any, ClassVar, Literal, Protocol, TypedDict, get_args
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
-from sklearn.ensemble import RandomForestClassifier
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessClassifier
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
@@ -65,6 +64,7 @@ from sklearn.metrics.pairwise import rbf_kernel
 from sklearn.model_selection import StratifiedKFold
 from sklearn.neighbors import NearestNeighbors
 from sklearn.svm import SVC
+from sklearn.tree import DecisionTreeClassifier
 from threadpoolctl import ThreadpoolController
 
 ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
@@ -363,7 +363,7 @@ class GpClassifier:
 
 
 class BaggingTreesClassifier:
-    """Bagged decision trees (a ``RandomForestClassifier`` with all features at every split).
+    """Bagged decision trees (a random forest with all features at every split).
 
     Trees are fully grown on bootstrap samples of the distinct inputs, weighted by label counts.
     p is the mean of the trees' probabilities; the ensemble's agreement is |2q − 1| with q the
@@ -377,28 +377,41 @@ class BaggingTreesClassifier:
         self._options = options
         self._seed = seed
         self._n_actions = 1
-        self._forest: RandomForestClassifier | None = None
+        self._trees: list[tuple[DecisionTreeClassifier, int]] = []
 
     def fit(self, train: TrainingSet) -> None:
+        # The forest's own loop, without its per-tree copying and checking (most of its time on
+        # a few hundred rows): a bootstrap of the rows per tree, as counts in the weights.
         self._n_actions = train.n_actions
         z, action, sign, weight = train.weighted_rows()
-        forest = RandomForestClassifier(
-            n_estimators=self._options.n_estimators, max_features=None, random_state=self._seed
-        )
-        forest.fit(one_hot_rows(z, action, train.n_actions), sign, sample_weight=weight)
-        self._forest = forest
+        x = np.ascontiguousarray(one_hot_rows(z, action, train.n_actions), dtype=np.float32)
+        rng = np.random.default_rng(self._seed)
+        n = x.shape[0]
+        self._trees = []
+        for _ in range(self._options.n_estimators):
+            counts = np.bincount(rng.integers(0, n, n), minlength=n)
+            w = weight * counts
+            keep = w > 0
+            tree = DecisionTreeClassifier(random_state=int(rng.integers(2**31)))
+            tree.fit(x[keep], sign[keep], sample_weight=w[keep], check_input=False)
+            classes = tree.classes_.tolist()
+            self._trees.append((tree, classes.index(1) if 1 in classes else -1))
 
     def predict(self, z_states: FloatArray) -> tuple[FloatArray, FloatArray]:
-        assert self._forest is not None, "fit before predict"
+        assert self._trees, "fit before predict"
         pairs = all_pairs(z_states, self._n_actions).astype(np.float32)
-        positive = int(np.flatnonzero(self._forest.classes_ == 1)[0])
         mean_proba = np.zeros(pairs.shape[0])
         votes = np.zeros(pairs.shape[0])
-        for tree in self._forest.estimators_:
-            proba = tree.predict_proba(pairs, check_input=False)[:, positive]
+        for tree, positive in self._trees:
+            if positive < 0:  # a bootstrap without a positive label
+                proba = np.zeros(pairs.shape[0])
+            elif tree.n_classes_ == 1:
+                proba = np.ones(pairs.shape[0])
+            else:
+                proba = tree.predict_proba(pairs, check_input=False)[:, positive]
             mean_proba += proba
             votes += np.sign(proba - 0.5) * 0.5 + 0.5
-        n_trees = len(self._forest.estimators_)
+        n_trees = len(self._trees)
         shape = (z_states.shape[0], self._n_actions)
         p = (mean_proba / n_trees).reshape(shape)
         agreement = _margin_confidence(votes / n_trees).reshape(shape)
