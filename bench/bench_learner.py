@@ -7,11 +7,16 @@ Both loops choose an action from the Boltzmann distribution shaped by the labels
 core. (a) is written here with lists of lists, math.exp and random.random; (b) is
 `PolicyShapingAgent`. The runs alternate (a, b, a, b, ...), since the machine may be shared:
 each figure is the median over the repeats, the ratio the median of each pair's ratio.
+
+(c) is the whole robot as the in-process engine runs it (`amps/inprocess.py`: the condition's
+rule, episode bookkeeping, and with a teacher a FeedbackQuery and a FeedbackLabel message per
+step, the oracle's decision and the label inbox), q_learning and policy_shaping on the same task.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import random
 import statistics
@@ -19,6 +24,9 @@ import time
 
 import numpy as np
 
+from amps.inprocess import Engine
+from schemas.messages import EpisodeSummary
+from schemas.study import parse_study
 from services.learner.core import PolicyShapingAgent
 from services.oracle.teacher import OracleTeacher, TabularModel, teacher_policy
 from services.sim.envs import make_task
@@ -102,6 +110,36 @@ def learner(steps: int, with_teacher: bool) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def whole_robot(steps: int, with_teacher: bool) -> float:
+    """(c): the robot of the in-process engine, run for about `steps` steps."""
+    condition = "policy_shaping" if with_teacher else "q_learning"
+    study = parse_study(
+        {
+            "study": {"id": "bench", "episodes": 10_000},
+            "env": {"id": ENV, "kwargs": {"max_episode_steps": 200}},
+            "teacher": {"policy": "cautious", "consistency": 0.9},
+            "learner": {"alpha": ALPHA, "gamma": GAMMA, "tau": TAU, "consistency": C},
+            "robots": [{"condition": condition}],
+        }
+    )
+    run = study.robot_runs()[0]
+    engine = Engine(study, lambda _key, _message: None)
+    marks: list[tuple[int, float]] = []  # (clock, time) at each episode's end, after set-up
+
+    class Enough(Exception):
+        pass
+
+    def on_episode(summary: EpisodeSummary) -> None:
+        marks.append((summary.total_steps, time.perf_counter()))
+        if summary.total_steps - marks[0][0] >= steps:
+            raise Enough
+
+    with contextlib.suppress(Enough):
+        engine.run_robot(run, on_episode)
+    (first, t0), (last, t1) = marks[0], marks[-1]
+    return (last - first) / (t1 - t0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000)
@@ -118,6 +156,14 @@ def main() -> None:
         ratio = statistics.median(y / x for x, y in zip(a, b, strict=True))
         ma, mb = statistics.median(a), statistics.median(b)
         print(f"{name:34s} {ma:12,.0f} {mb:12,.0f} {ratio:7.2f}x")
+    print(f"{'whole robot (c), in process':34s} {'(c)':>12s} {'(c)/(a)':>12s}")
+    for name, with_teacher in (("q_learning", False), ("policy_shaping", True)):
+        a, c = [], []
+        for _ in range(max(3, args.repeats // 3)):
+            a.append(minimal(args.steps, with_teacher))
+            c.append(whole_robot(args.steps, with_teacher))
+        ratio = statistics.median(y / x for x, y in zip(a, c, strict=True))
+        print(f"{name:34s} {statistics.median(c):12,.0f} {ratio:11.2f}x")
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@ docstrings are the protocol reference: `docs/protocol.md` is generated from them
 
 from __future__ import annotations
 
+import random
 import time
-import uuid
 from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -20,9 +20,14 @@ StateId = Annotated[int, Field(ge=0)]
 ActionId = Annotated[int, Field(ge=0)]
 
 
+_IDS = random.Random()
+"""Seeded from the system's entropy once per process; ids need uniqueness, not secrecy, and a
+read of the system's entropy per id costs more than the rest of a robot's step."""
+
+
 def new_id() -> str:
-    """A fresh unique id for a query, label or request."""
-    return uuid.uuid4().hex
+    """A fresh unique id for a query, label or request: 128 random bits, as 32 hex digits."""
+    return f"{_IDS.getrandbits(128):032x}"
 
 
 class Message(BaseModel):

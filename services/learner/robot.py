@@ -216,7 +216,7 @@ class LabelInbox:
 
     def drain(self) -> None:
         """Take in whatever labels have arrived, without waiting."""
-        while True:
+        while self.arrived.queue:  # a look without the queue's lock (the common case: none)
             try:
                 self._accept(self.arrived.get_nowait())
             except queue.Empty:
