@@ -1,0 +1,96 @@
+"""The decision core: conditions are classes registered by name, run by the in-process engine."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from amps.inprocess import Engine
+from schemas.messages import EpisodeSummary
+from schemas.study import StudyFileError, StudySpec, parse_study, uses_model, uses_teacher
+from services.learner.conditions import REGISTRY, Condition, condition_class, describe, register
+from services.learner.robot import Transition
+
+PAPER = {
+    "q_learning",
+    "policy_shaping",
+    "amps",
+    "active_amps",
+    "active_amps_no_requests",
+    "random_requests",
+}
+
+
+def study(condition: str, episodes: int = 8, **learner: object) -> StudySpec:
+    return parse_study(
+        {
+            "study": {"id": "cond", "episodes": episodes, "seed": 4},
+            "teacher": {"policy": "cautious", "consistency": 0.9},
+            "learner": {"values_every": 10, **learner},
+            "trainer": {"classifier": "knn"},
+            "robots": [{"condition": condition}],
+        }
+    )
+
+
+def run(spec: StudySpec) -> list[EpisodeSummary]:
+    episodes: list[EpisodeSummary] = []
+    Engine(spec, lambda _key, _msg: None).run_robot(spec.robot_runs()[0], episodes.append)
+    return episodes
+
+
+def test_the_papers_conditions_are_registered_with_their_traits() -> None:
+    assert set(REGISTRY) >= PAPER
+    assert not uses_teacher("q_learning") and not uses_model("q_learning")
+    assert uses_teacher("policy_shaping") and not uses_model("policy_shaping")
+    assert uses_teacher("active_amps") and uses_model("active_amps")
+    assert condition_class("amps").scheduled and not condition_class("active_amps").scheduled
+    assert all(describe(name) for name in REGISTRY)
+
+
+def test_a_study_names_an_unknown_condition_and_the_known_ones() -> None:
+    with pytest.raises(StudyFileError, match=r"unknown condition 'nope'.*active_amps"):
+        study("nope")
+
+
+@pytest.fixture
+def greedy_asker() -> Iterator[type[Condition]]:
+    @register
+    class GreedyAsker(Condition):
+        """Takes the greedy shaped action and asks the teacher about every tenth."""
+
+        name = "test_greedy_asker"
+        uses_teacher = True
+
+        def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
+            robot = self.robot
+            ask = robot.clock % 10 == 0
+            return robot.take(episode, state, robot.agent.greedy_action(state), query=ask)
+
+    yield GreedyAsker
+    del REGISTRY[GreedyAsker.name]
+
+
+def test_a_new_condition_is_one_registered_class(greedy_asker: type[Condition]) -> None:
+    spec = study(greedy_asker.name)
+    [robot] = spec.robot_runs()
+    assert robot.teacher == "oracle" and robot.trainer is None and robot.repeatable
+    episodes = run(spec)
+    assert len(episodes) == 8
+    steps = sum(e.steps for e in episodes)
+    assert sum(e.queries for e in episodes) == len(range(0, steps, 10))
+    assert sum(e.labels_positive + e.labels_negative for e in episodes) > 0
+    assert {e.condition for e in episodes} == {greedy_asker.name}
+
+
+@pytest.mark.parametrize("condition", sorted(PAPER))
+def test_each_condition_repeats_exactly_in_process(condition: str) -> None:
+    spec = study(condition, confidence_threshold=0.7, n_states=2, t_cap=10)
+    first, second = run(spec), run(spec)
+    strip = {"wall_time_s", "sent_at", "summary_id"}
+    assert [e.model_dump(exclude=strip) for e in first] == [
+        e.model_dump(exclude=strip) for e in second
+    ]
+    if uses_teacher(condition):
+        assert sum(e.labels_positive + e.labels_negative for e in first) > 0
