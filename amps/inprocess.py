@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -44,7 +45,9 @@ from services.oracle.teacher import OracleTeacher
 from services.recorder.store import Store, record_of
 from services.sim.envs import DiscreteTask, make_task
 from services.sim.messages import description_of, model_of
-from services.trainer.model import FeedbackModel, Label, learn_and_predict
+
+if TYPE_CHECKING:
+    from services.trainer.model import Label
 
 Record = Callable[[str, Message], None]
 
@@ -70,6 +73,8 @@ class LocalModel:
     """The robot's feedback model, as the trainer service keeps it."""
 
     def __init__(self, robot: str, features: list[list[float]], n_actions: int, spec: TrainerSpec):
+        from services.trainer.model import FeedbackModel  # scikit-learn: only where a robot uses it
+
         self.robot, self.spec = robot, spec
         self.features = np.asarray(features, dtype=np.float64)
         self.model = FeedbackModel(
@@ -83,6 +88,8 @@ class LocalModel:
         self.last: FeedbackPredictions | None = None
 
     def on_label(self, label: FeedbackLabel) -> None:
+        from services.trainer.model import Label
+
         if label.label is not None:
             value = float(self.values[label.state])
             self.new_labels.append(Label(label.state, label.action, value, label.label))
@@ -99,6 +106,8 @@ class LocalModel:
         if basis == self.basis:
             return None
         self.basis = basis
+        from services.trainer.model import learn_and_predict
+
         p, kappa, _ = learn_and_predict(self.model, self.features, self.new_labels, self.values)
         self.new_labels = []
         self.last = FeedbackPredictions(

@@ -119,6 +119,7 @@ class Collector:
     labels: dict[str, FeedbackLabel] = field(default_factory=dict)
     status: dict[str, RobotStatus] = field(default_factory=dict)
     policies: dict[str, TeacherPolicy] = field(default_factory=dict)
+    _answered: set[str] = field(default_factory=set)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_episode(self, msg: EpisodeSummary, _key: str) -> None:
@@ -126,7 +127,12 @@ class Collector:
             self.episodes[msg.robot][msg.episode] = msg
 
     def on_label(self, msg: FeedbackLabel, _key: str) -> None:
+        """Each label once (by id), and one answer per query, as a robot takes them."""
         with self._lock:
+            if msg.query_id is not None:
+                if msg.query_id in self._answered:
+                    return
+                self._answered.add(msg.query_id)
             self.labels.setdefault(msg.label_id, msg)
 
     def on_status(self, msg: RobotStatus, _key: str) -> None:

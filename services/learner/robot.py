@@ -174,6 +174,8 @@ class LabelInbox:
     """Labels from the teacher, each counted once, applied when their delay has passed."""
 
     seen: RecentIds = field(default_factory=RecentIds)
+    answered: RecentIds = field(default_factory=RecentIds)
+    """Queries answered: one label per query (a second answer is a duplicate)."""
     arrived: queue.Queue[FeedbackLabel] = field(default_factory=queue.Queue)
     due: list[tuple[int, int, FeedbackLabel]] = field(default_factory=list)
     query_clock: BoundedClock = field(default_factory=BoundedClock)
@@ -186,10 +188,12 @@ class LabelInbox:
         self.arrived.put(label)
 
     def _accept(self, label: FeedbackLabel) -> bool:
-        if label.label_id in self.seen:
+        if label.label_id in self.seen or (label.query_id and label.query_id in self.answered):
             self.duplicates += 1
             return False
         self.seen.add(label.label_id)
+        if label.query_id:
+            self.answered.add(label.query_id)
         if label.label is None:
             return True
         self.received += 1
@@ -390,7 +394,15 @@ class Robot:
         self.teacher.send_query(query)
         self.stats.queries += 1
         timeout = max(self.params.label_timeout_s, self.wait_s)
-        label = self.inbox.wait_for(query.query_id, timeout)
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = deadline - time.monotonic()
+            label = self.inbox.wait_for(query.query_id, min(self.params.label_timeout_s, remaining))
+            if label is not None or remaining <= self.params.label_timeout_s:
+                break
+            # Repeatable mode: the teacher may have restarted and lost the query; it answers a
+            # query once, so asking again cannot give a second label.
+            self.teacher.send_query(query)
         if label is None:
             if self.repeatable:
                 log.warning(

@@ -175,13 +175,16 @@ class BusTeacher:
     def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
         while not self.grants.empty():
             self.grants.get_nowait()
-        self.bus.publish(self.bus.keys.attention_request(self.spec.robot), request)
+        key = self.bus.keys.attention_request(self.spec.robot)
+        self.bus.publish(key, request)
         deadline = time.monotonic() + wait_s
         while (remaining := deadline - time.monotonic()) > 0:
             try:
-                answer = self.grants.get(timeout=remaining)
+                answer = self.grants.get(timeout=min(remaining, request.wait_s))
             except queue.Empty:
-                break
+                if remaining > request.wait_s:  # a long wait: the teacher may have restarted
+                    self.bus.publish(key, request)
+                continue
             if answer.request_id != request.request_id:
                 continue
             if isinstance(answer, AttentionGrant):

@@ -12,7 +12,7 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 
 from schemas import decode, encode
 from schemas.messages import (
@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 LEDGER_PER_ROBOT = 2_000
 """Labels kept per robot for those who ask what was given (a restarted learner asks for those
 since its last checkpoint, a restarted trainer for all): the last ones, so memory stays flat."""
+ANSWERS_KEPT = 2_000
+"""Answers remembered by query id, for queries asked again."""
 STATUS_PERIOD_S = 2.0
 
 
@@ -60,6 +62,8 @@ class Oracle:
         self.policies: dict[str, RobotPolicy] = {}
         self.teachers: dict[str, OracleTeacher] = {}
         self.labels_given = 0
+        self.answers: OrderedDict[str, FeedbackLabel] = OrderedDict()
+        """The last ANSWERS_KEPT answers by query id: a query asked again gets the same label."""
         self._lock = threading.Lock()
 
     def policy_for(self, robot: str) -> RobotPolicy:
@@ -117,11 +121,18 @@ class Oracle:
             if isinstance(query, AttentionRelease):
                 self.on_release(query)
                 continue
+            label = self.answers.get(query.query_id)
+            if label is not None:  # asked again (the robot waited long): the same answer
+                self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
+                continue
             try:
                 label = self.answer(query)
             except Exception as exc:
                 log.error("cannot answer robot %s's query: %s", query.robot, exc)
                 continue
+            self.answers[query.query_id] = label
+            if len(self.answers) > ANSWERS_KEPT:
+                self.answers.popitem(last=False)
             if self.spec.delay_s > 0 and label.attending:
                 time.sleep(self.spec.delay_s)
             with self._lock:
