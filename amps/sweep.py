@@ -75,6 +75,7 @@ from schemas.study import (
     format_validation_error,
     load_study,
     parse_study,
+    uses_model,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -400,6 +401,19 @@ class _Running:
     runs_before: set[Path]
 
 
+MODEL_COST = 5
+"""A robot that uses the feedback model costs about this many times one that does not (its
+fits), for the order in which a sweep starts its points."""
+
+
+def expected_cost(point: Point) -> int:
+    """A rough measure of a point's run time: its robots' episodes, those with a model weighed."""
+    return sum(
+        run.episodes * (MODEL_COST if uses_model(run.condition) else 1)
+        for run in point.spec.robot_runs()
+    )
+
+
 @dataclass
 class SweepRunner:
     sweep: Sweep
@@ -484,6 +498,7 @@ class SweepRunner:
                 pending.append(point)
             else:
                 self.outcomes[point.digest] = Outcome(point, "cached", run_dir)
+        pending.sort(key=expected_cost, reverse=True)  # the longest first: a shorter tail
         running: list[_Running] = []
         columns = (
             TextColumn("[bold]{task.description}"),
