@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 
 from services.oracle.teacher import (
+    GOAL_TOLERANCE,
     InvalidModelError,
     OracleTeacher,
     TabularModel,
     TeacherPolicy,
+    goal_probability,
+    policy_return,
+    random_policy_return,
     risky_mask,
     teacher_policy,
     value_iteration,
@@ -178,3 +182,30 @@ def test_oracle_is_reproducible_with_seed() -> None:
 def test_invalid_oracle_parameters_raise(consistency: float, likelihood: float) -> None:
     with pytest.raises(ValueError, match="must be in"):
         make_oracle(consistency, likelihood)
+
+
+@pytest.mark.parametrize("slippery", [False, True])
+def test_cautious_teacher_still_reaches_a_goal_bordered_by_hazards(slippery: bool) -> None:
+    """FrozenLake's goal borders holes and pays 1: a fixed risk penalty of 20 made the cautious
+    teacher stay away from it for ever; it must reach it as often as the optimal teacher."""
+    task = make_task("FrozenLake-v1", is_slippery=slippery)
+    model = TabularModel.from_object(task.model())
+    optimal = teacher_policy(model, "optimal")
+    cautious = teacher_policy(model, "cautious")
+    best = goal_probability(model, optimal.greedy, 100)
+    assert best > 0.7
+    assert goal_probability(model, cautious.greedy, 100) >= best - GOAL_TOLERANCE
+    assert policy_return(model, cautious.greedy, 100) > random_policy_return(model, 100)
+
+
+def test_cautious_teacher_keeps_its_full_penalty_where_the_goal_is_reached() -> None:
+    for env_id in (CAUTIOUS_GRID_ID, "CliffWalking-v1", "Taxi-v4"):
+        model = model_of(env_id)
+        cautious = teacher_policy(model, "cautious")
+        _, q = value_iteration(
+            model,
+            gamma=0.99,
+            reward=model.reward
+            - 20.0 * (risky_mask(model)[model.next_state].astype(float) + model.hazard),
+        )
+        assert np.array_equal(cautious.q, q), env_id

@@ -59,7 +59,7 @@ class RobotPolicy:
         model = tabular_model(model_msg)
         horizon = model_msg.max_episode_steps or DEFAULT_HORIZON
         self.policy: TeacherPolicy = teacher_policy(
-            model, spec.policy, gamma=spec.gamma, risk_penalty=spec.risk_penalty
+            model, spec.policy, gamma=spec.gamma, risk_penalty=spec.risk_penalty, horizon=horizon
         )
         self.expected_return = policy_return(model, self.policy.greedy, horizon=horizon)
         self.random_return = random_policy_return(model, horizon=horizon)

@@ -267,28 +267,70 @@ def _greedy_path(model: TabularModel, greedy: np.ndarray, terminal: np.ndarray) 
     return path
 
 
+def goal_probability(model: TabularModel, greedy: np.ndarray, horizon: int = 200) -> float:
+    """Probability that a deterministic policy ends an episode at a goal (a terminating
+    transition that is not a hazard) within `horizon` steps, averaged over the start states."""
+    greedy = np.asarray(greedy, dtype=np.int64)
+    on_policy = model.action == greedy[model.state]
+    s, p, s2 = model.state[on_policy], model.prob[on_policy], model.next_state[on_policy]
+    term, hazard = model.terminated[on_policy], model.hazard[on_policy]
+    goal = (term & ~hazard).astype(np.float64)
+    reach: np.ndarray = np.zeros(model.n_states)
+    for _ in range(horizon):
+        reach = np.bincount(s, weights=p * (goal + ~term * reach[s2]), minlength=model.n_states)
+    return float(np.mean(reach[model.start_states]))
+
+
+GOAL_TOLERANCE = 0.01
+"""The cautious teacher reaches a goal at most this much less often than the optimal one."""
+PENALTY_HALVINGS = 12
+"""How often the cautious teacher halves its risk penalty before it plans as the optimal one."""
+
+
+def _policy_of(
+    model: TabularModel, kind: TeacherKind, gamma: float, penalty: float, tie_tol: float
+) -> tuple[np.ndarray, np.ndarray]:
+    reward = model.reward
+    if kind == "cautious" and penalty > 0:
+        extra_cost = risky_mask(model)[model.next_state].astype(np.float64) + model.hazard
+        reward = reward - penalty * extra_cost
+    _, q = value_iteration(model, gamma=gamma, reward=reward)
+    return q, q.argmax(axis=1).astype(np.int64)
+
+
 def teacher_policy(
     model: TabularModel,
     kind: TeacherKind,
     gamma: float = 0.99,
     risk_penalty: float = 20.0,
     tie_tol: float = 1e-6,
+    horizon: int = 200,
 ) -> TeacherPolicy:
-    """The optimal or cautious teacher policy of ``model``."""
+    """The optimal or cautious teacher policy of ``model``.
+
+    The cautious teacher plans on the reward less `risk_penalty` for each entry into a risky
+    state and each hazard. It must still reach a goal as often as the optimal teacher does
+    (within GOAL_TOLERANCE, over `horizon` steps), whatever the task's reward scale: where the
+    penalty outweighs the goal (a goal bordered by hazards, a reward of 1), it is halved until
+    the policy reaches the goal, down to none (the optimal policy).
+    """
     if kind not in ("optimal", "cautious"):
         raise ValueError(f"kind must be 'optimal' or 'cautious', got {kind!r}")
     if risk_penalty < 0:
         raise ValueError(f"risk_penalty must be >= 0, got {risk_penalty}")
     if tie_tol < 0:
         raise ValueError(f"tie_tol must be >= 0, got {tie_tol}")
-    reward = model.reward
+    q, greedy = _policy_of(model, kind, gamma, risk_penalty, tie_tol)
     if kind == "cautious":
-        risky = risky_mask(model)
-        extra_cost = risky[model.next_state].astype(np.float64) + model.hazard
-        reward = reward - risk_penalty * extra_cost
-    _, q = value_iteration(model, gamma=gamma, reward=reward)
+        _, optimal = _policy_of(model, "optimal", gamma, 0.0, tie_tol)
+        target = goal_probability(model, optimal, horizon) - GOAL_TOLERANCE
+        penalty = risk_penalty
+        for halving in range(PENALTY_HALVINGS + 1):
+            if goal_probability(model, greedy, horizon) >= target:
+                break
+            penalty = 0.0 if halving == PENALTY_HALVINGS else penalty / 2
+            q, greedy = _policy_of(model, kind, gamma, penalty, tie_tol)
     approved = q >= q.max(axis=1, keepdims=True) - tie_tol
-    greedy = q.argmax(axis=1).astype(np.int64)
     terminal = model.terminal_mask()
     relevant = np.flatnonzero(reachable_mask(model) & ~terminal).astype(np.int64)
     for array in (q, approved, greedy, relevant, terminal):
