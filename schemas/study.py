@@ -157,7 +157,8 @@ class TeacherSpec(Strict):
     delay_s: float = Field(default=0.0, ge=0.0)
     """Extra wall-clock delay before each answer (to mimic a person's pace)."""
     risk_penalty: float = Field(default=20.0, ge=0.0)
-    """The cautious teacher's extra cost for entering a risky state."""
+    """The cautious teacher's extra cost for entering a risky state (halved as often as needed
+    for its policy to reach a goal as often as the optimal teacher's)."""
     gamma: float = Field(default=0.99, gt=0.0, le=1.0)
     """Discount of the teacher's value iteration."""
     present_actions: int | None = Field(default=None, ge=1)
