@@ -94,3 +94,35 @@ def test_each_condition_repeats_exactly_in_process(condition: str) -> None:
     ]
     if uses_teacher(condition):
         assert sum(e.labels_positive + e.labels_negative for e in first) > 0
+
+
+def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    spec = study("active_amps", model_labels="stand_in", model_label_weight=0.5)
+    [run_spec] = spec.robot_runs()
+    task = make_task(run_spec.env.id, seed=0)
+    robot = Robot(
+        run_spec.model_copy(update={"condition": "q_learning"}),
+        description_of(task, run_spec.robot, run_spec.env.id),
+        Ports(LocalEnv(task)),
+    )
+    robot.belief.p[3, 1], robot.belief.kappa[3, 1] = 0.9, 0.95
+    for _ in range(5):  # confident on every visit: Δ moves once
+        robot.model_label(3, 1)
+    assert robot.agent.delta[3, 1] == 0.5 and robot.stats.model_labels == 1
+    robot.belief.p[3, 1] = 0.1  # φ changes its mind: the stand-in follows
+    robot.model_label(3, 1)
+    assert robot.agent.delta[3, 1] == -0.5
+    robot.belief.kappa[3, 1] = 0.1  # no longer confident: nothing stands in
+    robot.model_label(3, 1)
+    assert robot.agent.delta[3, 1] == 0.0
+    robot.belief.kappa[3, 1] = 0.95
+    robot.model_label(3, 1)
+    robot.apply_label(3, 1, 1)  # the teacher's label replaces φ's
+    assert robot.agent.delta[3, 1] == 1.0
+    robot.model_label(3, 1)
+    assert robot.agent.delta[3, 1] == 1.0

@@ -176,6 +176,13 @@ class ActiveAmps(Condition):
     def start_episode(self) -> None:
         self.plan = None
 
+    def choose(self, state: int) -> int:
+        robot = self.robot
+        if robot.params.away_rule == "approved":
+            bonus = robot.params.amps_unjudged_bonus
+            return amps_act(robot.agent, state, robot.judged[state], False, bonus)
+        return robot.agent.act(state)
+
     def after_block(self) -> None:
         self.unreachable.clear()
 

@@ -283,6 +283,8 @@ class Robot:
         self.model = LearnedModel(env.n_states, env.n_actions)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap)
         self.known: set[int] = set()
+        self.model_delta: dict[tuple[int, int], float] = {}
+        """stand_in model labels: what φ's opinion adds to Δ(s, a) now."""
         self.clock = 0
         self.since_request = 0
         self.snapshots = 0
@@ -426,7 +428,31 @@ class Robot:
                 self.store.journal(label.label_id, label.state, label.action, label.label)
             self.apply_label(label.state, label.action, label.label)
 
+    def model_label(self, state: int, action: int) -> None:
+        """Where φ is confident, its label stands in for the teacher's (`model_labels`)."""
+        label = self.belief.model_label(state, action, self.params.confidence_threshold)
+        weight = self.params.model_label_weight
+        if self.params.model_labels == "accumulate":
+            if label is not None:
+                self.agent.add_label(state, action, label, weight=weight)
+                self.stats.model_labels += 1
+            return
+        if self.judged[state, action] > 0:
+            return
+        new = 0.0 if label is None else weight * label
+        old = self.model_delta.get((state, action), 0.0)
+        if new != old:
+            self.agent.delta[state, action] += new - old
+            if new:
+                self.model_delta[(state, action)] = new
+                self.stats.model_labels += 1
+            else:
+                del self.model_delta[(state, action)]
+
     def apply_label(self, state: int, action: int, label: int) -> None:
+        stood_in = self.model_delta.pop((state, action), 0.0)
+        if stood_in:
+            self.agent.delta[state, action] -= stood_in
         self.agent.add_label(state, action, label)
         self.judged[state, action] += 1
         self.stats.positive += label > 0
@@ -472,10 +498,7 @@ class Robot:
         if self.ports.events is not None:
             self.ports.events.step_event(episode, self.stats.steps, self.clock, state, action, out)
         if self.uses_model and not query and request_id is None:
-            label = self.belief.model_label(state, action, self.params.confidence_threshold)
-            if label is not None:
-                self.agent.add_label(state, action, label, weight=self.params.model_label_weight)
-                self.stats.model_labels += 1
+            self.model_label(state, action)
         self.apply_labels()
         self.stats.steps += 1
         if self.params.pace_s > 0:
@@ -572,7 +595,11 @@ class Robot:
                 pending_labels=[lab.model_dump(mode="json") for _, _, lab in self.inbox.due],
                 agent_rng=dict(self.agent.rng.bit_generator.state),
                 robot_rng=dict(self.rng.bit_generator.state),
-                extra={"saved_at": time.time(), "labels_received": self.inbox.received},
+                extra={
+                    "saved_at": time.time(),
+                    "labels_received": self.inbox.received,
+                    "model_delta": [[s, a, d] for (s, a), d in self.model_delta.items()],
+                },
             )
         )
 
@@ -598,6 +625,9 @@ class Robot:
             self.threshold.t = ckpt.t
             self.inbox.seen = RecentIds(ckpt.labels_seen)
             self.inbox.received = int(ckpt.extra.get("labels_received", 0))
+            self.model_delta = {
+                (int(s), int(a)): float(d) for s, a, d in ckpt.extra.get("model_delta", [])
+            }
             for raw in ckpt.pending_labels:
                 pending = FeedbackLabel.model_validate(raw)
                 self.inbox.seen.discard(pending.label_id)
