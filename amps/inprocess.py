@@ -254,6 +254,7 @@ class StoreWriter:
         self.store = Store.create_or_append(path, study)
         self.batch = batch
         self.pending: list[tuple[str, Message, float]] = []
+        self.closed = False
 
     def __call__(self, key: str, message: Message) -> None:
         self.pending.append((key, message, time.time()))
@@ -267,5 +268,7 @@ class StoreWriter:
             self.store.append(records)
 
     def close(self) -> None:
-        self.flush()
-        self.store.close()
+        if not self.closed:
+            self.flush()
+            self.store.close()
+            self.closed = True

@@ -401,6 +401,11 @@ class Launcher:
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: writing what has finished[/]")
+        except (TypeError, ValueError, RuntimeError, OSError) as exc:
+            store.close()
+            self.collector.policies.update(engine.policies)
+            self._write(run_dir, partial=True)
+            raise StudyFailed(f"robot {run.robot}: {exc} (partial results in {run_dir})") from None
         finally:
             store.close()
         self.collector.policies.update(engine.policies)
