@@ -11,6 +11,7 @@ import pytest
 
 from schemas.messages import EpisodeSummary, FeedbackLabel
 from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
+from services.bus import RequestTimeout
 from services.learner.core import PolicyShapingAgent
 from services.learner.service import run as run_learner
 from services.oracle.service import run as run_oracle
@@ -207,11 +208,20 @@ def test_the_oracles_ledger_keeps_each_robots_last_labels(
         run_robots(make_bus, [robot("ps-0", episodes=2)])
         wait_for(lambda: len(labels) > 10)
         asker = make_bus("trainer", "t")
-        reply = asker.request(
-            asker.keys.labels_given("oracle", "ps-0"),
-            LabelsRequest(robot="ps-0", since=0.0),
-            LabelsReply,
-        )
+        assert not asker.wait_alive({"teacher/oracle"}, 30.0)
+        # A fresh session may not have the oracle's queryable routed yet: ask until answered.
+        reply = None
+        deadline = time.monotonic() + 30.0
+        while reply is None:
+            try:
+                reply = asker.request(
+                    asker.keys.labels_given("oracle", "ps-0"),
+                    LabelsRequest(robot="ps-0", since=0.0),
+                    LabelsReply,
+                )
+            except RequestTimeout:
+                if time.monotonic() > deadline:
+                    raise
     finally:
         stop.set()
         thread.join(5)
