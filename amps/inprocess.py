@@ -145,7 +145,7 @@ class LocalTeacher:
 
     def send_query(self, query: FeedbackQuery) -> None:
         self.record(self.keys.query(query.robot), query)
-        label = desk.answer(self.spec, self.teacher, query)
+        label = desk.answer(self.spec, lambda: self.teacher, query)
         self.record(self.keys.label(self.spec.name, query.robot), label)
         self.given.append(label)
         if self.model is not None:

@@ -86,7 +86,7 @@ def test_a_new_condition_is_one_registered_class(greedy_asker: type[Condition]) 
 
 @pytest.mark.parametrize("condition", sorted(PAPER))
 def test_each_condition_repeats_exactly_in_process(condition: str) -> None:
-    spec = study(condition, confidence_threshold=0.7, n_states=2, t_cap=10)
+    spec = study(condition, episodes=4, confidence_threshold=0.7, n_states=2, t_cap=10)
     first, second = run(spec), run(spec)
     strip = {"wall_time_s", "sent_at", "summary_id"}
     assert [e.model_dump(exclude=strip) for e in first] == [

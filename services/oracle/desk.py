@@ -11,6 +11,7 @@ at once when the teacher attends at that robot's clock).
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable
 
 import numpy as np
 
@@ -86,11 +87,14 @@ def labelling_teacher(
     return OracleTeacher(policy, spec.consistency, spec.likelihood, rng)
 
 
-def answer(spec: TeacherSpec, teacher: OracleTeacher, query: FeedbackQuery) -> FeedbackLabel:
+def answer(
+    spec: TeacherSpec, teacher: Callable[[], OracleTeacher], query: FeedbackQuery
+) -> FeedbackLabel:
     """The oracle's label for a query: attended within a granted request, or by its schedule
-    at the robot's clock; None (no answer) when not attending or by L_T."""
+    at the robot's clock; None (no answer) when not attending or by L_T. `teacher` gives the
+    robot's labeller, asked for only when the query is attended."""
     attending = query.request_id is not None or spec.attending(query.total_steps, query.condition)
-    label = teacher.label(query.state, query.action) if attending else None
+    label = teacher().label(query.state, query.action) if attending else None
     return FeedbackLabel(
         query_id=query.query_id,
         robot=query.robot,

@@ -89,7 +89,7 @@ class Oracle:
         self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
-        return desk.answer(self.spec, self.teacher_for(query.robot), query)
+        return desk.answer(self.spec, lambda: self.teacher_for(query.robot), query)
 
     def on_request(self, request: AttentionRequest) -> None:
         """Grant at once when attending at the robot's clock (each robot has the oracle's
