@@ -482,6 +482,7 @@ def ask_all(bus: Bus, key: str, data: list[bytes]) -> list[bytes]:
     return answers
 
 
+@pytest.mark.slow  # 50,000 queries: 250-310 s on this 2-core machine, against a 300 s limit
 def test_the_sim_answers_ten_thousand_bad_queries_per_key(
     make_bus: BusFactory, sim_service: tuple[Bus, object]
 ) -> None:
