@@ -138,7 +138,6 @@ class LocalTeacher:
     ) -> None:
         self.spec, self.teacher, self.inbox, self.model = spec, teacher, inbox, model
         self.keys, self.record = keys, record
-        self.given: list[FeedbackLabel] = []
 
     def present(self) -> bool:
         return True
@@ -147,7 +146,6 @@ class LocalTeacher:
         self.record(self.keys.query(query.robot), query)
         label = desk.answer(self.spec, lambda: self.teacher, query)
         self.record(self.keys.label(self.spec.name, query.robot), label)
-        self.given.append(label)
         if self.model is not None:
             self.model.on_label(label)
         self.inbox.on_label(label)

@@ -51,6 +51,7 @@ from amps.results import (
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
+    Message,
     RobotStatus,
     TeacherPolicy,
     TeacherPolicyRequest,
@@ -369,7 +370,13 @@ class Launcher:
             )
         run_dir = self.prepare_run_dir()
         store = StoreWriter(run_dir / STORE_NAME, spec.study.id)
-        engine = Engine(spec, store)
+
+        def record(key: str, message: Message) -> None:
+            store(key, message)
+            if isinstance(message, FeedbackLabel):
+                self.collector.on_label(message, key)
+
+        engine = Engine(spec, record)
         runs = spec.robot_runs()
         total = sum(r.episodes for r in runs)
         interrupted = False
@@ -393,11 +400,7 @@ class Launcher:
                 task_id = progress.add_task(f"{spec.study.id} (in process)", total=total)
                 for run in runs:
                     progress.update(task_id, description=f"{spec.study.id}: {run.robot}")
-                    robot = engine.run_robot(run, on_episode)
-                    if robot.ports.teacher is not None:
-                        given = getattr(robot.ports.teacher, "given", [])
-                        for label in given:
-                            self.collector.on_label(label, "")
+                    engine.run_robot(run, on_episode)
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: writing what has finished[/]")

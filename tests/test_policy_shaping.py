@@ -83,7 +83,7 @@ def test_single_optimal_form_matches_griffith() -> None:
 
 
 def test_approved_action_lift_is_bounded_in_the_per_action_form() -> None:
-    # DESIGN.md: with C = 0.9 one approval lifts an action at most ~1.8x over an unlabelled one.
+    # With C = 0.9 one approval lifts an action at most ~1.8x over an unlabelled one.
     probs = shaped_probs(np.zeros(2), np.array([1.0, 0.0]), 1.0, 0.9)
     assert probs[0] / probs[1] == pytest.approx(1.8)
 

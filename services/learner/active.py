@@ -1,6 +1,7 @@
-"""The Active AMPS controller and the AMPS action choice: the rest of the learner's core.
+"""The Active AMPS helpers and the AMPS action choice: the rest of the learner's core.
 
-No Zenoh. DESIGN.md section 3 is the specification; in short, at every step:
+No Zenoh. The rule that uses them is `ActiveAmps` in conditions.py (the README's *The algorithm,
+as built* describes it); in short, at every step:
 
 1. If some known state has κ(s, a) < c for some a, and at least t actions have passed since the
    last request: pick the least confident state, walk to it along a path planned on a transition

@@ -1,6 +1,7 @@
 """Q-learning with Boltzmann exploration and policy shaping: the learner's algorithm core.
 
-No Zenoh: the service around it talks to the bus. DESIGN.md section 3 is the specification.
+No Zenoh: the service around it talks to the bus; the README's *The algorithm, as built*
+describes it.
 Notation: Q(s, a) learned values, Δ(s, a) = #positive - #negative labels, C the assumed
 consistency of the teacher's feedback, τ the Boltzmann temperature.
 

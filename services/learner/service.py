@@ -12,6 +12,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from schemas.messages import (
@@ -148,9 +149,9 @@ class BusTeacher:
         self.grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
         self.teacher_present = True
 
-    def connect(self, on_label: object) -> None:
+    def connect(self, on_label: Callable[[FeedbackLabel, str], None]) -> None:
         k, name = self.bus.keys, self.spec.robot
-        self.bus.subscribe(k.label("*", name), FeedbackLabel, on_label)  # type: ignore[arg-type]
+        self.bus.subscribe(k.label("*", name), FeedbackLabel, on_label)
         self.bus.subscribe(k.grant("*", name), AttentionGrant, self._on_grant)
         self.bus.subscribe(k.attention_release(name), AttentionRelease, self._on_release)
         self.bus.subscribe(k.teacher_status("*"), TeacherStatus, self._on_status)

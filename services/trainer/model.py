@@ -1,7 +1,7 @@
 """The feedback model φ(f_s, v_s, a): a classifier of the teacher's labels with a confidence κ.
 
 Pure numpy and scikit-learn, no Zenoh: the trainer service around it talks to the bus.
-DESIGN.md section 3 is the specification. For every (state, action) φ gives p = P(positive | s, a)
+docs/feedback-model.md describes it. For every (state, action) φ gives p = P(positive | s, a)
 and a confidence κ ∈ [0, 1]; the robot asks for attention where κ is below its threshold c.
 
 Before φ has seen both a positive and a negative label, p = 0.5 and κ = 0 everywhere (the paper's
