@@ -52,6 +52,7 @@ from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
     Message,
+    ReceiptRequest,
     RobotStatus,
     TeacherPolicy,
     TeacherPolicyRequest,
@@ -72,9 +73,10 @@ STARTUP_TIMEOUT_S = 30.0
 """How long the sim and the oracle get to come up."""
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
-LEASE_MS = 1000
+LEASE_MS = 5000
 """The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
-liveliness token withdrawn, within about a second."""
+liveliness token withdrawn, within about five seconds. (At one second, a loaded machine's
+stalls closed live links, and what was queued on them was lost.)"""
 ROUTER_START_S = 1.0
 """Time the study's router gets to open its endpoints before the services connect."""
 MAX_RESTARTS = 3
@@ -296,6 +298,7 @@ class Launcher:
                 bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
                 bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
                 bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+                bus.serve(keys.receipt(bus.name, "*"), ReceiptRequest, self.collector.receipt)
             person = spec.teacher is not None and spec.teacher.kind == "human"
             console_flags = ["--connect", endpoint] if host is None else None
             needed = set()

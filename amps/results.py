@@ -41,7 +41,14 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
-from schemas.messages import EpisodeSummary, FeedbackLabel, RobotStatus, TeacherPolicy
+from schemas.messages import (
+    EpisodeSummary,
+    FeedbackLabel,
+    Receipt,
+    ReceiptRequest,
+    RobotStatus,
+    TeacherPolicy,
+)
 
 __all__ = [
     "EPISODE_FIELDS",
@@ -146,6 +153,12 @@ class Collector:
     def labels_given(self) -> int:
         with self._lock:
             return sum(1 for lab in self.labels.values() if lab.label is not None)
+
+    def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
+        """Which of the robot's episode summaries have arrived here."""
+        with self._lock:
+            episodes = sorted(self.episodes.get(request.robot, ()))
+        return Receipt(collector="launcher", robot=request.robot, episodes=episodes)
 
     def robot_episodes(self, robot: str) -> list[EpisodeSummary]:
         with self._lock:

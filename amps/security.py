@@ -145,7 +145,7 @@ def role_ingress(keys: Keys, principal: Principal) -> list[tuple[list[str], list
     if principal.role == "robot":
         own = [
             (["put", "delete"], [f"{root}/robot/{name}/**"]),
-            (["query"], [f"{root}/sim/{name}/**"]),
+            (["query"], [f"{root}/sim/{name}/**", keys.receipt("*", name)]),
         ]
     elif principal.role == "sim":
         own = [(["declare_queryable", "reply"], [f"{root}/sim/**"])]
@@ -163,8 +163,11 @@ def role_ingress(keys: Keys, principal: Principal) -> list[tuple[list[str], list
             (["put", "delete"], [f"{root}/trainer/{name}/**"]),
             (["query"], [f"{root}/teacher/**"]),
         ]
-    else:  # recorder, launcher: they listen, and ask teachers for their policies
-        own = [(["query"], [f"{root}/teacher/**"])]
+    else:  # recorder, launcher: they listen, ask teachers for their policies, give receipts
+        own = [
+            (["query"], [f"{root}/teacher/**"]),
+            (["declare_queryable", "reply"], [keys.receipt(name, "**")]),
+        ]
     return common + own
 
 

@@ -125,6 +125,11 @@ class Keys:
     def teacher_policy(self, teacher: str = "*", robot: str = "*") -> str:
         return self.teacher(teacher, f"policy/{robot}")
 
+    # -- collectors of results (the launcher, the recorder) -----------------------------------
+    def receipt(self, collector: str = "*", robot: str = "*") -> str:
+        """Where a collector answers ReceiptRequests (queryable)."""
+        return f"{self.root}/collector/{collector}/receipt/{robot}"
+
     # -- service plumbing -------------------------------------------------------------------
     def alive(self, role: str = "*", name: str = "*") -> str:
         return f"{self.root}/alive/{role}/{name}"

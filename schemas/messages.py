@@ -405,6 +405,32 @@ class LabelsReply(Message):
     """The labels, oldest first."""
 
 
+class ReceiptRequest(Message):
+    """A robot that is done asks a collector of results (the launcher, the recorder) which of
+    its episode summaries it holds, before the robot's process ends: a message still queued
+    when a process ends is lost, so the robot sends the missing ones again until each
+    collector has them all."""
+
+    type: Literal["collector.receipt.request"] = "collector.receipt.request"
+    """Type tag: always "collector.receipt.request"."""
+    robot: RobotId
+    """The robot."""
+
+
+class Receipt(Message):
+    """What a collector holds of one robot's results."""
+
+    type: Literal["collector.receipt"] = "collector.receipt"
+    """Type tag: always "collector.receipt"."""
+    collector: str
+    """The collector's name."""
+    robot: RobotId
+    """The robot."""
+    episodes: list[int]
+    """The episode numbers of the robot's summaries the collector holds (stored, for the
+    recorder), in increasing order."""
+
+
 class AttentionRequest(Message):
     """A robot asks a teacher for attention on `n_states` states."""
 
@@ -674,6 +700,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     FeedbackLabel,
     LabelsRequest,
     LabelsReply,
+    ReceiptRequest,
+    Receipt,
     AttentionRequest,
     AttentionGrant,
     AttentionRelease,

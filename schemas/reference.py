@@ -41,6 +41,11 @@ WHERE: dict[str, tuple[str, str]] = {
     "robot.values": (KEYS.values(ROBOT), "learner publishes (every few steps)"),
     "trainer.predictions": (KEYS.predictions("TRAINER", ROBOT), "trainer publishes"),
     "trainer.report": (KEYS.model_report("TRAINER", ROBOT), "trainer publishes"),
+    "collector.receipt.request": (
+        KEYS.receipt("COLLECTOR", ROBOT),
+        "learner → launcher or recorder (query, when done)",
+    ),
+    "collector.receipt": (KEYS.receipt("COLLECTOR", ROBOT), "launcher or recorder → learner"),
     "error": ("the key of the query", "any service → asker (reply)"),
     "error.rejected": (KEYS.errors("SERVICE"), "any service publishes"),
 }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import os
 import signal
 import subprocess
@@ -13,7 +14,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from rich.console import Console
 
+from amps.launcher import Launcher
+from amps.results import Collector
+from schemas.messages import EpisodeSummary
+from schemas.study import load_study
+from services.recorder.store import Store
 from tests.helpers import amps, cmdline, processes_with, running_amps, teaching
 
 pytestmark = pytest.mark.e2e
@@ -76,6 +83,37 @@ def test_amps_run_tiny_study(tmp_path: Path, study_id: str) -> None:
     assert (run_dir / "summary.csv").exists()
     assert "policy_shaping" in result.stdout
     assert not processes_with(study_id), "the launcher left processes behind"
+
+
+class LossyCollector(Collector):
+    """A launcher that misses the first copy of every third episode summary (as a link lost
+    under load, or a process that ended with its messages still queued, would): the robots
+    send them again when its receipts show they are missing."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.missed: set[tuple[str, int]] = set()
+
+    def on_episode(self, msg: EpisodeSummary, key: str) -> None:
+        if msg.episode % 3 == 0 and (msg.robot, msg.episode) not in self.missed:
+            self.missed.add((msg.robot, msg.episode))
+            return
+        super().on_episode(msg, key)
+
+
+def test_episode_summaries_a_launcher_missed_are_sent_again(tmp_path: Path, study_id: str) -> None:
+    path = study_file(tmp_path, study_id, 30)
+    spec = load_study(path)
+    launcher = Launcher(spec, path, tmp_path / "runs", console=Console(file=io.StringIO()))
+    launcher.collector = LossyCollector()
+    result = launcher.run()
+    assert not result.interrupted
+    with (result.run_dir / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(launcher.collector.missed) == 20
+    assert sorted((r["robot"], int(r["episode"])) for r in rows) == sorted(
+        (robot, e) for robot in ("q-learning-0", "policy-shaping-0") for e in range(30)
+    )
 
 
 def test_bad_study_file_is_a_clear_error(tmp_path: Path) -> None:
@@ -232,6 +270,15 @@ condition = "active_amps"
     for robot in ("policy-shaping-0", "active-amps-0"):
         episodes = [int(r["episode"]) for r in rows if r["robot"] == robot]
         assert episodes == list(range(400)), robot
+    # what the killed recorder lost, the robots sent again when they were done
+    store = Store.open_readonly(run_dir / "store.sqlite")
+    try:
+        stored = store.con.execute(
+            "SELECT robot, count(DISTINCT episode) FROM episodes GROUP BY robot"
+        )
+        assert dict(stored.fetchall()) == {"policy-shaping-0": 400, "active-amps-0": 400}
+    finally:
+        store.close()
     with (run_dir / "labels.csv").open() as f:
         given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)

@@ -122,7 +122,11 @@ def test_acl_confines_each_role() -> None:
     assert users["robot.r-1"]["cert_common_names"] == ["robot-b"]
     assert "cert_common_names" not in users["recorder.recorder"]  # not placed
     assert _may(acl, "robot.r-0", "put") == {"amps/sec/robot/r-0/**", "amps/sec/errors/r-0"}
-    assert _may(acl, "robot.r-0", "query") == {"amps/sec/sim/r-0/**"}
+    assert _may(acl, "robot.r-0", "query") == {
+        "amps/sec/sim/r-0/**",
+        "amps/sec/collector/*/receipt/r-0",
+    }
+    assert _may(acl, "recorder.recorder", "reply") == {"amps/sec/collector/recorder/receipt/**"}
     assert _may(acl, "robot.r-0", "reply") == set()
     assert _may(acl, "robot.r-0", "declare_queryable") == set()
     assert _may(acl, "sim.sim", "reply") == {"amps/sec/sim/**"}

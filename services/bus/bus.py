@@ -139,10 +139,13 @@ class Bus:
     def publish(self, key: str, message: Message) -> None:
         """Publish `message` on `key`; BLOCK congestion control when the message must arrive.
         A client keeps what it may have to send again should its router be lost."""
-        payload = encode(message)
-        self._publisher(key, message.must_arrive).put(payload)
-        if self._resend is not None and message.resend_after_reconnect:
-            self._resend.retain(key, message.must_arrive, payload)
+        self.publish_encoded(key, encode(message), type(message))
+
+    def publish_encoded(self, key: str, payload: bytes, kind: type[Message]) -> None:
+        """Publish a message of type `kind` already encoded as `payload` (to send it again)."""
+        self._publisher(key, kind.must_arrive).put(payload)
+        if self._resend is not None and kind.resend_after_reconnect:
+            self._resend.retain(key, kind.must_arrive, payload)
 
     def subscribe(
         self, key: str, cls: type[M], handler: Callable[[M, str], None]
@@ -241,6 +244,28 @@ class Bus:
         """
         replies = self.session.get(key, payload=encode(message), timeout=timeout)
         return _first_reply(replies, key, reply_cls)
+
+    def request_all(
+        self, key: str, message: Message, reply_cls: type[R], timeout: float = 5.0
+    ) -> list[R]:
+        """Send `message` as a query to every queryable on `key` (a wildcard) and return each
+        reply that is a `reply_cls`; errors and other replies are logged and left out."""
+        replies = self.session.get(
+            key,
+            payload=encode(message),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        found: list[R] = []
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                found.append(decode(reply.ok.payload.to_bytes(), reply_cls))
+            except DecodeError as exc:
+                log.info("left out a reply on %s: %s", key, exc)
+        return found
 
     def requester(
         self, key: str, reply_cls: type[R], timeout: float = 5.0

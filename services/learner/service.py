@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from schemas.codec import encode
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -32,6 +33,8 @@ from schemas.messages import (
     FeedbackQuery,
     LabelsReply,
     LabelsRequest,
+    Receipt,
+    ReceiptRequest,
     RobotStatus,
     StepEvent,
     TeacherStatus,
@@ -70,6 +73,12 @@ CLOCK_SKEW_S = 5.0
 RESEND_EVERY_S = 2.0
 """Repeatable mode: while waiting for predictions, the features and last values go again this
 often (a restarted trainer needs them)."""
+DELIVERY_WAIT_S = 60.0
+"""A robot that is done waits this long, at most without progress, for every collector of
+results it has met (the launcher, the recorder: the queryables of `Keys.receipt`) to hold all
+its episode summaries."""
+RECEIPT_TIMEOUT_S = 5.0
+"""How long one round of receipts waits for the collectors' answers."""
 MISMATCH_GRACE_S = 10.0
 """Repeatable mode: predictions of the last snapshot built on another count of labels for this
 long mean the trainer lost or gained labels (it restarted): the robot stops waiting."""
@@ -300,6 +309,9 @@ class BusEvents:
         self.bus, self.robot = bus, robot
         self.step_key = bus.keys.step_event(robot)
         self.episode_key = bus.keys.episode(robot)
+        self.sent: dict[int, bytes] = {}
+        self.collectors: set[str] = set()
+        """The episode summaries sent, encoded, until the collectors confirm them."""
 
     def step_event(
         self, episode: int, step: int, clock: int, state: int, action: int, out: Transition
@@ -322,7 +334,62 @@ class BusEvents:
         )
 
     def episode(self, summary: EpisodeSummary) -> None:
-        self.bus.publish(self.episode_key, summary)
+        payload = encode(summary)
+        self.sent[summary.episode] = payload
+        self.bus.publish_encoded(self.episode_key, payload, EpisodeSummary)
+
+    def receipts(self) -> dict[str, Receipt]:
+        """The receipt of every collector that answers now, by collector."""
+        key = self.bus.keys.receipt("*", self.robot)
+        request = ReceiptRequest(robot=self.robot)
+        replies = self.bus.request_all(key, request, Receipt, RECEIPT_TIMEOUT_S)
+        return {r.collector: r for r in replies if r.robot == self.robot}
+
+    def note_collectors(self) -> None:
+        """Remember the collectors up now: one that does not answer when the robot is done
+        (slow, or restarting) is waited for too."""
+        self.collectors |= set(self.receipts())
+
+    def confirm_delivery(self, wait_s: float = DELIVERY_WAIT_S) -> bool:
+        """Before the robot's process ends: until every collector of results holds each
+        episode summary sent (a message still queued when a process ends is lost), ask each
+        for a receipt and send again what it lacks. False, with a warning, if `wait_s` passed
+        without progress."""
+        pending = set(self.collectors)
+        lacking_before = -1
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            receipts = self.receipts()
+            pending |= set(receipts)
+            lacking_now = 0
+            for collector, receipt in receipts.items():
+                lacking = sorted(set(self.sent) - set(receipt.episodes))
+                if not lacking:
+                    pending.discard(collector)
+                    continue
+                lacking_now += len(lacking)
+                log.info(
+                    "robot %s: %s lacks %d episode summaries: sending them again",
+                    self.robot,
+                    collector,
+                    len(lacking),
+                )
+                for episode in lacking:
+                    self.bus.publish_encoded(self.episode_key, self.sent[episode], EpisodeSummary)
+            if not pending:
+                return True
+            if lacking_now != lacking_before:  # progress: the full wait again
+                deadline = time.monotonic() + wait_s
+                lacking_before = lacking_now
+            time.sleep(0.5)
+        log.warning(
+            "robot %s: %s did not confirm its %d episode summaries within %.0f s",
+            self.robot,
+            ", ".join(sorted(pending)),
+            len(self.sent),
+            wait_s,
+        )
+        return False
 
 
 class Robot(RobotCore):
@@ -338,6 +405,7 @@ class Robot(RobotCore):
         from services.learner.conditions import condition_class
 
         self.bus = bus
+        self.bus_events = BusEvents(bus, spec.robot)
         condition = condition_class(spec.condition)
         self.bus_teacher = BusTeacher(bus, spec) if condition.uses_teacher else None
         self.bus_model = (
@@ -347,11 +415,12 @@ class Robot(RobotCore):
             env=BusEnv(bus, spec),
             teacher=self.bus_teacher,
             model=self.bus_model,
-            events=BusEvents(bus, spec.robot),
+            events=self.bus_events,
         )
         super().__init__(spec, env, ports, LabelInbox(), store)
 
     def connect(self) -> None:
+        self.bus_events.note_collectors()
         if self.bus_teacher is not None:
             self.bus_teacher.connect(self._on_label)
         if self.bus_model is not None:
@@ -433,6 +502,7 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
             robot=robot, phase="done", episodes_done=spec.episodes, episodes_total=spec.episodes
         ),
     )
+    learner.bus_events.confirm_delivery()
     log.info(
         "robot %s: done (%d steps, %d duplicate labels ignored)",
         robot,

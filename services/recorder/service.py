@@ -22,7 +22,14 @@ from pathlib import Path
 import zenoh
 
 from schemas import DecodeError, decode_any, encode
-from schemas.messages import RobotStatus, TeacherPolicy, TeacherPolicyRequest
+from schemas.messages import (
+    EpisodeSummary,
+    Receipt,
+    ReceiptRequest,
+    RobotStatus,
+    TeacherPolicy,
+    TeacherPolicyRequest,
+)
 from services.bus import Bus, RemoteError, RequestTimeout
 from services.recorder.store import Record, Store, alive_record, record_of
 
@@ -86,6 +93,10 @@ class Recorder:
         self._policy_worker = threading.Thread(
             target=self._policy_loop, name="recorder-policies", daemon=True
         )
+        self._batch_episodes: list[tuple[str, int]] = []
+        self.episodes_stored: dict[str, set[int]] = {}
+        """Each robot's episode summaries committed in this session (for receipts)."""
+        self._stored_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
 
@@ -107,6 +118,13 @@ class Recorder:
         self._liveliness = session.liveliness().declare_subscriber(
             self.bus.keys.alive(), self.on_alive, history=True
         )
+        self.bus.serve(self.bus.keys.receipt(self.bus.name, "*"), ReceiptRequest, self.receipt)
+
+    def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
+        """Which of the robot's episode summaries are committed to the store."""
+        with self._stored_lock:
+            episodes = sorted(self.episodes_stored.get(request.robot, ()))
+        return Receipt(collector=self.bus.name, robot=request.robot, episodes=episodes)
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Wait until everything received so far is committed; False if `timeout` passed."""
@@ -152,6 +170,8 @@ class Recorder:
             and message.phase in ("done", "failed")
         ):
             self._policy_jobs.put(message.robot)
+        if isinstance(message, EpisodeSummary):
+            self._batch_episodes.append((message.robot, message.episode))
         return record_of(key, message, payload, received_at)
 
     def _write_loop(self) -> None:
@@ -188,11 +208,15 @@ class Recorder:
         if not batch:
             return
         started = time.perf_counter()
+        episodes, self._batch_episodes = self._batch_episodes, []
         try:
             added = self.store.append(batch)
         except Exception:
             log.exception("could not store %d messages", len(batch))
             return
+        with self._stored_lock:
+            for robot, episode in episodes:
+                self.episodes_stored.setdefault(robot, set()).add(episode)
         elapsed_ms = (time.perf_counter() - started) * 1e3
         self.stats.stored += added
         self.stats.duplicates += len(batch) - added
