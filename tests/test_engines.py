@@ -82,11 +82,10 @@ def run(tmp_path: Path, study: Path, name: str, *flags: str) -> Path:
 
 @contextlib.contextmanager
 def busy_cores(n: int = 2, seconds: int = 300) -> Iterator[None]:
-    """`n` busy loops (each ends by itself after `seconds`), stopped on the way out."""
-    loops = [
-        subprocess.Popen(["timeout", str(seconds), sys.executable, "-c", "while True: pass"])
-        for _ in range(n)
-    ]
+    """`n` busy loops (each ends by itself after `seconds`), stopped on the way out. (Under
+    `timeout`, killing the wrapper would leave its child spinning.)"""
+    loop = f"import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end: pass"
+    loops = [subprocess.Popen([sys.executable, "-c", loop]) for _ in range(n)]
     try:
         yield
     finally:
