@@ -54,6 +54,7 @@ from schemas.messages import (
     Message,
     ReceiptRequest,
     RobotStatus,
+    TakenLabels,
     TeacherPolicy,
     TeacherPolicyRequest,
 )
@@ -298,6 +299,7 @@ class Launcher:
                 bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
                 bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
                 bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+                bus.subscribe(keys.taken_labels("*"), TakenLabels, self.collector.on_taken)
                 bus.serve(keys.receipt(bus.name, "*"), ReceiptRequest, self.collector.receipt)
             person = spec.teacher is not None and spec.teacher.kind == "human"
             console_flags = ["--connect", endpoint] if host is None else None

@@ -41,12 +41,14 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
+from schemas.keys import segment
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
     Receipt,
     ReceiptRequest,
     RobotStatus,
+    TakenLabels,
     TeacherPolicy,
 )
 
@@ -126,7 +128,8 @@ class Collector:
     labels: dict[str, FeedbackLabel] = field(default_factory=dict)
     status: dict[str, RobotStatus] = field(default_factory=dict)
     policies: dict[str, TeacherPolicy] = field(default_factory=dict)
-    _answered: set[str] = field(default_factory=set)
+    _answered: dict[str, str] = field(default_factory=dict)
+    """Each answered query's label id."""
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_episode(self, msg: EpisodeSummary, _key: str) -> None:
@@ -139,8 +142,24 @@ class Collector:
             if msg.query_id is not None:
                 if msg.query_id in self._answered:
                     return
-                self._answered.add(msg.query_id)
+                self._answered[msg.query_id] = msg.label_id
             self.labels.setdefault(msg.label_id, msg)
+
+    def on_taken(self, msg: TakenLabels, key: str) -> None:
+        """Answers a robot took that this collector lacked: each stands as its query's answer
+        (in place of another this collector heard first)."""
+        if segment(key, -3) != msg.robot:
+            return
+        with self._lock:
+            for label in msg.labels:
+                if label.robot != msg.robot:
+                    continue
+                if label.query_id is not None:
+                    other = self._answered.get(label.query_id)
+                    if other is not None and other != label.label_id:
+                        self.labels.pop(other, None)
+                    self._answered[label.query_id] = label.label_id
+                self.labels[label.label_id] = label
 
     def on_status(self, msg: RobotStatus, _key: str) -> None:
         with self._lock:
@@ -155,10 +174,18 @@ class Collector:
             return sum(1 for lab in self.labels.values() if lab.label is not None)
 
     def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
-        """Which of the robot's episode summaries have arrived here."""
+        """Which of the robot's episode summaries have arrived here, and which of the answers
+        it took have not; the labels it refused are dropped from its results."""
         with self._lock:
+            for label_id in request.labels_refused:
+                label = self.labels.get(label_id)
+                if label is not None and label.robot == request.robot:
+                    del self.labels[label_id]
             episodes = sorted(self.episodes.get(request.robot, ()))
-        return Receipt(collector="launcher", robot=request.robot, episodes=episodes)
+            missing = [i for i in request.labels_taken if i not in self.labels]
+        return Receipt(
+            collector="launcher", robot=request.robot, episodes=episodes, labels_missing=missing
+        )
 
     def robot_episodes(self, robot: str) -> list[EpisodeSummary]:
         with self._lock:

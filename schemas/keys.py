@@ -77,6 +77,9 @@ class Keys:
     def episode(self, robot: str = "*") -> str:
         return self.robot(robot, "episode")
 
+    def taken_labels(self, robot: str = "*") -> str:
+        return self.robot(robot, "labels/taken")
+
     def robot_status(self, robot: str = "*") -> str:
         return self.robot(robot, "status")
 

@@ -415,6 +415,12 @@ class ReceiptRequest(Message):
     """Type tag: always "collector.receipt.request"."""
     robot: RobotId
     """The robot."""
+    labels_taken: list[str] = Field(default_factory=list)
+    """The ids of the teacher's answers this robot took in (one per query) since its process
+    started."""
+    labels_refused: list[str] = Field(default_factory=list)
+    """The ids of labels for this robot that it refused (a second answer to a query, a state or
+    action it does not have): not part of its results."""
 
 
 class Receipt(Message):
@@ -429,6 +435,20 @@ class Receipt(Message):
     episodes: list[int]
     """The episode numbers of the robot's summaries the collector holds (stored, for the
     recorder), in increasing order."""
+    labels_missing: list[str] = Field(default_factory=list)
+    """Of the request's `labels_taken`, the ids the collector does not hold."""
+
+
+class TakenLabels(Message):
+    """Answers a robot took in that a collector lacked (from its receipt), sent again by the
+    robot on its own key: each counts once, by its id."""
+
+    type: Literal["robot.labels.taken"] = "robot.labels.taken"
+    """Type tag: always "robot.labels.taken"."""
+    robot: RobotId
+    """The robot."""
+    labels: list[FeedbackLabel]
+    """The answers, each as the teacher sent it (for this robot)."""
 
 
 class AttentionRequest(Message):
@@ -702,6 +722,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     LabelsReply,
     ReceiptRequest,
     Receipt,
+    TakenLabels,
     AttentionRequest,
     AttentionGrant,
     AttentionRelease,

@@ -46,6 +46,7 @@ WHERE: dict[str, tuple[str, str]] = {
         "learner → launcher or recorder (query, when done)",
     ),
     "collector.receipt": (KEYS.receipt("COLLECTOR", ROBOT), "launcher or recorder → learner"),
+    "robot.labels.taken": (KEYS.taken_labels(ROBOT), "learner publishes (after a receipt)"),
     "error": ("the key of the query", "any service → asker (reply)"),
     "error.rejected": (KEYS.errors("SERVICE"), "any service publishes"),
 }

@@ -18,7 +18,7 @@ from rich.console import Console
 
 from amps.launcher import Launcher
 from amps.results import Collector
-from schemas.messages import EpisodeSummary
+from schemas.messages import EpisodeSummary, FeedbackLabel
 from schemas.study import load_study
 from services.recorder.store import Store
 from tests.helpers import amps, cmdline, processes_with, running_amps, teaching
@@ -86,19 +86,28 @@ def test_amps_run_tiny_study(tmp_path: Path, study_id: str) -> None:
 
 
 class LossyCollector(Collector):
-    """A launcher that misses the first copy of every third episode summary (as a link lost
-    under load, or a process that ended with its messages still queued, would): the robots
-    send them again when its receipts show they are missing."""
+    """A launcher that misses every third episode summary and every third label the first
+    time (as a link lost under load, or a process that ended with its messages still queued,
+    would): the robots send them again when its receipts show they are missing."""
 
     def __init__(self) -> None:
         super().__init__()
         self.missed: set[tuple[str, int]] = set()
+        self.missed_labels: set[str] = set()
+        self.heard = 0
 
     def on_episode(self, msg: EpisodeSummary, key: str) -> None:
         if msg.episode % 3 == 0 and (msg.robot, msg.episode) not in self.missed:
             self.missed.add((msg.robot, msg.episode))
             return
         super().on_episode(msg, key)
+
+    def on_label(self, msg: FeedbackLabel, key: str) -> None:
+        self.heard += 1
+        if self.heard % 3 == 0 and msg.label_id not in self.missed_labels:
+            self.missed_labels.add(msg.label_id)
+            return
+        super().on_label(msg, key)
 
 
 def test_episode_summaries_a_launcher_missed_are_sent_again(tmp_path: Path, study_id: str) -> None:
@@ -111,9 +120,14 @@ def test_episode_summaries_a_launcher_missed_are_sent_again(tmp_path: Path, stud
     with (result.run_dir / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(launcher.collector.missed) == 20
+    assert len(launcher.collector.missed_labels) > 10
     assert sorted((r["robot"], int(r["episode"])) for r in rows) == sorted(
         (robot, e) for robot in ("q-learning-0", "policy-shaping-0") for e in range(30)
     )
+    with (result.run_dir / "labels.csv").open() as f:
+        given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    assert given == counted > 0
 
 
 def test_bad_study_file_is_a_clear_error(tmp_path: Path) -> None:
@@ -277,12 +291,15 @@ condition = "active_amps"
             "SELECT robot, count(DISTINCT episode) FROM episodes GROUP BY robot"
         )
         assert dict(stored.fetchall()) == {"policy-shaping-0": 400, "active-amps-0": 400}
+        [(stored_labels,)] = store.con.execute(
+            "SELECT count(DISTINCT label_id) FROM labels WHERE label IS NOT NULL"
+        ).fetchall()
     finally:
         store.close()
     with (run_dir / "labels.csv").open() as f:
         given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
-    assert counted == given
+    assert counted == given == stored_labels
 
 
 class TwoHosts:

@@ -31,7 +31,7 @@ import logging
 import queue
 import time
 from collections import OrderedDict, deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
@@ -182,6 +182,10 @@ class LabelInbox:
     duplicates: int = 0
     received: int = 0
     """Teacher labels (good or bad, not 'no answer') taken in so far: what the model learns from."""
+    on_taken: Callable[[FeedbackLabel], None] | None = None
+    """Called with each answer taken in (one per query)."""
+    on_refused: Callable[[FeedbackLabel], None] | None = None
+    """Called with each label refused as a duplicate."""
     _order: int = 0
 
     def on_label(self, label: FeedbackLabel, _key: str = "") -> None:
@@ -190,10 +194,14 @@ class LabelInbox:
     def _accept(self, label: FeedbackLabel) -> bool:
         if label.label_id in self.seen or (label.query_id and label.query_id in self.answered):
             self.duplicates += 1
+            if self.on_refused is not None and label.label_id not in self.seen:
+                self.on_refused(label)
             return False
         self.seen.add(label.label_id)
         if label.query_id:
             self.answered.add(label.query_id)
+        if self.on_taken is not None:
+            self.on_taken(label)
         if label.label is None:
             return True
         self.received += 1

@@ -37,6 +37,7 @@ from schemas.messages import (
     ReceiptRequest,
     RobotStatus,
     StepEvent,
+    TakenLabels,
     TeacherStatus,
     ValueSnapshot,
 )
@@ -77,6 +78,8 @@ DELIVERY_WAIT_S = 60.0
 """A robot that is done waits this long, at most without progress, for every collector of
 results it has met (the launcher, the recorder: the queryables of `Keys.receipt`) to hold all
 its episode summaries."""
+TAKEN_LABELS_CHUNK = 500
+"""Most labels in one TakenLabels message."""
 RECEIPT_TIMEOUT_S = 5.0
 """How long one round of receipts waits for the collectors' answers."""
 MISMATCH_GRACE_S = 10.0
@@ -309,7 +312,11 @@ class BusEvents:
         self.bus, self.robot = bus, robot
         self.step_key = bus.keys.step_event(robot)
         self.episode_key = bus.keys.episode(robot)
+        self.taken_key = bus.keys.taken_labels(robot)
         self.sent: dict[int, bytes] = {}
+        self.taken: dict[str, FeedbackLabel] = {}
+        """The teacher's answers taken in, by id (sent again to a collector that lacks one)."""
+        self.refused: set[str] = set()
         self.collectors: set[str] = set()
         """The episode summaries sent, encoded, until the collectors confirm them."""
 
@@ -338,10 +345,18 @@ class BusEvents:
         self.sent[summary.episode] = payload
         self.bus.publish_encoded(self.episode_key, payload, EpisodeSummary)
 
+    def took(self, label: FeedbackLabel) -> None:
+        self.taken[label.label_id] = label
+
+    def refuse(self, label: FeedbackLabel) -> None:
+        self.refused.add(label.label_id)
+
     def receipts(self) -> dict[str, Receipt]:
         """The receipt of every collector that answers now, by collector."""
         key = self.bus.keys.receipt("*", self.robot)
-        request = ReceiptRequest(robot=self.robot)
+        request = ReceiptRequest(
+            robot=self.robot, labels_taken=list(self.taken), labels_refused=sorted(self.refused)
+        )
         replies = self.bus.request_all(key, request, Receipt, RECEIPT_TIMEOUT_S)
         return {r.collector: r for r in replies if r.robot == self.robot}
 
@@ -364,18 +379,23 @@ class BusEvents:
             lacking_now = 0
             for collector, receipt in receipts.items():
                 lacking = sorted(set(self.sent) - set(receipt.episodes))
-                if not lacking:
+                labels = [self.taken[i] for i in receipt.labels_missing if i in self.taken]
+                if not lacking and not labels:
                     pending.discard(collector)
                     continue
-                lacking_now += len(lacking)
+                lacking_now += len(lacking) + len(labels)
                 log.info(
-                    "robot %s: %s lacks %d episode summaries: sending them again",
+                    "robot %s: %s lacks %d episode summaries and %d labels: sending them again",
                     self.robot,
                     collector,
                     len(lacking),
+                    len(labels),
                 )
                 for episode in lacking:
                     self.bus.publish_encoded(self.episode_key, self.sent[episode], EpisodeSummary)
+                for start in range(0, len(labels), TAKEN_LABELS_CHUNK):
+                    chunk = labels[start : start + TAKEN_LABELS_CHUNK]
+                    self.bus.publish(self.taken_key, TakenLabels(robot=self.robot, labels=chunk))
             if not pending:
                 return True
             if lacking_now != lacking_before:  # progress: the full wait again
@@ -417,7 +437,8 @@ class Robot(RobotCore):
             model=self.bus_model,
             events=self.bus_events,
         )
-        super().__init__(spec, env, ports, LabelInbox(), store)
+        inbox = LabelInbox(on_taken=self.bus_events.took, on_refused=self.bus_events.refuse)
+        super().__init__(spec, env, ports, inbox, store)
 
     def connect(self) -> None:
         self.bus_events.note_collectors()
@@ -432,6 +453,7 @@ class Robot(RobotCore):
         otherwise); one that does not fit is rejected and counted."""
         if label.state < self.env.n_states and label.action < self.env.n_actions:
             return True
+        self.bus_events.refuse(label)
         self.bus.reject(
             key,
             f"label for state {label.state}, action {label.action}: outside "

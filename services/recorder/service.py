@@ -22,11 +22,14 @@ from pathlib import Path
 import zenoh
 
 from schemas import DecodeError, decode_any, encode
+from schemas.keys import segment
 from schemas.messages import (
     EpisodeSummary,
+    FeedbackLabel,
     Receipt,
     ReceiptRequest,
     RobotStatus,
+    TakenLabels,
     TeacherPolicy,
     TeacherPolicyRequest,
 )
@@ -94,8 +97,12 @@ class Recorder:
             target=self._policy_loop, name="recorder-policies", daemon=True
         )
         self._batch_episodes: list[tuple[str, int]] = []
+        self._batch_labels: list[tuple[str, str]] = []
+        self._extra: list[Record] = []
         self.episodes_stored: dict[str, set[int]] = {}
         """Each robot's episode summaries committed in this session (for receipts)."""
+        self.labels_stored: dict[str, set[str]] = {}
+        """Each robot's label ids committed in this session (for receipts)."""
         self._stored_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
@@ -124,7 +131,14 @@ class Recorder:
         """Which of the robot's episode summaries are committed to the store."""
         with self._stored_lock:
             episodes = sorted(self.episodes_stored.get(request.robot, ()))
-        return Receipt(collector=self.bus.name, robot=request.robot, episodes=episodes)
+            stored = self.labels_stored.get(request.robot, set())
+            missing = [i for i in request.labels_taken if i not in stored]
+        return Receipt(
+            collector=self.bus.name,
+            robot=request.robot,
+            episodes=episodes,
+            labels_missing=missing,
+        )
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Wait until everything received so far is committed; False if `timeout` passed."""
@@ -172,6 +186,15 @@ class Recorder:
             self._policy_jobs.put(message.robot)
         if isinstance(message, EpisodeSummary):
             self._batch_episodes.append((message.robot, message.episode))
+        elif isinstance(message, FeedbackLabel):
+            self._batch_labels.append((message.robot, message.label_id))
+        elif isinstance(message, TakenLabels) and segment(key, -3) == message.robot:
+            # each answer a robot sent again is stored as the label it is, once by its id
+            for label in message.labels:
+                if label.robot == message.robot:
+                    self._batch_labels.append((label.robot, label.label_id))
+                    label_key = self.bus.keys.label(label.teacher, label.robot)
+                    self._extra.append(record_of(label_key, label, encode(label), received_at))
         return record_of(key, message, payload, received_at)
 
     def _write_loop(self) -> None:
@@ -198,6 +221,8 @@ class Recorder:
                     if not batch:
                         first_at = time.time()
                     batch.append(record)
+                    batch.extend(self._extra)
+                    self._extra.clear()
             if batch and (
                 len(batch) >= self.config.batch or time.time() >= first_at + self.config.flush_s
             ):
@@ -209,6 +234,7 @@ class Recorder:
             return
         started = time.perf_counter()
         episodes, self._batch_episodes = self._batch_episodes, []
+        labels, self._batch_labels = self._batch_labels, []
         try:
             added = self.store.append(batch)
         except Exception:
@@ -217,6 +243,8 @@ class Recorder:
         with self._stored_lock:
             for robot, episode in episodes:
                 self.episodes_stored.setdefault(robot, set()).add(episode)
+            for robot, label_id in labels:
+                self.labels_stored.setdefault(robot, set()).add(label_id)
         elapsed_ms = (time.perf_counter() - started) * 1e3
         self.stats.stored += added
         self.stats.duplicates += len(batch) - added
