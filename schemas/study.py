@@ -117,8 +117,10 @@ class LearnerParams(Strict):
     confidence_threshold: float = Field(default=0.8, ge=0.0, le=1.0)
     """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
     the teacher where κ ≥ c."""
-    t_schedule: Literal["constant", "increasing"] = "increasing"
-    """How the time threshold t (minimum actions between requests) moves after each request."""
+    t_schedule: Literal["constant", "increasing", "adaptive"] = "increasing"
+    """How the time threshold t (minimum actions between requests) moves after each request:
+    constant; increasing (× t_growth, up to t_cap); adaptive (× t_growth when the feedback model
+    had predicted every teacher label of the request, ÷ t_growth down to t_start otherwise)."""
     t_start: int = Field(default=1, ge=1)
     """t at the start (the paper starts at 1 action)."""
     t_growth: float = Field(default=1.5, ge=1.0)
@@ -146,6 +148,10 @@ class LearnerParams(Strict):
     away_rule: Literal["shaping", "approved"] = "shaping"
     """Active AMPS outside an attention request: act by policy shaping, or keep to approved
     actions where the state has any (AMPS's rule without the teacher's attention)."""
+    request_at: Literal["least_confident", "here"] = "least_confident"
+    """Where Active AMPS asks: least_confident walks (on its learned transitions) to the known
+    state where the model is least sure, and asks there; here asks in the state it is in when
+    the model is unsure there, and otherwise keeps to its policy."""
 
 
 class TeacherSpec(Strict):

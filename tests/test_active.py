@@ -40,6 +40,19 @@ def test_increasing_schedule_always_grows_by_at_least_one() -> None:
     assert t.t == 3
 
 
+def test_adaptive_schedule_grows_while_the_model_is_right_and_shrinks_when_not() -> None:
+    t = TimeThreshold("adaptive", start=2, growth=2.0, cap=50)
+    seen = [t.t]
+    for right in (True, True, True, False, False, False, True):
+        t.after_request(model_was_right=right)
+        seen.append(t.t)
+    assert seen == [2, 4, 8, 16, 8, 4, 2, 4]
+    for schedule in ("constant", "increasing"):  # the others ignore what the model did
+        other = TimeThreshold(schedule, start=2, growth=2.0, cap=50)  # type: ignore[arg-type]
+        other.after_request(model_was_right=False)
+        assert other.t == (2 if schedule == "constant" else 4)
+
+
 def test_bad_schedule_values() -> None:
     with pytest.raises(ValueError):
         TimeThreshold("constant", start=0)

@@ -126,3 +126,23 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
     assert robot.agent.delta[3, 1] == 1.0
     robot.model_label(3, 1)
     assert robot.agent.delta[3, 1] == 1.0
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"request_at": "here"},
+        {"t_schedule": "adaptive"},
+        {"request_at": "here", "t_schedule": "adaptive"},
+    ],
+    ids=["here", "adaptive", "here-adaptive"],
+)
+def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
+    first = run(study("active_amps", **settings))
+    again = run(study("active_amps", **settings))
+    strip = {"wall_time_s", "sent_at", "summary_id"}
+    assert [e.model_dump(exclude=strip) for e in first] == [
+        e.model_dump(exclude=strip) for e in again
+    ]
+    assert sum(e.attention_requests for e in first) > 0
+    assert sum(e.labels_positive + e.labels_negative for e in first) > 0

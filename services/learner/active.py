@@ -39,7 +39,7 @@ from services.learner.core import (
     softmax,
 )
 
-Schedule = Literal["constant", "increasing"]
+Schedule = Literal["constant", "increasing", "adaptive"]
 
 
 @dataclass
@@ -58,9 +58,18 @@ class TimeThreshold:
         self.t = self.start
 
     def increase(self) -> None:
-        """After each request: constant stays; increasing becomes min(cap, ceil(t · growth))."""
-        if self.schedule == "increasing":
+        """t ← min(cap, ceil(t · growth)), at least one more (constant: t stays)."""
+        if self.schedule != "constant":
             self.t = min(self.cap, max(self.t + 1, math.ceil(self.t * self.growth)))
+
+    def after_request(self, model_was_right: bool) -> None:
+        """After each request: constant stays; increasing grows; adaptive grows when the
+        feedback model had predicted the teacher's labels of the request (`model_was_right`)
+        and shrinks back towards the start when it had not."""
+        if self.schedule == "adaptive" and not model_was_right:
+            self.t = max(self.start, math.floor(self.t / self.growth))
+        else:
+            self.increase()
 
 
 @dataclass

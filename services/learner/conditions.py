@@ -68,12 +68,16 @@ class Condition:
         if request_id is None:
             return None
         out = None
+        model_was_right = True
         for _ in range(robot.params.n_states):
             # The robot proposes its least confident action and asks about it first; an action
             # the teacher disapproves of is not carried out: the robot acts by its rule
             # instead, with the new label counted.
             action = robot.belief.least_confident_action(state)
+            predicted = 1 if robot.belief.p.item(state, action) >= 0.5 else -1
             label = robot.ask(state, action, episode, robot.stats.steps, request_id)
+            if label is not None and label.label is not None and label.label != predicted:
+                model_was_right = False
             robot.apply_labels()
             if label is not None and label.label == -1:
                 action = self.choose(state)
@@ -82,7 +86,7 @@ class Condition:
             if out.terminated or out.truncated:
                 break
         robot.release(request_id, "done")
-        robot.threshold.increase()
+        robot.threshold.after_request(model_was_right)
         self.after_block()
         return out
 
@@ -190,6 +194,14 @@ class ActiveAmps(Condition):
         robot = self.robot
         belief = robot.belief
         c = robot.params.confidence_threshold
+        if robot.params.request_at == "here":
+            if robot.since_request >= robot.threshold.t:
+                confidence = float(belief.kappa[state].min())
+                if confidence < c:
+                    out = self.attention_block(episode, state, confidence)
+                    if out is not None:
+                        return out
+            return robot.take(episode, state, self.choose(state), query=False)
         if self.plan is None and robot.since_request >= robot.threshold.t:
             known = np.array(sorted(robot.known - self.unreachable | {state}), dtype=np.int64)
             if belief.unsure_somewhere(known, c):
