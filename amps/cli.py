@@ -77,7 +77,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     if args.dry_run:
         describe(out, sweep, folder)
         return 0
-    parallel = args.parallel or default_parallel()
+    parallel = args.parallel or default_parallel(args.engine)
     out.print(
         f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time "
         f"({args.engine} engine), in {folder}",
@@ -189,7 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--parallel",
         type=_positive_int,
         metavar="N",
-        help="points run at the same time (default: the number of cores)",
+        help="points run at the same time (default: the number of cores in process; with "
+        "--engine processes, one per 4 cores, as each point starts several processes)",
     )
     p.add_argument("--out", type=Path, help="output folder (default: runs/sweeps/<sweep id>/)")
     p.add_argument(

@@ -71,7 +71,12 @@ Engine = Literal["processes", "inprocess"]
 """How a study runs: its services as separate processes over Zenoh, or its cores in this one."""
 
 STARTUP_TIMEOUT_S = 30.0
-"""How long the sim and the oracle get to come up."""
+"""How long the launcher tries to reach a study's router across hosts."""
+STARTUP_LIMIT_S = 600.0
+"""How long the services get to come up while their processes are alive (a slow machine is
+waited for, a dead process is named at once)."""
+STARTUP_NOTICE_S = 10.0
+"""After this long, say which services are still starting."""
 DRAIN_TIMEOUT_S = 5.0
 """How long to wait for a finished robot's last messages."""
 LEASE_MS = 5000
@@ -313,12 +318,7 @@ class Launcher:
                 procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
                 needed.add(f"{role}/{name}")
             if bus is not None and host is None:
-                missing = bus.wait_alive(needed, STARTUP_TIMEOUT_S, between=procs.check)
-                if missing:
-                    raise StudyFailed(
-                        f"services not up after {STARTUP_TIMEOUT_S:.0f} s: "
-                        + ", ".join(sorted(missing))
-                    )
+                self._wait_for_services(bus, procs, needed)
             for process, role, name, flags in plan:
                 if role == "robot":
                     procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
@@ -362,6 +362,28 @@ class Launcher:
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
+
+    def _wait_for_services(self, bus: Bus, procs: ProcessGroup, needed: set[str]) -> None:
+        """Wait for every service in `needed` to be up while its process lives: one that dies
+        fails the study at once (ServiceDied, with its log); on a slow machine the wait goes
+        on, saying after STARTUP_NOTICE_S what it waits for, up to STARTUP_LIMIT_S."""
+        started = time.monotonic()
+        missing = bus.wait_alive(needed, STARTUP_NOTICE_S, between=procs.check)
+        if not missing:
+            return
+        self.console.print(
+            f"[yellow]waiting for {', '.join(sorted(missing))} to come up "
+            f"(their processes are running; the machine may be busy)…[/]"
+        )
+        left = STARTUP_LIMIT_S - (time.monotonic() - started)
+        missing = bus.wait_alive(missing, left, between=procs.check)
+        if missing:
+            raise StudyFailed(
+                f"services running but not up after {STARTUP_LIMIT_S:.0f} s: "
+                + ", ".join(sorted(missing))
+                + f" (their logs are in {procs.log_dir})"
+            )
+        self.console.print(f"services up after {time.monotonic() - started:.0f} s")
 
     def run_inprocess(self) -> RunResult:
         """Run the whole study in this process (amps/inprocess.py): the same cores, no bus."""

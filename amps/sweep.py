@@ -864,11 +864,19 @@ class SweepResult:
         return [o for o in self.outcomes.values() if o.status == "failed"]
 
 
-def default_parallel() -> int:
+PROCESSES_POINT_CORES = 4
+"""Cores a point of the processes engine keeps busy (its sim, oracle, trainer, recorder and
+learners): its default parallelism is the cores over this."""
+
+
+def default_parallel(engine: str = "inprocess") -> int:
+    """Points at a time: one per core in process (each point is one busy process); with the
+    processes engine, one per PROCESSES_POINT_CORES cores (each point starts several)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    return cores if engine == "inprocess" else max(1, cores // PROCESSES_POINT_CORES)
 
 
 def default_out(sweep: Sweep) -> Path:

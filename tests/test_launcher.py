@@ -1,0 +1,70 @@
+"""The launcher's waits: a slow machine is waited for, a service that never comes up is named."""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+from rich.console import Console
+
+from amps import launcher as launcher_module
+from amps.launcher import Launcher, StudyFailed
+from amps.sweep import default_parallel
+from schemas.study import parse_study
+
+
+class SlowBus:
+    """Liveliness as a slow machine shows it: the trainer comes up on the third look."""
+
+    def __init__(self, up_after: int | None) -> None:
+        self.looks = 0
+        self.up_after = up_after
+
+    def wait_alive(
+        self, needed: set[str], timeout: float, between: Callable[[], None] | None = None
+    ) -> set[str]:
+        self.looks += 1
+        if between is not None:
+            between()
+        if self.up_after is not None and self.looks >= self.up_after:
+            return set()
+        return {"trainer/trainer"} & needed
+
+
+class Procs:
+    log_dir = Path("logs")
+    checks = 0
+
+    def check(self) -> None:
+        self.checks += 1
+
+
+def launcher(tmp_path: Path) -> tuple[Launcher, io.StringIO]:
+    spec = parse_study({"study": {"id": "w"}, "robots": [{"condition": "q_learning"}]})
+    text = io.StringIO()
+    return Launcher(spec, None, tmp_path, console=Console(file=text, width=200)), text
+
+
+def test_a_slow_service_is_waited_for_and_named_while_it_starts(tmp_path: Path) -> None:
+    run, text = launcher(tmp_path)
+    bus: Any = SlowBus(up_after=2)
+    run._wait_for_services(bus, Procs(), {"sim/sim", "trainer/trainer"})  # type: ignore[arg-type]
+    assert "waiting for trainer/trainer" in text.getvalue()
+    assert "services up after" in text.getvalue()
+
+
+def test_a_service_that_never_comes_up_fails_the_study_by_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(launcher_module, "STARTUP_LIMIT_S", 0.0)
+    run, _ = launcher(tmp_path)
+    bus: Any = SlowBus(up_after=None)
+    with pytest.raises(StudyFailed, match="trainer/trainer"):
+        run._wait_for_services(bus, Procs(), {"trainer/trainer"})  # type: ignore[arg-type]
+
+
+def test_a_sweep_of_separate_processes_runs_fewer_points_at_once() -> None:
+    assert default_parallel("processes") <= max(1, default_parallel("inprocess") // 2)
