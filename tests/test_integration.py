@@ -226,3 +226,53 @@ def test_the_oracles_ledger_keeps_each_robots_last_labels(
         stop.set()
         thread.join(5)
     assert [lab.label_id for lab in reply.labels] == [lab.label_id for lab in labels[-10:]]
+
+
+def test_a_robot_refuses_labels_that_are_not_its_to_take(study) -> None:  # type: ignore[no-untyped-def]
+    """Raw JSON on the label keys, as a teacher written outside the project would send it: each
+    label a robot must not take is refused with its real fault on the errors key."""
+    import json
+
+    from schemas.version import PROTOCOL_VERSION
+
+    make_bus, _labels, _episodes = study
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0))
+    watcher = make_bus("launcher", "errors-watcher")
+    reasons: list[str] = []
+    watcher.subscribe_any(watcher.keys.errors("*"), lambda m, _k: reasons.append(str(m)))
+    outsider = make_bus("outsider", "outsider")
+    k = outsider.keys
+
+    def raw(teacher: str, robot_id: str, action: int = 0) -> bytes:
+        label = {"type": "feedback.label", "protocol": PROTOCOL_VERSION, "robot": robot_id}
+        label["teacher"] = teacher
+        return json.dumps({**label, "state": 0, "action": action, "label": 1}).encode()
+
+    cases = [
+        (k.label("oracle", "ps-0"), raw("mallory", "ps-0"), "from teacher 'mallory' on teacher"),
+        (k.label("oracle", "ps-0"), raw("oracle", "ghost"), "for robot 'ghost' on robot 'ps-0'"),
+        (k.label("mallory", "ps-0"), raw("mallory", "ps-0"), "the study names oracle"),
+        (k.label("oracle", "ps-0"), raw("oracle", "ps-0", action=99), "action 99: outside"),
+    ]
+    done = threading.Event()
+
+    def send() -> None:
+        for _ in range(100):  # bounded: until the robot has refused each case once
+            if done.is_set():
+                return
+            for key, payload, _why in cases:
+                outsider.session.put(key, payload)
+            time.sleep(0.02)
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        run_robots(make_bus, [robot("ps-0", episodes=6)])
+    finally:
+        done.set()
+        sender.join(5)
+        stop.set()
+        thread.join(5)
+    wait_for(lambda: all(any(why in r for r in reasons) for _k, _p, why in cases))
+    for _key, _payload, why in cases:
+        assert any(why in r for r in reasons), (why, reasons[:5])

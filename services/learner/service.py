@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from schemas.codec import encode
+from schemas.keys import segment
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -449,17 +450,31 @@ class Robot(RobotCore):
             self.start_model()
 
     def fits(self, label: FeedbackLabel, key: str) -> bool:
-        """Whether the label's state and action are this robot's (applying it would fail
-        otherwise); one that does not fit is rejected and counted."""
-        if label.state < self.env.n_states and label.action < self.env.n_actions:
+        """Whether the label is this robot's to take: from the study's teacher, on that
+        teacher's key, for this robot, of a state and action it has. One that is not is
+        rejected with the reason (on the errors key) and left out of the results."""
+        reason = self.refusal(label, key)
+        if reason is None:
             return True
         self.bus_events.refuse(label)
-        self.bus.reject(
-            key,
-            f"label for state {label.state}, action {label.action}: outside "
-            f"{self.env.n_states} states x {self.env.n_actions} actions",
-        )
+        self.bus.reject(key, reason)
         return False
+
+    def refusal(self, label: FeedbackLabel, key: str) -> str | None:
+        key_teacher, key_robot = segment(key, -3), segment(key, -1)
+        if label.teacher != key_teacher:
+            return f"label from teacher {label.teacher!r} on teacher {key_teacher!r}'s key"
+        if label.robot != self.name or key_robot != self.name:
+            return f"label for robot {label.robot!r} on robot {key_robot!r}'s key"
+        if label.teacher != self.spec.teacher:
+            named = self.spec.teacher or "no teacher"
+            return f"label from teacher {label.teacher!r}: the study names {named}"
+        if label.state >= self.env.n_states or label.action >= self.env.n_actions:
+            return (
+                f"label for state {label.state}, action {label.action}: outside "
+                f"{self.env.n_states} states x {self.env.n_actions} actions"
+            )
+        return None
 
     def _on_label(self, label: FeedbackLabel, key: str) -> None:
         if self.fits(label, key):
