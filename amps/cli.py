@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
@@ -42,10 +43,10 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
             engine=args.engine,
         )
     except StudyFileError as exc:
-        out.print(f"[red]error:[/] {exc}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
         return 2
     except StudyFailed as exc:
-        out.print(f"[red]study failed:[/] {exc}", highlight=False)
+        out.print(f"[red]study failed:[/] {escape(str(exc))}", highlight=False)
         return 1
     print_table(out, result)
     if result.interrupted:
@@ -71,7 +72,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     try:
         sweep = load_sweep(args.sweep)
     except SweepFileError as exc:
-        out.print(f"[red]error:[/] {exc}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
         return 2
     folder = args.out or default_out(sweep)
     if args.dry_run:
@@ -95,10 +96,10 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
         spec = load_study(args.study)
         check_environments(spec, str(args.study))
     except StudyFileError as exc:
-        out.print(f"[red]error:[/] {exc}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
         return 2
     runs = spec.robot_runs()
-    out.print(f"{args.study}: valid; {len(runs)} robots:")
+    out.print(f"{args.study}: valid; {len(runs)} robot{'' if len(runs) == 1 else 's'}:")
     for run in runs:
         out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({run.episodes} episodes)")
     return 0

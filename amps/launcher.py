@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import zenoh
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -707,7 +708,7 @@ def run_study_file(
     try:
         decision = check_security(spec, hosts, folder, insecure)
         if decision.warning:
-            launcher.console.print(f"[bold red]{decision.warning}[/]", highlight=False)
+            launcher.console.print(f"[bold red]{escape(decision.warning)}[/]", highlight=False)
         if not decision.secure:
             configs = runs_dir / spec.study.id / "zenoh-insecure"
             folder = write_insecure_configs(spec, hosts, configs) / "hosts" / host

@@ -326,6 +326,25 @@ class StudySpec(Strict):
             check_id(name, "host name")
         return value
 
+    @model_validator(mode="before")
+    @classmethod
+    def _default_teacher(cls, data: Any) -> Any:
+        """A study whose robots need a teacher and that names none gets the oracle, with its
+        defaults (every table but [study] and [[robots]] is optional)."""
+        if not isinstance(data, dict) or data.get("teacher") is not None:
+            return data
+        robots = data.get("robots")
+        conditions = (
+            [g.get("condition") for g in robots if isinstance(g, dict)]
+            if isinstance(robots, list)
+            else []
+        )
+        try:
+            needed = any(isinstance(c, str) and uses_teacher(c) for c in conditions)
+        except ValueError:  # an unknown condition: named by the field's own check
+            return data
+        return {**data, "teacher": {}} if needed else data
+
     @model_validator(mode="after")
     def _check(self) -> StudySpec:
         needs_teacher = [g.condition for g in self.robots if uses_teacher(g.condition)]

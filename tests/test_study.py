@@ -51,7 +51,6 @@ def write(tmp_path: Path, text: str) -> Path:
         ('[study]\nid = "x"\nepisods = 3\n[[robots]]\ncondition = "q_learning"\n', "episods"),
         ('[study]\nid = "x"\n', "robots"),
         ('[study]\nid = "a/b"\n[[robots]]\ncondition = "q_learning"\n', "study.id"),
-        ('[study]\nid = "x"\n[[robots]]\ncondition = "policy_shaping"\n', "needs a teacher"),
         (
             '[study]\nid = "x"\n[learner]\nconsistency = 1.0\n'
             '[[robots]]\ncondition = "q_learning"\n',
@@ -80,3 +79,10 @@ def test_bad_study_files_name_the_file_and_field(tmp_path: Path, text: str, expe
 def test_missing_study_file(tmp_path: Path) -> None:
     with pytest.raises(StudyFileError, match="no such study file"):
         load_study(tmp_path / "nope.toml")
+
+
+def test_robots_that_need_a_teacher_get_the_oracle_when_the_study_names_none() -> None:
+    spec = parse_study({"study": {"id": "x"}, "robots": [{"condition": "policy_shaping"}]})
+    assert spec.teacher is not None and spec.teacher.kind == "oracle"
+    alone = parse_study({"study": {"id": "x"}, "robots": [{"condition": "q_learning"}]})
+    assert alone.teacher is None
