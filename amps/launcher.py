@@ -84,6 +84,8 @@ LEASE_MS = 5000
 """The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
 liveliness token withdrawn, within about five seconds. (At one second, a loaded machine's
 stalls closed live links, and what was queued on them was lost.)"""
+PIPED_PROGRESS_S = 30.0
+"""With the output not on a terminal (piped, to a file), a line of progress this often."""
 ROUTER_START_S = 1.0
 """Time the study's router gets to open its endpoints before the services connect."""
 MAX_RESTARTS = 3
@@ -542,11 +544,14 @@ class Launcher:
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
-            TextColumn("episodes · {task.fields[labels]} labels"),
+            TextColumn("episodes · {task.fields[labels]} labels{task.fields[behind]}"),
             TimeElapsedColumn(),
         )
+        runs = {r.robot: r.episodes for r in self.spec.robot_runs() if r.robot in set(robots)}
         with Progress(*columns, console=console or self.console, transient=False) as bar:
-            task = bar.add_task(self.spec.study.id, total=total, labels=0)
+            task = bar.add_task(self.spec.study.id, total=total, labels=0, behind="")
+            piped = not bar.console.is_terminal
+            said_at = time.monotonic()
             while True:
                 for child in procs.restart_killed(learners, MAX_RESTARTS):
                     bar.console.print(
@@ -563,7 +568,16 @@ class Launcher:
                     raise TeacherQuit
                 procs.check(allowed_to_finish=learners)
                 episodes = self.collector.episodes_done()
-                bar.update(task, completed=episodes, labels=self.collector.labels_given())
+                behind = self._slowest(runs)
+                labels = self.collector.labels_given()
+                bar.update(task, completed=episodes, labels=labels, behind=behind)
+                if piped and time.monotonic() - said_at >= PIPED_PROGRESS_S:
+                    said_at = time.monotonic()
+                    bar.console.print(
+                        f"{self.spec.study.id}: {episodes}/{total} episodes, {labels} labels"
+                        f"{behind}",
+                        highlight=False,
+                    )
                 if done is not None:
                     finished = done()
                 else:
@@ -578,6 +592,21 @@ class Launcher:
                 time.sleep(0.05)
             bar.update(task, completed=self.collector.episodes_done())
         self._warn_missing(total)
+
+    def _slowest(self, runs: dict[str, int]) -> str:
+        """' · slowest: ROBOT n/N' for the robot with the smallest share of its episodes done
+        (of those not yet done), or '' when one robot or none is left behind."""
+        if len(runs) < 2:
+            return ""
+        shares = {
+            robot: (len(self.collector.episodes.get(robot, {})), n) for robot, n in runs.items()
+        }
+        left = {robot: d for robot, d in shares.items() if d[0] < d[1]}
+        if not left:
+            return ""
+        robot = min(left, key=lambda r: (left[r][0] / left[r][1], r))
+        done, n = left[robot]
+        return f" · slowest: {robot} {done}/{n}"
 
     def _fetch_policies(self, bus: Bus, robots: list[str]) -> None:
         if self.spec.teacher is None:

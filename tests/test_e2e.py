@@ -544,3 +544,19 @@ robots = ["policy-shaping-*"]
     [run_dir] = list((lab_runs / study_id).iterdir())
     check_labels_once(run_dir, robots=2, episodes=4)
     assert b"HHHHHHHHH" in teacher.screen, "the console drew no robot's state (render denied?)"
+
+
+def test_progress_goes_on_in_lines_when_the_output_is_not_a_terminal(
+    tmp_path: Path, study_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import amps.launcher as launcher_module
+
+    monkeypatch.setattr(launcher_module, "PIPED_PROGRESS_S", 0.0)
+    path = study_file(tmp_path, study_id, 40)
+    text = io.StringIO()
+    launcher = Launcher(load_study(path), path, tmp_path / "runs", console=Console(file=text))
+    launcher.run()
+    lines = [line for line in text.getvalue().splitlines() if " episodes, " in line]
+    assert lines, text.getvalue()[-2000:]
+    assert lines[-1].startswith(f"{study_id}: ")
+    assert "labels" in lines[-1]
