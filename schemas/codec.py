@@ -48,6 +48,20 @@ def _check_version(data: bytes) -> None:
         )
 
 
+def _check_type(data: bytes, cls: type[Message]) -> None:
+    """A payload whose type tag is not `cls`'s: say so, rather than which field is missing."""
+    field = cls.model_fields.get("type")
+    expected = field.default if field is not None else None
+    got = json.loads(data).get("type")
+    if isinstance(expected, str) and got != expected:
+        known = {m.model_fields["type"].default for m in ALL_MESSAGES if "type" in m.model_fields}
+        if got is None:
+            what = "no type tag"
+        else:
+            what = f"a {got!r} message" if got in known else f"unknown type tag {got!r}"
+        raise DecodeError(f"{what} where a {expected!r} ({cls.__name__}) belongs")
+
+
 def _summarise(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors()[:3]:
@@ -63,6 +77,7 @@ def decode(data: bytes, cls: type[M]) -> M:
         message: M = cls.__pydantic_validator__.validate_json(data)
     except ValidationError as exc:
         _check_version(data)
+        _check_type(data, cls)
         raise DecodeError(f"not a valid {cls.__name__}: {_summarise(exc)}") from None
     if message.protocol != PROTOCOL_VERSION and not compatible(message.protocol):
         _check_version(data)

@@ -141,6 +141,56 @@ class Keys:
         return f"{self.root}/errors/{service}"
 
 
+ROBOT, TEACHER, TRAINER = "{robot}", "{teacher}", "{trainer}"
+"""Placeholders in a message type's home key: the segment must equal that field of the payload."""
+_FIELD = {ROBOT: "robot", TEACHER: "teacher", TRAINER: "trainer"}
+
+
+def homes(keys: Keys) -> dict[str, str]:
+    """Where the protocol publishes each message type that is published (not a query's reply):
+    its key, with the payload's robot, teacher or trainer in their segments."""
+    return {
+        "robot.step": keys.step_event(ROBOT),
+        "robot.episode": keys.episode(ROBOT),
+        "robot.status": keys.robot_status(ROBOT),
+        "robot.labels.taken": keys.taken_labels(ROBOT),
+        "robot.features": keys.features(ROBOT),
+        "robot.values": keys.values(ROBOT),
+        "feedback.query": keys.query(ROBOT),
+        "feedback.label": keys.label(TEACHER, ROBOT),
+        "attention.request": keys.attention_request(ROBOT),
+        "attention.grant": keys.grant(TEACHER, ROBOT),
+        "attention.release": keys.attention_release(ROBOT),
+        "teacher.status": keys.teacher_status(TEACHER),
+        "teacher.distractor": keys.teacher(TEACHER, "distractor"),
+        "teacher.policy": keys.teacher_policy(TEACHER, ROBOT),
+        "trainer.predictions": keys.predictions(TRAINER, ROBOT),
+        "trainer.report": keys.model_report(TRAINER, ROBOT),
+        "error.rejected": keys.errors("*"),
+    }
+
+
+def misplaced(keys: Keys, kind: str, key: str, payload: object) -> str | None:
+    """Why a message of type `kind` (with `payload`'s fields) does not belong on `key`, or None
+    when it does: a type the protocol does not publish, another key, or a payload that names
+    another robot, teacher or trainer than its key."""
+    home = homes(keys).get(kind)
+    if home is None:
+        return f"a {kind!r} message is a query's or a reply's, never published (on {key})"
+    want, got = home.split("/"), key.split("/")
+    if len(want) != len(got):
+        return f"a {kind!r} message on {key}: the protocol puts it on {home}"
+    for expected, actual in zip(want, got, strict=True):
+        field = _FIELD.get(expected)
+        if field is not None:
+            named = getattr(payload, field, None)
+            if named is not None and named != actual:
+                return f"a {kind!r} message for {field} {named!r} on {field} {actual!r}'s key"
+        elif expected != "*" and expected != actual:
+            return f"a {kind!r} message on {key}: the protocol puts it on {home}"
+    return None
+
+
 def segment(key: str, index: int) -> str:
     """The `index`-th '/'-separated segment of a concrete key (negative counts from the end)."""
     return key.split("/")[index]

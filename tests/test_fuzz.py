@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from schemas import DecodeError, Keys, decode, decode_any, encode
+from schemas.keys import misplaced
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -381,13 +382,16 @@ def test_recorder_takes_ten_thousand_bad_payloads_per_key(
         covers({k.everything}, keys)
         for key in keys:
             data = payloads(rng, PER_KEY)
-            new = 0
+            new = wrong_key = 0
             for payload in data:
                 try:
                     message = decode_any(payload)
                 except DecodeError:
                     continue
                 kind = str(getattr(message, "type", ""))
+                if misplaced(k, kind, key, message) is not None:  # refused, with its reason
+                    wrong_key += 1
+                    continue
                 field = ID_FIELDS.get(kind)
                 if field is not None:  # a message with an id is stored once
                     if (kind, getattr(message, field)) in ids:
@@ -397,12 +401,14 @@ def test_recorder_takes_ten_thousand_bad_payloads_per_key(
             expected[key] = new
             undecodable = sum(1 for payload in data if not decodes_any(payload))
             assert undecodable > PER_KEY // 2
-            undecodable_total += undecodable
+            undecodable_total += undecodable + wrong_key
             before = recorder_bus.rejected[key]
             spray(vandal, key, data)
-            wait_for(lambda kk=key, n=before + undecodable: recorder_bus.rejected[kk] >= n, 60)
-            # The recorder stores whatever decodes as any message: it rejects exactly the rest.
-            assert recorder_bus.rejected[key] - before == undecodable, key
+            refused = undecodable + wrong_key
+            wait_for(lambda kk=key, n=before + refused: recorder_bus.rejected[kk] >= n, 60)
+            # The recorder stores what decodes as a message that belongs on its key: it rejects
+            # exactly the rest.
+            assert recorder_bus.rejected[key] - before == refused, key
             assert not errors, errors
         # Still recording: a real message is stored, and a service coming up too.
         real = FeedbackLabel(robot=ROBOT, teacher="oracle", state=2, action=1, label=-1)

@@ -17,6 +17,7 @@ import pytest
 
 from amps.replay import rekey, replay
 from schemas import Message, decode_any, encode
+from schemas.keys import ROBOT, TEACHER, TRAINER, Keys, homes
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -24,6 +25,7 @@ from schemas.messages import (
     FeedbackLabel,
     RobotStatus,
     StepEvent,
+    TakenLabels,
     TeacherPolicy,
     TeacherPolicyRequest,
     new_id,
@@ -52,6 +54,16 @@ def fresh(message: Message) -> Message:
 
 def key_of(message: Message) -> str:
     return f"amps/t/test/{getattr(message, 'type', 'x')}"
+
+
+def home_of(message: Message) -> str | None:
+    """The key the protocol publishes `message` on (None: a query's or a reply's)."""
+    home = homes(Keys("t")).get(str(getattr(message, "type", "")))
+    if home is None:
+        return None
+    for placeholder, field in ((ROBOT, "robot"), (TEACHER, "teacher"), (TRAINER, "trainer")):
+        home = home.replace(placeholder, str(getattr(message, field, "x")))
+    return home.replace("*", "publisher")
 
 
 def label(i: int) -> FeedbackLabel:
@@ -176,24 +188,35 @@ def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_p
     publisher = make_bus("test", "publisher")
     n = 20
     sent = [fresh(m) for _ in range(n) for m in EXAMPLES]
+    published = [m for m in sent if home_of(m) is not None]
     with recording(make_bus("recorder", "recorder"), tmp_path / "s.sqlite") as recorder:
         for m in sent:
-            publisher.publish(key_of(m), m)
+            publisher.publish(home_of(m) or key_of(m), m)
         publisher.session.put("amps/t/robot/r0/step", b"{not json")
         time.sleep(0.3)
         assert recorder.flush(5)
+    homes_used = {home_of(m) for m in published}
+    # a robot's answers sent again are stored as the labels they are too: not what this counts
+    resent = {lab.label_id for m in sent if isinstance(m, TakenLabels) for lab in m.labels}
     with Store.open_readonly(tmp_path / "s.sqlite") as store:
         counts = store.counts()
         stored = [
-            decode_any(p.encode())
+            message
             for _, _, key, _, p in store.iter_messages()
-            if key.startswith("amps/t/test/")
+            if key in homes_used
+            and getattr(message := decode_any(p.encode()), "label_id", None) not in resent
         ]
         rejected = store.payloads("error.rejected")
-    assert stored == sent  # n of every type, in order, each as sent
-    assert len({type(m) for m in stored}) == len(EXAMPLES)
+    assert stored == published  # n of every published type, in order, each as sent
+    assert len({type(m) for m in stored}) == len(homes(Keys("t")))
     assert counts["alive.join"] >= 2
     assert any(r["key"] == "amps/t/robot/r0/step" for r in rejected)
+    # a query's or a reply's type, published: refused with the reason, not stored
+    for m in sent:
+        if home_of(m) is None:
+            assert any(
+                r["key"] == key_of(m) and "never published" in r["reason"] for r in rejected
+            ), m.type  # type: ignore[attr-defined]
 
 
 @pytest.mark.zenoh

@@ -270,3 +270,11 @@ def test_protocol_reference_is_in_sync() -> None:
     assert committed == protocol_markdown(), (
         "docs/protocol.md is stale: run `amps protocol --out docs/protocol.md`"
     )
+
+
+def test_a_wrong_type_tag_is_named_as_the_fault() -> None:
+    label = encode(FeedbackLabel(robot="r0", teacher="oracle", state=1, action=0, label=1))
+    with pytest.raises(DecodeError, match=r"a 'feedback\.label' message where a 'teacher\.status'"):
+        decode(label, TeacherStatus)
+    with pytest.raises(DecodeError, match=r"unknown type tag 'feedback\.lable'"):
+        decode(label.replace(b"feedback.label", b"feedback.lable"), FeedbackLabel)

@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from schemas import DecodeError, decode_any, encode
-from schemas.keys import segment
+from schemas.keys import misplaced, segment
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
@@ -177,6 +177,11 @@ class Recorder:
         except DecodeError as exc:
             self.stats.rejected += 1
             self.bus.reject(key, str(exc))
+            return None
+        reason = misplaced(self.bus.keys, str(getattr(message, "type", "")), key, message)
+        if reason is not None:
+            self.stats.rejected += 1
+            self.bus.reject(key, reason)
             return None
         if (
             self.config.fetch_policies

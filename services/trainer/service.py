@@ -131,6 +131,8 @@ class Trainer:
         self.robots: dict[str, RobotModel] = {}
         self.waiting: deque[tuple[FeedbackLabel, str]] = deque()
         """Labels (with their key) for robots that have no feature table yet."""
+        self.dropped_waiting = 0
+        """Waiting labels dropped, oldest first, once MAX_WAITING_LABELS waited."""
         self.predictions_published = 0
         self.fits = 0
         self.first_seq = time.time_ns() // 1_000_000
@@ -231,11 +233,20 @@ class Trainer:
         with self._changed:
             entry = self.robots.get(robot)
             if entry is None:
-                if len(self.waiting) < MAX_WAITING_LABELS:
-                    self.waiting.append((label, key))
-                    log.debug("robot %s: label waits for the feature table", robot)
-                    return
-                reason = f"robot {robot} has no feature table yet and {MAX_WAITING_LABELS} wait"
+                # Most are labels of robots that use no model (policy shaping, AMPS): the
+                # oldest give way, counted, rather than each being reported as an error.
+                if len(self.waiting) >= MAX_WAITING_LABELS:
+                    self.waiting.popleft()
+                    self.dropped_waiting += 1
+                    if self.dropped_waiting == 1:
+                        log.info(
+                            "more than %d labels of robots without a feature table (robots "
+                            "that use no model): the oldest are dropped",
+                            MAX_WAITING_LABELS,
+                        )
+                self.waiting.append((label, key))
+                log.debug("robot %s: label waits for the feature table", robot)
+                return
             elif label.label_id in entry.label_ids:
                 return
             elif label.state >= entry.n_states:
