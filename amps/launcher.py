@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import shutil
+import sqlite3
 import sys
 import termios
 import time
@@ -49,6 +50,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
+from schemas import DecodeError, decode
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
@@ -64,7 +66,7 @@ from schemas.study import StudyFileError, StudySpec, load_study
 if TYPE_CHECKING:
     from amps.hosts import HostPlan
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
-from services.recorder.store import STORE_NAME
+from services.recorder.store import STORE_NAME, Store, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -620,9 +622,32 @@ class Launcher:
             except (RemoteError, RequestTimeout) as exc:
                 log.warning("no teacher policy for %s: %s", robot, exc)
 
+    def _policies_from_store(self, run_dir: Path) -> None:
+        """Teacher policies the recorder stored (it asks for each robot's as the robot is done)
+        for robots the launcher has none for: an interrupted study keeps its finished robots'
+        measures."""
+        path = run_dir / STORE_NAME
+        if not path.exists():
+            return
+        try:
+            with Store.open_readonly(path, check=False) as store:
+                rows = store.rows("SELECT robot, payload FROM teacher_policies")
+        except (StoreError, sqlite3.Error) as exc:
+            log.warning("could not read teacher policies from the store: %s", exc)
+            return
+        for row in rows:
+            if row["robot"] not in self.collector.policies:
+                try:
+                    self.collector.policies[row["robot"]] = decode(
+                        str(row["payload"]).encode(), TeacherPolicy
+                    )
+                except DecodeError:
+                    continue
+
     def _write(
         self, run_dir: Path, partial: bool
     ) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
+        self._policies_from_store(run_dir)
         rows = episode_rows(self.collector)
         write_csv(run_dir / "episodes.csv", EPISODE_FIELDS, rows)
         write_csv(run_dir / "labels.csv", LABEL_FIELDS, label_rows(self.collector))

@@ -172,7 +172,7 @@ def interrupt_mid_study(tmp_path: Path, study_id: str, signum: int) -> tuple[int
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
             time.sleep(0.2)
-        time.sleep(1.0)
+        assert list(runs.glob(f"{study_id}/*/checkpoints/*")), "no robot checkpointed in 90 s"
         proc.send_signal(signum)
         out, _ = proc.communicate(timeout=60)
     time.sleep(0.5)
@@ -192,6 +192,57 @@ def test_an_interrupted_study_stops_everything_and_keeps_partial_results(
         assert len(list(csv.DictReader(f))) > 0
     for log_file in (run_dir / "logs").glob("*.log"):
         assert "Traceback" not in log_file.read_text(), log_file
+
+
+def test_an_interrupted_study_keeps_its_finished_robots_measures(
+    tmp_path: Path, study_id: str
+) -> None:
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 100000
+
+[teacher]
+policy = "cautious"
+
+[[robots]]
+condition = "q_learning"
+episodes = 20
+
+[[robots]]
+condition = "policy_shaping"
+""",
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+
+    def policy_stored() -> bool:
+        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
+        if not stores:
+            return False
+        try:
+            with Store.open_readonly(stores[0], check=False) as store:
+                return bool(
+                    store.rows("SELECT 1 FROM teacher_policies WHERE robot = 'q-learning-0'")
+                )
+        except Exception:  # not there yet
+            return False
+
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not policy_stored():
+            time.sleep(0.2)
+        assert policy_stored(), "the finished robot's teacher policy was never stored"
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    [run_dir] = list((runs / study_id).iterdir())
+    with (run_dir / "summary.csv").open() as f:
+        summary = {r["robot"]: r for r in csv.DictReader(f)}
+    assert summary["q-learning-0"]["auc"] != "", summary["q-learning-0"]
+    assert summary["q-learning-0"]["final_agreement"] != ""
 
 
 def test_a_killed_learner_is_restarted_and_resumes(tmp_path: Path, study_id: str) -> None:
