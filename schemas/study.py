@@ -117,10 +117,11 @@ class LearnerParams(Strict):
     confidence_threshold: float = Field(default=0.8, ge=0.0, le=1.0)
     """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
     the teacher where κ ≥ c."""
-    t_schedule: Literal["constant", "increasing", "adaptive"] = "increasing"
+    t_schedule: Literal["constant", "increasing", "adaptive"] = "adaptive"
     """How the time threshold t (minimum actions between requests) moves after each request:
-    constant; increasing (× t_growth, up to t_cap); adaptive (× t_growth when the feedback model
-    had predicted every teacher label of the request, ÷ t_growth down to t_start otherwise)."""
+    constant; increasing (× t_growth, up to t_cap); adaptive (the default: × t_growth when the
+    feedback model had predicted every teacher label of the request, ÷ t_growth down to t_start
+    otherwise; deploy/sweeps/active-requests.toml measures why)."""
     t_start: int = Field(default=1, ge=1)
     """t at the start (the paper starts at 1 action)."""
     t_growth: float = Field(default=1.5, ge=1.0)
@@ -148,10 +149,11 @@ class LearnerParams(Strict):
     away_rule: Literal["shaping", "approved"] = "shaping"
     """Active AMPS outside an attention request: act by policy shaping, or keep to approved
     actions where the state has any (AMPS's rule without the teacher's attention)."""
-    request_at: Literal["least_confident", "here"] = "least_confident"
-    """Where Active AMPS asks: least_confident walks (on its learned transitions) to the known
-    state where the model is least sure, and asks there; here asks in the state it is in when
-    the model is unsure there, and otherwise keeps to its policy."""
+    request_at: Literal["least_confident", "here"] = "here"
+    """Where Active AMPS asks: here (the default) asks in the state it is in when the model is
+    unsure there, and otherwise keeps to its policy; least_confident walks (on its learned
+    transitions) to the known state where the model is least sure, and asks there (into hazards
+    on the way, and never to the goal on tasks where moves slip)."""
 
 
 class TeacherSpec(Strict):

@@ -1,21 +1,26 @@
 """The Active AMPS helpers and the AMPS action choice: the rest of the learner's core.
 
-No Zenoh. The rule that uses them is `ActiveAmps` in conditions.py (the README's *The algorithm,
-as built* describes it); in short, at every step:
+No Zenoh. The rule that uses them is `ActiveAmps` in conditions.py; in short, at every step:
 
-1. If some known state has κ(s, a) < c for some a, and at least t actions have passed since the
-   last request: pick the least confident state, walk to it along a path planned on a transition
-   model learned from experience (ending the episode and planning from the start when there is
-   no path), and there request the teacher's attention for n states, asking in each about the
-   least confident action.
-2. Otherwise act by policy shaping; where φ is confident (κ ≥ c), its label stands in for the
-   teacher's, with a weight below 1.
+1. If at least t actions have passed since the last request and the feedback model φ is unsure
+   (κ(s, a) < c for some a) in the state the robot is in, request the teacher's attention there
+   for n states, asking in each about the least confident action (one the teacher disapproves
+   of is not taken). With `learner.request_at = "least_confident"` the robot instead walks, on a
+   transition model learned from experience, to the known state where φ is least sure and asks
+   there (the paper's planner; measured worse: it walks into hazards and, where moves slip, away
+   from the goal).
+2. After a request t moves: with the adaptive schedule (the default) it grows by t_growth when φ
+   had predicted every teacher label of the request and shrinks back towards t_start when it
+   had not, so a robot asks less as its model of the teacher proves right; the increasing
+   schedule grows it after every request.
+3. Otherwise act by policy shaping; where φ is confident (κ ≥ c), its label stands in for the
+   teacher's.
 
 The paper's Algorithm 1 reads ``if min(confidence) > c then ask``: reversed. Its text (and this
 code) asks when some (s, a) is *below* c, and stops asking once φ is confident everywhere.
 
-"Known states" are the states the robot has acted in. Listing every state instead would include
-walls and terminal cells that no action reaches, and the planner would chase them for ever.
+"Known states" (for the walk) are the states the robot has acted in. Listing every state instead
+would include walls and terminal cells that no action reaches, and the planner would chase them.
 """
 
 from __future__ import annotations

@@ -161,8 +161,9 @@ class Amps(Condition):
 @register
 class ActiveAmps(Condition):
     """The robot asks for attention where its feedback model is unsure, at least t actions
-    apart, walking to the least confident state on a model of transitions it learned; where the
-    model is confident its label stands in for the teacher's.
+    apart (in the state it is in, or, with request_at = least_confident, after walking to the
+    least confident state on a model of transitions it learned); where the model is confident
+    its label stands in for the teacher's.
 
     "Known states" are the states the robot has acted in. Listing every state instead would
     include walls and terminal cells that no action reaches, and the planner would chase them.
