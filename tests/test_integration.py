@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from schemas.messages import EpisodeSummary, FeedbackLabel
+from schemas.messages import EpisodeSummary, FeedbackLabel, Receipt, ReceiptRequest, TakenLabels
 from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
 from services.bus import RequestTimeout
 from services.learner.core import PolicyShapingAgent
@@ -43,8 +43,38 @@ def study(
     observer = make_bus("launcher", "observer")
     labels: list[FeedbackLabel] = []
     episodes: list[EpisodeSummary] = []
-    observer.subscribe(observer.keys.label("*", "*"), FeedbackLabel, lambda m, _: labels.append(m))
-    observer.subscribe(observer.keys.episode("*"), EpisodeSummary, lambda m, _: episodes.append(m))
+    lock = threading.Lock()
+
+    def on_label(label: FeedbackLabel, _key: str) -> None:
+        with lock:
+            if all(label.label_id != lab.label_id for lab in labels):
+                labels.append(label)
+
+    def on_episode(summary: EpisodeSummary, _key: str) -> None:
+        with lock:
+            if all(summary.summary_id != e.summary_id for e in episodes):
+                episodes.append(summary)
+
+    def on_taken(taken: TakenLabels, key: str) -> None:
+        for label in taken.labels:
+            on_label(label, key)
+
+    def receipt(request: ReceiptRequest, _key: str) -> Receipt:
+        # a collector as the launcher is one: what a robot sent and it missed (a publication
+        # before the link to a new session was up, on a loaded machine) comes again
+        with lock:
+            held = sorted(e.episode for e in episodes if e.robot == request.robot)
+            heard = {lab.label_id for lab in labels}
+        missing = [i for i in request.labels_taken if i not in heard]
+        return Receipt(
+            collector="observer", robot=request.robot, episodes=held, labels_missing=missing
+        )
+
+    k = observer.keys
+    observer.subscribe(k.label("*", "*"), FeedbackLabel, on_label)
+    observer.subscribe(k.episode("*"), EpisodeSummary, on_episode)
+    observer.subscribe(k.taken_labels("*"), TakenLabels, on_taken)
+    observer.serve(k.receipt("observer", "*"), ReceiptRequest, receipt)
     yield make_bus, labels, episodes
 
 
