@@ -114,7 +114,7 @@ class LearnerParams(Strict):
     Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
     label_timeout_s: float = Field(default=5.0, gt=0.0)
     """How long the robot waits for the teacher's answer to a query before it goes on."""
-    confidence_threshold: float = Field(default=0.8, ge=0.0, le=1.0)
+    confidence_threshold: float = Field(default=0.7, ge=0.0, le=1.0)
     """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
     the teacher where κ ≥ c."""
     t_schedule: Literal["constant", "increasing", "adaptive"] = "adaptive"
@@ -126,11 +126,11 @@ class LearnerParams(Strict):
     """t at the start (the paper starts at 1 action)."""
     t_growth: float = Field(default=1.5, ge=1.0)
     """With the increasing schedule, t ← min(t_cap, ceil(t · t_growth)) after each request."""
-    t_cap: int = Field(default=200, ge=1)
-    """The largest t the increasing schedule reaches."""
-    n_states: int = Field(default=1, ge=1, le=100)
+    t_cap: int = Field(default=50, ge=1)
+    """The largest t the increasing and adaptive schedules reach."""
+    n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
-    model_label_weight: float = Field(default=0.5, gt=0.0, le=1.0)
+    model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)
     """Weight of a label the feedback model gives in the teacher's place (a teacher's is 1)."""
     attention_wait_s: float = Field(default=5.0, gt=0.0)
     """How long the robot waits for a grant before it goes on learning and asks again later."""
@@ -204,8 +204,9 @@ class TeacherSpec(Strict):
 class TrainerSpec(Strict):
     name: str = "trainer"
     """The trainer's name on the bus."""
-    classifier: ClassifierName = "svm"
-    """The feedback model's classifier."""
+    classifier: ClassifierName = "bagging"
+    """The feedback model's classifier (bagged trees: the one every sweep measured by default;
+    docs/feedback-model.md compares them)."""
     options: dict[str, Any] = Field(default_factory=dict)
     """Classifier options (see docs/feedback-model.md)."""
 

@@ -86,3 +86,13 @@ def test_robots_that_need_a_teacher_get_the_oracle_when_the_study_names_none() -
     assert spec.teacher is not None and spec.teacher.kind == "oracle"
     alone = parse_study({"study": {"id": "x"}, "robots": [{"condition": "q_learning"}]})
     assert alone.teacher is None
+
+
+def test_the_trainers_defaults_are_the_studys() -> None:
+    from schemas.study import LearnerParams, TrainerSpec
+    from services.trainer.cli import build_parser
+    from services.trainer.model import DEFAULT_CLASSIFIER
+
+    assert TrainerSpec().classifier == DEFAULT_CLASSIFIER
+    args = build_parser().parse_args(["--study", "x"])
+    assert args.threshold == LearnerParams().confidence_threshold

@@ -25,6 +25,7 @@ from schemas.messages import (
 )
 from schemas.study import TrainerSpec
 from services.bus import Bus
+from services.trainer.model import DEFAULT_CLASSIFIER
 from services.trainer.service import Trainer, run
 from tests.conftest import BusFactory
 
@@ -177,7 +178,7 @@ def test_uniform_until_both_kinds_then_learns_the_rule(
         first = learner.send_features()
         p, kappa = as_arrays(first)
         assert first.values_seq == -1 and first.labels_used == 0
-        assert first.classifier == "svm" and first.trainer == "trainer"
+        assert first.classifier == DEFAULT_CLASSIFIER and first.trainer == "trainer"
         assert p.shape == kappa.shape == (N_STATES, N_ACTIONS)
         assert np.all(p == 0.5) and np.all(kappa == 0.0)
 
@@ -361,7 +362,7 @@ def test_the_process_stops_cleanly_on_sigterm(endpoint: str) -> None:
     try:
         assert proc.stderr is not None
         line = proc.stderr.readline()
-        assert "trainer trainer (svm) for study t" in line, line
+        assert f"trainer trainer ({DEFAULT_CLASSIFIER}) for study t" in line, line
         proc.terminate()
         _, err = proc.communicate(timeout=15)
     finally:

@@ -12,7 +12,7 @@ import zenoh
 from pydantic import ValidationError
 
 from schemas.keys import InvalidIdError, check_id
-from schemas.study import TrainerSpec, format_validation_error
+from schemas.study import LearnerParams, TrainerSpec, format_validation_error
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.trainer.model import CLASSIFIER_NAMES, DEFAULT_CLASSIFIER
@@ -44,9 +44,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument(
         "--threshold",
         type=float,
-        default=0.8,
+        default=LearnerParams().confidence_threshold,
         help="confidence threshold c at which the reports' confident share is measured "
-        "(default: 0.8)",
+        f"(default: the learner's, {LearnerParams().confidence_threshold})",
     )
     parser.add_argument(
         "--teacher",

@@ -69,7 +69,8 @@ from threadpoolctl import ThreadpoolController
 
 ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
 CLASSIFIER_NAMES: tuple[ClassifierName, ...] = get_args(ClassifierName)
-DEFAULT_CLASSIFIER: ClassifierName = "svm"
+DEFAULT_CLASSIFIER: ClassifierName = "bagging"
+"""The same as `schemas.study.TrainerSpec`'s default (a test checks it)."""
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
