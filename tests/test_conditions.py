@@ -133,9 +133,10 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
     [
         {"request_at": "here"},
         {"t_schedule": "adaptive"},
-        {"request_at": "here", "t_schedule": "adaptive"},
+        {"request_at": "least_confident", "t_schedule": "increasing"},
+        {"ask_about": "policy"},
     ],
-    ids=["here", "adaptive", "here-adaptive"],
+    ids=["here", "adaptive", "walk-increasing", "ask-policy"],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
     first = run(study("active_amps", **settings))

@@ -73,7 +73,10 @@ class Condition:
             # The robot proposes its least confident action and asks about it first; an action
             # the teacher disapproves of is not carried out: the robot acts by its rule
             # instead, with the new label counted.
-            action = robot.belief.least_confident_action(state)
+            if robot.params.ask_about == "policy":
+                action = self.choose(state)
+            else:
+                action = robot.belief.least_confident_action(state)
             predicted = 1 if robot.belief.p.item(state, action) >= 0.5 else -1
             label = robot.ask(state, action, episode, robot.stats.steps, request_id)
             if label is not None and label.label is not None and label.label != predicted:
