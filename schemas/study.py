@@ -149,9 +149,9 @@ class LearnerParams(Strict):
     away_rule: Literal["shaping", "approved"] = "shaping"
     """Active AMPS outside an attention request: act by policy shaping, or keep to approved
     actions where the state has any (AMPS's rule without the teacher's attention)."""
-    ask_about: Literal["least_confident", "policy"] = "least_confident"
-    """Which action an attention request asks about in each of its n states: the one the model
-    is least sure of, or the one the robot's policy picks (what it is about to do)."""
+    ask_about: Literal["least_confident", "policy"] = "policy"
+    """Which action an attention request asks about in each of its n states: the one the robot's
+    policy picks (the default: what it is about to do), or the one the model is least sure of."""
     request_at: Literal["least_confident", "here"] = "here"
     """Where Active AMPS asks: here (the default) asks in the state it is in when the model is
     unsure there, and otherwise keeps to its policy; least_confident walks (on its learned

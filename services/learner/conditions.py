@@ -70,9 +70,10 @@ class Condition:
         out = None
         model_was_right = True
         for _ in range(robot.params.n_states):
-            # The robot proposes its least confident action and asks about it first; an action
-            # the teacher disapproves of is not carried out: the robot acts by its rule
-            # instead, with the new label counted.
+            # The robot asks about the action it is about to take (or, with ask_about =
+            # least_confident, the one its model is least sure of); an action the teacher
+            # disapproves of is not carried out: the robot acts by its rule instead, with the
+            # new label counted.
             if robot.params.ask_about == "policy":
                 action = self.choose(state)
             else:
