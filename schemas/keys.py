@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -170,14 +171,21 @@ def homes(keys: Keys) -> dict[str, str]:
     }
 
 
+@lru_cache(maxsize=16)
+def _home_segments(keys: Keys) -> dict[str, tuple[str, list[str]]]:
+    """`homes`, each with its segments: built once per study (the recorder asks per message)."""
+    return {kind: (home, home.split("/")) for kind, home in homes(keys).items()}
+
+
 def misplaced(keys: Keys, kind: str, key: str, payload: object) -> str | None:
     """Why a message of type `kind` (with `payload`'s fields) does not belong on `key`, or None
     when it does: a type the protocol does not publish, another key, or a payload that names
     another robot, teacher or trainer than its key."""
-    home = homes(keys).get(kind)
-    if home is None:
+    found = _home_segments(keys).get(kind)
+    if found is None:
         return f"a {kind!r} message is a query's or a reply's, never published (on {key})"
-    want, got = home.split("/"), key.split("/")
+    home, want = found
+    got = key.split("/")
     if len(want) != len(got):
         return f"a {kind!r} message on {key}: the protocol puts it on {home}"
     for expected, actual in zip(want, got, strict=True):

@@ -315,11 +315,14 @@ class BusEvents:
         self.episode_key = bus.keys.episode(robot)
         self.taken_key = bus.keys.taken_labels(robot)
         self.sent: dict[int, bytes] = {}
+        """The episode summaries sent, encoded, by episode (sent again to a collector that
+        lacks one)."""
         self.taken: dict[str, FeedbackLabel] = {}
         """The teacher's answers taken in, by id (sent again to a collector that lacks one)."""
         self.refused: set[str] = set()
+        """The ids of labels refused (left out of every collector's results)."""
         self.collectors: set[str] = set()
-        """The episode summaries sent, encoded, until the collectors confirm them."""
+        """The collectors of results met so far (waited for when the robot is done)."""
 
     def step_event(
         self, episode: int, step: int, clock: int, state: int, action: int, out: Transition

@@ -98,7 +98,6 @@ class Recorder:
         )
         self._batch_episodes: list[tuple[str, int]] = []
         self._batch_labels: list[tuple[str, str]] = []
-        self._extra: list[Record] = []
         self.episodes_stored: dict[str, set[int]] = {}
         """Each robot's episode summaries committed in this session (for receipts)."""
         self.labels_stored: dict[str, set[str]] = {}
@@ -168,21 +167,23 @@ class Recorder:
         )
 
     # -- the writer ---------------------------------------------------------------------------
-    def _record(self, item: tuple[str, bytes, float] | Record) -> Record | None:
+    def _records(self, item: tuple[str, bytes, float] | Record) -> list[Record]:
+        """The rows for one received item: none if refused, one, or (for labels a robot sent
+        again) its own row and one per label."""
         if isinstance(item, Record):
-            return item
+            return [item]
         key, payload, received_at = item
         try:
             message = decode_any(payload)
         except DecodeError as exc:
             self.stats.rejected += 1
             self.bus.reject(key, str(exc))
-            return None
+            return []
         reason = misplaced(self.bus.keys, str(getattr(message, "type", "")), key, message)
         if reason is not None:
             self.stats.rejected += 1
             self.bus.reject(key, reason)
-            return None
+            return []
         if (
             self.config.fetch_policies
             and isinstance(message, RobotStatus)
@@ -193,14 +194,15 @@ class Recorder:
             self._batch_episodes.append((message.robot, message.episode))
         elif isinstance(message, FeedbackLabel):
             self._batch_labels.append((message.robot, message.label_id))
-        elif isinstance(message, TakenLabels) and segment(key, -3) == message.robot:
+        records = [record_of(key, message, payload, received_at)]
+        if isinstance(message, TakenLabels) and segment(key, -3) == message.robot:
             # each answer a robot sent again is stored as the label it is, once by its id
             for label in message.labels:
                 if label.robot == message.robot:
                     self._batch_labels.append((label.robot, label.label_id))
                     label_key = self.bus.keys.label(label.teacher, label.robot)
-                    self._extra.append(record_of(label_key, label, encode(label), received_at))
-        return record_of(key, message, payload, received_at)
+                    records.append(record_of(label_key, label, encode(label), received_at))
+        return records
 
     def _write_loop(self) -> None:
         batch: list[Record] = []
@@ -221,13 +223,11 @@ class Recorder:
                 continue
             if isinstance(item, (tuple, Record)):
                 self.stats.received += 1
-                record = self._record(item)
-                if record is not None:
+                records = self._records(item)
+                if records:
                     if not batch:
                         first_at = time.time()
-                    batch.append(record)
-                    batch.extend(self._extra)
-                    self._extra.clear()
+                    batch.extend(records)
             if batch and (
                 len(batch) >= self.config.batch or time.time() >= first_at + self.config.flush_s
             ):
