@@ -78,6 +78,8 @@ class RunData:
     """The study's settings from ``study.json`` beside the store (flattened), to name groups."""
     distractor: list[dict[str, Any]] = field(default_factory=list)
     """The teacher's answers to the distractor task (a person at the console), once each."""
+    refused: list[dict[str, Any]] = field(default_factory=list)
+    """Messages a service refused, counted by service and reason (the store's `refused`)."""
 
 
 def find_stores(path: Path) -> list[Path]:
@@ -142,6 +144,11 @@ def load_run(path: Path, name: str) -> RunData:
             start=float(span["start"] or 0.0),
             end=float(span["end"] or 0.0),
             settings=study_settings(path.parent / "study.json"),
+            refused=store.rows(
+                "SELECT json_extract(payload, '$.service') AS service, "
+                "json_extract(payload, '$.reason') AS reason, count(*) AS n FROM messages "
+                "WHERE type = 'error.rejected' GROUP BY service, reason ORDER BY n DESC"
+            ),
         )
 
 
@@ -707,6 +714,20 @@ def build_report(source: Path, out: Path | None = None) -> Report:
             f"{', ...' if len(runs) > 5 else ''}). Every number here is read from the store.",
         )
     )
+    refused = [(run.name, row) for run in runs for row in run.refused]
+    if refused:
+        n = sum(int(row["n"]) for _, row in refused)
+        shown = "; ".join(
+            f"{row['n']} by {row['service']} ({run}): {row['reason']}" for run, row in refused[:5]
+        )
+        more = f"; and {len(refused) - 5} other reasons" if len(refused) > 5 else ""
+        blocks.append(
+            (
+                "p",
+                f"**Warning: {n} message(s) were refused and are not in these numbers** "
+                f"(the store's `refused` view): {shown}{more}.",
+            )
+        )
     restarted = [run.name for run in runs if run.sessions > 1]
     if restarted:
         blocks.append(("p", f"The recorder was restarted during: {', '.join(restarted)}."))

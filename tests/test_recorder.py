@@ -207,6 +207,10 @@ def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_p
             and getattr(message := decode_any(p.encode()), "label_id", None) not in resent
         ]
         rejected = store.payloads("error.rejected")
+        refused = store.rows("SELECT service, key, reason FROM refused")
+    assert [(r["service"], r["key"], r["reason"]) for r in rejected] == [
+        (r["service"], r["key"], r["reason"]) for r in refused
+    ]
     assert stored == published  # n of every published type, in order, each as sent
     assert len({type(m) for m in stored}) == len(homes(Keys("t")))
     assert counts["alive.join"] >= 2

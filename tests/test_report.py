@@ -25,8 +25,10 @@ from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
     AttentionRequest,
+    EpisodeSummary,
     FeedbackPredictions,
     ModelReport,
+    RejectedPayload,
 )
 from schemas.study import TeacherSpec
 from services.recorder.service import Recorder, RecorderConfig
@@ -183,6 +185,29 @@ def amps_report(*args: str) -> subprocess.CompletedProcess[str]:
         text=True,
         timeout=60,
     )
+
+
+def test_the_report_says_loudly_that_messages_were_refused(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    summary = EpisodeSummary(
+        robot="r0", condition="q_learning", episode=0, episodes_total=1, return_=1.0, steps=3,
+        total_steps=3, hazards=0, terminated=True, queries=0, labels_positive=0,
+        labels_negative=0, model_labels=0, attention_requests=0, wall_time_s=0.1,
+    )  # fmt: skip
+    refusal = RejectedPayload(
+        service="learner/r0",
+        key="amps/t/teacher/x/robot/r0/label",
+        reason="unknown teacher x",
+        rejected_total=1,
+    )
+    with Store.create_or_append(run / "store.sqlite", study="t") as store:
+        store.append(
+            record_of(key, m, m.model_dump_json(by_alias=True), 1.0)
+            for key, m in [("amps/t/robot/r0/episode", summary), ("amps/t/errors/r0", refusal)]
+        )
+    build_report(run)
+    text = (run / "report.md").read_text()
+    assert "1 message(s) were refused" in text and "unknown teacher x" in text
 
 
 def test_a_damaged_store_gets_a_one_line_error(tmp_path: Path) -> None:

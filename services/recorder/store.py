@@ -171,6 +171,13 @@ SELECT seq, received_at, robot,
        json_extract(payload, '$.threshold') AS threshold
 FROM messages WHERE type = 'trainer.report';
 
+CREATE VIEW IF NOT EXISTS refused AS
+SELECT seq, received_at, sent_at,
+       json_extract(payload, '$.service') AS service,
+       json_extract(payload, '$.key') AS key,
+       json_extract(payload, '$.reason') AS reason
+FROM messages WHERE type = 'error.rejected';
+
 CREATE VIEW IF NOT EXISTS teacher_policies AS
 SELECT seq, received_at, robot,
        json_extract(payload, '$.teacher') AS teacher,
