@@ -54,6 +54,7 @@ from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Literal, Protocol, TypedDict, get_args
 
 import numpy as np
+import sklearn
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from sklearn.exceptions import ConvergenceWarning
@@ -64,7 +65,7 @@ from sklearn.metrics.pairwise import rbf_kernel
 from sklearn.model_selection import StratifiedKFold
 from sklearn.neighbors import NearestNeighbors
 from sklearn.svm import SVC
-from sklearn.tree import DecisionTreeClassifier
+from sklearn.tree import DecisionTreeRegressor
 from threadpoolctl import ThreadpoolController
 
 ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
@@ -378,38 +379,37 @@ class BaggingTreesClassifier:
         self._options = options
         self._seed = seed
         self._n_actions = 1
-        self._trees: list[tuple[DecisionTreeClassifier, int]] = []
+        self._trees: list[DecisionTreeRegressor] = []
 
     def fit(self, train: TrainingSet) -> None:
         # The forest's own loop, without its per-tree copying and checking (most of its time on
-        # a few hundred rows): a bootstrap of the rows per tree, as counts in the weights.
+        # a few hundred rows): a bootstrap of the rows per tree, as counts in the weights. Each
+        # tree is a regression tree on 1/0 targets: for two classes its squared-error splits are
+        # the Gini splits of a classification tree and its leaves the positive share, without a
+        # classifier's per-fit target checks.
         self._n_actions = train.n_actions
         z, action, sign, weight = train.weighted_rows()
         x = np.ascontiguousarray(one_hot_rows(z, action, train.n_actions), dtype=np.float32)
+        positive = (sign > 0).astype(np.float64)
         rng = np.random.default_rng(self._seed)
         n = x.shape[0]
         self._trees = []
-        for _ in range(self._options.n_estimators):
-            counts = np.bincount(rng.integers(0, n, n), minlength=n)
-            w = weight * counts
-            keep = w > 0
-            tree = DecisionTreeClassifier(random_state=int(rng.integers(2**31)))
-            tree.fit(x[keep], sign[keep], sample_weight=w[keep], check_input=False)
-            classes = tree.classes_.tolist()
-            self._trees.append((tree, classes.index(1) if 1 in classes else -1))
+        with sklearn.config_context(skip_parameter_validation=True):
+            for _ in range(self._options.n_estimators):
+                counts = np.bincount(rng.integers(0, n, n), minlength=n)
+                w = weight * counts
+                keep = w > 0
+                tree = DecisionTreeRegressor(random_state=int(rng.integers(2**31)))
+                tree.fit(x[keep], positive[keep], sample_weight=w[keep], check_input=False)
+                self._trees.append(tree)
 
     def predict(self, z_states: FloatArray) -> tuple[FloatArray, FloatArray]:
         assert self._trees, "fit before predict"
         pairs = all_pairs(z_states, self._n_actions).astype(np.float32)
         mean_proba = np.zeros(pairs.shape[0])
         votes = np.zeros(pairs.shape[0])
-        for tree, positive in self._trees:
-            if positive < 0:  # a bootstrap without a positive label
-                proba = np.zeros(pairs.shape[0])
-            elif tree.n_classes_ == 1:
-                proba = np.ones(pairs.shape[0])
-            else:
-                proba = tree.predict_proba(pairs, check_input=False)[:, positive]
+        for tree in self._trees:
+            proba = tree.predict(pairs, check_input=False)
             mean_proba += proba
             votes += np.sign(proba - 0.5) * 0.5 + 0.5
         n_trees = len(self._trees)
