@@ -122,6 +122,9 @@ class LearnerParams(Strict):
     constant; increasing (× t_growth, up to t_cap); adaptive (the default: × t_growth when the
     feedback model had predicted every teacher label of the request, ÷ t_growth down to t_start
     otherwise; deploy/sweeps/active-requests.toml measures why)."""
+    t_agreement: float = Field(default=1.0, ge=0.0, le=1.0)
+    """With the adaptive schedule, the share of a request's teacher labels the feedback model
+    must have predicted for t to grow (1.0: every one)."""
     t_start: int = Field(default=1, ge=1)
     """t at the start (the paper starts at 1 action)."""
     t_growth: float = Field(default=1.5, ge=1.0)
@@ -146,12 +149,15 @@ class LearnerParams(Strict):
     paper's reading) or stand_in (the model's current opinion stands where the teacher has not
     labelled the pair, counted once: it moves as the model changes, and gives way to the
     teacher's first label)."""
-    away_rule: Literal["shaping", "approved"] = "shaping"
-    """Active AMPS outside an attention request: act by policy shaping, or keep to approved
-    actions where the state has any (AMPS's rule without the teacher's attention)."""
-    ask_about: Literal["least_confident", "policy"] = "policy"
+    away_rule: Literal["shaping", "approved"] = "approved"
+    """Active AMPS outside an attention request: keep to approved actions where the state has
+    any (the default: AMPS's rule without the teacher's attention), or act by plain policy
+    shaping. Approved counts the model's confident labels too."""
+    ask_about: Literal["least_confident", "policy", "until_approved"] = "policy"
     """Which action an attention request asks about in each of its n states: the one the robot's
-    policy picks (the default: what it is about to do), or the one the model is least sure of."""
+    policy picks (the default: what it is about to do), or the one the model is least sure of;
+    until_approved asks about the policy's action and, when the teacher disapproves, about its
+    next choice in the same state, up to n questions in all."""
     request_at: Literal["least_confident", "here"] = "here"
     """Where Active AMPS asks: here (the default) asks in the state it is in when the model is
     unsure there, and otherwise keeps to its policy; least_confident walks (on its learned

@@ -44,12 +44,12 @@ def test_adaptive_schedule_grows_while_the_model_is_right_and_shrinks_when_not()
     t = TimeThreshold("adaptive", start=2, growth=2.0, cap=50)
     seen = [t.t]
     for right in (True, True, True, False, False, False, True):
-        t.after_request(model_was_right=right)
+        t.after_request(1.0 if right else 0.0)
         seen.append(t.t)
     assert seen == [2, 4, 8, 16, 8, 4, 2, 4]
     for schedule in ("constant", "increasing"):  # the others ignore what the model did
         other = TimeThreshold(schedule, start=2, growth=2.0, cap=50)  # type: ignore[arg-type]
-        other.after_request(model_was_right=False)
+        other.after_request(0.0)
         assert other.t == (2 if schedule == "constant" else 4)
 
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
+from itertools import pairwise
 
 import pytest
 
 from amps.inprocess import Engine
-from schemas.messages import EpisodeSummary
+from schemas.messages import EpisodeSummary, FeedbackLabel, FeedbackQuery
 from schemas.study import StudyFileError, StudySpec, parse_study, uses_model, uses_teacher
 from services.learner.conditions import REGISTRY, Condition, condition_class, describe, register
 from services.learner.robot import Transition
@@ -135,8 +137,10 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         {"t_schedule": "adaptive"},
         {"request_at": "least_confident", "t_schedule": "increasing"},
         {"ask_about": "policy"},
+        {"ask_about": "until_approved", "t_agreement": 0.5},
+        {"away_rule": "shaping"},
     ],
-    ids=["here", "adaptive", "walk-increasing", "ask-policy"],
+    ids=["here", "adaptive", "walk-increasing", "ask-policy", "until-approved", "shaping"],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
     first = run(study("active_amps", **settings))
@@ -147,3 +151,22 @@ def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str
     ]
     assert sum(e.attention_requests for e in first) > 0
     assert sum(e.labels_positive + e.labels_negative for e in first) > 0
+
+
+def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> None:
+    spec = study("active_amps", episodes=6, ask_about="until_approved", n_states=3)
+    sent: list[object] = []
+    Engine(spec, lambda _key, msg: sent.append(msg)).run_robot(spec.robot_runs()[0], lambda _: None)
+    queries = [m for m in sent if isinstance(m, FeedbackQuery) and m.request_id]
+    labels = {m.query_id: m.label for m in sent if isinstance(m, FeedbackLabel)}
+    again = 0
+    for first, second in pairwise(queries):
+        if first.request_id == second.request_id and labels.get(first.query_id) == -1:
+            assert (second.state, second.total_steps) == (first.state, first.total_steps)
+            assert second.action != first.action
+            again += 1
+        if first.request_id == second.request_id and labels.get(first.query_id) == 1:
+            assert second.total_steps == first.total_steps + 1  # approved: taken, moved on
+    assert again > 0
+    per_request = Counter(q.request_id for q in queries)
+    assert max(per_request.values()) <= 3

@@ -56,11 +56,14 @@ class TimeThreshold:
     start: int = 1
     growth: float = 1.5
     cap: int = 200
+    agreement: float = 1.0
     t: int = field(init=False)
 
     def __post_init__(self) -> None:
         if self.start < 1 or self.cap < 1 or self.growth < 1:
             raise ValueError("t starts at 1 or more, grows by a factor of 1 or more, caps at 1+")
+        if not 0 <= self.agreement <= 1:
+            raise ValueError("the agreement that grows t is a share, between 0 and 1")
         self.t = self.start
 
     def increase(self) -> None:
@@ -68,11 +71,11 @@ class TimeThreshold:
         if self.schedule != "constant":
             self.t = min(self.cap, max(self.t + 1, math.ceil(self.t * self.growth)))
 
-    def after_request(self, model_was_right: bool) -> None:
+    def after_request(self, share_right: float) -> None:
         """After each request: constant stays; increasing grows; adaptive grows when the
-        feedback model had predicted the teacher's labels of the request (`model_was_right`)
-        and shrinks back towards the start when it had not."""
-        if self.schedule == "adaptive" and not model_was_right:
+        feedback model had predicted at least `agreement` of the teacher's labels of the request
+        (`share_right`; 1.0 when there were none) and shrinks back towards the start otherwise."""
+        if self.schedule == "adaptive" and share_right < self.agreement:
             self.t = max(self.start, math.floor(self.t / self.growth))
         else:
             self.increase()

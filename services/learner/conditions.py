@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from services.learner.active import amps_act
+from services.learner.active import amps_act, amps_weights
+from services.learner.core import sample_index
 
 if TYPE_CHECKING:
     from services.learner.robot import Robot, Transition
@@ -55,6 +56,17 @@ class Condition:
         """Whether this step's action is put to the teacher."""
         return False
 
+    def weights(self, state: int) -> list[float]:
+        """The condition's action weights in `state` (up to a constant), as `choose` samples."""
+        return self.robot.agent.weights(state)
+
+    def choose_other(self, state: int, excluded: set[int]) -> int:
+        """An action by the condition's rule among those not in `excluded`."""
+        w = [0.0 if a in excluded else x for a, x in enumerate(self.weights(state))]
+        if not any(w):  # the rule gives the rest no weight: any of them alike
+            w = [0.0 if a in excluded else 1.0 for a in range(len(w))]
+        return sample_index(w, self.robot.agent.rng.random())
+
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
         """One decision; None ends the episode."""
         return self.robot.take(
@@ -62,35 +74,48 @@ class Condition:
         )
 
     def attention_block(self, episode: int, state: int, confidence: float) -> Transition | None:
-        """Request attention here; once granted, n queries on the least confident actions."""
+        """Request attention here; once granted, n questions (see `LearnerParams.ask_about`)."""
         robot = self.robot
         request_id = robot.request_attention(confidence)
         if request_id is None:
             return None
         out = None
-        model_was_right = True
-        for _ in range(robot.params.n_states):
-            # The robot asks about the action it is about to take (or, with ask_about =
-            # least_confident, the one its model is least sure of); an action the teacher
-            # disapproves of is not carried out: the robot acts by its rule instead, with the
-            # new label counted.
-            if robot.params.ask_about == "policy":
-                action = self.choose(state)
-            else:
+        right = answered = 0
+        ask_about = robot.params.ask_about
+        asked = 0
+        disapproved_here: set[int] = set()
+        while asked < robot.params.n_states:
+            # The robot asks about the action it is about to take (or the one its model is
+            # least sure of); an action the teacher disapproves of is not carried out: the
+            # robot acts by its rule instead, with the new label counted (until_approved: asks
+            # about that choice too, in the same state, while questions are left).
+            if ask_about == "least_confident":
                 action = robot.belief.least_confident_action(state)
+            elif disapproved_here:
+                action = self.choose_other(state, disapproved_here)
+            else:
+                action = self.choose(state)
             predicted = 1 if robot.belief.p.item(state, action) >= 0.5 else -1
             label = robot.ask(state, action, episode, robot.stats.steps, request_id)
-            if label is not None and label.label is not None and label.label != predicted:
-                model_was_right = False
+            asked += 1
+            if label is not None and label.label is not None:
+                answered += 1
+                right += label.label == predicted
             robot.apply_labels()
-            if label is not None and label.label == -1:
+            disapproved = label is not None and label.label == -1
+            if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
+                disapproved_here.add(action)
+                if len(disapproved_here) < robot.env.n_actions:
+                    continue
+            disapproved_here.clear()
+            if disapproved:
                 action = self.choose(state)
             out = robot.take(episode, state, action, query=False, request_id=request_id)
             state = out.state
             if out.terminated or out.truncated:
                 break
         robot.release(request_id, "done")
-        robot.threshold.after_request(model_was_right)
+        robot.threshold.after_request(right / answered if answered else 1.0)
         self.after_block()
         return out
 
@@ -191,6 +216,13 @@ class ActiveAmps(Condition):
             bonus = robot.params.amps_unjudged_bonus
             return amps_act(robot.agent, state, robot.judged[state], False, bonus)
         return robot.agent.act(state)
+
+    def weights(self, state: int) -> list[float]:
+        robot = self.robot
+        if robot.params.away_rule == "approved":
+            bonus = robot.params.amps_unjudged_bonus
+            return amps_weights(robot.agent, state, robot.judged[state], False, bonus)
+        return robot.agent.weights(state)
 
     def after_block(self) -> None:
         self.unreachable.clear()

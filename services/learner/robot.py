@@ -289,7 +289,7 @@ class Robot:
         self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions)
-        self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap)
+        self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
         self.known: set[int] = set()
         self.model_delta: dict[tuple[int, int], float] = {}
         """stand_in model labels: what φ's opinion adds to Δ(s, a) now."""
