@@ -673,12 +673,14 @@ def print_table(console: Console, result: RunResult) -> None:
         return
     table = Table(title="Results per condition", title_justify="left")
     table.add_column("condition", no_wrap=True)
-    for column in ("robots", "final return", "AUC", "episodes to teacher's path", "agreement"):
+    for column in ("robots", "final return", "AUC", "to teacher's path", "agreement"):
         table.add_column(column, justify="right")
+    table.add_column("acting: path", justify="right")
+    table.add_column("acting: agr.", justify="right")
     table.add_column("labels", justify="right")
     table.add_column("hazards", justify="right")
     for row in result.table:
-        agreement = row["final_agreement"]
+        agreement, acting = row["final_agreement"], row.get("final_acting_agreement")
         table.add_row(
             str(row["condition"]),
             str(row["robots"]),
@@ -686,16 +688,19 @@ def print_table(console: Console, result: RunResult) -> None:
             "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
             str(row["episodes_to_teacher_path"]),
             "n/a" if agreement is None else f"{agreement:.0%}",
+            str(row.get("acting_to_path", "n/a")),
+            "n/a" if acting is None else f"{acting:.0%}",
             f"{row['labels']:.1f}",
             f"{row['hazards']:.1f}",
         )
     console.print(table)
     console.print(
         "AUC: mean normalised return (0 = random policy, 1 = the teacher's); "
-        "final return: mean of the last 10% of episodes; episodes to teacher's path: median "
-        "episode from which the greedy policy keeps to the teacher's path (robots that got "
-        "there); agreement: share of states where the greedy action is one the teacher "
-        "approves; labels and hazards: mean per robot.",
+        "final return: mean of the last 10% of episodes; to teacher's path: median episode "
+        "from which the greedy policy keeps to the teacher's path (robots that got there); "
+        "agreement: share of states where the greedy action is one the teacher approves; "
+        "acting: the same for the rule the robot acts by on its own (AMPS and Active AMPS keep "
+        "to approved actions); labels and hazards: mean per robot.",
         style="dim",
     )
     console.print(f"results in {result.run_dir}:", soft_wrap=True)

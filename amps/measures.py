@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -131,6 +131,10 @@ class EpisodeMeasures:
     labels_negative: int = 0
     model_labels: int = 0
     attention_requests: int = 0
+    acting_agreement: float | None = None
+    """`agreement` of the robot's acting policy (the rule it acts by on its own)."""
+    acting_on_path: bool | None = None
+    """`on_teacher_path` of the robot's acting policy."""
 
     @property
     def labels(self) -> int:
@@ -148,18 +152,24 @@ def measure_episode(summary: Any, policy: Any = None) -> EpisodeMeasures:
     p = teacher_policy(policy)
     ret = episode_return(summary)
     greedy = _get(summary, "greedy_policy")
-    scaled = agree = path = None
+    acting = _get(summary, "acting_policy")
+    scaled = agree = path = acting_agree = acting_path = None
     if p is not None:
         scaled = normalised_return(ret, p.expected_return, p.random_return)
         if greedy is not None:
             agree = agreement(greedy, p)
             path = on_path(greedy, p)
+        if acting is not None:
+            acting_agree = agreement(acting, p)
+            acting_path = on_path(acting, p)
     return EpisodeMeasures(
         episode=int(_get(summary, "episode", 0)),
         return_=ret,
         normalised_return=scaled,
         agreement=agree,
         on_teacher_path=path,
+        acting_agreement=acting_agree,
+        acting_on_path=acting_path,
         **{name: int(_get(summary, name, 0) or 0) for name in COUNTS},
     )
 
@@ -230,6 +240,10 @@ class RobotMeasures:
     steps: int
     attention_requests: int
     model_labels: int
+    final_acting_agreement: float | None = None
+    """`final_agreement` of the robot's acting policy (None where episodes carry none)."""
+    acting_episodes_to_path: int | None = None
+    """`episodes_to_teacher_path` of the robot's acting policy."""
     labels_given: int | None = None
     """Answers the teacher gave the robot (from its labels, not its summaries); None without
     them. Not a measure of summary.csv: labels given after the robot's last episode, or while it
@@ -249,6 +263,7 @@ def summarise_robot(
     curve = normalised_curve(episodes)
     flags = [e.on_teacher_path for e in episodes]
     path_measured = flags[-1] is not None
+    acting_flags = [e.acting_on_path is True for e in episodes]
     final_return = final_mean(returns)
     assert final_return is not None
     return RobotMeasures(
@@ -270,6 +285,8 @@ def summarise_robot(
         steps=sum(e.steps for e in episodes),
         attention_requests=sum(e.attention_requests for e in episodes),
         model_labels=sum(e.model_labels for e in episodes),
+        final_acting_agreement=episodes[-1].acting_agreement,
+        acting_episodes_to_path=episodes_to_path(acting_flags),
         labels_given=labels_given,
     )
 
@@ -339,6 +356,9 @@ class ConditionMeasures:
     attention_requests: tuple[float, float]
     model_labels: tuple[float, float]
     hazards: tuple[float, float]
+    final_acting_agreement: tuple[float, float] | None = None
+    acting_reached: list[int] = field(default_factory=list)
+    """Episodes to the teacher's path, by the acting policy, of the robots that got there."""
 
     @property
     def median_to_path(self) -> float | None:
@@ -352,6 +372,14 @@ class ConditionMeasures:
         if not self.reached:
             return f"never (0/{self.robots})"
         return f"{self.median_to_path:.0f} ({len(self.reached)}/{self.robots})"
+
+    def acting_reached_text(self) -> str:
+        """reached_text of the acting policy; 'n/a' where no robot's episodes carry one."""
+        if self.final_acting_agreement is None:
+            return "n/a"
+        if not self.acting_reached:
+            return f"never (0/{self.robots})"
+        return f"{np.median(self.acting_reached):.0f} ({len(self.acting_reached)}/{self.robots})"
 
 
 def summarise_condition(robots: Sequence[RobotMeasures]) -> ConditionMeasures:
@@ -381,6 +409,10 @@ def summarise_condition(robots: Sequence[RobotMeasures]) -> ConditionMeasures:
         attention_requests=stats("attention_requests"),
         model_labels=stats("model_labels"),
         hazards=stats("hazards"),
+        final_acting_agreement=mean_std_of_all([r.final_acting_agreement for r in robots]),
+        acting_reached=[
+            r.acting_episodes_to_path for r in robots if r.acting_episodes_to_path is not None
+        ],
     )
 
 

@@ -15,6 +15,7 @@ teacher policies. Only the report's own numbers are computed here: waits (reques
 from __future__ import annotations
 
 import argparse
+import csv
 import html
 import json
 import math
@@ -78,6 +79,8 @@ class RunData:
     """The study's settings from ``study.json`` beside the store (flattened), to name groups."""
     distractor: list[dict[str, Any]] = field(default_factory=list)
     """The teacher's answers to the distractor task (a person at the console), once each."""
+    acting: dict[tuple[str, int], list[int]] = field(default_factory=dict)
+    """Each episode's acting policy (the rule the robot acts by on its own), where sent."""
     refused: list[dict[str, Any]] = field(default_factory=list)
     """Messages a service refused, counted by service and reason (the store's `refused`)."""
 
@@ -102,13 +105,17 @@ def load_run(path: Path, name: str) -> RunData:
         meta = store.meta()
         episodes = store.rows("SELECT * FROM episodes ORDER BY robot, episode")
         greedy: dict[tuple[str, int], list[int]] = {}
+        acting: dict[tuple[str, int], list[int]] = {}
         for row in store.rows(
             "SELECT robot, json_extract(payload, '$.episode') AS episode, "
-            "json_extract(payload, '$.greedy_policy') AS greedy FROM messages "
+            "json_extract(payload, '$.greedy_policy') AS greedy, "
+            "json_extract(payload, '$.acting_policy') AS acting FROM messages "
             "WHERE seq IN (SELECT seq FROM episodes)"
         ):
             if row["greedy"] is not None:
                 greedy[(row["robot"], int(row["episode"]))] = json.loads(row["greedy"])
+            if row["acting"] is not None:
+                acting[(row["robot"], int(row["episode"]))] = json.loads(row["acting"])
         policies = {}
         for row in store.rows("SELECT robot, payload FROM teacher_policies"):
             policies[row["robot"]] = json.loads(row["payload"])
@@ -131,6 +138,7 @@ def load_run(path: Path, name: str) -> RunData:
             sessions=int(sessions),
             episodes=episodes,
             greedy=greedy,
+            acting=acting,
             policies=policies,
             labels=store.rows("SELECT * FROM labels ORDER BY seq"),
             queries=store.rows("SELECT robot, received_at FROM queries ORDER BY seq"),
@@ -262,7 +270,8 @@ def robot_results(runs: list[RunData]) -> list[RobotResult]:
     for run in runs:
         by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for ep in run.episodes:
-            summary = dict(ep, greedy_policy=run.greedy.get((ep["robot"], int(ep["episode"]))))
+            at = (ep["robot"], int(ep["episode"]))
+            summary = dict(ep, greedy_policy=run.greedy.get(at), acting_policy=run.acting.get(at))
             by_robot[ep["robot"]].append(summary)
         labels: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for lab in run.labels:
@@ -334,6 +343,8 @@ def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
                 "model_labels": c.model_labels,
                 "hazards": c.hazards,
                 "agreement": c.final_agreement,
+                "acting_to_path": c.acting_reached_text(),
+                "acting_agreement": c.final_acting_agreement,
                 "median_wait_s": float(np.median(waits)) if waits else None,
             }
         )
@@ -746,8 +757,9 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 )
                 + "; final return: mean of the last 10% of episodes (raw); to path: median "
                 "episode from which the greedy policy keeps to the teacher's path (robots that "
-                "got there); labels: teacher labels the robots received; wait: median seconds "
-                "from request to grant.",
+                "got there); acting: path and agreement of the rule the robot acts by on its "
+                "own (AMPS and Active AMPS keep to approved actions); labels: teacher labels the "
+                "robots received; wait: median seconds from request to grant.",
             )
         )
         header = [
@@ -762,6 +774,8 @@ def build_report(source: Path, out: Path | None = None) -> Report:
             "requests",
             "hazards",
             "agreement",
+            "acting: path",
+            "acting: agr.",
             "wait (s)",
         ]
         rows = [
@@ -777,6 +791,8 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 _fmt(row["requests"], 1),
                 _fmt(row["hazards"], 1),
                 _fmt(row["agreement"]),
+                row["acting_to_path"],
+                _fmt(row["acting_agreement"]),
                 _fmt(row["median_wait_s"]),
             ]
             for row in conditions
@@ -805,6 +821,26 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 + ".",
             ),
         ]
+        summary = source / "sweep_summary.csv" if source.is_dir() else None
+        if summary is not None and summary.exists():
+            from amps.sweep import plot_fronts
+
+            with summary.open(encoding="utf-8", newline="") as f:
+                points = list(csv.DictReader(f))
+            path = figures / "fronts.png"
+            if plot_fronts(points, path, "AUC against labels, per point of the sweep"):
+                files.append(path)
+                blocks += [
+                    ("h2", "The sweep's fronts"),
+                    ("img", ("figures/fronts.png", "AUC against labels per point")),
+                    (
+                        "p",
+                        "Each point of the sweep at its mean labels and mean AUC over its seeds "
+                        "(bars: std), one panel per base study; the line joins each "
+                        "condition's Pareto front (no other point of it has fewer labels and a "
+                        "higher AUC).",
+                    ),
+                ]
     else:
         blocks.append(("p", "No episode was recorded: no learning curves."))
 

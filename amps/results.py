@@ -92,6 +92,8 @@ EPISODE_FIELDS = [
     "attention_requests",
     "agreement",
     "on_teacher_path",
+    "acting_agreement",
+    "acting_on_path",
     "wall_time_s",
 ]
 LABEL_FIELDS = ["robot", "teacher", "label_id", "query_id", "state", "action", "label", "sent_at"]
@@ -111,6 +113,8 @@ SUMMARY_FIELDS = [
     "final_normalised_return",
     "attention_requests",
     "model_labels",
+    "final_acting_agreement",
+    "acting_episodes_to_path",
 ]
 
 MEASURES_KEY = "_measures"
@@ -222,6 +226,8 @@ def episode_rows(collector: Collector) -> list[dict[str, Any]]:
             row["normalised_return"] = _cell(m.normalised_return, 4)
             row["agreement"] = _cell(m.agreement, 4)
             row["on_teacher_path"] = "" if m.on_teacher_path is None else m.on_teacher_path
+            row["acting_agreement"] = _cell(m.acting_agreement, 4)
+            row["acting_on_path"] = "" if m.acting_on_path is None else m.acting_on_path
             row[MEASURES_KEY] = m
             rows.append(row)
     return rows
@@ -238,6 +244,8 @@ def _episode_of_row(row: dict[str, Any]) -> EpisodeMeasures:
         normalised_return=_number(row.get("normalised_return")),
         agreement=_number(row.get("agreement")),
         on_teacher_path=_flag(row.get("on_teacher_path")),
+        acting_agreement=_number(row.get("acting_agreement")),
+        acting_on_path=_flag(row.get("acting_on_path")),
         **{name: int(row.get(name) or 0) for name in COUNTS},
     )
 
@@ -261,6 +269,10 @@ def summary_row(m: RobotMeasures) -> dict[str, Any]:
         "final_normalised_return": _cell(m.final_normalised_return, 4),
         "attention_requests": m.attention_requests,
         "model_labels": m.model_labels,
+        "final_acting_agreement": _cell(m.final_acting_agreement, 4),
+        "acting_episodes_to_path": ""
+        if m.final_acting_agreement is None or m.acting_episodes_to_path is None
+        else m.acting_episodes_to_path,
     }
 
 
@@ -301,7 +313,13 @@ def _robot_of_row(row: dict[str, Any]) -> RobotMeasures:
         steps=count("steps"),
         attention_requests=count("attention_requests"),
         model_labels=count("model_labels"),
+        final_acting_agreement=_number(row.get("final_acting_agreement")),
+        acting_episodes_to_path=_number_int(row.get("acting_episodes_to_path")),
     )
+
+
+def _number_int(value: Any) -> int | None:
+    return None if value in ("", None) else int(value)
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
@@ -334,6 +352,10 @@ def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "final_return": c.final_return[0],
                 "episodes_to_teacher_path": c.reached_text(),
                 "final_agreement": None if c.final_agreement is None else c.final_agreement[0],
+                "acting_to_path": c.acting_reached_text(),
+                "final_acting_agreement": None
+                if c.final_acting_agreement is None
+                else c.final_acting_agreement[0],
                 "auc": None if c.auc is None else c.auc[0],
                 "auc_std": None if c.auc is None else c.auc[1],
                 "labels": c.labels[0],

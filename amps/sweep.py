@@ -65,6 +65,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from amps.measures import pareto_front
 from amps.results import mean_std, write_csv
 from schemas.keys import check_id
 from schemas.study import (
@@ -602,6 +603,8 @@ MEASURES = [
     "hazards",
     "final_return",
     "final_normalised_return",
+    "final_acting_agreement",
+    "acting_episodes_to_path",
 ]
 """Per robot, from the point's summary.csv (see amps/results.py and docs/measures.md)."""
 
@@ -622,7 +625,7 @@ def result_fields(sweep: Sweep) -> list[str]:
 
 
 SUMMARY_MEASURES = ["auc", "labels", "final_agreement", "attention_requests", "model_labels"]
-SUMMARY_MEASURES += ["hazards", "final_return"]
+SUMMARY_MEASURES += ["hazards", "final_return", "final_acting_agreement"]
 
 
 def summary_fields(sweep: Sweep) -> list[str]:
@@ -631,7 +634,13 @@ def summary_fields(sweep: Sweep) -> list[str]:
         fields += [f"{measure}_mean", f"{measure}_std"]
         if measure in ("auc", "labels"):
             fields.append(f"{measure}_ratio")
-    return [*fields, "episodes_to_teacher_path", "reached_teacher_path"]
+    return [
+        *fields,
+        "episodes_to_teacher_path",
+        "reached_teacher_path",
+        "acting_episodes_to_path",
+        "acting_reached_path",
+    ]
 
 
 def _cell(value: str) -> Any:
@@ -670,7 +679,7 @@ def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[d
 
 def _numbers(rows: list[dict[str, Any]], measure: str) -> list[float] | None:
     """The measure over the rows, or None if some row lacks it."""
-    values = [row[measure] for row in rows]
+    values = [row.get(measure, "") for row in rows]
     if any(v in ("", None) for v in values):
         return None
     return [float(v) for v in values]
@@ -703,6 +712,12 @@ def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         reached = [int(r["episodes_to_teacher_path"]) for r in robots if _is_int(r)]
         entry["episodes_to_teacher_path"] = float(np.median(reached)) if reached else ""
         entry["reached_teacher_path"] = f"{len(reached)}/{len(robots)}"
+        acting = [r.get("acting_episodes_to_path", "") for r in robots]
+        acting_reached = [int(v) for v in acting if isinstance(v, int)]
+        entry["acting_episodes_to_path"] = (
+            float(np.median(acting_reached)) if acting_reached else ""
+        )
+        entry["acting_reached_path"] = f"{len(acting_reached)}/{len(robots)}"
         table.append(entry)
     reference = sweep.meta.reference
     for entry in table:
@@ -846,6 +861,58 @@ def plot_sweep(rows: list[dict[str, Any]], path: Path, title: str) -> bool:
     return True
 
 
+def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:
+    """The effort-vs-AUC plane per base study: each point of the sweep at its mean labels and
+    mean AUC (bars: std over seeds), and per condition the Pareto front of its points (no other
+    point of the condition has fewer labels and a higher AUC). Returns False (and writes
+    nothing) if no point has both means."""
+    dots = [e for e in table if e.get("auc_mean", "") != "" and e.get("labels_mean", "") != ""]
+    if not dots:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    studies = sorted({e["study"] for e in dots})
+    conditions = sorted({e["condition"] for e in dots})
+    colours = plt.get_cmap("tab10")
+    cols = min(3, len(studies))
+    rows = math.ceil(len(studies) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.8 * rows), dpi=110, squeeze=False)
+    handles: dict[str, Any] = {}
+    for ax, study in zip(axes.flat, studies, strict=False):
+        xs = [float(e["labels_mean"]) for e in dots if e["study"] == study]
+        for ci, condition in enumerate(conditions):
+            sel = [e for e in dots if e["study"] == study and e["condition"] == condition]
+            if not sel:
+                continue
+            x = [float(e["labels_mean"]) for e in sel]
+            y = [float(e["auc_mean"]) for e in sel]
+            err = [float(e["auc_std"] or 0) for e in sel]
+            colour = colours(ci % 10)
+            handles[condition] = ax.errorbar(x, y, yerr=err, fmt="o", color=colour, alpha=0.8)
+            front = pareto_front(list(zip(x, y, strict=True)))
+            if len(front) > 1:
+                ax.plot([x[i] for i in front], [y[i] for i in front], "-", color=colour)
+        wide = max(xs) > 20 * max(min(xs), 1.0)
+        if wide:
+            ax.set_xscale("symlog", linthresh=10)
+        ax.set_title(study, fontsize="medium")
+        ax.set_xlabel("teacher's labels per robot (mean" + (", symlog)" if wide else ")"))
+        ax.set_ylabel("AUC (mean ± std)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(studies) :]:
+        ax.set_visible(False)
+    names = [c for c in conditions if c in handles]
+    fig.legend([handles[c] for c in names], names, loc="lower center", ncol=min(6, len(names)))
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
 # ------------------------------------------------------------------------------------------
 # The command.
 # ------------------------------------------------------------------------------------------
@@ -898,6 +965,8 @@ def run_sweep(
     write_csv(out / "sweep_summary.csv", summary_fields(sweep), table)
     if not plot_sweep(rows, out / "sweep.png", f"{sweep.meta.id}: AUC against labels"):
         (out / "sweep.png").unlink(missing_ok=True)
+    if not plot_fronts(table, out / "fronts.png", f"{sweep.meta.id}: AUC against labels"):
+        (out / "fronts.png").unlink(missing_ok=True)
     return SweepResult(out, outcomes, rows, table, runner.interrupted)
 
 
@@ -940,7 +1009,7 @@ def report(console: Console, sweep: Sweep, result: SweepResult) -> int:
             soft_wrap=True,
         )
     console.print(f"results in {result.out}:", soft_wrap=True)
-    for name in ("results.csv", "sweep_summary.csv", "sweep.png"):
+    for name in ("results.csv", "sweep_summary.csv", "sweep.png", "fronts.png"):
         if (result.out / name).exists():
             console.print(f"  {name:<18} {result.out / name}", soft_wrap=True)
     if result.interrupted:

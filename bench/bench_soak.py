@@ -1003,6 +1003,28 @@ def report(soak: Soak, console: Console) -> None:
     store = soak.folder / STORE_NAME
     size = sum(p.stat().st_size for p in store.parent.glob(store.name + "*"))
     console.print(f"recorder's store: {size / 2**20:,.0f} MiB")
+    per_robot = {
+        run.robot: sum(
+            e.steps for e in soak.collector.episodes.get(run.robot, {}).values() if e.after_warmup
+        )
+        for run in soak.spec.robot_runs()
+    }
+    if per_robot and statistics.fmean(per_robot.values()) > 0:
+        slowest = min(per_robot, key=lambda r: per_robot[r])
+        share = per_robot[slowest] / statistics.fmean(per_robot.values())
+        console.print(
+            f"slowest robot after the warm-up point: {slowest}, {per_robot[slowest]:,} steps, "
+            f"{share:.2f}x the mean robot's"
+        )
+    with contextlib.suppress(sqlite3.Error):
+        con = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
+        longest = con.execute(
+            "SELECT max(l.sent_at - q.sent_at) FROM labels l JOIN queries q "
+            "ON q.query_id = l.query_id WHERE l.label IS NOT NULL"
+        ).fetchone()[0]
+        con.close()
+        if longest is not None:
+            console.print(f"longest wait of any query for its label (store): {longest:.3f} s")
     by_condition: dict[str, list[str]] = defaultdict(list)
     for run in soak.spec.robot_runs():
         if run.robot in soak.checkpoint_bytes:

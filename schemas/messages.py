@@ -290,6 +290,10 @@ class EpisodeSummary(Message):
     """Attention requests the robot made in the episode."""
     greedy_policy: list[int] | None = None
     """The greedy shaped action in every state after the episode (listable states only)."""
+    acting_policy: list[int] | None = None
+    """The most probable action of the rule the robot acts by on its own (the teacher away) in
+    every state after the episode; differs from `greedy_policy` where the rule keeps to the
+    teacher's approved actions (AMPS, Active AMPS). Listable states only."""
     wall_time_s: float = Field(ge=0)
     """Wall-clock duration of the episode."""
 
@@ -700,6 +704,8 @@ class RejectedPayload(Message):
     """Why it was rejected."""
     rejected_total: int = Field(ge=1)
     """Payloads this service has rejected so far."""
+    message_id: str | None = None
+    """The id of the message refused (a label's `label_id`), where it had one."""
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

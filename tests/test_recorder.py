@@ -23,6 +23,8 @@ from schemas.messages import (
     AttentionRelease,
     AttentionRequest,
     FeedbackLabel,
+    Receipt,
+    ReceiptRequest,
     RobotStatus,
     StepEvent,
     TakenLabels,
@@ -31,6 +33,7 @@ from schemas.messages import (
     new_id,
 )
 from services.bus import Bus
+from services.learner.robot import LabelInbox
 from services.recorder.service import Recorder, RecorderConfig
 from services.recorder.store import (
     ID_FIELDS,
@@ -221,6 +224,42 @@ def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_p
             assert any(
                 r["key"] == key_of(m) and "never published" in r["reason"] for r in rejected
             ), m.type  # type: ignore[attr-defined]
+
+
+@pytest.mark.zenoh
+def test_labels_a_robot_refused_are_left_out_of_the_labels_view(
+    make_bus: BusFactory, tmp_path: Path
+) -> None:
+    teacher, robot = make_bus("oracle", "oracle"), make_bus("learner", "r0")
+    path = tmp_path / "s.sqlite"
+    with recording(make_bus("recorder", "recorder"), path) as recorder:
+        for i in range(3):
+            teacher.publish(teacher.keys.label("oracle", "r0"), label(i))
+        time.sleep(0.3)
+        assert recorder.flush(5)
+        request = ReceiptRequest(
+            robot="r0", labels_taken=["label-00000", "label-00002"], labels_refused=["label-00001"]
+        )
+        for _ in range(2):  # receipt requests repeat the refusals: stored once
+            robot.request(robot.keys.receipt("recorder", "r0"), request, Receipt, 5.0)
+        assert recorder.flush(5)
+    with Store.open_readonly(path) as store:
+        kept = [r["label_id"] for r in store.rows("SELECT label_id FROM labels ORDER BY seq")]
+        assert store.counts()["labels.refused"] == 1
+    assert kept == ["label-00000", "label-00002"]
+
+
+def test_the_inbox_hands_back_the_answers_not_yet_applied() -> None:
+    inbox = LabelInbox()
+    inbox.query_clock["q1"] = 10
+    late = label(1).model_copy(update={"query_id": "q1", "delay_actions": 5})
+    inbox.on_label(label(0))
+    inbox.on_label(late)
+    inbox.drain()
+    assert [lab.label_id for lab in inbox.pop_due(0)] == ["label-00000"]
+    inbox.on_label(label(2))  # arrives after the last drain
+    assert sorted(lab.label_id for lab in inbox.take_rest()) == ["label-00001", "label-00002"]
+    assert inbox.take_rest() == [] and inbox.pop_due(100) == []
 
 
 @pytest.mark.zenoh

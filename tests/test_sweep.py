@@ -276,6 +276,8 @@ condition = "policy_shaping"
     assert float(summary["policy_shaping"]["auc_ratio"]) == 1.0
     assert float(summary["q_learning"]["labels_ratio"]) == 0.0
     assert (out / "sweep.png").stat().st_size > 1000
+    assert (out / "fronts.png").stat().st_size > 1000
+    assert all(r["final_acting_agreement"] != "" for r in rows)
     assert "policy_shaping" in first.stdout and "2 done" in first.stdout
     markers = sorted(out.glob("points/*/done"))
     assert len(markers) == 2
@@ -288,6 +290,9 @@ condition = "policy_shaping"
     assert [m.stat().st_mtime_ns for m in markers] == stamps
     assert sorted(out.glob("points/*/runs/*/*")) == runs
     assert len(read_csv(out / "results.csv")) == 4
+    report = amps("report", str(out))
+    assert report.returncode == 0, report.stdout + report.stderr
+    assert (out / "figures" / "fronts.png").exists() and "fronts" in (out / "report.md").read_text()
     assert not processes_with(sweep_id)
 
 

@@ -107,15 +107,20 @@ class Bus:
         return sum(self.rejected.values())
 
     # -- rejects ----------------------------------------------------------------------------
-    def reject(self, key: str, reason: str) -> None:
-        """Count, log and report a payload this service could not use."""
+    def reject(self, key: str, reason: str, message_id: str | None = None) -> None:
+        """Count, log and report a payload this service could not use (`message_id`: the id
+        of the message refused, where it had one)."""
         with self._lock:
             self.rejected[key] += 1
             total = sum(self.rejected.values())
         if total <= LOG_FIRST_REJECTS or total % 100 == 0:
             log.warning("rejected payload on %s: %s (%d rejected so far)", key, reason, total)
         report = RejectedPayload(
-            service=f"{self.role}/{self.name}", key=key, reason=reason[:500], rejected_total=total
+            service=f"{self.role}/{self.name}",
+            key=key,
+            reason=reason[:500],
+            rejected_total=total,
+            message_id=message_id,
         )
         try:
             self.publish(self.keys.errors(self.name), report)

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from services.learner.core import (
     FloatArray,
     PolicyShapingAgent,
+    feedback_log_weights,
     log_sigmoid_scalar,
     logit,
     sample_index,
@@ -235,6 +236,18 @@ def amps_weights(
     m = max(scores)
     exp = math.exp
     return [exp(x - m) for x in scores]
+
+
+def approved_greedy_policy(agent: PolicyShapingAgent) -> list[int]:
+    """The most probable action of AMPS's rule without the teacher's attention, in every state:
+    the greedy shaped action (per-action form) among the approved actions (Δ > 0) where a state
+    has any, else among all."""
+    scores = agent.q / agent.tau + feedback_log_weights(
+        agent.delta, agent.consistency, "per_action"
+    )
+    approved = agent.delta > 0
+    kept = np.where(approved.any(axis=1, keepdims=True) & ~approved, -np.inf, scores)
+    return [int(a) for a in np.argmax(kept, axis=1)]
 
 
 def amps_act(

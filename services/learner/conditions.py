@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from services.learner.active import amps_act, amps_weights
+from services.learner.active import amps_act, amps_weights, approved_greedy_policy
 from services.learner.core import sample_index
 
 if TYPE_CHECKING:
@@ -59,6 +59,11 @@ class Condition:
     def weights(self, state: int) -> list[float]:
         """The condition's action weights in `state` (up to a constant), as `choose` samples."""
         return self.robot.agent.weights(state)
+
+    def acting_policy(self) -> list[int]:
+        """The most probable action of the rule the robot acts by on its own, in every state
+        (the first of equals, as the greedy policy)."""
+        return self.robot.agent.greedy_policy().tolist()
 
     def choose_other(self, state: int, excluded: set[int]) -> int:
         """An action by the condition's rule among those not in `excluded`."""
@@ -183,6 +188,9 @@ class Amps(Condition):
         bonus = robot.params.amps_unjudged_bonus
         return amps_act(robot.agent, state, robot.judged[state], attending, bonus)
 
+    def acting_policy(self) -> list[int]:
+        return approved_greedy_policy(self.robot.agent)
+
     def queries_every_action(self) -> bool:
         return self.robot.teacher_present()
 
@@ -223,6 +231,11 @@ class ActiveAmps(Condition):
             bonus = robot.params.amps_unjudged_bonus
             return amps_weights(robot.agent, state, robot.judged[state], False, bonus)
         return robot.agent.weights(state)
+
+    def acting_policy(self) -> list[int]:
+        if self.robot.params.away_rule == "approved":
+            return approved_greedy_policy(self.robot.agent)
+        return super().acting_policy()
 
     def after_block(self) -> None:
         self.unreachable.clear()

@@ -234,6 +234,14 @@ class LabelInbox:
             except queue.Empty:
                 return
 
+    def take_rest(self) -> list[FeedbackLabel]:
+        """Take in what has arrived, and hand back every answer not yet applied (the robot is
+        done: these are counted nowhere)."""
+        self.drain()
+        rest = [label for _, _, label in sorted(self.due)]
+        self.due.clear()
+        return rest
+
     def pop_due(self, clock: int) -> list[FeedbackLabel]:
         """The labels whose time has come at the robot's clock `clock`."""
         ready = []
@@ -562,6 +570,7 @@ class Robot:
             model_labels=self.stats.model_labels,
             attention_requests=self.stats.requests,
             greedy_policy=self.agent.greedy_policy().tolist() if self.env.states_listable else None,
+            acting_policy=self.condition.acting_policy() if self.env.states_listable else None,
             wall_time_s=time.monotonic() - started,
         )
 

@@ -358,8 +358,9 @@ class BusEvents:
     def receipts(self) -> dict[str, Receipt]:
         """The receipt of every collector that answers now, by collector."""
         key = self.bus.keys.receipt("*", self.robot)
+        taken = [i for i in self.taken if i not in self.refused]
         request = ReceiptRequest(
-            robot=self.robot, labels_taken=list(self.taken), labels_refused=sorted(self.refused)
+            robot=self.robot, labels_taken=taken, labels_refused=sorted(self.refused)
         )
         replies = self.bus.request_all(key, request, Receipt, RECEIPT_TIMEOUT_S)
         return {r.collector: r for r in replies if r.robot == self.robot}
@@ -369,15 +370,20 @@ class BusEvents:
         (slow, or restarting) is waited for too."""
         self.collectors |= set(self.receipts())
 
-    def confirm_delivery(self, wait_s: float = DELIVERY_WAIT_S) -> bool:
+    def confirm_delivery(
+        self, wait_s: float = DELIVERY_WAIT_S, each_round: Callable[[], None] | None = None
+    ) -> bool:
         """Before the robot's process ends: until every collector of results holds each
         episode summary sent (a message still queued when a process ends is lost), ask each
-        for a receipt and send again what it lacks. False, with a warning, if `wait_s` passed
-        without progress."""
+        for a receipt and send again what it lacks (`each_round` first: the robot refuses
+        answers that came too late). False, with a warning, if `wait_s` passed without
+        progress."""
         pending = set(self.collectors)
         lacking_before = -1
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
+            if each_round is not None:
+                each_round()
             receipts = self.receipts()
             pending |= set(receipts)
             lacking_now = 0
@@ -452,6 +458,14 @@ class Robot(RobotCore):
             self.bus_model.connect()
             self.start_model()
 
+    def refuse_late_labels(self) -> None:
+        """Answers that arrive after the last episode, or were not due by its end, are applied
+        nowhere: refused, so that no collector counts them."""
+        for label in self.inbox.take_rest():
+            self.bus_events.refuse(label)
+            key = self.bus.keys.label(label.teacher, label.robot)
+            self.bus.reject(key, "an answer after the robot's last episode", label.label_id)
+
     def fits(self, label: FeedbackLabel, key: str) -> bool:
         """Whether the label is this robot's to take: from the study's teacher, on that
         teacher's key, for this robot, of a state and action it has. One that is not is
@@ -460,7 +474,7 @@ class Robot(RobotCore):
         if reason is None:
             return True
         self.bus_events.refuse(label)
-        self.bus.reject(key, reason)
+        self.bus.reject(key, reason, label.label_id)
         return False
 
     def refusal(self, label: FeedbackLabel, key: str) -> str | None:
@@ -542,7 +556,7 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
             robot=robot, phase="done", episodes_done=spec.episodes, episodes_total=spec.episodes
         ),
     )
-    learner.bus_events.confirm_delivery()
+    learner.bus_events.confirm_delivery(each_round=learner.refuse_late_labels)
     log.info(
         "robot %s: done (%d steps, %d duplicate labels ignored)",
         robot,

@@ -34,7 +34,13 @@ from schemas.messages import (
     TeacherPolicyRequest,
 )
 from services.bus import Bus, RemoteError, RequestTimeout
-from services.recorder.store import Record, Store, alive_record, record_of
+from services.recorder.store import (
+    Record,
+    Store,
+    alive_record,
+    record_of,
+    refused_labels_record,
+)
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +108,8 @@ class Recorder:
         """Each robot's episode summaries committed in this session (for receipts)."""
         self.labels_stored: dict[str, set[str]] = {}
         """Each robot's label ids committed in this session (for receipts)."""
+        self._refusals_stored: dict[str, set[str]] = {}
+        """Answers each robot refused, as stored (receipt requests repeat them)."""
         self._stored_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
@@ -126,8 +134,15 @@ class Recorder:
         )
         self.bus.serve(self.bus.keys.receipt(self.bus.name, "*"), ReceiptRequest, self.receipt)
 
-    def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
-        """Which of the robot's episode summaries are committed to the store."""
+    def receipt(self, request: ReceiptRequest, key: str) -> Receipt:
+        """Which of the robot's episode summaries are committed to the store (and, stored, the
+        answers it refused, so that the labels view leaves them out)."""
+        if segment(key, -1) == request.robot and request.labels_refused:
+            noted = self._refusals_stored.setdefault(request.robot, set())
+            new = [i for i in request.labels_refused if i not in noted]
+            if new:
+                noted.update(new)
+                self.queue.put(refused_labels_record(request.robot, new, key, time.time()))
         with self._stored_lock:
             episodes = sorted(self.episodes_stored.get(request.robot, ()))
             stored = self.labels_stored.get(request.robot, set())

@@ -45,6 +45,9 @@ ID_FIELDS: dict[str, str] = {
 
 ALIVE_JOIN = "alive.join"
 ALIVE_LEAVE = "alive.leave"
+LABELS_REFUSED = "labels.refused"
+"""A robot's answers refused (after its last episode, or not its to take), from its receipt
+requests: left out of the `labels` view, as out of labels.csv."""
 """Types of the rows for liveliness tokens appearing and vanishing (not protocol messages)."""
 
 
@@ -133,7 +136,9 @@ SELECT seq, received_at, sent_at, robot, msg_id AS label_id,
        json_extract(payload, '$.label') AS label,
        json_extract(payload, '$.delay_actions') AS delay_actions,
        json_extract(payload, '$.attending') AS attending
-FROM messages WHERE type = 'feedback.label';
+FROM messages m WHERE type = 'feedback.label'
+AND msg_id NOT IN (SELECT value FROM messages r, json_each(r.payload, '$.labels')
+                   WHERE r.type = 'labels.refused' AND r.robot = m.robot);
 
 CREATE VIEW IF NOT EXISTS queries AS
 SELECT seq, received_at, sent_at, robot, msg_id AS query_id,
@@ -223,6 +228,12 @@ def alive_record(key: str, joined: bool, received_at: float) -> Record:
     payload = json.dumps({"type": kind, "role": role, "name": name})
     robot = name if role == "learner" else None
     return Record(received_at, key, kind, robot, None, None, payload)
+
+
+def refused_labels_record(robot: str, label_ids: list[str], key: str, at: float) -> Record:
+    """The row for answers a robot refused (its receipt request named them)."""
+    payload = json.dumps({"type": LABELS_REFUSED, "robot": robot, "labels": label_ids})
+    return Record(at, key, LABELS_REFUSED, robot, None, None, payload)
 
 
 def _connect(path: Path, readonly: bool) -> sqlite3.Connection:
