@@ -671,36 +671,33 @@ def print_table(console: Console, result: RunResult) -> None:
             soft_wrap=True,
         )
         return
-    table = Table(title="Results per condition", title_justify="left")
+    table = Table(title="Results per condition (robots)", title_justify="left")
     table.add_column("condition", no_wrap=True)
-    for column in ("robots", "final return", "AUC", "to teacher's path", "agreement"):
+    for column in ("final ret.", "AUC", "to path", "agr.", "acting path", "acting agr."):
         table.add_column(column, justify="right")
-    table.add_column("acting: path", justify="right")
-    table.add_column("acting: agr.", justify="right")
     table.add_column("labels", justify="right")
     table.add_column("hazards", justify="right")
     for row in result.table:
         agreement, acting = row["final_agreement"], row.get("final_acting_agreement")
         table.add_row(
-            str(row["condition"]),
-            str(row["robots"]),
+            f"{row['condition']} ({row['robots']})",
             f"{row['final_return']:.1f}",
             "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
             str(row["episodes_to_teacher_path"]),
             "n/a" if agreement is None else f"{agreement:.0%}",
             str(row.get("acting_to_path", "n/a")),
             "n/a" if acting is None else f"{acting:.0%}",
-            f"{row['labels']:.1f}",
+            f"{row['labels']:.0f}",
             f"{row['hazards']:.1f}",
         )
     console.print(table)
     console.print(
-        "AUC: mean normalised return (0 = random policy, 1 = the teacher's); "
-        "final return: mean of the last 10% of episodes; to teacher's path: median episode "
-        "from which the greedy policy keeps to the teacher's path (robots that got there); "
-        "agreement: share of states where the greedy action is one the teacher approves; "
-        "acting: the same for the rule the robot acts by on its own (AMPS and Active AMPS keep "
-        "to approved actions); labels and hazards: mean per robot.",
+        "final ret.: mean return of the last 10% of episodes; AUC: mean normalised return "
+        "(0 = random policy, 1 = the teacher's); to path: median episode from which the greedy "
+        "policy keeps to the teacher's path (robots that got there); agr.: share of states "
+        "where the greedy action is one the teacher approves; acting: the same for the rule "
+        "the robot acts by on its own (AMPS and Active AMPS keep to approved actions); labels "
+        "and hazards: mean per robot.",
         style="dim",
     )
     console.print(f"results in {result.run_dir}:", soft_wrap=True)
