@@ -153,11 +153,11 @@ class LearnerParams(Strict):
     """Active AMPS outside an attention request: keep to approved actions where the state has
     any (the default: AMPS's rule without the teacher's attention), or act by plain policy
     shaping. Approved counts the model's confident labels too."""
-    ask_about: Literal["least_confident", "policy", "until_approved"] = "policy"
-    """Which action an attention request asks about in each of its n states: the one the robot's
-    policy picks (the default: what it is about to do), or the one the model is least sure of;
-    until_approved asks about the policy's action and, when the teacher disapproves, about its
-    next choice in the same state, up to n questions in all."""
+    ask_about: Literal["least_confident", "policy", "until_approved"] = "until_approved"
+    """What an attention request asks about: until_approved (the default) asks about the action
+    the robot's policy picks and, when the teacher disapproves, about its next choice in the same
+    state, up to n questions in all; policy asks once per state about the action the policy
+    picks (what it is about to do); least_confident about the one the model is least sure of."""
     request_at: Literal["least_confident", "here"] = "here"
     """Where Active AMPS asks: here (the default) asks in the state it is in when the model is
     unsure there, and otherwise keeps to its policy; least_confident walks (on its learned

@@ -4,18 +4,20 @@ No Zenoh. The rule that uses them is `ActiveAmps` in conditions.py; in short, at
 
 1. If at least t actions have passed since the last request and the feedback model φ is unsure
    (κ(s, a) < c for some a) in the state the robot is in, request the teacher's attention there
-   for n states, asking in each about the action its policy picks (`ask_about = "policy"`, the
-   default) or the least confident one; one the teacher disapproves of is not taken. With
-   `learner.request_at = "least_confident"` the robot instead walks, on a transition model
-   learned from experience, to the known state where φ is least sure and asks there (the
-   paper's planner; measured worse: it walks into hazards and, where moves slip, away from the
-   goal).
+   for n questions: about the action its policy picks and, when the teacher disapproves, about
+   its next choice in the same state (`ask_about = "until_approved"`, the default; `"policy"`
+   asks once per state, `"least_confident"` about the least confident action); one the teacher
+   disapproves of is not taken. With `learner.request_at = "least_confident"` the robot instead
+   walks, on a transition model learned from experience, to the known state where φ is least
+   sure and asks there (the paper's planner; measured worse: it walks into hazards and, where
+   moves slip, away from the goal).
 2. After a request t moves: with the adaptive schedule (the default) it grows by t_growth when φ
-   had predicted every teacher label of the request and shrinks back towards t_start when it
-   had not, so a robot asks less as its model of the teacher proves right; the increasing
-   schedule grows it after every request.
-3. Otherwise act by policy shaping; where φ is confident (κ ≥ c), its label stands in for the
-   teacher's.
+   had predicted (a share `t_agreement` of) the teacher's labels of the request and shrinks back
+   towards t_start when it had not, so a robot asks less as its model of the teacher proves
+   right; the increasing schedule grows it after every request.
+3. Otherwise act as AMPS does without the teacher (`away_rule = "approved"`, the default): by
+   policy shaping, kept to approved actions where the state has any; where φ is confident
+   (κ ≥ c), its label stands in for the teacher's.
 
 The paper's Algorithm 1 reads ``if min(confidence) > c then ask``: reversed. Its text (and this
 code) asks when some (s, a) is *below* c, and stops asking once φ is confident everywhere.
