@@ -88,6 +88,27 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     return report(out, sweep, result)
 
 
+def _fronts(args: argparse.Namespace, _rest: list[str]) -> int:
+    import csv
+
+    from amps.sweep import plot_fronts
+
+    points: list[dict[str, str]] = []
+    for path in args.summaries:
+        path = path / "sweep_summary.csv" if path.is_dir() else path
+        try:
+            with path.open(encoding="utf-8", newline="") as f:
+                points += list(csv.DictReader(f))
+        except OSError as exc:
+            print(f"error: cannot read {path}: {exc.strerror}", file=sys.stderr)
+            return 2
+    if not plot_fronts(points, args.out, args.title):
+        print("error: no sweep point with both a mean AUC and mean labels", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _check(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import check_environments
 
@@ -208,6 +229,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="validate the sweep file and list its points (and which have finished); run nothing",
     )
     p.set_defaults(handler=_sweep)
+
+    p = sub.add_parser("fronts", help="draw the AUC-vs-labels fronts of one or more sweeps")
+    p.description = (
+        "Draw each base study's AUC against labels, one dot per sweep point (mean ± std over "
+        "its seeds), with each condition's Pareto front, from the sweep_summary.csv of one or "
+        "more sweeps (or their folders) over the same base studies."
+    )
+    p.add_argument("summaries", type=Path, nargs="+", help="sweep_summary.csv files or folders")
+    p.add_argument("--out", type=Path, default=Path("fronts.png"), help="PNG (fronts.png)")
+    p.add_argument("--title", default="AUC against labels", help="the figure's title")
+    p.set_defaults(handler=_fronts)
 
     p = sub.add_parser("check", help="validate a study file and list its robots")
     p.description = "Validate a study file and list the robots it would run."

@@ -367,3 +367,18 @@ condition = "policy_shaping"
     assert not processes_with(sweep_id)
     assert not list(out.glob("points/*/done"))
     assert len(list(out.glob("points/*/runs/*/*/episodes.csv"))) == 2  # partial results kept
+
+
+def test_amps_fronts_draws_the_fronts_of_summaries(tmp_path: Path) -> None:
+    from amps.cli import main
+
+    summary = tmp_path / "sweep_summary.csv"
+    summary.write_text(
+        "study,condition,point,auc_mean,auc_std,labels_mean\n"
+        "grid,amps,a,0.9,0.01,100\ngrid,amps,b,0.95,0.01,300\ngrid,active_amps,c,0.97,0.02,80\n",
+        encoding="utf-8",
+    )
+    out = tmp_path / "fronts.png"
+    assert main(["fronts", str(tmp_path), "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    assert main(["fronts", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2
