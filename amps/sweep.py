@@ -770,14 +770,14 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
     """One table per base study: each point's measures, mean ± std across its runs."""
     ref = sweep.meta.reference
     headers = ["runs", "AUC", "×ref" if ref else "", "labels", "×ref" if ref else ""]
-    headers += ["to path", "agree", "requests", "model", "hazards"]
+    headers += ["to path", "agree", "req.", "model", "hazards"]
     for study in dict.fromkeys(e["study"] for e in table):
         entries = [e for e in table if e["study"] == study]
         title = f"{sweep.meta.id} · {study} ({entries[0]['env']})" + (
             f"; ref = {ref}" if ref else ""
         )
         out = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-        out.add_column("point", no_wrap=True)
+        out.add_column("point", min_width=18, overflow="fold")
         for header in headers:
             if header:
                 out.add_column(header, justify="right", no_wrap=True)
@@ -799,7 +799,7 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
         console.print(out)
     console.print(
         "AUC: mean normalised return over the episodes (0 = a random policy, 1 = the teacher's); "
-        "labels, requests (attention requests), model (labels the feedback model gave), hazards: "
+        "labels, req. (attention requests), model (labels the feedback model gave), hazards: "
         "per robot run; to path: median episode from which the greedy policy keeps to the "
         "teacher's path (runs that got there); agree: final share of states where the greedy "
         "action is one the teacher approves"
