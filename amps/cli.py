@@ -89,19 +89,13 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
 
 
 def _fronts(args: argparse.Namespace, _rest: list[str]) -> int:
-    import csv
+    from amps.sweep import plot_fronts, read_summaries
 
-    from amps.sweep import plot_fronts
-
-    points: list[dict[str, str]] = []
-    for path in args.summaries:
-        path = path / "sweep_summary.csv" if path.is_dir() else path
-        try:
-            with path.open(encoding="utf-8", newline="") as f:
-                points += list(csv.DictReader(f))
-        except OSError as exc:
-            print(f"error: cannot read {path}: {exc.strerror}", file=sys.stderr)
-            return 2
+    try:
+        points = read_summaries(args.summaries)
+    except OSError as exc:
+        print(f"error: cannot read {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
     if not plot_fronts(points, args.out, args.title):
         print("error: no sweep point with both a mean AUC and mean labels", file=sys.stderr)
         return 2

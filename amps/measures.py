@@ -367,19 +367,21 @@ class ConditionMeasures:
 
     def reached_text(self) -> str:
         """'12 (2/3)', 'never (0/3)', or 'n/a' when it cannot be measured."""
-        if not self.path_measured:
-            return "n/a"
-        if not self.reached:
-            return f"never (0/{self.robots})"
-        return f"{self.median_to_path:.0f} ({len(self.reached)}/{self.robots})"
+        return _reached_text(self.reached, self.robots, self.path_measured)
 
     def acting_reached_text(self) -> str:
         """reached_text of the acting policy; 'n/a' where no robot's episodes carry one."""
-        if self.final_acting_agreement is None:
-            return "n/a"
-        if not self.acting_reached:
-            return f"never (0/{self.robots})"
-        return f"{np.median(self.acting_reached):.0f} ({len(self.acting_reached)}/{self.robots})"
+        return _reached_text(
+            self.acting_reached, self.robots, self.final_acting_agreement is not None
+        )
+
+
+def _reached_text(reached: list[int], robots: int, measured: bool) -> str:
+    if not measured:
+        return "n/a"
+    if not reached:
+        return f"never (0/{robots})"
+    return f"{np.median(reached):.0f} ({len(reached)}/{robots})"
 
 
 def summarise_condition(robots: Sequence[RobotMeasures]) -> ConditionMeasures:

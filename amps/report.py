@@ -15,7 +15,6 @@ teacher policies. Only the report's own numbers are computed here: waits (reques
 from __future__ import annotations
 
 import argparse
-import csv
 import html
 import json
 import math
@@ -823,12 +822,12 @@ def build_report(source: Path, out: Path | None = None) -> Report:
         ]
         summary = source / "sweep_summary.csv" if source.is_dir() else None
         if summary is not None and summary.exists():
-            from amps.sweep import plot_fronts
+            from amps.sweep import plot_fronts, read_summaries
 
-            with summary.open(encoding="utf-8", newline="") as f:
-                points = list(csv.DictReader(f))
             path = figures / "fronts.png"
-            if plot_fronts(points, path, "AUC against labels, per point of the sweep"):
+            if plot_fronts(
+                read_summaries([summary]), path, "AUC against labels, per point of the sweep"
+            ):
                 files.append(path)
                 blocks += [
                     ("h2", "The sweep's fronts"),

@@ -303,7 +303,7 @@ def _robot_of_row(row: dict[str, Any]) -> RobotMeasures:
         mean_return=float(row.get("mean_return") or 0.0),
         auc=_number(row.get("auc")),
         final_normalised_return=_number(row.get("final_normalised_return")),
-        episodes_to_teacher_path=None if reached in ("", None) else int(reached),
+        episodes_to_teacher_path=_number_int(reached),
         # A blank cell read back from summary.csv: "never" where the greedy policy was measured.
         path_measured=reached != "" or _number(row.get("final_agreement")) is not None,
         final_agreement=_number(row.get("final_agreement")),

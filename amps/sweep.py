@@ -709,15 +709,13 @@ def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             stats = mean_std(values) if values else None
             entry[f"{measure}_mean"] = "" if stats is None else round(stats[0], 4)
             entry[f"{measure}_std"] = "" if stats is None else round(stats[1], 4)
-        reached = [int(r["episodes_to_teacher_path"]) for r in robots if _is_int(r)]
-        entry["episodes_to_teacher_path"] = float(np.median(reached)) if reached else ""
-        entry["reached_teacher_path"] = f"{len(reached)}/{len(robots)}"
-        acting = [r.get("acting_episodes_to_path", "") for r in robots]
-        acting_reached = [int(v) for v in acting if isinstance(v, int)]
-        entry["acting_episodes_to_path"] = (
-            float(np.median(acting_reached)) if acting_reached else ""
-        )
-        entry["acting_reached_path"] = f"{len(acting_reached)}/{len(robots)}"
+        for measure, reached_column in (
+            ("episodes_to_teacher_path", "reached_teacher_path"),
+            ("acting_episodes_to_path", "acting_reached_path"),
+        ):
+            reached = [v for r in robots if isinstance(v := r.get(measure, ""), int)]
+            entry[measure] = float(np.median(reached)) if reached else ""
+            entry[reached_column] = f"{len(reached)}/{len(robots)}"
         table.append(entry)
     reference = sweep.meta.reference
     for entry in table:
@@ -725,10 +723,6 @@ def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for measure in ("auc", "labels"):
             entry[f"{measure}_ratio"] = _ratio(entry, ref, measure)
     return table
-
-
-def _is_int(row: dict[str, Any]) -> bool:
-    return isinstance(row["episodes_to_teacher_path"], int)
 
 
 def _reference_row(
@@ -859,6 +853,17 @@ def plot_sweep(rows: list[dict[str, Any]], path: Path, title: str) -> bool:
     fig.savefig(path)
     plt.close(fig)
     return True
+
+
+def read_summaries(paths: list[Path]) -> list[dict[str, str]]:
+    """The rows of sweep_summary.csv files (or of the one in each folder given); OSError if one
+    cannot be read."""
+    rows: list[dict[str, str]] = []
+    for path in paths:
+        path = path / "sweep_summary.csv" if path.is_dir() else path
+        with path.open(encoding="utf-8", newline="") as f:
+            rows += list(csv.DictReader(f))
+    return rows
 
 
 def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:

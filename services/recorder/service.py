@@ -137,13 +137,13 @@ class Recorder:
     def receipt(self, request: ReceiptRequest, key: str) -> Receipt:
         """Which of the robot's episode summaries are committed to the store (and, stored, the
         answers it refused, so that the labels view leaves them out)."""
-        if segment(key, -1) == request.robot and request.labels_refused:
-            noted = self._refusals_stored.setdefault(request.robot, set())
-            new = [i for i in request.labels_refused if i not in noted]
-            if new:
-                noted.update(new)
-                self.queue.put(refused_labels_record(request.robot, new, key, time.time()))
         with self._stored_lock:
+            if segment(key, -1) == request.robot and request.labels_refused:
+                noted = self._refusals_stored.setdefault(request.robot, set())
+                new = [i for i in request.labels_refused if i not in noted]
+                if new:
+                    noted.update(new)
+                    self.queue.put(refused_labels_record(request.robot, new, key, time.time()))
             episodes = sorted(self.episodes_stored.get(request.robot, ()))
             stored = self.labels_stored.get(request.robot, set())
             missing = [i for i in request.labels_taken if i not in stored]

@@ -45,10 +45,10 @@ ID_FIELDS: dict[str, str] = {
 
 ALIVE_JOIN = "alive.join"
 ALIVE_LEAVE = "alive.leave"
+"""Types of the rows for liveliness tokens appearing and vanishing (not protocol messages)."""
 LABELS_REFUSED = "labels.refused"
 """A robot's answers refused (after its last episode, or not its to take), from its receipt
 requests: left out of the `labels` view, as out of labels.csv."""
-"""Types of the rows for liveliness tokens appearing and vanishing (not protocol messages)."""
 
 
 class StoreError(RuntimeError):
