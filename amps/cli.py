@@ -7,6 +7,7 @@ import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.markup import escape
@@ -23,6 +24,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be more than 0, not {text}")
     return value
 
 
@@ -78,13 +86,68 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     if args.dry_run:
         describe(out, sweep, folder)
         return 0
-    parallel = args.parallel or default_parallel(args.engine)
+    if args.backend == "local":
+        given = [f for f in SLURM_FLAGS if getattr(args, f.lstrip("-").replace("-", "_"))]
+        if given:
+            out.print(f"[red]error:[/] {given[0]} is for --backend slurm", highlight=False)
+            return 2
+        parallel = args.parallel or default_parallel(args.engine)
+        out.print(
+            f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time "
+            f"({args.engine} engine), in {folder}",
+            highlight=False,
+        )
+        result = run_sweep(sweep, folder, parallel, Console(stderr=True), engine=args.engine)
+        return report(out, sweep, result)
+    return _sweep_on_slurm(args, out, sweep, folder)
+
+
+SLURM_FLAGS = (
+    "--partition",
+    "--time-min",
+    "--mem-gb",
+    "--cpus-per-task",
+    "--array-parallelism",
+    "--on-interrupt",
+)
+"""The flags of `amps sweep --backend slurm` (each, but --on-interrupt, a `[sweep.slurm]` field)."""
+
+
+def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: Path) -> int:
+    from amps.slurm import SlurmError, SlurmOptions, missing
+    from amps.sweep import report, run_sweep
+
+    if args.parallel:
+        out.print(
+            "[red]error:[/] --parallel is for --backend local; with slurm, --array-parallelism",
+            highlight=False,
+        )
+        return 2
+    lacking = missing()
+    if lacking:
+        out.print(f"[red]error:[/] {escape(lacking)}", highlight=False, soft_wrap=True)
+        return 2
+    flags = {
+        "partition": args.partition,
+        "time_min": args.time_min,
+        "mem_gb": args.mem_gb,
+        "cpus_per_task": args.cpus_per_task,
+        "array_parallelism": args.array_parallelism,
+    }
+    settings = sweep.meta.slurm.model_copy(update={k: v for k, v in flags.items() if v is not None})
+    options = SlurmOptions(settings, on_interrupt=args.on_interrupt or "ask")
     out.print(
-        f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time "
+        f"sweep {sweep.meta.id}: {len(sweep.points)} points as a SLURM job array "
         f"({args.engine} engine), in {folder}",
         highlight=False,
     )
-    result = run_sweep(sweep, folder, parallel, Console(stderr=True), engine=args.engine)
+    try:
+        result = run_sweep(
+            sweep, folder, 1, Console(stderr=True), engine=args.engine, slurm=options
+        )
+    except SlurmError as exc:
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
+        return 1
     return report(out, sweep, result)
 
 
@@ -221,6 +284,53 @@ def build_parser() -> argparse.ArgumentParser:
         "--dry-run",
         action="store_true",
         help="validate the sweep file and list its points (and which have finished); run nothing",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "slurm"),
+        default="local",
+        help="where the points run: local (default: on this machine, --parallel at a time) or "
+        "slurm (one SLURM job array, a task per point, through submitit; run it on a login "
+        "node, with the output folder on the cluster's shared filesystem; docs/cluster.md)",
+    )
+    slurm = p.add_argument_group(
+        "slurm backend", "each flag wins over the sweep file's [sweep.slurm] field of its name"
+    )
+    slurm.add_argument(
+        "--partition",
+        metavar="NAME",
+        help="partition to queue the array in (default: the cluster's default partition)",
+    )
+    slurm.add_argument(
+        "--time-min",
+        type=_positive_int,
+        metavar="MIN",
+        help="time limit of each task (one point), in minutes (default 60)",
+    )
+    slurm.add_argument(
+        "--mem-gb",
+        type=_positive_float,
+        metavar="GB",
+        help="memory of each task, in GB (default 4)",
+    )
+    slurm.add_argument(
+        "--cpus-per-task",
+        type=_positive_int,
+        metavar="N",
+        help="CPUs of each task (default: 1 in process, 4 with --engine processes)",
+    )
+    slurm.add_argument(
+        "--array-parallelism",
+        type=_positive_int,
+        metavar="N",
+        help="at most N of the array's tasks run at the same time (default 64)",
+    )
+    slurm.add_argument(
+        "--on-interrupt",
+        choices=("ask", "cancel", "keep"),
+        help="what Ctrl-C (or SIGTERM) does to the array's unfinished tasks: ask (default: ask "
+        "on a terminal, else keep), cancel them (scancel), or keep them running; either way, "
+        "running the same command again picks up where it stopped",
     )
     p.set_defaults(handler=_sweep)
 
