@@ -125,6 +125,11 @@ class LearnerParams(Strict):
     t_agreement: float = Field(default=1.0, ge=0.0, le=1.0)
     """With the adaptive schedule, the share of a request's teacher labels the feedback model
     must have predicted for t to grow (1.0: every one)."""
+    t_judged_on: Literal["label", "net"] = "label"
+    """With the adaptive schedule, what the model's prediction is judged against: label (each
+    label of the request) or net (the teacher's net judgement of the pair, the sum of all its
+    labels there with this one; a tie counts as predicted), so that an inconsistent teacher's
+    stray label does not count against a model that is right."""
     t_start: int = Field(default=1, ge=1)
     """t at the start (the paper starts at 1 action)."""
     t_growth: float = Field(default=1.5, ge=1.0)
@@ -158,6 +163,16 @@ class LearnerParams(Strict):
     the robot's policy picks and, when the teacher disapproves, about its next choice in the same
     state, up to n questions in all; policy asks once per state about the action the policy
     picks (what it is about to do); least_confident about the one the model is least sure of."""
+    unsure_of: Literal["state", "choice"] = "state"
+    """When Active AMPS asks (request_at = here): state requests attention where the model is
+    unsure of some action of the state (κ(s, a) < c for some a), and asks every question of the
+    request; choice requests it only where the model is unsure of the action the robot is about to
+    take, and in a request asks only where it is unsure of that step's action (a step whose
+    action the model is sure of is taken without a question, the model labelling it)."""
+    block_questions: Literal["all", "unsure"] = "all"
+    """In an attention request: all asks at every one of its n steps; unsure asks at the first
+    and then only where the model is unsure of the step's action (κ < c), taking the others
+    without a question."""
     request_at: Literal["least_confident", "here"] = "here"
     """Where Active AMPS asks: here (the default) asks in the state it is in when the model is
     unsure there, and otherwise keeps to its policy; least_confident walks (on its learned

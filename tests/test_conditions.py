@@ -139,8 +139,19 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         {"ask_about": "policy"},
         {"ask_about": "until_approved", "t_agreement": 0.5},
         {"away_rule": "shaping"},
+        {"unsure_of": "choice"},
+        {"block_questions": "unsure", "t_judged_on": "net"},
     ],
-    ids=["here", "adaptive", "walk-increasing", "ask-policy", "until-approved", "shaping"],
+    ids=[
+        "here",
+        "adaptive",
+        "walk-increasing",
+        "ask-policy",
+        "until-approved",
+        "shaping",
+        "unsure-of-choice",
+        "unsure-questions-net",
+    ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
     first = run(study("active_amps", **settings))
@@ -170,3 +181,22 @@ def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> No
     assert again > 0
     per_request = Counter(q.request_id for q in queries)
     assert max(per_request.values()) <= 3
+
+
+def test_asking_only_where_unsure_asks_fewer_questions_on_the_same_seed() -> None:
+    def questions(**settings: object) -> int:
+        episodes = run(study("active_amps", episodes=12, n_states=3, **settings))
+        return sum(e.queries for e in episodes)
+
+    every = questions()
+    assert 0 < questions(block_questions="unsure") < every
+    assert 0 < questions(unsure_of="choice") < every
+
+
+def test_the_adaptive_t_judges_the_model_by_a_label_or_by_the_teachers_net_judgement() -> None:
+    from services.learner.active import predicted_right
+
+    assert predicted_right(1, 1, 0, "label") and not predicted_right(1, -1, 5, "label")
+    assert predicted_right(1, -1, 5, "net")  # one stray label against five: still right
+    assert predicted_right(1, -1, 1, "net")  # a tie is no evidence against the model
+    assert not predicted_right(1, -1, 0, "net") and not predicted_right(-1, 1, 2, "net")

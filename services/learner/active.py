@@ -84,6 +84,16 @@ class TimeThreshold:
             self.increase()
 
 
+def predicted_right(predicted: int, label: int, net_before: int, judged_on: str) -> bool:
+    """Whether φ's prediction (±1) of a pair counts as right for the adaptive t: against the
+    label (`judged_on = "label"`) or the teacher's net judgement of the pair with it (`"net"`:
+    the sum of its labels there; a tie counts as right)."""
+    if judged_on == "label":
+        return label == predicted
+    net = net_before + label
+    return net == 0 or (net > 0) == (predicted > 0)
+
+
 @dataclass
 class LearnedModel:
     """Transitions seen so far, counted; plans with the most often seen successor of (s, a)."""

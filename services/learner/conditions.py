@@ -21,7 +21,12 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from services.learner.active import amps_act, amps_weights, approved_greedy_policy
+from services.learner.active import (
+    amps_act,
+    amps_weights,
+    approved_greedy_policy,
+    predicted_right,
+)
 from services.learner.core import sample_index
 
 if TYPE_CHECKING:
@@ -78,8 +83,17 @@ class Condition:
             episode, state, self.choose(state), query=self.queries_every_action()
         )
 
-    def attention_block(self, episode: int, state: int, confidence: float) -> Transition | None:
-        """Request attention here; once granted, n questions (see `LearnerParams.ask_about`)."""
+    def attention_block(
+        self,
+        episode: int,
+        state: int,
+        confidence: float,
+        first: int | None = None,
+        skip_confident: bool = False,
+    ) -> Transition | None:
+        """Request attention here; once granted, n questions (see `LearnerParams.ask_about`):
+        the first about `first` when given. With `skip_confident`, a step whose action the
+        model is sure of (κ ≥ c) is taken without a question (still one of the n)."""
         robot = self.robot
         request_id = robot.request_attention(confidence)
         if request_id is None:
@@ -87,6 +101,7 @@ class Condition:
         out = None
         right = answered = 0
         ask_about = robot.params.ask_about
+        c = robot.params.confidence_threshold
         asked = 0
         disapproved_here: set[int] = set()
         while asked < robot.params.n_states:
@@ -98,14 +113,26 @@ class Condition:
                 action = robot.belief.least_confident_action(state)
             elif disapproved_here:
                 action = self.choose_other(state, disapproved_here)
+            elif first is not None:
+                action, first = first, None
             else:
                 action = self.choose(state)
+            skip = skip_confident or (asked > 0 and robot.params.block_questions == "unsure")
+            if skip and robot.belief.kappa.item(state, action) >= c:
+                asked += 1
+                out = robot.take(episode, state, action, query=False, request_id=request_id)
+                state = out.state
+                if out.terminated or out.truncated:
+                    break
+                continue
             predicted = 1 if robot.belief.p.item(state, action) >= 0.5 else -1
+            net_before = robot.taught.item(state, action)
             label = robot.ask(state, action, episode, robot.stats.steps, request_id)
             asked += 1
             if label is not None and label.label is not None:
                 answered += 1
-                right += label.label == predicted
+                judged_on = robot.params.t_judged_on
+                right += predicted_right(predicted, label.label, net_before, judged_on)
             robot.apply_labels()
             disapproved = label is not None and label.label == -1
             if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
@@ -245,6 +272,17 @@ class ActiveAmps(Condition):
         belief = robot.belief
         c = robot.params.confidence_threshold
         if robot.params.request_at == "here":
+            if robot.params.unsure_of == "choice" and robot.params.ask_about != "least_confident":
+                action = self.choose(state)
+                if robot.since_request >= robot.threshold.t:
+                    confidence = belief.kappa.item(state, action)
+                    if confidence < c:
+                        out = self.attention_block(
+                            episode, state, confidence, first=action, skip_confident=True
+                        )
+                        if out is not None:
+                            return out
+                return robot.take(episode, state, action, query=False)
             if robot.since_request >= robot.threshold.t:
                 confidence = float(belief.kappa[state].min())
                 if confidence < c:

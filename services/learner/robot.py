@@ -295,6 +295,8 @@ class Robot:
         self.rng = np.random.default_rng([spec.seed, 1])
         self.inbox = inbox or LabelInbox()
         self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
+        self.taught = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
+        """The sum of the teacher's labels per (s, a): its net judgement there."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
@@ -471,6 +473,7 @@ class Robot:
             self.agent.delta[state, action] -= stood_in
         self.agent.add_label(state, action, label)
         self.judged[state, action] += 1
+        self.taught[state, action] += label
         self.stats.positive += label > 0
         self.stats.negative += label < 0
 
@@ -616,6 +619,10 @@ class Robot:
                     "saved_at": time.time(),
                     "labels_received": self.inbox.received,
                     "model_delta": [[s, a, d] for (s, a), d in self.model_delta.items()],
+                    "taught": [
+                        [int(s), int(a), int(self.taught[s, a])]
+                        for s, a in zip(*self.taught.nonzero(), strict=True)
+                    ],
                 },
             )
         )
@@ -645,6 +652,8 @@ class Robot:
             self.model_delta = {
                 (int(s), int(a)): float(d) for s, a, d in ckpt.extra.get("model_delta", [])
             }
+            for s, a, net in ckpt.extra.get("taught", []):
+                self.taught[int(s), int(a)] = int(net)
             for raw in ckpt.pending_labels:
                 pending = FeedbackLabel.model_validate(raw)
                 self.inbox.seen.discard(pending.label_id)
