@@ -137,7 +137,8 @@ def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: 
     settings = sweep.meta.slurm.model_copy(update={k: v for k, v in flags.items() if v is not None})
     options = SlurmOptions(settings, on_interrupt=args.on_interrupt or "ask")
     out.print(
-        f"sweep {sweep.meta.id}: {len(sweep.points)} points as a SLURM job array "
+        f"sweep {sweep.meta.id}: {len(sweep.points)} point{'' if len(sweep.points) == 1 else 's'}"
+        " as a SLURM job array "
         f"({args.engine} engine), in {folder}",
         highlight=False,
     )

@@ -20,6 +20,7 @@ import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -32,6 +33,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from amps.sweep import (
     PROCESSES_POINT_CORES,
+    STOP_TIMEOUT_S,
     Outcome,
     Point,
     SlurmSettings,
@@ -58,6 +60,8 @@ MARKER_GRACE_S = 60.0
 filesystem's caches may lag behind the compute node that wrote it)."""
 CANCEL_TIMEOUT_S = 120.0
 """How long cancelled tasks get to leave the queue (SLURM's KillWait is 30 s by default)."""
+SQUEUE_SILENCE_S = 120.0
+"""After this long without an answer from squeue, the driver says so (and goes on asking)."""
 RUNNING_STATES = ("RUNNING", "COMPLETING", "CONFIGURING", "STAGE_OUT", "SUSPENDED", "RESIZING")
 """squeue states counted as running; any other state of a listed task counts as queued."""
 
@@ -117,14 +121,22 @@ def run_point_task(folder: str, out: str, engine: str) -> str:
     (point_dir / "failed").unlink(missing_ok=True)
     before = run_folders(point_dir)
     with (point_dir / "amps-run.log").open("wb") as log:
-        code = subprocess.call(
+        child = subprocess.Popen(
             point_argv(point_dir, engine),
             cwd=ROOT,
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
             env=point_env(),
+            preexec_fn=_ignore_warning_signal,
         )
+        try:
+            code = child.wait()
+        except BaseException:
+            # submitit's handler of SLURM's warning signal (the time limit near, or preemption):
+            # stop the point as Ctrl-C does (partial results, not done), then let it go on
+            _stop(child)
+            raise
     status, run_dir = settle_point(
         point_dir, out_dir, before, code, slurm_job=job, slurm_array=job.split("_")[0]
     )
@@ -132,6 +144,22 @@ def run_point_task(folder: str, out: str, engine: str) -> str:
         failed = {"code": code, "slurm_job": job, "run_dir": str(run_dir or "")}
         (point_dir / "failed").write_text(json.dumps(failed), encoding="utf-8")
     return status
+
+
+def _ignore_warning_signal() -> None:
+    """In the point's process: SLURM signals every process of the task before its time limit
+    (or on preemption); only submitit's handler in the task should act on it."""
+    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+
+
+def _stop(child: subprocess.Popen[bytes]) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        child.send_signal(signal.SIGINT)
+    try:
+        child.wait(timeout=STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        child.wait()
 
 
 # ------------------------------------------------------------------------------------------
@@ -299,6 +327,8 @@ class SlurmSweep:
             "mem_gb": settings.mem_gb,
             "cpus_per_task": cpus_per_task(settings, self.engine),
             "slurm_array_parallelism": settings.array_parallelism,
+            # SLURM warns a task this long before its limit (submitit's 90 s, less for short ones)
+            "slurm_signal_delay_s": min(90, settings.time_min * 15),
         }
         if settings.partition:
             parameters["slurm_partition"] = settings.partition
@@ -360,8 +390,20 @@ class SlurmSweep:
                 failed=0,
             )
             try:
+                silent_since: float | None = None
                 while active:
                     states = queue_states({t.array for t in active})
+                    if states is not None:
+                        silent_since = None
+                    elif silent_since is None:
+                        silent_since = time.monotonic()
+                    elif time.monotonic() - silent_since > SQUEUE_SILENCE_S:
+                        bar.console.print(
+                            f"[yellow]squeue has not answered for {SQUEUE_SILENCE_S:.0f} s[/]: "
+                            "still watching the points' markers, and asking again",
+                            highlight=False,
+                        )
+                        silent_since = time.monotonic()
                     for task in list(active):
                         outcome = self._check(task, states)
                         if outcome is None:

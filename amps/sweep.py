@@ -6,7 +6,8 @@ Each point of the grid is one study with one robot group, written out as a study
 reported with where its log is and the others go on. At the end the sweep writes `results.csv`
 (one row per robot run), `sweep_summary.csv` (one row per point: mean ± std, ratios against the
 reference condition) and `sweep.png` (area under the learning curve against labels, one dot per
-run), and prints the summary.
+run), and prints the summary. With `--backend slurm` the points run as one SLURM job array
+instead, with the same results (amps/slurm.py, docs/cluster.md).
 
 A sweep file (TOML); every field is optional except `id`, `study` and `points`:
 
@@ -1055,6 +1056,10 @@ def describe(console: Console, sweep: Sweep, out: Path) -> None:
     for point in sweep.points:
         runs = point.spec.robot_runs()
         done = "done" if runner.finished_run(point) else "to run"
+        submitted = runner.point_dir(point) / "slurm.json"
+        if done == "to run" and submitted.exists():
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                done = f"submitted (job {json.loads(submitted.read_text(encoding='utf-8'))['job']})"
         table.add_row(
             point.base, point.title, str(len(runs)), str(runs[0].episodes), point.spec.env.id, done
         )
