@@ -26,7 +26,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -62,6 +62,14 @@ CANCEL_TIMEOUT_S = 120.0
 """How long cancelled tasks get to leave the queue (SLURM's KillWait is 30 s by default)."""
 SQUEUE_SILENCE_S = 120.0
 """After this long without an answer from squeue, the driver says so (and goes on asking)."""
+STUCK_REASONS = {
+    "PartitionConfig": "the partition cannot give a task what it asks (--cpus-per-task, "
+    "--mem-gb, --partition)",
+    "PartitionTimeLimit": "the partition's time limit is shorter than --time-min",
+    "PartitionNodeLimit": "the partition cannot give a task its nodes",
+    "BadConstraints": "no node can give a task what it asks (--cpus-per-task, --mem-gb)",
+}
+"""squeue's reasons for a wait that will not end by itself, and what to change."""
 RUNNING_STATES = ("RUNNING", "COMPLETING", "CONFIGURING", "STAGE_OUT", "SUSPENDED", "RESIZING")
 """squeue states counted as running; any other state of a listed task counts as queued."""
 
@@ -171,24 +179,32 @@ def _slurm(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run(argv, capture_output=True, text=True, timeout=timeout, check=False)
 
 
-def queue_states(arrays: set[str]) -> dict[str, tuple[str, str]] | None:
-    """The tasks of these arrays still in the queue: job id -> (state, job name); None if squeue
-    failed (the controller busy or unreachable), so nothing is concluded from it."""
+class Queued(NamedTuple):
+    """A task in the queue, as squeue shows it."""
+
+    state: str
+    name: str
+    reason: str
+    """Why it waits (Priority, Resources, PartitionConfig, ...), or None."""
+
+
+def queue_states(arrays: set[str]) -> dict[str, Queued] | None:
+    """The tasks of these arrays still in the queue, by job id; None if squeue failed (the
+    controller busy or unreachable), so nothing is concluded from it."""
     if not arrays:
         return {}
     try:
-        done = _slurm("squeue", "-h", "-r", "-o", "%i|%T|%j", "-j", ",".join(sorted(arrays)))
+        done = _slurm("squeue", "-h", "-r", "-o", "%i|%T|%r|%j", "-j", ",".join(sorted(arrays)))
     except (OSError, subprocess.TimeoutExpired):
         return None
     if done.returncode != 0:
         # every id unknown: the arrays have left the queue
         return {} if "Invalid job id" in done.stderr else None
-    states: dict[str, tuple[str, str]] = {}
+    states: dict[str, Queued] = {}
     for line in done.stdout.splitlines():
-        job, _, rest = line.strip().partition("|")
-        state, _, name = rest.partition("|")
-        if job:
-            states[job] = (state, name)
+        fields = line.strip().split("|", 3)
+        if len(fields) == 4 and fields[0]:
+            states[fields[0]] = Queued(fields[1], fields[3], fields[2])
     return states
 
 
@@ -223,6 +239,8 @@ class _Task:
     job: str
     """`<array>_<index>` (or the job's id when a single point was submitted)."""
     state: str = "PENDING"
+    reason: str = ""
+    """Why it waits, while it does (squeue's reason)."""
     gone_since: float | None = None
     """When the task was first seen out of the queue without its point's marker."""
 
@@ -284,8 +302,8 @@ class SlurmSweep:
         to_submit: list[Point] = []
         for point in unfinished:
             job = jobs.get(point.digest, {}).get("job")
-            if job in live and live[job][1] == self.job_name:
-                watched.append(_Task(point, job, live[job][0]))
+            if job in live and live[job].name == self.job_name:
+                watched.append(_Task(point, job, live[job].state))
             else:
                 to_submit.append(point)
         cached = len(self.outcomes)
@@ -373,7 +391,7 @@ class SlurmSweep:
             BarColumn(),
             MofNCompleteColumn(),
             TextColumn(
-                "points · {task.fields[running]} running · {task.fields[queued]} queued · "
+                "points · {task.fields[running]} running · {task.fields[queued]} · "
                 "{task.fields[failed]} failed"
             ),
             TimeElapsedColumn(),
@@ -386,11 +404,12 @@ class SlurmSweep:
                 total=len(self.sweep.points),
                 completed=len(self.outcomes),
                 running=0,
-                queued=len(active),
+                queued=f"{len(active)} queued",
                 failed=0,
             )
             try:
                 silent_since: float | None = None
+                warned: set[str] = set()
                 while active:
                     states = queue_states({t.array for t in active})
                     if states is not None:
@@ -420,8 +439,22 @@ class SlurmSweep:
                             )
                         bar.advance(progress)
                     running = sum(t.state in RUNNING_STATES for t in active)
+                    waiting = [t for t in active if t.state not in RUNNING_STATES]
+                    reasons = sorted({t.reason for t in waiting} - {"", "None", "(null)"})
+                    for reason in set(reasons) & set(STUCK_REASONS) - warned:
+                        warned.add(reason)
+                        bar.console.print(
+                            f"[yellow]tasks wait with reason {reason}[/]: "
+                            f"{STUCK_REASONS[reason]}; Ctrl-C to stop",
+                            highlight=False,
+                            soft_wrap=True,
+                        )
                     bar.update(
-                        progress, running=running, queued=len(active) - running, failed=failed
+                        progress,
+                        running=running,
+                        queued=f"{len(waiting)} queued"
+                        + (f" ({', '.join(reasons)})" if reasons else ""),
+                        failed=failed,
                     )
                     if active:
                         time.sleep(self.options.poll_s)
@@ -430,7 +463,7 @@ class SlurmSweep:
                 bar.stop()
                 self._interrupt(active)
 
-    def _check(self, task: _Task, states: dict[str, tuple[str, str]] | None) -> Outcome | None:
+    def _check(self, task: _Task, states: dict[str, Queued] | None) -> Outcome | None:
         """The task's point's outcome once it has one, else None (still queued or running)."""
         point = task.point
         folder = self.point_dir(point)
@@ -446,7 +479,8 @@ class SlurmSweep:
         if states is None:
             return None  # squeue did not answer: ask again
         if task.job in states:
-            task.state, task.gone_since = states[task.job][0], None
+            task.state, task.reason = states[task.job].state, states[task.job].reason
+            task.gone_since = None
             return None
         now = time.monotonic()
         task.gone_since = task.gone_since or now

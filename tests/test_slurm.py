@@ -464,3 +464,88 @@ def test_ctrl_c_cancels_or_keeps_the_array(
     finally:
         cancel_all(cluster)
     assert not list(out.glob("points/*/done"))
+
+
+@pytest.mark.e2e
+def test_ctrl_c_on_a_terminal_asks_whether_to_cancel(
+    cluster: dict[str, str], tmp_path: Path
+) -> None:
+    import pty
+    import threading
+
+    path = write_sweep(
+        tmp_path,
+        '[sweep]\nid = "ask"\nstudy = "base.toml"\nseeds = 1\n'
+        '[[sweep.points]]\ncondition = "q_learning"\n',
+        episodes=10_000_000,
+    )
+    master, slave = pty.openpty()
+    screen = bytearray()
+
+    def read() -> None:
+        with contextlib.suppress(OSError):
+            while chunk := os.read(master, 65536):
+                screen.extend(chunk)
+
+    proc = subprocess.Popen(
+        sweep_cmd(str(path), "--backend", "slurm", "--out", str(tmp_path / "out")),
+        cwd=ROOT,
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=cluster,
+        start_new_session=True,
+    )
+    os.close(slave)
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        wait_until("the task to run", lambda: list(queue(cluster).values()) == ["RUNNING"])
+        proc.send_signal(signal.SIGINT)
+        wait_until("the question", lambda: b"cancel the array's 1 unfinished task" in screen)
+        os.write(master, b"y\n")
+        assert proc.wait(timeout=WAIT_S) == 130
+        wait_until("the last words", lambda: b"interrupted: finished points" in screen)
+        assert b"cancelled 1 task" in screen
+        assert not queue(cluster)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        with contextlib.suppress(OSError):
+            os.close(master)
+        cancel_all(cluster)
+
+
+@pytest.mark.e2e
+def test_what_the_cluster_refuses_or_cannot_give_is_said(
+    cluster: dict[str, str], tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    refused = run_sweep(
+        cluster, str(SMOKE), "--backend", "slurm", "--out", str(out), "--partition", "nosuch"
+    )
+    assert refused.returncode == 1
+    assert "error: sbatch refused the job array:" in refused.stdout
+    assert "Invalid partition" in refused.stdout and "Traceback" not in refused.stdout
+    args = ("--cpus-per-task", "4096", "--on-interrupt", "cancel")
+    said = tmp_path / "said.txt"
+    with said.open("w") as log:
+        p = subprocess.Popen(
+            sweep_cmd(str(SMOKE), "--backend", "slurm", "--out", str(out), *args),
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=cluster,
+        )
+        try:
+            wait_until("the warning", lambda: "tasks wait with reason" in said.read_text())
+            p.send_signal(signal.SIGINT)
+            assert p.wait(timeout=WAIT_S) == 130, said.read_text()
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    stdout = said.read_text()
+    assert "tasks wait with reason PartitionConfig" in stdout and "--cpus-per-task" in stdout
+    assert not queue(cluster)
