@@ -114,7 +114,7 @@ class LearnerParams(Strict):
     Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
     label_timeout_s: float = Field(default=5.0, gt=0.0)
     """How long the robot waits for the teacher's answer to a query before it goes on."""
-    confidence_threshold: float = Field(default=0.7, ge=0.0, le=1.0)
+    confidence_threshold: float = Field(default=0.9, ge=0.0, le=1.0)
     """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
     the teacher where κ ≥ c."""
     t_schedule: Literal["constant", "increasing", "adaptive"] = "adaptive"
@@ -163,12 +163,14 @@ class LearnerParams(Strict):
     the robot's policy picks and, when the teacher disapproves, about its next choice in the same
     state, up to n questions in all; policy asks once per state about the action the policy
     picks (what it is about to do); least_confident about the one the model is least sure of."""
-    unsure_of: Literal["state", "choice"] = "state"
+    unsure_of: Literal["state", "choice"] = "choice"
     """When Active AMPS asks (request_at = here): state requests attention where the model is
     unsure of some action of the state (κ(s, a) < c for some a), and asks every question of the
     request; choice requests it only where the model is unsure of the action the robot is about to
     take, and in a request asks only where it is unsure of that step's action (a step whose
-    action the model is sure of is taken without a question, the model labelling it)."""
+    action the model is sure of is taken without a question, the model labelling it); once t_cap
+    actions have passed without a request it asks about its action however sure, so that a
+    model made confidently wrong by a stray label is found out."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
     and then only where the model is unsure of the step's action (κ < c), taking the others

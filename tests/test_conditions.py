@@ -165,7 +165,11 @@ def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str
 
 
 def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> None:
-    spec = study("active_amps", episodes=6, ask_about="until_approved", n_states=3)
+    # Asking at every step (with unsure_of = choice an alternative the model is sure of is taken
+    # unasked, and the next question may come a step later).
+    spec = study(
+        "active_amps", episodes=6, ask_about="until_approved", n_states=3, unsure_of="state"
+    )
     sent: list[object] = []
     Engine(spec, lambda _key, msg: sent.append(msg)).run_robot(spec.robot_runs()[0], lambda _: None)
     queries = [m for m in sent if isinstance(m, FeedbackQuery) and m.request_id]
@@ -188,8 +192,8 @@ def test_asking_only_where_unsure_asks_fewer_questions_on_the_same_seed() -> Non
         episodes = run(study("active_amps", episodes=12, n_states=3, **settings))
         return sum(e.queries for e in episodes)
 
-    every = questions()
-    assert 0 < questions(block_questions="unsure") < every
+    every = questions(unsure_of="state")
+    assert 0 < questions(unsure_of="state", block_questions="unsure") < every
     assert 0 < questions(unsure_of="choice") < every
 
 

@@ -92,8 +92,8 @@ class Condition:
         skip_confident: bool = False,
     ) -> Transition | None:
         """Request attention here; once granted, n questions (see `LearnerParams.ask_about`):
-        the first about `first` when given. With `skip_confident`, a step whose action the
-        model is sure of (κ ≥ c) is taken without a question (still one of the n)."""
+        the first about `first` when given. With `skip_confident`, a later step whose action
+        the model is sure of (κ ≥ c) is taken without a question (still one of the n)."""
         robot = self.robot
         request_id = robot.request_attention(confidence)
         if request_id is None:
@@ -117,7 +117,7 @@ class Condition:
                 action, first = first, None
             else:
                 action = self.choose(state)
-            skip = skip_confident or (asked > 0 and robot.params.block_questions == "unsure")
+            skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
             if skip and robot.belief.kappa.item(state, action) >= c:
                 asked += 1
                 out = robot.take(episode, state, action, query=False, request_id=request_id)
@@ -276,7 +276,9 @@ class ActiveAmps(Condition):
                 action = self.choose(state)
                 if robot.since_request >= robot.threshold.t:
                     confidence = belief.kappa.item(state, action)
-                    if confidence < c:
+                    # Sure of it: still asked once t_cap actions have passed without a request,
+                    # so that a confidently wrong model (a stray label) is found out.
+                    if confidence < c or robot.since_request >= robot.params.t_cap:
                         out = self.attention_block(
                             episode, state, confidence, first=action, skip_confident=True
                         )
