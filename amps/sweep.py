@@ -46,6 +46,7 @@ import hashlib
 import itertools
 import json
 import math
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -421,10 +422,71 @@ class Outcome:
     detail: str = ""
 
 
+POINT_PRELOAD = (
+    "amps.cli",
+    "amps.launcher",
+    "amps.inprocess",
+    "amps.results",
+    "services.trainer.model",
+    "services.sim.envs",
+    "matplotlib.pyplot",
+)
+"""What the fork server of in-process points imports once, so that each point starts without
+importing it again (scikit-learn, SciPy and matplotlib: ~2.5 s of CPU a point)."""
+
+_point_server: Any = None
+
+
+def _point_context() -> Any:
+    """The multiprocessing context whose fork server starts in-process points (made once)."""
+    global _point_server
+    if _point_server is None:
+        _point_server = multiprocessing.get_context("forkserver")
+        _point_server.set_forkserver_preload(list(POINT_PRELOAD))
+    return _point_server
+
+
+def _run_point(args: list[str], log_path: str, root: str) -> None:
+    """A point's `amps run`, in a child of the fork server: its own session (Ctrl-C reaches the
+    sweep only), no stdin, its output to the point's log."""
+    os.setsid()
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(devnull, 0)
+    os.dup2(log, 1)
+    os.dup2(log, 2)
+    os.environ.update(point_env())
+    os.chdir(root)
+    from amps.cli import main
+
+    sys.exit(main(args))
+
+
+class ForkedPoint:
+    """A point's `amps run` started from the fork server, with what the runner uses of Popen."""
+
+    def __init__(self, args: list[str], log_path: Path) -> None:
+        self._process = _point_context().Process(
+            target=_run_point, args=(args, str(log_path), str(ROOT)), daemon=False
+        )
+        self._process.start()
+        self.pid: int = self._process.pid
+
+    def poll(self) -> int | None:
+        return self._process.exitcode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._process.join(timeout)
+        code = self._process.exitcode
+        if code is None:
+            raise subprocess.TimeoutExpired("amps run", timeout or 0.0)
+        return code
+
+
 @dataclass
 class _Running:
     point: Point
-    process: subprocess.Popen[bytes]
+    process: subprocess.Popen[bytes] | ForkedPoint
     log: IO[bytes]
     runs_before: set[Path]
 
@@ -523,6 +585,10 @@ class SweepRunner:
         write_point(folder, self.sweep, point)
         log = (folder / "amps-run.log").open("wb")
         before = run_folders(folder)
+        if self.engine == "inprocess":
+            # One process (no services): started from a fork server with the engine imported.
+            argv = point_argv(folder, self.engine)
+            return _Running(point, ForkedPoint(argv[3:], folder / "amps-run.log"), log, before)
         process = subprocess.Popen(
             point_argv(folder, self.engine),
             cwd=ROOT,
