@@ -644,10 +644,33 @@ class Launcher:
                 except DecodeError:
                     continue
 
+    def _episodes_from_store(self, run_dir: Path) -> None:
+        """Episode summaries the recorder stored that the launcher has not heard (still queued
+        on the bus when an interrupted study stopped): the partial results keep them."""
+        path = run_dir / STORE_NAME
+        if not path.exists():
+            return
+        try:
+            with Store.open_readonly(path, check=False) as store:
+                rows = store.rows(
+                    "SELECT payload FROM messages WHERE seq IN (SELECT seq FROM episodes)"
+                )
+        except (StoreError, sqlite3.Error) as exc:
+            log.warning("could not read episode summaries from the store: %s", exc)
+            return
+        for row in rows:
+            try:
+                summary = decode(str(row["payload"]).encode(), EpisodeSummary)
+            except DecodeError:
+                continue
+            self.collector.episodes[summary.robot].setdefault(summary.episode, summary)
+
     def _write(
         self, run_dir: Path, partial: bool
     ) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
         self._policies_from_store(run_dir)
+        if partial:
+            self._episodes_from_store(run_dir)
         rows = episode_rows(self.collector)
         write_csv(run_dir / "episodes.csv", EPISODE_FIELDS, rows)
         write_csv(run_dir / "labels.csv", LABEL_FIELDS, label_rows(self.collector))

@@ -168,14 +168,30 @@ def interrupt_mid_study(tmp_path: Path, study_id: str, signum: int) -> tuple[int
     (they checkpoint after each); its exit code, what it printed, and its run folder."""
     path = study_file(tmp_path, study_id, 100_000)
     runs = tmp_path / "runs"
+
+    def episode_stored() -> bool:
+        # The recorder holds a summary (the launcher's own copy may still be queued on a loaded
+        # machine: the partial results take the store's).
+        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
+        try:
+            with Store.open_readonly(stores[0], check=False) as store:
+                return bool(store.rows("SELECT 1 FROM episodes LIMIT 1"))
+        except Exception:  # not there yet
+            return False
+
+    def ready() -> bool:
+        return bool(list(runs.glob(f"{study_id}/*/checkpoints/*"))) and episode_stored()
+
     with running_amps("run", str(path), "--runs", str(runs)) as proc:
         deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not list(runs.glob(f"{study_id}/*/checkpoints/*")):
+        while time.monotonic() < deadline and not ready():
             time.sleep(0.2)
-        assert list(runs.glob(f"{study_id}/*/checkpoints/*")), "no robot checkpointed in 90 s"
+        assert ready(), "no robot checkpointed and had its episode stored in 90 s"
         proc.send_signal(signum)
         out, _ = proc.communicate(timeout=60)
-    time.sleep(0.5)
+    deadline = time.monotonic() + 30  # its services may still be exiting on a loaded machine
+    while processes_with(study_id) and time.monotonic() < deadline:
+        time.sleep(0.1)
     [run_dir] = list((runs / study_id).iterdir())
     return proc.returncode, out, run_dir
 
