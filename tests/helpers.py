@@ -129,3 +129,27 @@ def teaching(*args: str) -> Iterator[Teacher]:
         yield teacher
     finally:
         teacher.close()
+
+
+BASE_STUDY = """
+[study]
+id = "base"
+episodes = {episodes}
+
+[env]
+id = "amps/CautiousGrid-v0"
+
+[teacher]
+policy = "cautious"
+
+[[robots]]
+condition = "q_learning"
+"""
+
+
+def write_sweep(tmp_path: Path, body: str, episodes: int = 4) -> Path:
+    """A sweep file `body` next to a base study of the cautious grid (`base.toml`, Q-learning)."""
+    (tmp_path / "base.toml").write_text(BASE_STUDY.format(episodes=episodes), encoding="utf-8")
+    path = tmp_path / "sweep.toml"
+    path.write_text(body, encoding="utf-8")
+    return path

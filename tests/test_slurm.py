@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from amps.sweep import load_sweep
+from tests import helpers
 from tests.helpers import ROOT, amps
 
 SCRIPT = ROOT / "deploy" / "slurm" / "test-cluster.sh"
@@ -34,27 +35,9 @@ DAEMONS = ("munge/munged.pid", "slurmctld.pid", "slurmd.pid")
 WAIT_S = 120.0
 """The longest any wait of these tests may take."""
 
-BASE_STUDY = """
-[study]
-id = "base"
-episodes = {episodes}
-
-[env]
-id = "amps/CautiousGrid-v0"
-
-[teacher]
-policy = "cautious"
-
-[[robots]]
-condition = "q_learning"
-"""
-
 
 def write_sweep(tmp_path: Path, body: str, episodes: int = 30) -> Path:
-    (tmp_path / "base.toml").write_text(BASE_STUDY.format(episodes=episodes), encoding="utf-8")
-    path = tmp_path / "sweep.toml"
-    path.write_text(body, encoding="utf-8")
-    return path
+    return helpers.write_sweep(tmp_path, body, episodes)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -15,31 +15,9 @@ import pytest
 
 from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
 from schemas.study import load_study
-from tests.helpers import ROOT, amps, processes_with, running_amps
+from tests.helpers import ROOT, amps, processes_with, running_amps, write_sweep
 
 SWEEPS = ROOT / "deploy" / "sweeps"
-
-BASE_STUDY = """
-[study]
-id = "base"
-episodes = {episodes}
-
-[env]
-id = "amps/CautiousGrid-v0"
-
-[teacher]
-policy = "cautious"
-
-[[robots]]
-condition = "q_learning"
-"""
-
-
-def write_sweep(tmp_path: Path, body: str, episodes: int = 4) -> Path:
-    (tmp_path / "base.toml").write_text(BASE_STUDY.format(episodes=episodes), encoding="utf-8")
-    path = tmp_path / "sweep.toml"
-    path.write_text(body, encoding="utf-8")
-    return path
 
 
 # ------------------------------------------------------------------------------------------
