@@ -626,16 +626,7 @@ class Launcher:
         """Teacher policies the recorder stored (it asks for each robot's as the robot is done)
         for robots the launcher has none for: an interrupted study keeps its finished robots'
         measures."""
-        path = run_dir / STORE_NAME
-        if not path.exists():
-            return
-        try:
-            with Store.open_readonly(path, check=False) as store:
-                rows = store.rows("SELECT robot, payload FROM teacher_policies")
-        except (StoreError, sqlite3.Error) as exc:
-            log.warning("could not read teacher policies from the store: %s", exc)
-            return
-        for row in rows:
+        for row in _store_rows(run_dir, "SELECT robot, payload FROM teacher_policies"):
             if row["robot"] not in self.collector.policies:
                 try:
                     self.collector.policies[row["robot"]] = decode(
@@ -647,18 +638,8 @@ class Launcher:
     def _episodes_from_store(self, run_dir: Path) -> None:
         """Episode summaries the recorder stored that the launcher has not heard (still queued
         on the bus when an interrupted study stopped): the partial results keep them."""
-        path = run_dir / STORE_NAME
-        if not path.exists():
-            return
-        try:
-            with Store.open_readonly(path, check=False) as store:
-                rows = store.rows(
-                    "SELECT payload FROM messages WHERE seq IN (SELECT seq FROM episodes)"
-                )
-        except (StoreError, sqlite3.Error) as exc:
-            log.warning("could not read episode summaries from the store: %s", exc)
-            return
-        for row in rows:
+        sql = "SELECT payload FROM messages WHERE seq IN (SELECT seq FROM episodes)"
+        for row in _store_rows(run_dir, sql):
             try:
                 summary = decode(str(row["payload"]).encode(), EpisodeSummary)
             except DecodeError:
@@ -684,6 +665,19 @@ class Launcher:
             plot_learning_curves(rows, run_dir / "learning_curve.png", title, reference)
             plot_normalised_curves(rows, run_dir / "normalised_return.png", title)
         return summary, condition_table(summary)
+
+
+def _store_rows(run_dir: Path, sql: str) -> list[Any]:
+    """The rows of `sql` in the run folder's store; none (with a warning) if it cannot be read."""
+    path = run_dir / STORE_NAME
+    if not path.exists():
+        return []
+    try:
+        with Store.open_readonly(path, check=False) as store:
+            return list(store.rows(sql))
+    except (StoreError, sqlite3.Error) as exc:
+        log.warning("could not read the store %s: %s", path, exc)
+        return []
 
 
 def print_table(console: Console, result: RunResult) -> None:

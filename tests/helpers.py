@@ -43,15 +43,17 @@ def processes_with(marker: str) -> list[int]:
 
 
 @contextlib.contextmanager
-def running_amps(*args: str) -> Iterator[subprocess.Popen[str]]:
-    """`amps ARGS` started in the background (stdout and stderr together, as text); killed, by
-    its pid, if it is still running when the block ends — also when the test fails."""
+def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
+    """`amps ARGS` started in the background (stdout and stderr together, as text; `env` its
+    environment when given); killed, by its pid, if it is still running when the block ends —
+    also when the test fails."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "amps.cli", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        env=env,
     )
     try:
         yield proc

@@ -214,24 +214,12 @@ def run_sweep(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[st
     )
 
 
-@contextlib.contextmanager
-def sweep_in_background(env: dict[str, str], *args: str) -> Iterator[subprocess.Popen[str]]:
+def sweep_in_background(
+    env: dict[str, str], *args: str
+) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
     """`amps sweep ARGS` started in the background; killed, by its pid, if it still runs when
     the block ends."""
-    proc = subprocess.Popen(
-        sweep_cmd(*args),
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-    )
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    return helpers.running_amps("sweep", *args, env=env)
 
 
 def queue(env: dict[str, str]) -> dict[str, str]:
