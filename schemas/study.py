@@ -136,6 +136,11 @@ class LearnerParams(Strict):
     """With the increasing schedule, t ← min(t_cap, ceil(t · t_growth)) after each request."""
     t_cap: int = Field(default=50, ge=1)
     """The largest t the increasing and adaptive schedules reach."""
+    audit_cap: int = Field(default=800, ge=1)
+    """With unsure_of = choice: the longest spacing of the questions asked however sure the
+    model is (audits). The first comes t_cap actions after the last request; each audit the
+    model got right doubles the spacing up to audit_cap, one it got wrong sets it back to t_cap
+    (audit_cap ≤ t_cap: an audit every t_cap actions, the rule before)."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)
@@ -169,8 +174,9 @@ class LearnerParams(Strict):
     request; choice requests it only where the model is unsure of the action the robot is about to
     take, and in a request asks only where it is unsure of that step's action (a step whose
     action the model is sure of is taken without a question, the model labelling it); once t_cap
-    actions have passed without a request it asks about its action however sure, so that a
-    model made confidently wrong by a stray label is found out."""
+    actions have passed without a request it asks about its action however sure (an audit,
+    spaced further while the model proves right: audit_cap), so that a model made confidently
+    wrong by a stray label is found out."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
     and then only where the model is unsure of the step's action (κ < c), taking the others

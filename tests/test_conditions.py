@@ -141,6 +141,7 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         {"away_rule": "shaping"},
         {"unsure_of": "choice"},
         {"block_questions": "unsure", "t_judged_on": "net"},
+        {"audit_cap": 50},
     ],
     ids=[
         "here",
@@ -151,6 +152,7 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         "shaping",
         "unsure-of-choice",
         "unsure-questions-net",
+        "audit-every-t-cap",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -204,3 +206,31 @@ def test_the_adaptive_t_judges_the_model_by_a_label_or_by_the_teachers_net_judge
     assert predicted_right(1, -1, 5, "net")  # one stray label against five: still right
     assert predicted_right(1, -1, 1, "net")  # a tie is no evidence against the model
     assert not predicted_right(1, -1, 0, "net") and not predicted_right(-1, 1, 2, "net")
+
+
+def test_audits_space_out_while_the_model_proves_right_and_checkpoint() -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    spec = study("active_amps", t_cap=50, audit_cap=300)
+    [run_spec] = spec.robot_runs()
+    task = make_task(run_spec.env.id, seed=0)
+    robot = Robot(
+        run_spec.model_copy(update={"condition": "q_learning"}),
+        description_of(task, run_spec.robot, run_spec.env.id),
+        Ports(LocalEnv(task)),
+    )
+    active = condition_class("active_amps")(robot)
+    spacing = []
+    for share_right in [1.0, 1.0, 1.0, 1.0, 0.0, 1.0]:
+        active.auditing = True
+        active.after_block(share_right)
+        spacing.append(active.audit_every)
+    assert spacing == [100, 200, 300, 300, 50, 100]
+    active.after_block(0.0)  # a request where the model was unsure: the spacing stays
+    assert active.audit_every == 100
+    again = condition_class("active_amps")(robot)
+    again.restore_state(active.checkpoint_state())
+    assert again.audit_every == 100

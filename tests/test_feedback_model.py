@@ -107,6 +107,25 @@ def test_duplicates_merge_and_inconsistent_labels_vote() -> None:
     assert kappa[0, 0] == pytest.approx(0.8)
 
 
+def test_bagging_grows_sure_with_repeated_labels() -> None:
+    """A pair the teacher approved 40 times (and disapproved 3), next to a disapproved pair:
+    bootstrapping the labels keeps it in nearly every tree, so the trees agree on it; the
+    bootstrap of distinct inputs (the rule before) leaves its rows out of a third of them."""
+    kappas = {}
+    for bootstrap in ("labels", "inputs"):
+        model = FeedbackModel(2, 2, classifier="bagging", seed=3, bootstrap=bootstrap)
+        here, next_door = np.array([0.5, 0.5]), np.array([0.5, 0.7])
+        for label in [1] * 40 + [-1] * 3:
+            model.add_label(here, 0.0, 0, label)
+        model.add_label(next_door, 0.0, 0, -1)
+        model.add_label(next_door, 0.0, 1, 1)
+        model.fit()
+        p, kappa = model.predict(here[None, :], np.zeros(1))
+        assert p[0, 0] > 0.5
+        kappas[bootstrap] = kappa[0, 0]
+    assert kappas["labels"] >= 0.9 > kappas["inputs"]
+
+
 def test_svm_falls_back_with_few_labels() -> None:
     model = FeedbackModel(2, 2, classifier="svm")
     model.add_label(np.array([0.0, 0.0]), 0.0, 0, 1)

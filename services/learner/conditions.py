@@ -17,7 +17,7 @@ code) asks when some (s, a) is *below* c, and stops asking once φ is confident 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -147,12 +147,21 @@ class Condition:
             if out.terminated or out.truncated:
                 break
         robot.release(request_id, "done")
-        robot.threshold.after_request(right / answered if answered else 1.0)
-        self.after_block()
+        share_right = right / answered if answered else 1.0
+        robot.threshold.after_request(share_right)
+        self.after_block(share_right)
         return out
 
-    def after_block(self) -> None:
-        """Called after an attention block."""
+    def after_block(self, share_right: float) -> None:
+        """Called after an attention block, with the share of its teacher labels the model had
+        predicted (1.0 when there were none)."""
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """What the condition keeps between steps, for a robot's checkpoint (JSON)."""
+        return {}
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Take back what `checkpoint_state` gave."""
 
 
 REGISTRY: dict[str, type[Condition]] = {}
@@ -241,6 +250,10 @@ class ActiveAmps(Condition):
         super().__init__(robot)
         self.plan: tuple[int, list[int]] | None = None
         self.unreachable: set[int] = set()
+        self.audit_every = robot.params.t_cap
+        """Actions without a request after which the robot asks however sure (unsure_of =
+        choice): doubled, up to audit_cap, by each audit the model got right."""
+        self.auditing = False
 
     def start_episode(self) -> None:
         self.plan = None
@@ -264,8 +277,21 @@ class ActiveAmps(Condition):
             return approved_greedy_policy(self.robot.agent)
         return super().acting_policy()
 
-    def after_block(self) -> None:
+    def after_block(self, share_right: float) -> None:
         self.unreachable.clear()
+        if self.auditing:
+            self.auditing = False
+            p = self.robot.params
+            if share_right >= p.t_agreement:
+                self.audit_every = max(p.t_cap, min(p.audit_cap, 2 * self.audit_every))
+            else:
+                self.audit_every = p.t_cap
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        return {"audit_every": self.audit_every}
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        self.audit_every = int(state.get("audit_every", self.robot.params.t_cap))
 
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
         robot = self.robot
@@ -276,9 +302,10 @@ class ActiveAmps(Condition):
                 action = self.choose(state)
                 if robot.since_request >= robot.threshold.t:
                     confidence = belief.kappa.item(state, action)
-                    # Sure of it: still asked once t_cap actions have passed without a request,
-                    # so that a confidently wrong model (a stray label) is found out.
-                    if confidence < c or robot.since_request >= robot.params.t_cap:
+                    # Sure of it: still asked once audit_every actions have passed without a
+                    # request, so that a confidently wrong model (a stray label) is found out.
+                    self.auditing = confidence >= c
+                    if not self.auditing or robot.since_request >= self.audit_every:
                         out = self.attention_block(
                             episode, state, confidence, first=action, skip_confident=True
                         )

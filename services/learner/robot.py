@@ -619,6 +619,7 @@ class Robot:
                     "saved_at": time.time(),
                     "labels_received": self.inbox.received,
                     "model_delta": [[s, a, d] for (s, a), d in self.model_delta.items()],
+                    "condition": self.condition.checkpoint_state(),
                     "taught": [
                         [int(s), int(a), int(self.taught[s, a])]
                         for s, a in zip(*self.taught.nonzero(), strict=True)
@@ -652,6 +653,7 @@ class Robot:
             self.model_delta = {
                 (int(s), int(a)): float(d) for s, a, d in ckpt.extra.get("model_delta", [])
             }
+            self.condition.restore_state(ckpt.extra.get("condition", {}))
             for s, a, net in ckpt.extra.get("taught", []):
                 self.taught[int(s), int(a)] = int(net)
             for raw in ckpt.pending_labels:

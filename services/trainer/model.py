@@ -121,6 +121,11 @@ class FeedbackModelOptions:
     """The GP fits at most this many labels (a seeded, class-stratified subsample)."""
     n_estimators: int = 25
     """Trees in the bagging ensemble."""
+    bootstrap: Literal["labels", "inputs"] = "labels"
+    """What a bagged tree's bootstrap draws: labels (the default: a pair labelled often is
+    almost always in, so the trees agree where the teacher has said the same thing many times)
+    or distinct inputs (the rule before: each input and sign left out of 37% of the trees
+    however many labels it has, so κ stayed near 0.5 on a pair labelled 40 times)."""
     knn_k: int = 5
     """Neighbours (distinct labelled inputs of the same action) in knn."""
     logistic_c: float = 1.0
@@ -136,6 +141,10 @@ class FeedbackModelOptions:
                 raise InvalidOptionError(
                     f"option {name} must be positive, not {getattr(self, name)}"
                 )
+        if self.bootstrap not in ("labels", "inputs"):
+            raise InvalidOptionError(
+                f"option bootstrap must be 'labels' or 'inputs', not {self.bootstrap!r}"
+            )
         if self.value_weight < 0:
             raise InvalidOptionError(f"option value_weight must be ≥ 0, not {self.value_weight}")
         if self.value_scale is not None and not self.value_scale > 0:
@@ -367,7 +376,8 @@ class GpClassifier:
 class BaggingTreesClassifier:
     """Bagged decision trees (a random forest with all features at every split).
 
-    Trees are fully grown on bootstrap samples of the distinct inputs, weighted by label counts.
+    Trees are fully grown on bootstrap samples of the labels (``bootstrap``), drawn as counts per
+    distinct input and sign.
     p is the mean of the trees' probabilities; the ensemble's agreement is |2q − 1| with q the
     share of trees voting positive (a tree whose leaf is split evenly casts half a vote).
     κ = agreement · s, with the data-support factor s: trees extrapolate a constant far from data.
@@ -383,21 +393,28 @@ class BaggingTreesClassifier:
 
     def fit(self, train: TrainingSet) -> None:
         # The forest's own loop, without its per-tree copying and checking (most of its time on
-        # a few hundred rows): a bootstrap of the rows per tree, as counts in the weights. Each
-        # tree is a regression tree on 1/0 targets: for two classes its squared-error splits are
-        # the Gini splits of a classification tree and its leaves the positive share, without a
-        # classifier's per-fit target checks.
+        # a few hundred rows): a bootstrap of the labels per tree, drawn as counts per merged
+        # row (a multinomial over the rows' label counts: the same as drawing raw labels, so a
+        # pair labelled 40 times is almost never left out, one labelled once 37% of the time).
+        # Each tree is a regression tree on 1/0 targets: for two classes its squared-error
+        # splits are the Gini splits of a classification tree and its leaves the positive
+        # share, without a classifier's per-fit target checks.
         self._n_actions = train.n_actions
         z, action, sign, weight = train.weighted_rows()
         x = np.ascontiguousarray(one_hot_rows(z, action, train.n_actions), dtype=np.float32)
         positive = (sign > 0).astype(np.float64)
         rng = np.random.default_rng(self._seed)
         n = x.shape[0]
+        n_labels = round(float(weight.sum()))
+        share = weight / weight.sum()
+        by_label = self._options.bootstrap == "labels"
         self._trees = []
         with sklearn.config_context(skip_parameter_validation=True):
             for _ in range(self._options.n_estimators):
-                counts = np.bincount(rng.integers(0, n, n), minlength=n)
-                w = weight * counts
+                if by_label:
+                    w = rng.multinomial(n_labels, share).astype(np.float64)
+                else:
+                    w = weight * np.bincount(rng.integers(0, n, n), minlength=n)
                 keep = w > 0
                 tree = DecisionTreeRegressor(random_state=int(rng.integers(2**31)))
                 tree.fit(x[keep], positive[keep], sample_weight=w[keep], check_input=False)
