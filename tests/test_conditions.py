@@ -130,6 +130,36 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
     assert robot.agent.delta[3, 1] == 1.0
 
 
+def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_teacher() -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    spec = study("active_amps", model_labels="everywhere", confidence_threshold=0.9)
+    [run_spec] = spec.robot_runs()
+    task = make_task(run_spec.env.id, seed=0)
+    robot = Robot(
+        run_spec.model_copy(update={"condition": "q_learning"}),
+        description_of(task, run_spec.robot, run_spec.env.id),
+        Ports(LocalEnv(task)),
+    )
+    b = robot.belief
+    b.p[3, 1], b.kappa[3, 1] = 0.9, 0.95  # sure it is good, in a state never visited
+    b.p[5, 0], b.kappa[5, 0] = 0.1, 0.99  # sure it is bad
+    b.p[6, 2], b.kappa[6, 2] = 0.9, 0.5  # unsure: nothing stands in
+    robot.spread_model_labels()
+    robot.spread_model_labels()  # the same beliefs again: counted once
+    assert (robot.agent.delta[3, 1], robot.agent.delta[5, 0], robot.agent.delta[6, 2]) == (1, -1, 0)
+    assert robot.stats.model_labels == 2
+    robot.apply_label(3, 1, -1)  # the teacher's label replaces φ's, and φ's stays out
+    robot.spread_model_labels()
+    assert robot.agent.delta[3, 1] == -1
+    b.kappa[5, 0] = 0.2  # no longer sure
+    robot.spread_model_labels()
+    assert robot.agent.delta[5, 0] == 0 and robot.stats.model_labels == 2
+
+
 @pytest.mark.parametrize(
     "settings",
     [
@@ -142,6 +172,7 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         {"unsure_of": "choice"},
         {"block_questions": "unsure", "t_judged_on": "net"},
         {"audit_cap": 50},
+        {"model_labels": "everywhere"},
     ],
     ids=[
         "here",
@@ -153,6 +184,7 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
         "unsure-of-choice",
         "unsure-questions-net",
         "audit-every-t-cap",
+        "everywhere",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:

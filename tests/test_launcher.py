@@ -68,3 +68,33 @@ def test_a_service_that_never_comes_up_fails_the_study_by_name(
 
 def test_a_sweep_of_separate_processes_runs_fewer_points_at_once() -> None:
     assert default_parallel("processes") <= max(1, default_parallel("inprocess") // 2)
+
+
+def test_partial_results_take_the_episodes_only_the_store_heard(tmp_path: Path) -> None:
+    """An interrupted study's results merge the episode summaries the recorder stored but the
+    launcher had not heard; one it heard is kept as heard, and the robot's episodes come in
+    order."""
+    from amps.inprocess import Engine, StoreWriter
+    from amps.launcher import STORE_NAME
+    from schemas.messages import EpisodeSummary
+
+    spec = parse_study(
+        {"study": {"id": "merge", "episodes": 6}, "robots": [{"condition": "q_learning"}]}
+    )
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    store = StoreWriter(run_dir / STORE_NAME, spec.study.id)
+    heard: list[EpisodeSummary] = []
+    Engine(spec, store).run_robot(spec.robot_runs()[0], heard.append)
+    store.close()
+    run = Launcher(spec, None, tmp_path, console=Console(file=io.StringIO()))
+    kept = heard[2].model_copy(update={"return_": 123.0})
+    run.collector.on_episode(kept, "")  # the launcher heard one episode, its own copy
+    run._episodes_from_store(run_dir)
+    [robot] = run.collector.episodes
+    merged = run.collector.episodes[robot]
+    assert sorted(merged) == [e.episode for e in heard]
+    assert merged[kept.episode].return_ == 123.0
+    assert [merged[e.episode].steps for e in heard if e is not heard[2]] == [
+        e.steps for e in heard if e is not heard[2]
+    ]

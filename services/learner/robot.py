@@ -301,8 +301,8 @@ class Robot:
         self.model = LearnedModel(env.n_states, env.n_actions)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
         self.known: set[int] = set()
-        self.model_delta: dict[tuple[int, int], float] = {}
-        """stand_in model labels: what φ's opinion adds to Δ(s, a) now."""
+        self.model_delta = np.zeros((env.n_states, env.n_actions))
+        """stand_in and everywhere model labels: what φ's opinion adds to Δ(s, a) now."""
         self.clock = 0
         self.since_request = 0
         self.snapshots = 0
@@ -393,6 +393,21 @@ class Robot:
             self.belief.update(np.array(msg.p), np.array(msg.kappa), msg.seq)
         except ValueError as exc:
             log.warning("robot %s: predictions dropped: %s", self.name, exc)
+            return
+        if self.params.model_labels == "everywhere":
+            self.spread_model_labels()
+
+    def spread_model_labels(self) -> None:
+        """`everywhere`: φ's confident label stands in at every pair the teacher has not
+        labelled, in every state, visited or not (and moves as φ changes its mind)."""
+        b, weight = self.belief, self.params.model_label_weight
+        sure = (b.kappa >= self.params.confidence_threshold) & (b.kappa > 0) & (self.judged == 0)
+        new = np.where(sure, np.where(b.p >= 0.5, weight, -weight), 0.0)
+        changed = new != self.model_delta
+        if changed.any():
+            self.agent.delta += new - self.model_delta
+            self.stats.model_labels += int(np.count_nonzero(changed & (new != 0)))
+            self.model_delta = new
 
     # -- teaching ---------------------------------------------------------------------------
     def ask(
@@ -455,22 +470,21 @@ class Robot:
                 self.agent.add_label(state, action, label, weight=weight)
                 self.stats.model_labels += 1
             return
-        if self.judged[state, action] > 0:
+        if self.params.model_labels == "everywhere" or self.judged[state, action] > 0:
             return
         new = 0.0 if label is None else weight * label
-        old = self.model_delta.get((state, action), 0.0)
+        old = self.model_delta.item(state, action)
         if new != old:
             self.agent.delta[state, action] += new - old
+            self.model_delta[state, action] = new
             if new:
-                self.model_delta[(state, action)] = new
                 self.stats.model_labels += 1
-            else:
-                del self.model_delta[(state, action)]
 
     def apply_label(self, state: int, action: int, label: int) -> None:
-        stood_in = self.model_delta.pop((state, action), 0.0)
+        stood_in = self.model_delta.item(state, action)
         if stood_in:
             self.agent.delta[state, action] -= stood_in
+            self.model_delta[state, action] = 0.0
         self.agent.add_label(state, action, label)
         self.judged[state, action] += 1
         self.taught[state, action] += label
@@ -618,7 +632,10 @@ class Robot:
                 extra={
                     "saved_at": time.time(),
                     "labels_received": self.inbox.received,
-                    "model_delta": [[s, a, d] for (s, a), d in self.model_delta.items()],
+                    "model_delta": [
+                        [int(s), int(a), float(self.model_delta[s, a])]
+                        for s, a in zip(*self.model_delta.nonzero(), strict=True)
+                    ],
                     "condition": self.condition.checkpoint_state(),
                     "taught": [
                         [int(s), int(a), int(self.taught[s, a])]
@@ -650,9 +667,8 @@ class Robot:
             self.threshold.t = ckpt.t
             self.inbox.seen = RecentIds(ckpt.labels_seen)
             self.inbox.received = int(ckpt.extra.get("labels_received", 0))
-            self.model_delta = {
-                (int(s), int(a)): float(d) for s, a, d in ckpt.extra.get("model_delta", [])
-            }
+            for s, a, d in ckpt.extra.get("model_delta", []):
+                self.model_delta[int(s), int(a)] = float(d)
             self.condition.restore_state(ckpt.extra.get("condition", {}))
             for s, a, net in ckpt.extra.get("taught", []):
                 self.taught[int(s), int(a)] = int(net)
