@@ -141,6 +141,9 @@ class LearnerParams(Strict):
     model is (audits). The first comes t_cap actions after the last request; each audit the
     model got right doubles the spacing up to audit_cap, one it got wrong sets it back to t_cap
     (audit_cap ≤ t_cap: an audit every t_cap actions, the rule before)."""
+    audit_on_hazard: bool = True
+    """A hazard (a fall, a pit: the environment says so) sets the audit spacing back to t_cap: a
+    fall is a sign the model may be confidently wrong somewhere on the way."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)

@@ -173,6 +173,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"block_questions": "unsure", "t_judged_on": "net"},
         {"audit_cap": 50},
         {"model_labels": "everywhere"},
+        {"audit_on_hazard": False},
     ],
     ids=[
         "here",
@@ -185,6 +186,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "unsure-questions-net",
         "audit-every-t-cap",
         "everywhere",
+        "no-audit-on-hazard",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -266,3 +268,26 @@ def test_audits_space_out_while_the_model_proves_right_and_checkpoint() -> None:
     again = condition_class("active_amps")(robot)
     again.restore_state(active.checkpoint_state())
     assert again.audit_every == 100
+
+
+def test_a_hazard_sets_the_audit_spacing_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    fall = Transition(state=0, reward=-1.0, terminated=True, truncated=False, hazard=True)
+    for on_hazard, expected in [(True, 50), (False, 400)]:
+        spec = study("active_amps", t_cap=50, audit_cap=800, audit_on_hazard=on_hazard)
+        [run_spec] = spec.robot_runs()
+        task = make_task(run_spec.env.id, seed=0)
+        robot = Robot(
+            run_spec.model_copy(update={"condition": "q_learning"}),
+            description_of(task, run_spec.robot, run_spec.env.id),
+            Ports(LocalEnv(task)),
+        )
+        active = condition_class("active_amps")(robot)
+        active.audit_every = 400
+        monkeypatch.setattr(active, "_decide", lambda *_: fall)
+        assert active.step(0, 3, True) is fall
+        assert active.audit_every == expected

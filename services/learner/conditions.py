@@ -294,6 +294,12 @@ class ActiveAmps(Condition):
         self.audit_every = int(state.get("audit_every", self.robot.params.t_cap))
 
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
+        out = self._decide(episode, state, fresh)
+        if out is not None and out.hazard and self.robot.params.audit_on_hazard:
+            self.audit_every = self.robot.params.t_cap
+        return out
+
+    def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:
         robot = self.robot
         belief = robot.belief
         c = robot.params.confidence_threshold
