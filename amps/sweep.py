@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
+import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
 from rich import box
 from rich.console import Console
@@ -369,39 +370,9 @@ def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
 # ------------------------------------------------------------------------------------------
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        items = ", ".join(f"{json.dumps(str(k))} = {_toml_value(v)}" for k, v in value.items())
-        return "{ " + items + " }" if items else "{}"
-    raise TypeError(f"cannot write {value!r} to TOML")
-
-
 def study_toml(spec: StudySpec) -> str:
     """The study as a TOML study file; reading it back gives the same study."""
-    raw = spec.model_dump(mode="json", exclude_none=True, by_alias=True)
-    lines: list[str] = []
-    for table, body in raw.items():
-        rows = body if isinstance(body, list) else [body]
-        header = f"[[{table}]]" if isinstance(body, list) else f"[{table}]"
-        for row in rows:
-            lines.append(header)
-            lines.extend(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in row.items())
-            lines.append("")
-    text = "\n".join(lines)
+    text = tomli_w.dumps(spec.model_dump(mode="json", exclude_none=True, by_alias=True))
     if parse_study(tomllib.loads(text), "generated study") != spec:
         raise RuntimeError("the generated study file does not read back as the same study")
     return text
