@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import asyncio
-import functools
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable
 from typing import Any, TypeVar
 
+import pytest
 from textual.widgets import DataTable
 
 from schemas.messages import (
@@ -103,16 +102,6 @@ def episode(robot: str, n: int, ret: float) -> EpisodeSummary:
 SIZE = (120, 40)
 
 
-def sync(test: Callable[..., Coroutine[Any, Any, None]]) -> Callable[..., None]:
-    """Run an async Pilot test on its own event loop (the suite has no asyncio plugin)."""
-
-    @functools.wraps(test)
-    def run(*args: Any, **kwargs: Any) -> None:
-        asyncio.run(test(*args, **kwargs))
-
-    return run
-
-
 async def type_answer(pilot: Any, value: int) -> None:
     await pilot.press(*("minus" if ch == "-" else ch for ch in str(value)), "enter")
 
@@ -123,7 +112,7 @@ async def feed(app: TeacherConsole, pilot: Any, *messages: Message) -> None:
     await pilot.pause()
 
 
-@sync
+@pytest.mark.asyncio
 async def test_request_granted_labelled_and_released() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -155,7 +144,7 @@ async def test_request_granted_labelled_and_released() -> None:
         assert status.serving is None and status.queue_length == 0
 
 
-@sync
+@pytest.mark.asyncio
 async def test_skip_active_request() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -167,7 +156,7 @@ async def test_skip_active_request() -> None:
         assert app.state.requests[r.request_id].status == "skipped"
 
 
-@sync
+@pytest.mark.asyncio
 async def test_skip_unrequested_query_gives_null_label() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -178,7 +167,7 @@ async def test_skip_unrequested_query_gives_null_label() -> None:
         assert label.label is None and label.query_id == q.query_id
 
 
-@sync
+@pytest.mark.asyncio
 async def test_present_away_switch() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -198,7 +187,7 @@ async def test_present_away_switch() -> None:
         assert len(bus().of(AttentionGrant)) == 2
 
 
-@sync
+@pytest.mark.asyncio
 async def test_start_away_and_auto_next() -> None:
     app, bus = make_console(start_away=True, auto_next=True)
     async with app.run_test(size=SIZE) as pilot:
@@ -208,7 +197,7 @@ async def test_start_away_and_auto_next() -> None:
         assert len(bus().of(AttentionGrant)) == 1
 
 
-@sync
+@pytest.mark.asyncio
 async def test_watch_mode_labels_the_watched_robot() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -230,7 +219,7 @@ async def test_watch_mode_labels_the_watched_robot() -> None:
         assert app.state.watching is None
 
 
-@sync
+@pytest.mark.asyncio
 async def test_order_key_cycles_policy() -> None:
     app, _ = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -242,7 +231,7 @@ async def test_order_key_cycles_policy() -> None:
         assert app.state.policy == "arrival"
 
 
-@sync
+@pytest.mark.asyncio
 async def test_help_screen_lists_every_key() -> None:
     app, _ = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -256,7 +245,7 @@ async def test_help_screen_lists_every_key() -> None:
         assert isinstance(app.screen, HelpScreen)
 
 
-@sync
+@pytest.mark.asyncio
 async def test_distractor_answers_are_recorded() -> None:
     app, bus = make_console(distractor_seed=3)
     async with app.run_test(size=SIZE) as pilot:
@@ -270,7 +259,7 @@ async def test_distractor_answers_are_recorded() -> None:
         assert "answered" in str(app.query_one("#score").render())
 
 
-@sync
+@pytest.mark.asyncio
 async def test_banner_on_lost_bus_keeps_queue() -> None:
     app, _ = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -286,7 +275,7 @@ async def test_banner_on_lost_bus_keeps_queue() -> None:
         assert len(app.state.queue()) == 1
 
 
-@sync
+@pytest.mark.asyncio
 async def test_quit_goes_away_first() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -296,7 +285,7 @@ async def test_quit_goes_away_first() -> None:
     assert bus().of(TeacherStatus)[-1].present is False
 
 
-@sync
+@pytest.mark.asyncio
 async def test_robots_table_and_expired() -> None:
     app, _ = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -322,7 +311,7 @@ async def test_robots_table_and_expired() -> None:
         assert row[0] == "r0" and row[2] == "2/20" and row[4] == "-3.0"
 
 
-@sync
+@pytest.mark.asyncio
 async def test_unknown_bus_messages_are_ignored() -> None:
     app, bus = make_console()
     async with app.run_test(size=SIZE) as pilot:
@@ -339,7 +328,7 @@ async def test_unknown_bus_messages_are_ignored() -> None:
         assert bus().of(FeedbackLabel) == [] and bus().of(AttentionGrant) == []
 
 
-@sync
+@pytest.mark.asyncio
 async def test_stop_event_closes_the_console() -> None:
     import threading
 
