@@ -33,9 +33,9 @@ LOG_FIRST_REJECTS = 20
 """Rejected payloads logged one by one; after these, one line per hundred."""
 LINK_CHECK_S = 0.1
 """How often a client looks whether it still has its router."""
-RESEND_WINDOW_S = 2.0
-"""Messages to send again after a lost router: those published this long before the loss was
-seen (they may have died inside the router), and every one published during it."""
+RESEND_BEFORE_ROUTER_LOSS_S = 2.0
+"""A client's republishing after a lost router: the messages published this long before the
+loss was seen (they may have died inside the router), and every one published during it."""
 RESEND_AFTER_S = (1.0, 4.0)
 """When to send them again, after the router is back: by then the other clients have
 reconnected and declared their subscriptions again (receivers take each message once)."""
@@ -344,7 +344,7 @@ def _mode(conf: zenoh.Config) -> str:
 class _Resender(threading.Thread):
     """A client's watch on its router. Zenoh reconnects a client to a restarted router by
     itself, but drops what is published while there is none: when the router is back, the
-    messages that may have been lost (`RESEND_WINDOW_S`) are published again."""
+    messages that may have been lost (`RESEND_BEFORE_ROUTER_LOSS_S`) are published again."""
 
     def __init__(self, bus: Bus) -> None:
         super().__init__(name=f"bus-link-{bus.name}", daemon=True)
@@ -358,7 +358,7 @@ class _Resender(threading.Thread):
         with self._lock:
             self._retained.append((now, key, must_arrive, payload))
             if self._lost_at is None:
-                while self._retained and self._retained[0][0] < now - RESEND_WINDOW_S:
+                while self._retained and self._retained[0][0] < now - RESEND_BEFORE_ROUTER_LOSS_S:
                     self._retained.popleft()
 
     def _routers(self) -> set[str]:
@@ -377,7 +377,7 @@ class _Resender(threading.Thread):
                 log.warning("%s/%s lost its router: waiting for it", self.bus.role, self.bus.name)
             elif now and now != routers and self._lost_at is not None:
                 with self._lock:
-                    since = self._lost_at - RESEND_WINDOW_S
+                    since = self._lost_at - RESEND_BEFORE_ROUTER_LOSS_S
                     again = [r for r in self._retained if r[0] >= since]
                     self._lost_at = None
                 log.warning(

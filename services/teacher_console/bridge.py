@@ -38,8 +38,10 @@ from services.bus import Bus, RemoteError, RequestTimeout
 
 log = logging.getLogger(__name__)
 
-RESEND_WINDOW_S = 10.0
-"""Labels and answers published this long before a loss of the bus are sent again after it."""
+RESEND_LABELS_BEFORE_LOSS_S = 10.0
+"""The console's own resend: the teacher's labels and distractor answers published this long
+before a loss of the bus are sent again after it (the bus's RESEND_BEFORE_ROUTER_LOSS_S is
+its client-side republishing of every message after a lost router)."""
 
 
 class Sink(Protocol):
@@ -172,7 +174,7 @@ class Bridge:
         if isinstance(message, FeedbackLabel | DistractorAnswer):
             now = time.monotonic()
             self._recent.append((now, message))
-            while self._recent and self._recent[0][0] < now - RESEND_WINDOW_S:
+            while self._recent and self._recent[0][0] < now - RESEND_LABELS_BEFORE_LOSS_S:
                 self._recent.popleft()
         return True
 
