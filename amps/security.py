@@ -9,8 +9,8 @@ The model (see docs/deploy.md):
   asks for a client certificate (mutual TLS), so a session must come from a host of the study.
   A lone self-signed certificate used as its own root is rejected by Zenoh's TLS stack (rustls
   refuses a CA certificate as an end entity), which is why there are two levels.
-  Certificates are made with the ``openssl`` command line: the ``cryptography`` package is not
-  among the project's dependencies.
+  Keys (EC P-256) and certificates (signed with ECDSA SHA-256) are made with the
+  ``cryptography`` package, so no ``openssl`` command is needed.
 - **User and password per role instance.** Each service signs in to the router as its own user
   (``robot.<id>``, ``sim.<name>``, ``teacher.<name>``, ``trainer.<name>``,
   ``recorder.recorder``, ``launcher.launcher``); the router keeps the dictionary.
@@ -21,8 +21,8 @@ The model (see docs/deploy.md):
   ``sim/`` queries, so only it can answer a step. With mutual TLS each user is also bound to the
   host the study assigns it to (its certificate's common name).
 
-Everything here is pure apart from `create_ca`, `issue_host_certificate`, `verify_certificate`
-and the ``write_*`` functions, which write files.
+Everything here is pure apart from `create_ca`, `issue_host_certificate` and the ``write_*``
+functions, which write files, and `verify_certificate`, which reads them.
 """
 
 from __future__ import annotations
@@ -30,13 +30,18 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import subprocess
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from ipaddress import ip_address
 from pathlib import Path
 from typing import Any, Literal
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from cryptography.x509.verification import PolicyBuilder, Store, VerificationError
 
 from schemas.keys import Keys
 from schemas.study import StudySpec
@@ -272,39 +277,95 @@ class HostCertificate:
     key: Path
 
 
-def _openssl(*args: str) -> str:
-    try:
-        done = subprocess.run(
-            ["openssl", *args], capture_output=True, text=True, check=False, timeout=60
-        )
-    except FileNotFoundError:
-        raise SecurityError("the `openssl` command is needed to make certificates") from None
-    if done.returncode != 0:
-        raise SecurityError(f"openssl {args[0]} failed: {done.stderr.strip()}")
-    return done.stdout
-
-
-def _new_key(path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _openssl(
-        "genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(path)
+def _new_key(path: Path) -> ec.EllipticCurvePrivateKey:
+    """A new EC P-256 key, written to `path` (unencrypted PKCS #8 PEM, owner-only)."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    pem = key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
     )
-    path.chmod(0o600)
+    _write_private(path, pem.decode("ascii"))
+    return key
+
+
+def _load_key(path: Path) -> ec.EllipticCurvePrivateKey:
+    key = serialization.load_pem_private_key(path.read_bytes(), password=None)
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise SecurityError(f"{path} is not an EC private key")
+    return key
+
+
+def _load_certificate(path: Path) -> x509.Certificate:
+    try:
+        return x509.load_pem_x509_certificate(path.read_bytes())
+    except ValueError as exc:
+        raise SecurityError(f"{path} is not a PEM certificate: {exc}") from None
+
+
+def _sign(
+    builder: x509.CertificateBuilder,
+    key: ec.EllipticCurvePrivateKey,
+    signer: ec.EllipticCurvePrivateKey,
+    days: int,
+    path: Path,
+) -> None:
+    """Finish `builder` (public key, random serial, validity from now for `days`), sign it
+    with `signer` (ECDSA SHA-256) and write it to `path` as PEM."""
+    now = datetime.now(UTC).replace(microsecond=0)
+    certificate = (
+        builder.public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now)
+        .not_valid_after(now + timedelta(days=days))
+        .sign(signer, hashes.SHA256())
+    )
+    path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
+
+
+def _key_usage(
+    digital_signature: bool = False,
+    key_encipherment: bool = False,
+    key_cert_sign: bool = False,
+    crl_sign: bool = False,
+) -> x509.KeyUsage:
+    return x509.KeyUsage(
+        digital_signature=digital_signature,
+        content_commitment=False,
+        key_encipherment=key_encipherment,
+        data_encipherment=False,
+        key_agreement=False,
+        key_cert_sign=key_cert_sign,
+        crl_sign=crl_sign,
+        encipher_only=False,
+        decipher_only=False,
+    )
 
 
 def create_ca(folder: Path, study_id: str, days: int = 2 * CERT_DAYS) -> CertificateAuthority:
     """Make the study's certificate authority in `folder` (ca.pem, ca-key.pem)."""
     folder.mkdir(parents=True, exist_ok=True)
     ca = CertificateAuthority(folder / "ca.pem", folder / "ca-key.pem")
-    _new_key(ca.key)
-    _openssl(
-        "req", "-x509", "-new", "-key", str(ca.key), "-sha256", "-days", str(days),
-        "-subj", f"/O=amps study {study_id}/CN=amps {study_id} CA",
-        "-addext", "basicConstraints=critical,CA:TRUE,pathlen:0",
-        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
-        "-addext", "subjectKeyIdentifier=hash",
-        "-out", str(ca.certificate),
-    )  # fmt: skip
+    key = _new_key(ca.key)
+    name = x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"amps study {study_id}"),
+            x509.NameAttribute(NameOID.COMMON_NAME, f"amps {study_id} CA"),
+        ]
+    )
+    ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ski), critical=False
+        )
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(_key_usage(key_cert_sign=True, crl_sign=True), critical=True)
+        .add_extension(ski, critical=False)
+    )
+    _sign(builder, key, key, days, ca.certificate)
     return ca
 
 
@@ -323,6 +384,13 @@ def subject_alt_names(host: str, addresses: Iterable[str]) -> list[str]:
     return names
 
 
+def _general_name(entry: str) -> x509.GeneralName:
+    kind, _, value = entry.partition(":")
+    if kind == "IP":
+        return x509.IPAddress(ip_address(value))
+    return x509.DNSName(value)
+
+
 def issue_host_certificate(
     ca: CertificateAuthority,
     folder: Path,
@@ -334,37 +402,48 @@ def issue_host_certificate(
     addresses, for TLS servers and clients alike; its common name is the host's name."""
     folder.mkdir(parents=True, exist_ok=True)
     cert = HostCertificate(host, folder / "host.pem", folder / "host-key.pem")
-    _new_key(cert.key)
-    san = ",".join(subject_alt_names(host, addresses))
-    with tempfile.TemporaryDirectory() as tmp:
-        csr = Path(tmp) / "host.csr"
-        ext = Path(tmp) / "host.ext"
-        ext.write_text(
-            "basicConstraints=critical,CA:FALSE\n"
-            "keyUsage=critical,digitalSignature,keyEncipherment\n"
-            "extendedKeyUsage=serverAuth,clientAuth\n"
-            f"subjectAltName={san}\n"
-            "authorityKeyIdentifier=keyid\n"
-            "subjectKeyIdentifier=hash\n",
-            encoding="utf-8",
+    ca_certificate = _load_certificate(ca.certificate)
+    ca_key = _load_key(ca.key)
+    key = _new_key(cert.key)
+    san = [_general_name(entry) for entry in subject_alt_names(host, addresses)]
+    ca_ski = ca_certificate.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, host)]))
+        .issuer_name(ca_certificate.subject)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(_key_usage(digital_signature=True, key_encipherment=True), critical=True)
+        .add_extension(
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+            ),
+            critical=False,
         )
-        _openssl("req", "-new", "-key", str(cert.key), "-subj", f"/CN={host}", "-out", str(csr))
-        _openssl(
-            "x509", "-req", "-in", str(csr), "-CA", str(ca.certificate), "-CAkey", str(ca.key),
-            "-CAcreateserial", "-CAserial", str(Path(tmp) / "ca.srl"), "-sha256",
-            "-days", str(days), "-extfile", str(ext), "-out", str(cert.certificate),
-        )  # fmt: skip
+        .add_extension(x509.SubjectAlternativeName(san), critical=False)
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski), critical=False
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+    )
+    _sign(builder, key, ca_key, days, cert.certificate)
     return cert
 
 
 def verify_certificate(ca_certificate: Path, certificate: Path) -> None:
-    """Raise SecurityError unless `certificate` chains to `ca_certificate`."""
-    _openssl("verify", "-x509_strict", "-CAfile", str(ca_certificate), str(certificate))
-
-
-def certificate_text(certificate: Path) -> str:
-    """openssl's human-readable dump of a certificate."""
-    return _openssl("x509", "-in", str(certificate), "-noout", "-text")
+    """Raise SecurityError unless `certificate` chains to `ca_certificate` and is valid now for
+    a TLS client (the RFC 5280 profile of ``cryptography.x509.verification``)."""
+    try:
+        roots = x509.load_pem_x509_certificates(ca_certificate.read_bytes())
+    except ValueError as exc:
+        raise SecurityError(f"{ca_certificate} holds no PEM certificate: {exc}") from None
+    leaf = _load_certificate(certificate)
+    verifier = PolicyBuilder().store(Store(roots)).build_client_verifier()
+    try:
+        verifier.verify(leaf, [])
+    except VerificationError as exc:
+        raise SecurityError(
+            f"{certificate} does not check out against {ca_certificate}: {exc}"
+        ) from None
 
 
 # -- Zenoh configurations -----------------------------------------------------------------------

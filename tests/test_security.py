@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import shutil
 import threading
 import time
 from collections.abc import Iterator
@@ -18,6 +17,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from amps import security
 from amps.hosts import (
@@ -48,8 +49,6 @@ from services.sim.service import serve
 
 ROOT = Path(__file__).resolve().parent.parent
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
-
 STUDY = {
     "study": {"id": "sec"},
     "teacher": {},
@@ -76,12 +75,22 @@ def test_host_certificates_chain_to_the_study_ca(tmp_path: Path) -> None:
     ca = security.create_ca(tmp_path / "ca", "sec")
     cert = security.issue_host_certificate(ca, tmp_path / "h", "robot-a", ["10.213.7.2", "ra.lab"])
     security.verify_certificate(ca.certificate, cert.certificate)
-    text = security.certificate_text(cert.certificate)
-    assert "CN=robot-a" in text or "CN = robot-a" in text
-    assert "IP Address:10.213.7.2" in text and "DNS:ra.lab" in text and "DNS:robot-a" in text
-    assert "CA:FALSE" in text and "TLS Web Client Authentication" in text
-    assert "CA:TRUE" in security.certificate_text(ca.certificate)
+    host = x509.load_pem_x509_certificate(cert.certificate.read_bytes())
+    assert host.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "robot-a"
+    san = host.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["robot-a", "ra.lab"]
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["10.213.7.2"]
+    constraints = host.extensions.get_extension_for_class(x509.BasicConstraints)
+    assert constraints.critical and not constraints.value.ca
+    usage = host.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert set(usage) == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
+    root = x509.load_pem_x509_certificate(ca.certificate.read_bytes())
+    ca_constraints = root.extensions.get_extension_for_class(x509.BasicConstraints)
+    assert ca_constraints.critical and ca_constraints.value.ca
+    assert ca_constraints.value.path_length == 0
+    assert host.issuer == root.subject
     assert (cert.key.stat().st_mode & 0o777) == 0o600
+    assert (ca.key.stat().st_mode & 0o777) == 0o600
     other = security.create_ca(tmp_path / "other", "sec")
     with pytest.raises(security.SecurityError):
         security.verify_certificate(other.certificate, cert.certificate)
