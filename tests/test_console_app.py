@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -104,6 +106,15 @@ SIZE = (120, 40)
 
 async def type_answer(pilot: Any, value: int) -> None:
     await pilot.press(*("minus" if ch == "-" else ch for ch in str(value)), "enter")
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    """Wait (bounded) until `condition()` holds, letting the app run: no fixed sleep."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not so within {timeout_s} s")
+        await asyncio.sleep(0.02)
 
 
 async def feed(app: TeacherConsole, pilot: Any, *messages: Message) -> None:
@@ -303,8 +314,7 @@ async def test_robots_table_and_expired() -> None:
             pilot,
             AttentionRelease(request_id=r.request_id, robot="r0", by="r0", reason="expired"),
         )
-        await pilot.pause(0.3)
-        assert app.query_one("#expired", DataTable).row_count == 1
+        await until(lambda: app.query_one("#expired", DataTable).row_count == 1)
         robots = app.query_one("#robots", DataTable)
         assert robots.row_count == 1
         row = robots.get_row_at(0)
@@ -340,7 +350,7 @@ async def test_stop_event_closes_the_console() -> None:
         return made[0]
 
     app = TeacherConsole(ConsoleSettings(study="t", teacher="tutor"), link, stop=stop)
-    async with app.run_test(size=SIZE) as pilot:
+    async with app.run_test(size=SIZE):
         stop.set()
-        await pilot.pause(0.6)
+        await until(lambda: bool(made[0].of(TeacherStatus)) and not app.is_running)
     assert made[0].of(TeacherStatus)[-1].present is False

@@ -270,8 +270,7 @@ def test_attention_flow_with_fake_robots(make_bus: BusFactory) -> None:
             await wait_until(pilot, lambda: not any(t.is_alive() for t in threads))
             await wait_until(pilot, lambda: app.state.active is None)
             assert [e.robot for e in app.state.expired()] == ["r2"]
-            await pilot.pause(0.3)
-            assert app.query_one("#expired", DataTable).row_count == 1
+            await wait_until(pilot, lambda: app.query_one("#expired", DataTable).row_count == 1)
 
     asyncio.run(drive())
     assert outcomes["r1"] == ("done", [-1])
@@ -405,16 +404,14 @@ def test_lost_bus_banner_and_reconnection(endpoint: str) -> None:
                 banner = app.query_one("#banner")
                 assert banner.display and "LOST" in str(banner.render())
                 await pilot.press("a")  # while the bus is away: kept, sent on reconnection
-                await pilot.pause(0.4)
-                assert "1 message(s) will be sent" in str(banner.render())
+                await wait_until(pilot, lambda: "1 message(s) will be sent" in str(banner.render()))
                 back = listener()
                 back.subscribe(
                     back.keys.label("*", "r0"), FeedbackLabel, lambda m, _: received.append(m)
                 )
                 await wait_until(pilot, lambda: app.connected, timeout=15)
                 await wait_until(pilot, lambda: len(received) >= 1)
-                await pilot.pause(0.3)
-                assert not app.query_one("#banner").display
+                await wait_until(pilot, lambda: not app.query_one("#banner").display)
                 assert len(app.state.queue()) == 1
 
         asyncio.run(drive())
