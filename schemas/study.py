@@ -157,13 +157,17 @@ class LearnerParams(Strict):
     teacher's study; the console's watch mode streams actions at this pace). 0: full speed."""
     amps_unjudged_bonus: float = Field(default=2.0, ge=1.0)
     """AMPS: while the teacher attends, actions it has not judged are this much more likely."""
-    model_labels: Literal["accumulate", "stand_in", "everywhere"] = "accumulate"
-    """How the feedback model's confident labels enter Δ: accumulate (each visit adds one, the
-    paper's reading) or stand_in (the model's current opinion stands where the teacher has not
-    labelled the pair, counted once: it moves as the model changes, and gives way to the
-    teacher's first label); everywhere stands in the same way at every pair of every state,
-    visited or not, each time the model's predictions change (the model "distributed over the
-    entire state space")."""
+    model_labels: Literal["until_taught", "accumulate", "stand_in", "everywhere"] = "until_taught"
+    """How the feedback model's confident labels enter Δ: until_taught (the default: each
+    confident visit adds one, as long as the teacher has not labelled the pair; the teacher's
+    first label there takes out what the model added, so a confidently wrong model cannot
+    outvote the teacher), accumulate (each visit adds one, the paper's reading, also where the
+    teacher has said otherwise: on FrozenLake a move into a hole the teacher disapproved of once
+    had Δ = +26 from the model's labels, and the robot kept falling there), stand_in (the
+    model's current opinion stands where the teacher has not labelled the pair, counted once:
+    it moves as the model changes, and gives way to the teacher's first label) or everywhere
+    (stands in the same way at every pair of every state, visited or not, each time the model's
+    predictions change: the model "distributed over the entire state space")."""
     away_rule: Literal["shaping", "approved"] = "approved"
     """Active AMPS outside an attention request: keep to approved actions where the state has
     any (the default: AMPS's rule without the teacher's attention), or act by plain policy

@@ -130,6 +130,31 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
     assert robot.agent.delta[3, 1] == 1.0
 
 
+def test_until_taught_model_labels_accumulate_until_the_teachers_label_takes_them_out() -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    for mode, after in [("until_taught", -1.0), ("accumulate", 4.0)]:
+        spec = study("active_amps", model_labels=mode)
+        [run_spec] = spec.robot_runs()
+        task = make_task(run_spec.env.id, seed=0)
+        robot = Robot(
+            run_spec.model_copy(update={"condition": "q_learning"}),
+            description_of(task, run_spec.robot, run_spec.env.id),
+            Ports(LocalEnv(task)),
+        )
+        robot.belief.p[3, 1], robot.belief.kappa[3, 1] = 0.9, 0.95  # sure, and wrong
+        for _ in range(3):
+            robot.model_label(3, 1)
+        assert robot.agent.delta[3, 1] == 3.0
+        robot.apply_label(3, 1, -1)  # the teacher disapproves
+        for _ in range(2):
+            robot.model_label(3, 1)
+        assert robot.agent.delta[3, 1] == after, mode
+
+
 def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_teacher() -> None:
     from amps.inprocess import LocalEnv
     from services.learner.robot import Ports, Robot
@@ -174,6 +199,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"audit_cap": 50},
         {"model_labels": "everywhere"},
         {"audit_on_hazard": False},
+        {"model_labels": "accumulate"},
     ],
     ids=[
         "here",
@@ -187,6 +213,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "audit-every-t-cap",
         "everywhere",
         "no-audit-on-hazard",
+        "accumulate",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:

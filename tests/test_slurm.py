@@ -12,6 +12,7 @@ import contextlib
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -339,7 +340,10 @@ condition = "policy_shaping"
 
     again = run_sweep(cluster, *args)
     assert again.returncode == 0, again.stdout + again.stderr
-    assert f"{len(done_before)} point" in again.stderr and "finished before: kept" in again.stderr
+    # A task running when the driver died may finish before the new driver looks: kept then.
+    kept = re.search(r"(\d+) points? finished before: kept", again.stderr)
+    assert kept, again.stderr
+    assert len(done_before) <= int(kept.group(1)) <= len(done_before) + len(in_flight)
     done = markers(out)
     assert len(done) == 4
     for name, marker in done_before.items():  # finished points: not run again

@@ -302,7 +302,8 @@ class Robot:
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
         self.known: set[int] = set()
         self.model_delta = np.zeros((env.n_states, env.n_actions))
-        """stand_in and everywhere model labels: what φ's opinion adds to Δ(s, a) now."""
+        """What φ's labels add to Δ(s, a) now (stand_in, everywhere, until_taught), taken out
+        when the teacher labels the pair."""
         self.clock = 0
         self.since_request = 0
         self.snapshots = 0
@@ -465,10 +466,16 @@ class Robot:
         """Where φ is confident, its label stands in for the teacher's (`model_labels`)."""
         label = self.belief.model_label(state, action, self.params.confidence_threshold)
         weight = self.params.model_label_weight
-        if self.params.model_labels == "accumulate":
-            if label is not None:
-                self.agent.add_label(state, action, label, weight=weight)
-                self.stats.model_labels += 1
+        mode = self.params.model_labels
+        if mode == "accumulate" or mode == "until_taught":
+            if label is None:
+                return
+            if mode == "until_taught":
+                if self.judged[state, action] > 0:
+                    return
+                self.model_delta[state, action] += weight * label
+            self.agent.add_label(state, action, label, weight=weight)
+            self.stats.model_labels += 1
             return
         if self.params.model_labels == "everywhere" or self.judged[state, action] > 0:
             return
