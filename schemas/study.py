@@ -157,13 +157,16 @@ class LearnerParams(Strict):
     teacher's study; the console's watch mode streams actions at this pace). 0: full speed."""
     amps_unjudged_bonus: float = Field(default=2.0, ge=1.0)
     """AMPS: while the teacher attends, actions it has not judged are this much more likely."""
-    model_labels: Literal["until_taught", "accumulate", "stand_in", "everywhere"] = "until_taught"
-    """How the feedback model's confident labels enter Δ: until_taught (the default: each
-    confident visit adds one, as long as the teacher has not labelled the pair; the teacher's
-    first label there takes out what the model added, so a confidently wrong model cannot
-    outvote the teacher), accumulate (each visit adds one, the paper's reading, also where the
-    teacher has said otherwise: on FrozenLake a move into a hole the teacher disapproved of once
-    had Δ = +26 from the model's labels, and the robot kept falling there), stand_in (the
+    model_labels: Literal["defer", "until_taught", "accumulate", "stand_in", "everywhere"] = "defer"
+    """How the feedback model's confident labels enter Δ: defer (the default: each confident
+    visit adds one, except where the teacher's net judgement of the pair, the sum of its labels
+    there, says otherwise; when a teacher's label makes it say otherwise, what the model added
+    there is taken out: the model amplifies the teacher and never outvotes it), until_taught
+    (each confident visit adds one as long as the teacher has not labelled the pair; its first
+    label there takes out what the model added), accumulate (each visit adds one, the paper's
+    reading, also where the teacher has said otherwise: on FrozenLake a move into a hole the
+    teacher disapproved of once had Δ = +26 from the model's labels, and the robot kept falling
+    there), stand_in (the
     model's current opinion stands where the teacher has not labelled the pair, counted once:
     it moves as the model changes, and gives way to the teacher's first label) or everywhere
     (stands in the same way at every pair of every state, visited or not, each time the model's

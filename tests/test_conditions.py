@@ -130,13 +130,13 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
     assert robot.agent.delta[3, 1] == 1.0
 
 
-def test_until_taught_model_labels_accumulate_until_the_teachers_label_takes_them_out() -> None:
+def test_model_labels_defer_to_the_teacher_or_accumulate_until_taught() -> None:
     from amps.inprocess import LocalEnv
     from services.learner.robot import Ports, Robot
     from services.sim.envs import make_task
     from services.sim.messages import description_of
 
-    for mode, after in [("until_taught", -1.0), ("accumulate", 4.0)]:
+    for mode, after in [("defer", -1.0), ("until_taught", -1.0), ("accumulate", 4.0)]:
         spec = study("active_amps", model_labels=mode)
         [run_spec] = spec.robot_runs()
         task = make_task(run_spec.env.id, seed=0)
@@ -153,6 +153,12 @@ def test_until_taught_model_labels_accumulate_until_the_teachers_label_takes_the
         for _ in range(2):
             robot.model_label(3, 1)
         assert robot.agent.delta[3, 1] == after, mode
+        robot.belief.p[4, 1], robot.belief.kappa[4, 1] = 0.9, 0.95  # sure, and right
+        robot.model_label(4, 1)
+        robot.apply_label(4, 1, 1)  # the teacher agrees
+        robot.model_label(4, 1)
+        agreed = {"defer": 3.0, "until_taught": 1.0, "accumulate": 3.0}[mode]
+        assert robot.agent.delta[4, 1] == agreed, mode
 
 
 def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_teacher() -> None:
@@ -200,6 +206,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"model_labels": "everywhere"},
         {"audit_on_hazard": False},
         {"model_labels": "accumulate"},
+        {"model_labels": "until_taught"},
     ],
     ids=[
         "here",
@@ -214,6 +221,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "everywhere",
         "no-audit-on-hazard",
         "accumulate",
+        "until-taught",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:

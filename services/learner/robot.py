@@ -467,12 +467,14 @@ class Robot:
         label = self.belief.model_label(state, action, self.params.confidence_threshold)
         weight = self.params.model_label_weight
         mode = self.params.model_labels
-        if mode == "accumulate" or mode == "until_taught":
+        if mode in ("defer", "accumulate", "until_taught"):
             if label is None:
                 return
-            if mode == "until_taught":
-                if self.judged[state, action] > 0:
-                    return
+            if mode == "until_taught" and self.judged[state, action] > 0:
+                return
+            if mode == "defer" and self.taught.item(state, action) * label < 0:
+                return
+            if mode != "accumulate":
                 self.model_delta[state, action] += weight * label
             self.agent.add_label(state, action, label, weight=weight)
             self.stats.model_labels += 1
@@ -488,13 +490,15 @@ class Robot:
                 self.stats.model_labels += 1
 
     def apply_label(self, state: int, action: int, label: int) -> None:
+        self.judged[state, action] += 1
+        self.taught[state, action] += label
         stood_in = self.model_delta.item(state, action)
-        if stood_in:
+        # defer: what the model added stays while the teacher's net judgement agrees with it
+        keep = self.params.model_labels == "defer" and stood_in * self.taught[state, action] > 0
+        if stood_in and not keep:
             self.agent.delta[state, action] -= stood_in
             self.model_delta[state, action] = 0.0
         self.agent.add_label(state, action, label)
-        self.judged[state, action] += 1
-        self.taught[state, action] += label
         self.stats.positive += label > 0
         self.stats.negative += label < 0
 
