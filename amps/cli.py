@@ -346,6 +346,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--title", default="AUC against labels", help="the figure's title")
     p.set_defaults(handler=_fronts)
 
+    from amps.recommend import add_recommend_arguments, recommend_main
+
+    p = sub.add_parser("recommend", help="the sweep point to run for a labels or AUC budget")
+    add_recommend_arguments(p)
+    p.set_defaults(handler=lambda a, _r: recommend_main(a))
+
     p = sub.add_parser("check", help="validate a study file and list its robots")
     p.description = "Validate a study file and list the robots it would run."
     p.add_argument("study", type=Path, help="study file (TOML)")
