@@ -36,9 +36,11 @@ LINK_CHECK_S = 0.1
 RESEND_BEFORE_ROUTER_LOSS_S = 2.0
 """A client's republishing after a lost router: the messages published this long before the
 loss was seen (they may have died inside the router), and every one published during it."""
-RESEND_AFTER_S = (1.0, 4.0)
+RESEND_AFTER_S = (1.0, 4.0, 12.0)
 """When to send them again, after the router is back: by then the other clients have
-reconnected and declared their subscriptions again (receivers take each message once)."""
+reconnected and declared their subscriptions again (receivers take each message once). The
+last is for a client slow to reconnect on a loaded machine: with resends at 1 and 4 s only, a
+recorder missed 9 of the 2,560 labels the robots had around a router restart there."""
 MAX_RETAINED = 100_000
 """At most this many messages are kept for resending during a long loss (the oldest go)."""
 
