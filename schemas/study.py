@@ -180,6 +180,12 @@ class LearnerParams(Strict):
     the robot's policy picks and, when the teacher disapproves, about its next choice in the same
     state, up to n questions in all; policy asks once per state about the action the policy
     picks (what it is about to do); least_confident about the one the model is least sure of."""
+    ask_next: Literal["model", "policy"] = "model"
+    """With ask_about = until_approved, what a request asks about after the teacher disapproves
+    of an action: model (the default) the action the feedback model thinks the teacher most
+    likely approves, among those not yet disapproved there; policy the robot's next choice by
+    its rule (the rule before: on Taxi and the blocks task, with 6 and 27 actions, it spent
+    most of a request's questions finding the approved one)."""
     unsure_of: Literal["state", "choice"] = "choice"
     """When Active AMPS asks (request_at = here): state requests attention where the model is
     unsure of some action of the state (κ(s, a) < c for some a), and asks every question of the

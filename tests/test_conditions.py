@@ -207,6 +207,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"audit_on_hazard": False},
         {"model_labels": "accumulate"},
         {"model_labels": "until_taught"},
+        {"ask_next": "policy"},
     ],
     ids=[
         "here",
@@ -222,6 +223,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "no-audit-on-hazard",
         "accumulate",
         "until-taught",
+        "ask-next-policy",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -260,7 +262,8 @@ def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> No
 
 def test_asking_only_where_unsure_asks_fewer_questions_on_the_same_seed() -> None:
     def questions(**settings: object) -> int:
-        episodes = run(study("active_amps", episodes=12, n_states=3, **settings))
+        # the rule these were measured with: after a disapproval, the policy's next choice
+        episodes = run(study("active_amps", episodes=12, n_states=3, ask_next="policy", **settings))
         return sum(e.queries for e in episodes)
 
     every = questions(unsure_of="state")
@@ -326,3 +329,25 @@ def test_a_hazard_sets_the_audit_spacing_back(monkeypatch: pytest.MonkeyPatch) -
         monkeypatch.setattr(active, "_decide", lambda *_: fall)
         assert active.step(0, 3, True) is fall
         assert active.audit_every == expected
+
+
+def test_after_a_disapproval_the_next_question_is_the_models_likeliest_action() -> None:
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports, Robot
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    spec = study("active_amps", ask_next="model")
+    [run_spec] = spec.robot_runs()
+    task = make_task(run_spec.env.id, seed=0)
+    robot = Robot(
+        run_spec.model_copy(update={"condition": "active_amps"}),
+        description_of(task, run_spec.robot, run_spec.env.id),
+        Ports(LocalEnv(task), model=object(), teacher=object()),  # type: ignore[arg-type]
+    )
+    active = robot.condition
+    robot.belief.p[3] = [0.1, 0.2, 0.9, 0.3]
+    assert active.next_to_ask(3, {0}) == 2
+    assert active.next_to_ask(3, {2}) == 3
+    robot.belief.p[3] = [0.5, 0.5, 0.5, 0.5]
+    assert active.next_to_ask(3, {0}) == 1  # the first of equals

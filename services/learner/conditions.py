@@ -112,7 +112,7 @@ class Condition:
             if ask_about == "least_confident":
                 action = robot.belief.least_confident_action(state)
             elif disapproved_here:
-                action = self.choose_other(state, disapproved_here)
+                action = self.next_to_ask(state, disapproved_here)
             elif first is not None:
                 action, first = first, None
             else:
@@ -151,6 +151,17 @@ class Condition:
         robot.threshold.after_request(share_right)
         self.after_block(share_right)
         return out
+
+    def next_to_ask(self, state: int, disapproved: set[int]) -> int:
+        """After a disapproval in `state`, the action asked about next (`ask_next`): the one
+        the model thinks the teacher most likely approves (the first of equals), or the rule's
+        next choice."""
+        robot = self.robot
+        if robot.params.ask_next == "model" and robot.uses_model:
+            row = robot.belief.p[state].tolist()
+            rest = [a for a in range(len(row)) if a not in disapproved]
+            return max(rest, key=lambda a: (row[a], -a))
+        return self.choose_other(state, disapproved)
 
     def after_block(self, share_right: float) -> None:
         """Called after an attention block, with the share of its teacher labels the model had
