@@ -12,7 +12,7 @@ from amps.inprocess import Engine
 from schemas.messages import EpisodeSummary, FeedbackLabel, FeedbackQuery
 from schemas.study import StudyFileError, StudySpec, parse_study, uses_model, uses_teacher
 from services.learner.conditions import REGISTRY, Condition, condition_class, describe, register
-from services.learner.robot import Transition
+from services.learner.robot import Robot, Transition
 
 PAPER = {
     "q_learning",
@@ -33,6 +33,23 @@ def study(condition: str, episodes: int = 8, **learner: object) -> StudySpec:
             "trainer": {"classifier": "knn"},
             "robots": [{"condition": condition}],
         }
+    )
+
+
+def bare_robot(spec: StudySpec) -> Robot:
+    """The study's first robot with no teacher or model behind it (its condition's rule is
+    not run: q_learning), to drive its parts by hand."""
+    from amps.inprocess import LocalEnv
+    from services.learner.robot import Ports
+    from services.sim.envs import make_task
+    from services.sim.messages import description_of
+
+    [run_spec] = spec.robot_runs()
+    task = make_task(run_spec.env.id, seed=0)
+    return Robot(
+        run_spec.model_copy(update={"condition": "q_learning"}),
+        description_of(task, run_spec.robot, run_spec.env.id),
+        Ports(LocalEnv(task)),
     )
 
 
@@ -99,19 +116,8 @@ def test_each_condition_repeats_exactly_in_process(condition: str) -> None:
 
 
 def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
     spec = study("active_amps", model_labels="stand_in", model_label_weight=0.5)
-    [run_spec] = spec.robot_runs()
-    task = make_task(run_spec.env.id, seed=0)
-    robot = Robot(
-        run_spec.model_copy(update={"condition": "q_learning"}),
-        description_of(task, run_spec.robot, run_spec.env.id),
-        Ports(LocalEnv(task)),
-    )
+    robot = bare_robot(spec)
     robot.belief.p[3, 1], robot.belief.kappa[3, 1] = 0.9, 0.95
     for _ in range(5):  # confident on every visit: Δ moves once
         robot.model_label(3, 1)
@@ -131,20 +137,9 @@ def test_stand_in_model_labels_count_once_and_give_way_to_the_teacher() -> None:
 
 
 def test_model_labels_defer_to_the_teacher_or_accumulate_until_taught() -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
     for mode, after in [("defer", -1.0), ("until_taught", -1.0), ("accumulate", 4.0)]:
         spec = study("active_amps", model_labels=mode)
-        [run_spec] = spec.robot_runs()
-        task = make_task(run_spec.env.id, seed=0)
-        robot = Robot(
-            run_spec.model_copy(update={"condition": "q_learning"}),
-            description_of(task, run_spec.robot, run_spec.env.id),
-            Ports(LocalEnv(task)),
-        )
+        robot = bare_robot(spec)
         robot.belief.p[3, 1], robot.belief.kappa[3, 1] = 0.9, 0.95  # sure, and wrong
         for _ in range(3):
             robot.model_label(3, 1)
@@ -162,19 +157,8 @@ def test_model_labels_defer_to_the_teacher_or_accumulate_until_taught() -> None:
 
 
 def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_teacher() -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
     spec = study("active_amps", model_labels="everywhere", confidence_threshold=0.9)
-    [run_spec] = spec.robot_runs()
-    task = make_task(run_spec.env.id, seed=0)
-    robot = Robot(
-        run_spec.model_copy(update={"condition": "q_learning"}),
-        description_of(task, run_spec.robot, run_spec.env.id),
-        Ports(LocalEnv(task)),
-    )
+    robot = bare_robot(spec)
     b = robot.belief
     b.p[3, 1], b.kappa[3, 1] = 0.9, 0.95  # sure it is good, in a state never visited
     b.p[5, 0], b.kappa[5, 0] = 0.1, 0.99  # sure it is bad
@@ -281,19 +265,8 @@ def test_the_adaptive_t_judges_the_model_by_a_label_or_by_the_teachers_net_judge
 
 
 def test_audits_space_out_while_the_model_proves_right_and_checkpoint() -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
     spec = study("active_amps", t_cap=50, audit_cap=300)
-    [run_spec] = spec.robot_runs()
-    task = make_task(run_spec.env.id, seed=0)
-    robot = Robot(
-        run_spec.model_copy(update={"condition": "q_learning"}),
-        description_of(task, run_spec.robot, run_spec.env.id),
-        Ports(LocalEnv(task)),
-    )
+    robot = bare_robot(spec)
     active = condition_class("active_amps")(robot)
     spacing = []
     for share_right in [1.0, 1.0, 1.0, 1.0, 0.0, 1.0]:
@@ -309,21 +282,10 @@ def test_audits_space_out_while_the_model_proves_right_and_checkpoint() -> None:
 
 
 def test_a_hazard_sets_the_audit_spacing_back(monkeypatch: pytest.MonkeyPatch) -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
     fall = Transition(state=0, reward=-1.0, terminated=True, truncated=False, hazard=True)
     for on_hazard, expected in [(True, 50), (False, 400)]:
         spec = study("active_amps", t_cap=50, audit_cap=800, audit_on_hazard=on_hazard)
-        [run_spec] = spec.robot_runs()
-        task = make_task(run_spec.env.id, seed=0)
-        robot = Robot(
-            run_spec.model_copy(update={"condition": "q_learning"}),
-            description_of(task, run_spec.robot, run_spec.env.id),
-            Ports(LocalEnv(task)),
-        )
+        robot = bare_robot(spec)
         active = condition_class("active_amps")(robot)
         active.audit_every = 400
         monkeypatch.setattr(active, "_decide", lambda *_: fall)
@@ -332,20 +294,8 @@ def test_a_hazard_sets_the_audit_spacing_back(monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_after_a_disapproval_the_next_question_is_the_models_likeliest_action() -> None:
-    from amps.inprocess import LocalEnv
-    from services.learner.robot import Ports, Robot
-    from services.sim.envs import make_task
-    from services.sim.messages import description_of
-
-    spec = study("active_amps", ask_next="model")
-    [run_spec] = spec.robot_runs()
-    task = make_task(run_spec.env.id, seed=0)
-    robot = Robot(
-        run_spec.model_copy(update={"condition": "active_amps"}),
-        description_of(task, run_spec.robot, run_spec.env.id),
-        Ports(LocalEnv(task), model=object(), teacher=object()),  # type: ignore[arg-type]
-    )
-    active = robot.condition
+    robot = bare_robot(study("active_amps", ask_next="model"))
+    active = condition_class("active_amps")(robot)
     robot.belief.p[3] = [0.1, 0.2, 0.9, 0.3]
     assert active.next_to_ask(3, {0}) == 2
     assert active.next_to_ask(3, {2}) == 3

@@ -157,7 +157,7 @@ class Condition:
         the model thinks the teacher most likely approves (the first of equals), or the rule's
         next choice."""
         robot = self.robot
-        if robot.params.ask_next == "model" and robot.uses_model:
+        if robot.params.ask_next == "model" and self.uses_model:
             row = robot.belief.p[state].tolist()
             rest = [a for a in range(len(row)) if a not in disapproved]
             return max(rest, key=lambda a: (row[a], -a))
