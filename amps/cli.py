@@ -51,7 +51,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
             engine=args.engine,
         )
     except StudyFileError as exc:
-        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     except StudyFailed as exc:
         out.print(f"[red]study failed:[/] {escape(str(exc))}", highlight=False)
@@ -175,7 +175,7 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
         spec = load_study(args.study)
         check_environments(spec, str(args.study))
     except StudyFileError as exc:
-        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     runs = spec.robot_runs()
     out.print(f"{args.study}: valid; {len(runs)} robot{'' if len(runs) == 1 else 's'}:")

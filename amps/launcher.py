@@ -731,18 +731,37 @@ def print_table(console: Console, result: RunResult) -> None:
             console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
-def check_environments(spec: StudySpec, source: str) -> None:
-    """Fail before anything starts when a robot's environment id is not one the sim can make."""
+def check_environments(spec: StudySpec, source: str, arguments: bool = True) -> None:
+    """Fail before anything starts, with a one-line StudyFileError naming the field, when an
+    environment the study's robots run is not one the sim can serve: the sim's own check
+    (`check_environment`: a registered id, Discrete spaces, a true model, and with `arguments`
+    the environment's kwargs accepted by its constructor). `amps check` and `amps run` call it;
+    without `arguments`, kwargs the constructor refuses are left for the sim to name when a
+    robot asks for its task, and the rest is checked with the environment's defaults."""
     try:
-        from services.sim.envs.tasks import UnknownEnvironmentError, resolve_env_id
+        from services.sim.envs.tasks import (
+            EnvironmentArgumentsError,
+            TaskError,
+            check_environment,
+        )
     except ImportError:  # the sim extra is not installed here: the sim's host will say
         return
-    ids = {run.env.id for run in spec.robot_runs()}
-    for env_id in sorted(ids):
+    checked: set[str] = set()
+    for i, group in enumerate(spec.robots):
+        env, where = (group.env, f"robots.{i}.env") if group.env else (spec.env, "env")
+        key = env.model_dump_json()
+        if key in checked:
+            continue
+        checked.add(key)
         try:
-            resolve_env_id(env_id)
-        except UnknownEnvironmentError as exc:
-            raise StudyFileError(f"{source}: env.id: {exc}") from None
+            try:
+                check_environment(env.id, env.kwargs)
+            except EnvironmentArgumentsError as exc:
+                if arguments:
+                    raise StudyFileError(f"{source}: {where}.kwargs: {exc}") from None
+                check_environment(env.id)
+        except TaskError as exc:
+            raise StudyFileError(f"{source}: {where}.id: {exc}") from None
 
 
 def run_study_file(
@@ -758,7 +777,9 @@ def run_study_file(
     this process), or with `host`, that host's share."""
     if host is None:
         spec = load_study(path)
-        check_environments(spec, str(path))
+        # kwargs the environment refuses: the sim names the robot that asked (`amps check`
+        # says so up front)
+        check_environments(spec, str(path), arguments=False)
         launcher = Launcher(spec, path, runs_dir, verbose=verbose)
         return launcher.run_inprocess() if engine == "inprocess" else launcher.run()
     if engine == "inprocess":

@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
 from services.sim.envs import (
@@ -22,6 +23,11 @@ from services.sim.envs import (
     list_environments,
     make_task,
     register_envs,
+)
+from services.sim.envs.tasks import (
+    EnvironmentArgumentsError,
+    ModelUnavailableError,
+    check_environment,
 )
 
 ENV_IDS = list_environments()
@@ -169,6 +175,60 @@ def test_unknown_id_raises() -> None:
 def test_non_discrete_env_raises() -> None:
     with pytest.raises(UnknownEnvironmentError, match="Discrete"):
         make_task("Blackjack-v1")
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_every_listed_environment_passes_the_studys_check(env_id: str) -> None:
+    check_environment(env_id)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "said"),
+    [
+        ("CartPole-v1", "observation space is Box of shape (4,), not Discrete"),
+        ("Blackjack-v1", "observation space is Tuple of 3 spaces, not Discrete"),
+        ("NoSuchEnv-v0", "unknown environment id 'NoSuchEnv-v0'"),
+    ],
+)
+def test_the_studys_check_refuses_in_one_line(env_id: str, said: str) -> None:
+    """A refused environment is named in one line, not by a dump of its spaces' bounds."""
+    with pytest.raises(UnknownEnvironmentError) as caught:
+        check_environment(env_id)
+    message = str(caught.value)
+    assert said in message
+    assert "\n" not in message and "[-4.8" not in message
+
+
+def test_the_studys_check_names_refused_kwargs() -> None:
+    with pytest.raises(EnvironmentArgumentsError, match=r"map_name.*9x9.*KeyError") as caught:
+        check_environment("FrozenLake-v1", {"map_name": "9x9"})
+    assert "\n" not in str(caught.value)
+    check_environment("FrozenLake-v1", {"map_name": "8x8", "is_slippery": False})
+
+
+class _NoTableEnv(gym.Env[int, int]):
+    """Discrete spaces, but no transition table P."""
+
+    observation_space = spaces.Discrete(3)
+    action_space = spaces.Discrete(2)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[int, dict[str, Any]]:
+        super().reset(seed=seed)
+        return 0, {}
+
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
+        return 0, 0.0, True, False, {}
+
+
+def test_the_studys_check_wants_a_transition_table() -> None:
+    if "tests/NoTable-v0" not in gym.registry:
+        gym.register("tests/NoTable-v0", entry_point=_NoTableEnv, max_episode_steps=5)
+    make_task("tests/NoTable-v0").close()  # a DiscreteTask, but the sim cannot describe it
+    with pytest.raises(ModelUnavailableError, match="no transition table P") as caught:
+        check_environment("tests/NoTable-v0")
+    assert "\n" not in str(caught.value)
 
 
 def test_step_before_reset_raises(task: DiscreteTask) -> None:

@@ -10,10 +10,11 @@ from typing import Any
 import pytest
 from rich.console import Console
 
+from amps import cli
 from amps import launcher as launcher_module
-from amps.launcher import Launcher, StudyFailed
+from amps.launcher import Launcher, StudyFailed, check_environments, run_study_file
 from amps.sweep import default_parallel
-from schemas.study import parse_study
+from schemas.study import StudyFileError, parse_study
 
 
 class SlowBus:
@@ -98,3 +99,58 @@ def test_partial_results_take_the_episodes_only_the_store_heard(tmp_path: Path) 
     assert [merged[e.episode].steps for e in heard if e is not heard[2]] == [
         e.steps for e in heard if e is not heard[2]
     ]
+
+
+CARTPOLE_STUDY = """
+[study]
+id = "cart"
+episodes = 3
+[env]
+id = "CartPole-v1"
+[[robots]]
+condition = "q_learning"
+"""
+
+
+def test_check_and_run_refuse_a_task_the_sim_cannot_serve_up_front(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`amps check` and `amps run` refuse a study of CartPole (a Box observation space) alike:
+    exit 2, one line, nothing started, no run folder."""
+    monkeypatch.setattr(cli, "stop_on_signals", lambda: None)
+    path = tmp_path / "cart.toml"
+    path.write_text(CARTPOLE_STUDY, encoding="utf-8")
+    runs = tmp_path / "runs"
+    for argv in (["check", str(path)], ["run", str(path), "--runs", str(runs)]):
+        assert cli.main(argv) == 2
+        out = capsys.readouterr().out
+        assert out.startswith(f"error: {path}: env.id: 'CartPole-v1': its observation space")
+        assert out.count("\n") == 1 and "Box(" not in out
+    for engine in ("processes", "inprocess"):
+        with pytest.raises(StudyFileError, match="not Discrete"):
+            run_study_file(path, runs, engine=engine)  # type: ignore[arg-type]
+    assert not runs.exists()
+
+
+def test_the_environment_check_names_the_group_and_field() -> None:
+    spec = parse_study(
+        {
+            "study": {"id": "kw"},
+            "robots": [
+                {"condition": "q_learning"},
+                {
+                    "condition": "q_learning",
+                    "id": "lake",
+                    "env": {"id": "FrozenLake-v1", "kwargs": {"map_name": "9x9"}},
+                },
+            ],
+        }
+    )
+    with pytest.raises(StudyFileError, match=r"^kw: robots\.1\.env\.kwargs: 'FrozenLake-v1'"):
+        check_environments(spec, "kw")
+    check_environments(spec, "kw", arguments=False)  # the sim names refused kwargs itself
+    bad_id = parse_study(
+        {"study": {"id": "b"}, "robots": [{"condition": "q_learning", "env": {"id": "Nope-v0"}}]}
+    )
+    with pytest.raises(StudyFileError, match=r"^b: robots\.0\.env\.id: unknown environment"):
+        check_environments(bad_id, "b", arguments=False)

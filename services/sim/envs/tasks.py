@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
@@ -80,6 +80,10 @@ class EpisodeNotStartedError(TaskError, RuntimeError):
 
 class ModelUnavailableError(TaskError, RuntimeError):
     """The environment does not expose a toy-text transition table ``P``."""
+
+
+class EnvironmentArgumentsError(TaskError, ValueError):
+    """The environment's constructor refused the keyword arguments it was given."""
 
 
 @dataclass(frozen=True)
@@ -154,6 +158,66 @@ def list_environments() -> list[str]:
                 found.append(candidate)
                 break
     return found
+
+
+def describe_space(space: spaces.Space[Any]) -> str:
+    """A space in a few words, on one line: Discrete(16), Box of shape (4,), Tuple of 3 spaces."""
+    if isinstance(space, spaces.Discrete):
+        return f"Discrete({int(space.n)})"
+    name = type(space).__name__
+    if isinstance(space, spaces.Tuple | spaces.Dict):
+        return f"{name} of {len(space.spaces)} spaces"
+    shape = getattr(space, "shape", None)
+    return f"{name} of shape {tuple(shape)}" if shape else name
+
+
+def _not_discrete(
+    env_id: str, observation_space: spaces.Space[Any], action_space: spaces.Space[Any]
+) -> str:
+    """The one-line reason an environment whose spaces are not both Discrete is refused."""
+    wrong = [
+        f"its {role} space is {describe_space(space)}"
+        for role, space in (("observation", observation_space), ("action", action_space))
+        if not isinstance(space, spaces.Discrete)
+    ]
+    return (
+        f"{env_id!r}: {' and '.join(wrong)}, not Discrete: the sim serves environments with "
+        "Discrete observation and action spaces (`amps envs`; docs/own-task.md)"
+    )
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def check_environment(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> None:
+    """Everything the sim needs of a study's environment, checked before anything starts (by
+    `amps check` and `amps run` alike): the id is registered, the environment can be made with
+    the study's keyword arguments, its observation and action spaces are Discrete, and it has a
+    true model (a toy-text transition table ``P``: the sim's description of the task takes the
+    start states from it, and the oracle teacher plans on it). Its features need nothing of
+    the environment (tasks it does not know get one-hot features of the state id). Raises a
+    TaskError whose message is one line."""
+    try:
+        task = make_task(env_id, **dict(env_kwargs or {}))
+    except TaskError:
+        raise
+    except Exception as exc:  # the environment's own constructor: anything it raises
+        given = f"kwargs {dict(env_kwargs)}" if env_kwargs else "no kwargs"
+        raise EnvironmentArgumentsError(
+            f"{env_id!r} cannot be made with {given}: {_one_line(exc)}"
+        ) from None
+    try:
+        task.model()
+    except ModelUnavailableError:
+        raise ModelUnavailableError(
+            f"{env_id!r} has no transition table P (P[s][a]: a list of (probability, next "
+            "state, reward, terminated), as Gymnasium's toy-text environments have): the sim "
+            "describes a task by it and the teacher plans on it (docs/own-task.md)"
+        ) from None
+    finally:
+        task.close()
 
 
 def _supports_ansi(env_id: str) -> bool:
@@ -279,8 +343,7 @@ class DiscreteTask:
             env.action_space, spaces.Discrete
         ):
             raise UnknownEnvironmentError(
-                f"{env_id!r} has spaces {env.observation_space} / {env.action_space}, not "
-                f"Discrete; supported ids: {', '.join(list_environments())}"
+                _not_discrete(env_id, env.observation_space, env.action_space)
             )
         self.env = env
         self.env_id = env_id
