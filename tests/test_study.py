@@ -88,6 +88,25 @@ def test_robots_that_need_a_teacher_get_the_oracle_when_the_study_names_none() -
     assert alone.teacher is None
 
 
+def test_a_study_whose_robots_need_a_teacher_names_the_table_to_add() -> None:
+    """Without the default oracle (groups given as models skip it), the check says which table
+    is missing, `[teacher]`, printed as text (not taken for markup: `amps check` escapes it)."""
+    import io
+
+    from rich.console import Console
+    from rich.markup import escape
+
+    from schemas.study import RobotGroup, StudySpec
+
+    with pytest.raises(ValueError, match=r"needs a teacher: add a \[teacher\] table") as caught:
+        StudySpec.model_validate(
+            {"study": {"id": "x"}, "robots": [RobotGroup(condition="policy_shaping")]}
+        )
+    out = io.StringIO()
+    Console(file=out, width=200).print(escape(str(caught.value)), highlight=False)
+    assert "add a [teacher] table" in out.getvalue()
+
+
 def test_the_trainers_defaults_are_the_studys() -> None:
     from schemas.study import LearnerParams, TrainerSpec
     from services.trainer.cli import build_parser
