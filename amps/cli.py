@@ -20,6 +20,11 @@ ENGINES = ("processes", "inprocess")
 """How a study runs: its services as separate processes over Zenoh, or its cores in one."""
 
 
+def count(n: int, noun: str) -> str:
+    """'1 robot', '2 robots': a number and its noun, in the singular for one."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -93,7 +98,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
             return 2
         parallel = args.parallel or default_parallel(args.engine)
         out.print(
-            f"sweep {sweep.meta.id}: {len(sweep.points)} points, {parallel} at a time "
+            f"sweep {sweep.meta.id}: {count(len(sweep.points), 'point')}, {parallel} at a time "
             f"({args.engine} engine), in {folder}",
             highlight=False,
         )
@@ -137,8 +142,7 @@ def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: 
     settings = sweep.meta.slurm.model_copy(update={k: v for k, v in flags.items() if v is not None})
     options = SlurmOptions(settings, on_interrupt=args.on_interrupt or "ask")
     out.print(
-        f"sweep {sweep.meta.id}: {len(sweep.points)} point{'' if len(sweep.points) == 1 else 's'}"
-        " as a SLURM job array "
+        f"sweep {sweep.meta.id}: {count(len(sweep.points), 'point')} as a SLURM job array "
         f"({args.engine} engine), in {folder}",
         highlight=False,
     )
@@ -178,9 +182,10 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
         out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     runs = spec.robot_runs()
-    out.print(f"{args.study}: valid; {len(runs)} robot{'' if len(runs) == 1 else 's'}:")
+    out.print(f"{args.study}: valid; {count(len(runs), 'robot')}:")
     for run in runs:
-        out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({run.episodes} episodes)")
+        episodes = count(run.episodes, "episode")
+        out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes})")
     return 0
 
 
@@ -191,7 +196,9 @@ def _envs(_args: argparse.Namespace, _rest: list[str]) -> int:
         task = make_task(env_id)
         names = task.action_names
         shown = ", ".join(names if len(names) <= 8 else [*names[:5], "…"])
-        print(f"{env_id:<24} {task.n_states:>5} states  {task.n_actions:>3} actions ({shown})")
+        states = f"{task.n_states:>5} state{'' if task.n_states == 1 else 's'}"
+        actions = f"{task.n_actions:>3} action{'' if task.n_actions == 1 else 's'}"
+        print(f"{env_id:<24} {states:<13} {actions:<11} ({shown})")
     return 0
 
 

@@ -154,3 +154,17 @@ def test_the_environment_check_names_the_group_and_field() -> None:
     )
     with pytest.raises(StudyFileError, match=r"^b: robots\.0\.env\.id: unknown environment"):
         check_environments(bad_id, "b", arguments=False)
+
+
+def test_check_says_one_robot_and_one_episode(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "one.toml"
+    path.write_text(
+        '[study]\nid = "one"\nepisodes = 1\n[[robots]]\ncondition = "q_learning"\n',
+        encoding="utf-8",
+    )
+    assert cli.main(["check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{path}: valid; 1 robot:" in out and "(1 episode)" in out
+    assert [cli.count(n, "point") for n in (0, 1, 2)] == ["0 points", "1 point", "2 points"]

@@ -102,3 +102,18 @@ def test_garbage_on_every_sim_key_leaves_it_serving(sim_and_client: tuple[Bus, B
         EnvDescription,
     )
     assert desc.n_states > 0
+
+
+def test_the_sims_help_lists_the_environments_amps_envs_lists(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """`amps sim --help` and `amps envs` name the same environments, from the same list."""
+    from amps.cli import main
+    from services.sim.cli import build_parser
+
+    assert main(["envs"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed and "amps/BlocksSymbolic-v0" in listed
+    text = " ".join(build_parser().format_help().split())
+    named = text.split("Environments: ", 1)[1].split(" (", 1)[0].split(", ")
+    assert named == listed

@@ -8,18 +8,25 @@ import threading
 
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
+from services.sim.envs import list_environments
 from services.sim.service import serve
 
 log = logging.getLogger("services.sim")
 
 
+def description() -> str:
+    """What the simulator serves, with the environments `amps envs` lists (the same list)."""
+    return (
+        "Serve one environment per robot (describe, reset, step, render, model) on the bus. "
+        f"Environments: {', '.join(list_environments())} (`amps envs` shows their sizes), and "
+        "any other registered Gymnasium environment with Discrete spaces and a transition "
+        "table P (docs/own-task.md)."
+    )
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="python -m services.sim")
-    parser.description = (
-        "Serve one environment per robot (describe, reset, step, render, model) on the bus. "
-        "Environments: Gymnasium toy-text ids (CliffWalking-v1, Taxi-v3, FrozenLake-v1) and "
-        "amps/CautiousGrid-v0."
-    )
+    parser.description = description()
     parser.add_argument("--study", required=True, help="study id")
     parser.add_argument("--name", default="sim", help="this simulator's name (default: sim)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -38,7 +45,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
-            log.info("simulator stopping (%d robots served)", len(sim.slots))
+            served = len(sim.slots)
+            log.info("simulator stopping (%d robot%s served)", served, "" if served == 1 else "s")
         finally:
             sim.close()
     return 0
