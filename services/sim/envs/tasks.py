@@ -141,7 +141,8 @@ def _resolve_env_id(env_id: str) -> str:
             return candidate
     raise UnknownEnvironmentError(
         f"unknown environment id {env_id!r}; supported ids: {', '.join(list_environments())} "
-        "(any other registered environment with Discrete spaces works too)"
+        "(any other registered environment with Discrete spaces and a transition table P works "
+        "too: docs/own-task.md)"
     )
 
 
