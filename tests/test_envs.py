@@ -231,6 +231,30 @@ def test_the_studys_check_wants_a_transition_table() -> None:
     assert "\n" not in str(caught.value)
 
 
+def test_the_own_task_pages_environment_is_served_as_the_page_says() -> None:
+    """docs/own-task.md's stepping stones: accepted, with generic features and action names, its
+    falls counted from the step's info and absent from the model."""
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "own-task.md").read_text("utf-8")
+    code = page.split("## Your own environment", 1)[1].split("```python\n", 1)[1].split("```")[0]
+    if "mine/SteppingStones-v0" not in gym.registry:
+        exec(compile(code, "docs/own-task.md", "exec"), {"__name__": "stones"})
+    check_environment("mine/SteppingStones-v0")
+    with make_task("mine/SteppingStones-v0", seed=0) as stones:
+        assert (stones.kind, stones.n_states, stones.action_names) == ("generic", 9, ["a0", "a1"])
+        assert stones.feature_dim == 1 + 9 and stones.max_episode_steps == 50
+        assert not stones.model().hazard.any()
+        assert list(stones.model().start_states) == [0]
+        falls = 0
+        for _ in range(40):
+            stones.reset()
+            outcome = stones.step(1)
+            falls += outcome.hazard
+            assert outcome.hazard == (outcome.next_state == 8)
+        assert 0 < falls < 40
+
+
 def test_step_before_reset_raises(task: DiscreteTask) -> None:
     with pytest.raises(EpisodeNotStartedError):
         task.step(0)
