@@ -180,12 +180,13 @@ class LearnerParams(Strict):
     the robot's policy picks and, when the teacher disapproves, about its next choice in the same
     state, up to n questions in all; policy asks once per state about the action the policy
     picks (what it is about to do); least_confident about the one the model is least sure of."""
-    ask_next: Literal["model", "policy"] = "model"
+    ask_next: Literal["policy", "model"] = "policy"
     """With ask_about = until_approved, what a request asks about after the teacher disapproves
-    of an action: model (the default) the action the feedback model thinks the teacher most
-    likely approves, among those not yet disapproved there; policy the robot's next choice by
-    its rule (the rule before: on Taxi and the blocks task, with 6 and 27 actions, it spent
-    most of a request's questions finding the approved one)."""
+    of an action: policy (the default) the robot's next choice by its rule; model the action
+    the feedback model thinks the teacher most likely approves, among those not yet disapproved
+    there (deploy/sweeps/active-ask-next.toml: better on Taxi, 0.982 with 1,258 labels against
+    0.975 with 1,402, but a confidently wrong model collapses robots on the blocks task and
+    FrozenLake 8×8)."""
     unsure_of: Literal["state", "choice"] = "choice"
     """When Active AMPS asks (request_at = here): state requests attention where the model is
     unsure of some action of the state (κ(s, a) < c for some a), and asks every question of the
