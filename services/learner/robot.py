@@ -479,7 +479,7 @@ class Robot:
             self.agent.add_label(state, action, label, weight=weight)
             self.stats.model_labels += 1
             return
-        if self.params.model_labels == "everywhere" or self.judged[state, action] > 0:
+        if mode == "everywhere" or self.judged[state, action] > 0:
             return
         new = 0.0 if label is None else weight * label
         old = self.model_delta.item(state, action)
