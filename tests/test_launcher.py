@@ -168,3 +168,17 @@ def test_check_says_one_robot_and_one_episode(
     out = capsys.readouterr().out
     assert f"{path}: valid; 1 robot:" in out and "(1 episode)" in out
     assert [cli.count(n, "point") for n in (0, 1, 2)] == ["0 points", "1 point", "2 points"]
+
+
+def test_a_service_stopped_before_it_handles_the_stop_itself_ends_quietly(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from services.bus.service import run_main
+
+    def opening_its_session() -> int:
+        raise KeyboardInterrupt("signal 15")
+
+    with caplog.at_level("INFO"):
+        assert run_main(opening_its_session) == 130
+    assert "interrupted (signal 15)" in caplog.text and "Traceback" not in caplog.text
+    assert run_main(lambda: 0) == 0

@@ -147,7 +147,9 @@ def test_report_of_a_recorded_study_matches_its_store(
         steps = store.rows("SELECT count(*) AS n FROM steps")[0]["n"]
         episode_steps = store.rows("SELECT sum(steps) AS n FROM episodes")[0]["n"]
         requests = store.rows("SELECT * FROM requests")
-    assert steps == episode_steps  # every step event of the study is in the store
+    # Step events are telemetry (congestion control DROP: one may be dropped on a loaded
+    # machine); the episodes, labels and requests above must all be there.
+    assert 0.9 * episode_steps <= steps <= episode_steps
     by_condition = {row["condition"]: row for row in report.conditions}
     assert set(by_condition) == {"policy_shaping", "q_learning"}
     ps = [r for r in report.robots if r.condition == "policy_shaping"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import signal
 import sys
+from collections.abc import Callable
 from types import FrameType
 
 
@@ -27,3 +28,13 @@ def _interrupt(signum: int, _frame: FrameType | None) -> None:
 def stop_on_signals() -> None:
     """Turn SIGTERM into KeyboardInterrupt, so `with` blocks close their sessions on the way out."""
     signal.signal(signal.SIGTERM, _interrupt)
+
+
+def run_main(main: Callable[[], int]) -> int:
+    """Run a service's main: a stop (SIGTERM after `stop_on_signals`, or Ctrl-C) that comes
+    before the service handles it itself, as while its session opens, ends it quietly (130)."""
+    try:
+        return main()
+    except KeyboardInterrupt as exc:
+        logging.getLogger("service").info("interrupted (%s)", exc or "Ctrl-C")
+        return 130
