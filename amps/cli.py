@@ -12,17 +12,13 @@ from typing import Any
 from rich.console import Console
 from rich.markup import escape
 
+from amps.text import count
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
 ENGINES = ("processes", "inprocess")
 """How a study runs: its services as separate processes over Zenoh, or its cores in one."""
-
-
-def count(n: int, noun: str) -> str:
-    """'1 robot', '2 robots': a number and its noun, in the singular for one."""
-    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _positive_int(text: str) -> int:

@@ -50,6 +50,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
+from amps.text import count
 from schemas import DecodeError, decode
 from schemas.messages import (
     EpisodeSummary,
@@ -576,8 +577,8 @@ class Launcher:
                 if piped and time.monotonic() - said_at >= PIPED_PROGRESS_S:
                     said_at = time.monotonic()
                     bar.console.print(
-                        f"{self.spec.study.id}: {episodes}/{total} episodes, {labels} labels"
-                        f"{behind}",
+                        f"{self.spec.study.id}: {episodes}/{total} episodes, "
+                        f"{count(labels, 'label')}{behind}",
                         highlight=False,
                     )
                 if done is not None:

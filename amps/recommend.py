@@ -38,6 +38,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from amps.measures import pareto_front
+from amps.text import count
 
 SUMMARY = "sweep_summary.csv"
 RESULTS = "results.csv"
@@ -364,7 +365,7 @@ def print_recommendations(
         env = f" ({rec.env})" if rec.env else ""
         title = (
             f"{rec.study}{env} · {over} · Pareto front, {len(rec.front)} of "
-            f"{len(rec.candidates)} point{'' if len(rec.candidates) == 1 else 's'}"
+            f"{count(len(rec.candidates), 'point')}"
         )
         console.print(f"[bold]{escape(title)}[/]", highlight=False, soft_wrap=True)
         if rec.front:

@@ -38,6 +38,7 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
+from amps.text import count
 from services.recorder.store import STORE_NAME, Store, StoreError
 
 MAX_TIMELINE_ROBOTS = 24
@@ -466,7 +467,7 @@ def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
         groups[r.group].append(r)
     for group, rs in sorted(groups.items()):
         band = curve_band([r.curve for r in rs])
-        (line,) = ax.plot(band.x, band.mean, label=f"{group} ({len(rs)} robots)")
+        (line,) = ax.plot(band.x, band.mean, label=f"{group} ({count(len(rs), 'robot')})")
         ax.fill_between(
             band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
         )

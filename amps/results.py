@@ -41,6 +41,7 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
+from amps.text import count
 from schemas.keys import segment
 from schemas.messages import (
     EpisodeSummary,
@@ -387,7 +388,7 @@ def plot_learning_curves(
     )
     for condition, robots in sorted(curves.items()):
         band = curve_band(list(robots.values()))
-        (line,) = ax.plot(band.x, band.mean, label=f"{condition} ({len(robots)} robots)")
+        (line,) = ax.plot(band.x, band.mean, label=f"{condition} ({count(len(robots), 'robot')})")
         ax.fill_between(
             band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
         )
@@ -431,7 +432,7 @@ def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -
         aucs = [area_under_curve(list(c)) for c in band.raw]
         auc = float(np.mean([a for a in aucs if a is not None]))
         (line,) = ax.plot(
-            band.x, band.mean, label=f"{condition} (AUC {auc:.2f}, {len(robots)} robots)"
+            band.x, band.mean, label=f"{condition} (AUC {auc:.2f}, {count(len(robots), 'robot')})"
         )
         ax.fill_between(
             band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2

@@ -49,6 +49,7 @@ from amps.sweep import (
     settle_point,
     write_point,
 )
+from amps.text import count
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ("sbatch", "squeue", "scontrol", "scancel", "srun")
@@ -309,12 +310,12 @@ class SlurmSweep:
         cached = len(self.outcomes)
         if cached:
             self.console.print(
-                f"{_n(cached, 'point')} finished before: kept", highlight=False, soft_wrap=True
+                f"{count(cached, 'point')} finished before: kept", highlight=False, soft_wrap=True
             )
         if watched:
             arrays = ", ".join(sorted({t.array for t in watched}))
             self.console.print(
-                f"{_n(len(watched), 'point')} still queued or running from job array {arrays}: "
+                f"{count(len(watched), 'point')} still queued or running from job array {arrays}: "
                 "watching them, not submitting them again",
                 highlight=False,
                 soft_wrap=True,
@@ -375,9 +376,9 @@ class SlurmSweep:
         self._save_jobs(jobs)
         where = f" in partition {settings.partition}" if settings.partition else ""
         self.console.print(
-            f"submitted {_n(n, 'point')} as job array {tasks[0].array}{where} "
+            f"submitted {count(n, 'point')} as job array {tasks[0].array}{where} "
             f"({min(n, settings.array_parallelism)} at a time, "
-            f"{_n(parameters['cpus_per_task'], 'CPU')}, {settings.mem_gb:g} GB and "
+            f"{count(parameters['cpus_per_task'], 'CPU')}, {settings.mem_gb:g} GB and "
             f"{settings.time_min} min each); task logs in "
             f"{self.folder / 'logs'}",
             highlight=False,
@@ -511,7 +512,7 @@ class SlurmSweep:
                     f"[red]scancel failed:[/] {said}", highlight=False, soft_wrap=True
                 )
             self.console.print(
-                f"cancelled {_n(len(jobs), 'task')} of job array {arrays}; waiting for them "
+                f"cancelled {count(len(jobs), 'task')} of job array {arrays}; waiting for them "
                 "to stop",
                 highlight=False,
                 soft_wrap=True,
@@ -541,14 +542,14 @@ class SlurmSweep:
                 task.point, "left running", None, f"job {task.job} still {task.state.lower()}"
             )
         self.console.print(
-            f"[yellow]left {_n(len(jobs), 'task')} of job array {arrays} on the cluster[/]: "
+            f"[yellow]left {count(len(jobs), 'task')} of job array {arrays} on the cluster[/]: "
             "run the same command again to watch them and collect the results, or cancel them with "
             f"`scancel {arrays.replace(', ', ' ')}`",
             highlight=False,
             soft_wrap=True,
         )
 
-    def _ask(self, count: int, arrays: str) -> str:
+    def _ask(self, unfinished: int, arrays: str) -> str:
         """Ask on the terminal whether to cancel the array's unfinished tasks; keep them when
         there is no terminal or no answer."""
         if not sys.stdin.isatty():
@@ -557,17 +558,13 @@ class SlurmSweep:
 
         try:
             yes = Confirm.ask(
-                f"cancel the array's {_n(count, 'unfinished task')} ({arrays})?",
+                f"cancel the array's {count(unfinished, 'unfinished task')} ({arrays})?",
                 console=self.console,
                 default=False,
             )
         except (KeyboardInterrupt, EOFError):
             return "keep"
         return "cancel" if yes else "keep"
-
-
-def _n(count: int, noun: str) -> str:
-    return f"{count} {noun}" + ("" if count == 1 else "s")
 
 
 def _task_log(folder: Path, job: str) -> Path:

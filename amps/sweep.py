@@ -70,6 +70,7 @@ from rich.table import Table
 
 from amps.measures import pareto_front
 from amps.results import mean_std, write_csv
+from amps.text import count
 from schemas.keys import check_id
 from schemas.study import (
     Condition,
@@ -335,7 +336,7 @@ def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
             # a point's own keys win over the sweep's
             grid = {k: v for k, v in meta.grid.items() if k not in point.fixed} | point.grid
             for combo in _combinations(grid):
-                for seed, count in seed_blocks:
+                for seed, seeds in seed_blocks:
                     params = {**point.fixed, **combo}
                     where = f"{path}: sweep.points.{index} ({point.label} on {base.study.id}"
                     where += "".join(f", {k}={_fmt_value(v)}" for k, v in params.items()) + ")"
@@ -348,7 +349,7 @@ def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
                     study["study"]["id"] = meta.id
                     if seed is not None:
                         study["study"]["seed"] = seed
-                    study["robots"] = [{"condition": point.condition, "count": count}]
+                    study["robots"] = [{"condition": point.condition, "count": seeds}]
                     try:
                         spec = parse_study(study, where)
                     except StudyFileError as exc:
@@ -1084,7 +1085,8 @@ def describe(console: Console, sweep: Sweep, out: Path) -> None:
     runner = SweepRunner(sweep, out.resolve(), 1, console)
     robots = sum(len(p.spec.robot_runs()) for p in sweep.points)
     console.print(
-        f"{sweep.path}: valid; {len(sweep.points)} points, {robots} robot runs; output in {out}",
+        f"{sweep.path}: valid; {count(len(sweep.points), 'point')}, {count(robots, 'robot run')}; "
+        f"output in {out}",
         highlight=False,
     )
     table = Table(title_justify="left")

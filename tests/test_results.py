@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, cast
 
 import pytest
 
+from amps.report import RobotResult
+from amps.report import plot_learning_curves as plot_report_curves
 from amps.results import (
     EPISODE_FIELDS,
     SUMMARY_FIELDS,
@@ -23,6 +27,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
+from amps.text import count
 from schemas.messages import EpisodeSummary, TeacherPolicy
 
 # A line of 4 states, 2 actions (0 = left, 1 = right); the teacher approves "right" in states
@@ -213,3 +218,49 @@ def test_plots_are_written(tmp_path: Path) -> None:
     assert (tmp_path / "normalised_return.png").stat().st_size > 1000
     no_policy = episode_rows(collector(eps, policies=False))
     assert not plot_normalised_curves(no_policy, tmp_path / "none.png", "t")
+
+
+def test_count_is_singular_for_one_only() -> None:
+    assert [count(n, "robot") for n in (0, 1, 2)] == ["0 robots", "1 robot", "2 robots"]
+    assert count(1, "robot run") == "1 robot run"
+
+
+@pytest.fixture
+def legends(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The legend texts of every figure saved while the test runs."""
+    from matplotlib.figure import Figure
+
+    texts: list[str] = []
+    save = Figure.savefig
+
+    def savefig(fig: Figure, *args: Any, **kwargs: Any) -> None:
+        for ax in fig.axes:
+            if (legend := ax.get_legend()) is not None:
+                texts.extend(t.get_text() for t in legend.get_texts())
+        save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return texts
+
+
+def test_plot_legends_say_1_robot_and_2_robots(tmp_path: Path, legends: list[str]) -> None:
+    eps = [episode("a", n, float(n)) for n in range(5)]
+    eps += [episode(r, n, float(n), condition="q_learning") for r in ("b", "c") for n in range(5)]
+    rows = episode_rows(collector(eps))
+    plot_learning_curves(rows, tmp_path / "learning_curve.png", "t")
+    assert plot_normalised_curves(rows, tmp_path / "normalised_return.png", "t")
+    results = [
+        SimpleNamespace(group="policy_shaping", curve=[0.0, 1.0], normalised=True),
+        SimpleNamespace(group="q_learning", curve=[0.0, 1.0], normalised=True),
+        SimpleNamespace(group="q_learning", curve=[1.0, 0.0], normalised=True),
+    ]
+    plot_report_curves(cast(list[RobotResult], results), tmp_path / "report.png")
+    curves = [t for t in legends if "robot" in t]
+    assert curves == [
+        "policy_shaping (1 robot)",
+        "q_learning (2 robots)",
+        "policy_shaping (AUC 0.60, 1 robot)",
+        "q_learning (AUC 0.60, 2 robots)",
+        "policy_shaping (1 robot)",
+        "q_learning (2 robots)",
+    ]
