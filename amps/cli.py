@@ -67,6 +67,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
 def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.sweep import (
         SweepFileError,
+        check_environments,
         default_out,
         default_parallel,
         describe,
@@ -80,8 +81,9 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
     out = Console() if sys.stdout.isatty() else Console(width=120)
     try:
         sweep = load_sweep(args.sweep)
+        check_environments(sweep)  # before any point starts, as `amps run` does of a study
     except SweepFileError as exc:
-        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
+        out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     folder = args.out or default_out(sweep)
     if args.dry_run:

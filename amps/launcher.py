@@ -732,13 +732,17 @@ def print_table(console: Console, result: RunResult) -> None:
             console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
-def check_environments(spec: StudySpec, source: str, arguments: bool = True) -> None:
+def check_environments(
+    spec: StudySpec, source: str, arguments: bool = True, checked: set[str] | None = None
+) -> None:
     """Fail before anything starts, with a one-line StudyFileError naming the field, when an
     environment the study's robots run is not one the sim can serve: the sim's own check
     (`check_environment`: a registered id, Discrete spaces, a true model, and with `arguments`
-    the environment's kwargs accepted by its constructor). `amps check` and `amps run` call it;
-    without `arguments`, kwargs the constructor refuses are left for the sim to name when a
-    robot asks for its task, and the rest is checked with the environment's defaults."""
+    the environment's kwargs accepted by its constructor). `amps check`, `amps run` and
+    `amps sweep` (each point) call it with `arguments`; without, kwargs the constructor refuses
+    are left for the sim to name when a robot asks for its task, and the rest is checked with
+    the environment's defaults. `checked` holds the environments already checked (a sweep's
+    points share one set, so each environment is made once)."""
     try:
         from services.sim.envs.tasks import (
             EnvironmentArgumentsError,
@@ -747,7 +751,7 @@ def check_environments(spec: StudySpec, source: str, arguments: bool = True) -> 
         )
     except ImportError:  # the sim extra is not installed here: the sim's host will say
         return
-    checked: set[str] = set()
+    checked = set() if checked is None else checked
     for i, group in enumerate(spec.robots):
         env, where = (group.env, f"robots.{i}.env") if group.env else (spec.env, "env")
         key = env.model_dump_json()
@@ -778,9 +782,7 @@ def run_study_file(
     this process), or with `host`, that host's share."""
     if host is None:
         spec = load_study(path)
-        # kwargs the environment refuses: the sim names the robot that asked (`amps check`
-        # says so up front)
-        check_environments(spec, str(path), arguments=False)
+        check_environments(spec, str(path))  # before any robot starts, as `amps check` does
         launcher = Launcher(spec, path, runs_dir, verbose=verbose)
         return launcher.run_inprocess() if engine == "inprocess" else launcher.run()
     if engine == "inprocess":

@@ -311,6 +311,22 @@ def load_sweep(path: Path) -> Sweep:
     return Sweep(path, meta, list(expand(meta, path)))
 
 
+def check_environments(sweep: Sweep) -> None:
+    """The environment check `amps run` makes of a study (amps/launcher.py), of every point,
+    before any starts: a SweepFileError in one line naming the point and the field (each
+    distinct environment is made once)."""
+    from amps.launcher import check_environments as check_study
+
+    checked: set[str] = set()
+    for point in sweep.points:
+        try:
+            check_study(
+                point.spec, f"{sweep.path}: point {point.title} on {point.base}", True, checked
+            )
+        except StudyFileError as exc:
+            raise SweepFileError(str(exc)) from None
+
+
 def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
     """Every study of the sweep: base studies × points × grid combinations × seed blocks."""
     seed_blocks: list[tuple[int | None, int]] = (

@@ -155,3 +155,18 @@ def write_sweep(tmp_path: Path, body: str, episodes: int = 4) -> Path:
     path = tmp_path / "sweep.toml"
     path.write_text(body, encoding="utf-8")
     return path
+
+
+def amps_unchecked(folder: Path) -> list[str]:
+    """The command line of an `amps` that skips the environment check `amps sweep` makes of
+    every point before any starts (written to `folder`): a point with an environment the sim
+    cannot serve then fails as it runs, in its own `amps run`, as a point can fail."""
+    script = folder / "amps_unchecked.py"
+    script.write_text(
+        "import sys\n\nimport amps.sweep\nfrom amps.cli import main\n\n"
+        'if __name__ == "__main__":\n'
+        "    amps.sweep.check_environments = lambda sweep: None\n"
+        "    sys.exit(main(sys.argv[1:]))\n",
+        encoding="utf-8",
+    )
+    return [sys.executable, str(script)]

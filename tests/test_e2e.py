@@ -8,6 +8,7 @@ import io
 import os
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -21,7 +22,7 @@ from amps.results import Collector
 from schemas.messages import EpisodeSummary, FeedbackLabel
 from schemas.study import load_study
 from services.recorder.store import Store
-from tests.helpers import amps, cmdline, processes_with, running_amps, teaching
+from tests.helpers import ROOT, amps, cmdline, processes_with, running_amps, teaching
 
 pytestmark = pytest.mark.e2e
 
@@ -140,15 +141,28 @@ def test_bad_study_file_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_a_dying_service_is_named_with_its_log(tmp_path: Path, study_id: str) -> None:
-    path = study_file(tmp_path, study_id, 3)
-    text = path.read_text().replace(
-        'id = "amps/CautiousGrid-v0"', 'id = "amps/CautiousGrid-v0"\nkwargs = { wobble = 3 }'
+    """An environment registered in the launcher's process only (docs/own-task.md) passes the
+    check `amps run` makes up front; the sim, a process of its own, does not know it, and the
+    learners that ask for it stop: the study fails naming one and its log."""
+    path = study_file(tmp_path, study_id, 3, env="tests/Wobble-v0")
+    script = tmp_path / "amps_with_wobble.py"
+    script.write_text(
+        "import sys\n\nimport gymnasium as gym\n\nfrom amps.cli import main\n\n"
+        'gym.register("tests/Wobble-v0", '
+        'entry_point="gymnasium.envs.toy_text.frozen_lake:FrozenLakeEnv")\n'
+        "sys.exit(main(sys.argv[1:]))\n",
+        encoding="utf-8",
     )
-    path.write_text(text)
-    result = amps("run", str(path), "--runs", str(tmp_path / "runs"))
-    assert result.returncode == 1
+    result = subprocess.run(
+        [sys.executable, str(script), "run", str(path), "--runs", str(tmp_path / "runs")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1, result.stdout + result.stderr
     out = result.stdout
-    assert "study failed" in out and "learner-" in out and "wobble" in out
+    assert "study failed" in out and "learner-" in out and "Wobble" in out
     assert "Traceback" not in out
     assert not processes_with(study_id)
 

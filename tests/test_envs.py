@@ -391,3 +391,12 @@ def test_the_table_step_is_the_environments_own(env_id: str, kwargs: dict[str, o
         assert fast.render_text() == slow.render_text()
         if a.terminated or a.truncated:
             assert fast.reset() == slow.reset()
+
+
+def test_an_argument_the_environment_does_not_take_is_named_with_those_it_does() -> None:
+    with pytest.raises(EnvironmentArgumentsError) as caught:
+        check_environment("FrozenLake-v1", {"is_slippery": False, "bogus": 1, "other": 2})
+    message = str(caught.value)
+    assert message.startswith("'FrozenLake-v1' takes no keyword arguments 'bogus', 'other' (")
+    assert "map_name" in message and "render_mode" not in message and "\n" not in message
+    check_environment("FrozenLake-v1", {"max_episode_steps": 50})  # gym.make's own

@@ -132,6 +132,32 @@ def test_check_and_run_refuse_a_task_the_sim_cannot_serve_up_front(
     assert not runs.exists()
 
 
+def test_run_refuses_an_env_kwarg_the_environment_does_not_take_up_front(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`amps run` makes the check `amps check` makes: a keyword argument the environment's
+    constructor does not take is named, with the env, in one line (exit 2) before any robot
+    starts: no run folder, no traceback."""
+    monkeypatch.setattr(cli, "stop_on_signals", lambda: None)
+    path = tmp_path / "kw.toml"
+    path.write_text(
+        '[study]\nid = "kw"\nepisodes = 2\n[env]\nid = "FrozenLake-v1"\n'
+        'kwargs = { is_slippery = false, not_a_kwarg = 1 }\n[[robots]]\ncondition = "q_learning"\n',
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+    argvs = (["check", str(path)], ["run", str(path), "--runs", str(runs), "--engine", "inprocess"])
+    for argv in argvs:
+        assert cli.main(argv) == 2
+        out = capsys.readouterr().out
+        assert out.startswith(
+            f"error: {path}: env.kwargs: 'FrozenLake-v1' takes no keyword argument 'not_a_kwarg' "
+            "(it takes desc, map_name, is_slippery"
+        )
+        assert out.count("\n") == 1 and "Traceback" not in out
+    assert not runs.exists()
+
+
 def test_the_environment_check_names_the_group_and_field() -> None:
     spec = parse_study(
         {

@@ -378,7 +378,16 @@ set = { "env.id" = "NoSuchEnv-v0" }
 """,
     )
     out = tmp_path / "out"
-    result = run_sweep(cluster, str(path), "--backend", "slurm", "--out", str(out))
+    # without the check `amps sweep` makes up front, the broken point fails on the cluster
+    args = ["sweep", str(path), "--backend", "slurm", "--out", str(out)]
+    result = subprocess.run(
+        [*helpers.amps_unchecked(tmp_path), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=4 * WAIT_S,
+        env=cluster,
+    )
     assert result.returncode == 1, result.stdout + result.stderr
     assert "point failed:" in result.stderr and "broken" in result.stderr
     [log] = out.glob("points/*broken*/amps-run.log")

@@ -6,6 +6,7 @@ import contextlib
 import csv
 import os
 import signal
+import subprocess
 import time
 import uuid
 from collections.abc import Iterator
@@ -15,7 +16,7 @@ import pytest
 
 from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
 from schemas.study import load_study
-from tests.helpers import ROOT, amps, processes_with, running_amps, write_sweep
+from tests.helpers import ROOT, amps, amps_unchecked, processes_with, running_amps, write_sweep
 
 SWEEPS = ROOT / "deploy" / "sweeps"
 
@@ -292,7 +293,15 @@ set = {{ "env.id" = "NoSuchEnv-v0" }}
 """,
     )
     out = tmp_path / "out"
-    result = amps("sweep", str(path), "--out", str(out), "--parallel", "2")
+    # `amps sweep` refuses an unknown environment before any point starts (the next test);
+    # without that check, the broken point fails as it runs
+    result = subprocess.run(
+        [*amps_unchecked(tmp_path), "sweep", str(path), "--out", str(out), "--parallel", "2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 1, result.stdout + result.stderr
     assert "failed" in result.stdout and "broken" in result.stdout
     assert "amps-run.log" in result.stdout and "Traceback" not in result.stdout
@@ -301,6 +310,18 @@ set = {{ "env.id" = "NoSuchEnv-v0" }}
     rows = read_csv(out / "results.csv")
     assert [r["point"] for r in rows] == ["q_learning"]
     assert not processes_with(sweep_id)
+
+
+@pytest.mark.e2e
+def test_a_point_with_an_unknown_environment_runs_nothing(tmp_path: Path) -> None:
+    point = '[[sweep.points]]\ncondition = "q_learning"\n'
+    broken = f'{point}name = "broken"\nset = {{ "env.id" = "NoSuchEnv-v0" }}\n'
+    path = write_sweep(tmp_path, f'[sweep]\nid = "b"\nstudy = "base.toml"\n{point}{broken}')
+    result = amps("sweep", str(path), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert result.stdout.startswith(f"error: {path}: point broken id=NoSuchEnv-v0 on base: env.id")
+    assert result.stdout.count("\n") == 1 and "Traceback" not in result.stdout + result.stderr
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.e2e
@@ -360,3 +381,52 @@ def test_amps_fronts_draws_the_fronts_of_summaries(tmp_path: Path) -> None:
     assert main(["fronts", str(tmp_path), "--out", str(out)]) == 0
     assert out.stat().st_size > 1000
     assert main(["fronts", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2
+
+
+def test_a_refused_env_kwarg_stops_the_sweep_before_any_point_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`amps sweep` (and --dry-run) makes the check `amps run` makes of each point's study: an
+    argument the environment does not take is named in one line, exit 2, nothing started."""
+    from amps import cli
+
+    monkeypatch.setattr(cli, "stop_on_signals", lambda: None)
+    body = (
+        '[sweep]\nid = "kw"\nstudy = "base.toml"\nset = { "env.kwargs" = { not_a_kwarg = 1 } }\n'
+        '[[sweep.points]]\ncondition = "q_learning"\n'
+    )
+    path = write_sweep(tmp_path, body)
+    out = tmp_path / "out"
+    for extra in ([], ["--dry-run"]):
+        assert cli.main(["sweep", str(path), "--out", str(out), *extra]) == 2
+        said = capsys.readouterr().out
+        assert said.startswith(f"error: {path}: point q_learning on base: env.kwargs: ")
+        assert "'amps/CautiousGrid-v0' takes no keyword argument 'not_a_kwarg'" in said
+        assert said.count("\n") == 1 and "Traceback" not in said
+    assert not out.exists()
+
+
+def test_the_sweeps_environment_check_makes_each_environment_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from amps.sweep import check_environments
+    from services.sim.envs import tasks
+
+    made: list[tuple[str, object]] = []
+    check = tasks.check_environment
+
+    def counted(env_id: str, env_kwargs: dict[str, object] | None = None) -> None:
+        made.append((env_id, env_kwargs))
+        check(env_id, env_kwargs)
+
+    monkeypatch.setattr(tasks, "check_environment", counted)
+    body = (
+        '[sweep]\nid = "once"\nstudy = "base.toml"\nseeds = 2\n'
+        'set = { "env.kwargs" = { slip = 0.0 } }\n'
+        '[[sweep.points]]\ncondition = "q_learning"\n'
+        '[[sweep.points]]\ncondition = "policy_shaping"\n'
+    )
+    sweep = load_sweep(write_sweep(tmp_path, body))
+    assert len(sweep.points) == 2
+    check_environments(sweep)
+    assert made == [("amps/CautiousGrid-v0", {"slip": 0.0})]

@@ -8,6 +8,7 @@ hazardous transitions (cliff falls, pits, holes) and exports the true transition
 from __future__ import annotations
 
 import importlib.util
+import inspect
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -205,6 +206,9 @@ def check_environment(env_id: str, env_kwargs: Mapping[str, Any] | None = None) 
     except TaskError:
         raise
     except Exception as exc:  # the environment's own constructor: anything it raises
+        refused = _refused_kwargs(env_id, env_kwargs or {})
+        if refused:
+            raise EnvironmentArgumentsError(refused) from None
         given = f"kwargs {dict(env_kwargs)}" if env_kwargs else "no kwargs"
         raise EnvironmentArgumentsError(
             f"{env_id!r} cannot be made with {given}: {_one_line(exc)}"
@@ -219,6 +223,35 @@ def check_environment(env_id: str, env_kwargs: Mapping[str, Any] | None = None) 
         ) from None
     finally:
         task.close()
+
+
+def _refused_kwargs(env_id: str, env_kwargs: Mapping[str, Any]) -> str | None:
+    """The keyword arguments neither the environment's constructor nor ``gym.make`` takes, in
+    one line with those the constructor does take; None if there are none (or the constructor
+    takes any keyword, or has no signature to read)."""
+    entry_point = gym.spec(_resolve_env_id(env_id)).entry_point
+    creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    if creator is None:
+        return None
+    try:
+        parameters = list(inspect.signature(creator).parameters.values())
+        make_takes = set(inspect.signature(gym.make).parameters) - {"id", "kwargs"}
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return None
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    takes = [p.name for p in parameters if p.kind in named]
+    unknown = [k for k in env_kwargs if k not in takes and k not in make_takes]
+    if not unknown:
+        return None
+    # render_mode is the sim's to set (it draws the task as text)
+    offered = ", ".join(t for t in takes if t != "render_mode") or "none"
+    noun = "argument" if len(unknown) == 1 else "arguments"
+    return (
+        f"{env_id!r} takes no keyword {noun} {', '.join(repr(k) for k in unknown)} "
+        f"(it takes {offered})"
+    )
 
 
 def _supports_ansi(env_id: str) -> bool:
