@@ -12,6 +12,7 @@ from typing import Any
 from rich.console import Console
 from rich.markup import escape
 
+from amps.progress import PIPED_PROGRESS_S
 from amps.text import count
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
@@ -50,6 +51,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
             security=args.security,
             insecure=args.insecure,
             engine=args.engine,
+            progress=not args.no_progress,
         )
     except StudyFileError as exc:
         out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
@@ -100,7 +102,14 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
             f"({args.engine} engine), in {folder}",
             highlight=False,
         )
-        result = run_sweep(sweep, folder, parallel, Console(stderr=True), engine=args.engine)
+        result = run_sweep(
+            sweep,
+            folder,
+            parallel,
+            Console(stderr=True),
+            engine=args.engine,
+            progress=not args.no_progress,
+        )
         return report(out, sweep, result)
     return _sweep_on_slurm(args, out, sweep, folder)
 
@@ -146,7 +155,13 @@ def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: 
     )
     try:
         result = run_sweep(
-            sweep, folder, 1, Console(stderr=True), engine=args.engine, slurm=options
+            sweep,
+            folder,
+            1,
+            Console(stderr=True),
+            engine=args.engine,
+            slurm=options,
+            progress=not args.no_progress,
         )
     except SlurmError as exc:
         out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
@@ -222,6 +237,16 @@ def _protocol(args: argparse.Namespace, _rest: list[str]) -> int:
     return 0
 
 
+def _no_progress_flag(parser: argparse.ArgumentParser, unit: str) -> None:
+    parser.add_argument(
+        "--no-progress",
+        action="store_true",
+        help=f"show no progress: neither the live bar of {unit} done (on a terminal) nor the "
+        f"line of progress every {PIPED_PROGRESS_S:.0f} s (when the output is not a terminal: "
+        "piped, to a file, CI); errors, warnings and the results are still printed",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="amps",
@@ -260,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="across hosts without TLS, passwords or access control (loudly)",
     )
+    _no_progress_flag(p, "episodes")
     p.set_defaults(handler=_run)
 
     p = sub.add_parser("sweep", help="run a grid of studies in parallel, then tabulate them")
@@ -291,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="validate the sweep file and list its points (and which have finished); run nothing",
     )
+    _no_progress_flag(p, "points")
     p.add_argument(
         "--backend",
         choices=("local", "slurm"),

@@ -29,7 +29,6 @@ from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
-    Progress,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -37,6 +36,7 @@ from rich.progress import (
 from rich.table import Table
 
 from amps.processes import ProcessGroup, ServiceDied
+from amps.progress import PipedLines, progress_bar
 from amps.results import (
     EPISODE_FIELDS,
     LABEL_FIELDS,
@@ -87,8 +87,6 @@ LEASE_MS = 5000
 """The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
 liveliness token withdrawn, within about five seconds. (At one second, a loaded machine's
 stalls closed live links, and what was queued on them was lost.)"""
-PIPED_PROGRESS_S = 30.0
-"""With the output not on a terminal (piped, to a file), a line of progress this often."""
 ROUTER_START_S = 1.0
 """Time the study's router gets to open its endpoints before the services connect."""
 MAX_RESTARTS = 3
@@ -201,12 +199,15 @@ class Launcher:
         runs_dir: Path,
         console: Console | None = None,
         verbose: bool = False,
+        progress: bool = True,
     ) -> None:
         self.spec = spec
         self.study_file = study_file
         self.runs_dir = runs_dir
         self.console = console or Console(stderr=True)
         self.verbose = verbose
+        self.progress = progress
+        """Show progress (amps/progress.py): a live bar on a terminal, else a line now and then."""
         self.collector = Collector()
 
     def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
@@ -413,7 +414,7 @@ class Launcher:
         runs = spec.robot_runs()
         total = sum(r.episodes for r in runs)
         interrupted = False
-        progress = Progress(
+        progress = progress_bar(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
@@ -421,16 +422,19 @@ class Launcher:
             TimeElapsedColumn(),
             TimeRemainingColumn(),
             console=self.console,
-            transient=False,
+            show=self.progress,
         )
+        lines = PipedLines(self.console, self.progress)
 
         def on_episode(summary: EpisodeSummary) -> None:
             self.collector.on_episode(summary, "")
             progress.advance(task_id)
+            lines.say(self._progress_line(total))
 
         try:
             with progress:
                 task_id = progress.add_task(f"{spec.study.id} (in process)", total=total)
+                lines.say(self._progress_line(total))
                 for run in runs:
                     progress.update(task_id, description=f"{spec.study.id}: {run.robot}")
                     engine.run_robot(run, on_episode)
@@ -551,10 +555,10 @@ class Launcher:
             TimeElapsedColumn(),
         )
         runs = {r.robot: r.episodes for r in self.spec.robot_runs() if r.robot in set(robots)}
-        with Progress(*columns, console=console or self.console, transient=False) as bar:
+        console = console or self.console
+        lines = PipedLines(console, self.progress)
+        with progress_bar(*columns, console=console, show=self.progress) as bar:
             task = bar.add_task(self.spec.study.id, total=total, labels=0, behind="")
-            piped = not bar.console.is_terminal
-            said_at = time.monotonic()
             while True:
                 for child in procs.restart_killed(learners, MAX_RESTARTS):
                     bar.console.print(
@@ -574,13 +578,7 @@ class Launcher:
                 behind = self._slowest(runs)
                 labels = self.collector.labels_given()
                 bar.update(task, completed=episodes, labels=labels, behind=behind)
-                if piped and time.monotonic() - said_at >= PIPED_PROGRESS_S:
-                    said_at = time.monotonic()
-                    bar.console.print(
-                        f"{self.spec.study.id}: {episodes}/{total} episodes, "
-                        f"{count(labels, 'label')}{behind}",
-                        highlight=False,
-                    )
+                lines.say(self._progress_line(total, behind))
                 if done is not None:
                     finished = done()
                 else:
@@ -595,6 +593,13 @@ class Launcher:
                 time.sleep(0.05)
             bar.update(task, completed=self.collector.episodes_done())
         self._warn_missing(total)
+
+    def _progress_line(self, total: int, behind: str = "") -> str:
+        """'STUDY: 12/40 episodes, 30 labels': the plain line of progress (amps/progress.py)."""
+        episodes, labels = self.collector.episodes_done(), self.collector.labels_given()
+        return (
+            f"{self.spec.study.id}: {episodes}/{total} episodes, {count(labels, 'label')}{behind}"
+        )
 
     def _slowest(self, runs: dict[str, int]) -> str:
         """' · slowest: ROBOT n/N' for the robot with the smallest share of its episodes done
@@ -777,13 +782,14 @@ def run_study_file(
     security: Path | None = None,
     insecure: bool = False,
     engine: Engine = "processes",
+    progress: bool = True,
 ) -> RunResult:
     """Run a study file: all of it on this machine (as separate processes over Zenoh, or in
-    this process), or with `host`, that host's share."""
+    this process), or with `host`, that host's share; `progress` off shows none."""
     if host is None:
         spec = load_study(path)
         check_environments(spec, str(path))  # before any robot starts, as `amps check` does
-        launcher = Launcher(spec, path, runs_dir, verbose=verbose)
+        launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress)
         return launcher.run_inprocess() if engine == "inprocess" else launcher.run()
     if engine == "inprocess":
         raise StudyFailed("--engine inprocess runs a study on one machine: leave out --host")
@@ -801,7 +807,7 @@ def run_study_file(
     if hosts is None:
         raise StudyFailed(f"{path}: --host needs a [hosts] table placing the study's services")
     folder = security or default_security_dir(spec.study.id) / "hosts" / host
-    launcher = Launcher(spec, path, runs_dir, verbose=verbose)
+    launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress)
     try:
         decision = check_security(spec, hosts, folder, insecure)
         if decision.warning:

@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
+from amps.progress import PipedLines, progress_bar
 from amps.sweep import (
     PROCESSES_POINT_CORES,
     STOP_TIMEOUT_S,
@@ -257,11 +258,13 @@ class SlurmSweep:
     options: SlurmOptions
     console: Console
     engine: str = "inprocess"
+    progress: bool = True
+    """Show progress (amps/progress.py): a live bar on a terminal, else a line now and then."""
     outcomes: dict[str, Outcome] = field(default_factory=dict)
     interrupted: bool = False
 
     def __post_init__(self) -> None:
-        self.local = SweepRunner(self.sweep, self.out, 1, self.console, engine=self.engine)
+        self.local = SweepRunner(self.sweep, self.out, 1, self.console, self.engine, self.progress)
         self.folder = self.out / "slurm"
         self.jobs_file = self.folder / "jobs.json"
 
@@ -399,7 +402,9 @@ class SlurmSweep:
         )
         active = list(tasks)
         failed = 0
-        with Progress(*columns, console=self.console) as bar, _sigterm_as_interrupt():
+        lines = PipedLines(self.console, self.progress)
+        bar = progress_bar(*columns, console=self.console, show=self.progress)
+        with bar, _sigterm_as_interrupt():
             progress = bar.add_task(
                 self.sweep.meta.id,
                 total=len(self.sweep.points),
@@ -456,6 +461,10 @@ class SlurmSweep:
                         queued=f"{len(waiting)} queued"
                         + (f" ({', '.join(reasons)})" if reasons else ""),
                         failed=failed,
+                    )
+                    lines.say(
+                        f"{self.sweep.meta.id}: {len(self.outcomes)}/{len(self.sweep.points)} "
+                        f"points, {running} running, {len(waiting)} queued, {failed} failed"
                     )
                     if active:
                         time.sleep(self.options.poll_s)

@@ -65,10 +65,11 @@ import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
 from rich import box
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from amps.measures import pareto_front
+from amps.progress import PipedLines, progress_bar
 from amps.results import mean_std, write_csv
 from amps.text import count
 from schemas.keys import check_id
@@ -551,6 +552,8 @@ class SweepRunner:
     engine: str = "inprocess"
     """How each point runs (`amps run --engine`): the in-process engine by default, since an
     oracle study gives the same numbers either way and runs many times faster in one process."""
+    progress: bool = True
+    """Show progress (amps/progress.py): a live bar on a terminal, else a line now and then."""
     outcomes: dict[str, Outcome] = field(default_factory=dict)
     interrupted: bool = False
 
@@ -618,7 +621,9 @@ class SweepRunner:
             TimeElapsedColumn(),
         )
         failed = 0
-        with Progress(*columns, console=self.console) as bar, _sigterm_as_interrupt():
+        lines = PipedLines(self.console, self.progress)
+        bar = progress_bar(*columns, console=self.console, show=self.progress)
+        with bar, _sigterm_as_interrupt():
             task = bar.add_task(
                 self.sweep.meta.id,
                 total=len(points),
@@ -646,6 +651,10 @@ class SweepRunner:
                             )
                         bar.advance(task)
                     bar.update(task, running=len(running), failed=failed)
+                    lines.say(
+                        f"{self.sweep.meta.id}: {len(self.outcomes)}/{len(points)} points, "
+                        f"{len(running)} running, {failed} failed"
+                    )
                     time.sleep(0.2)
             except KeyboardInterrupt:
                 self.interrupted = True
@@ -1071,19 +1080,21 @@ def run_sweep(
     console: Console,
     engine: str = "inprocess",
     slurm: SlurmOptions | None = None,
+    progress: bool = True,
 ) -> SweepResult:
     """Run the sweep's unfinished points (here, `parallel` at a time, or as a SLURM job array
-    with `slurm`), then write results.csv, sweep_summary.csv, sweep.png and fronts.png."""
+    with `slurm`), then write results.csv, sweep_summary.csv, sweep.png and fronts.png;
+    `progress` off shows none."""
     out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.toml").write_text(sweep.path.read_text(encoding="utf-8"), encoding="utf-8")
     runner: SweepRunner | SlurmSweep
     if slurm is None:
-        runner = SweepRunner(sweep, out, max(1, parallel), console, engine=engine)
+        runner = SweepRunner(sweep, out, max(1, parallel), console, engine, progress)
     else:
         from amps.slurm import SlurmSweep
 
-        runner = SlurmSweep(sweep, out, slurm, console, engine=engine)
+        runner = SlurmSweep(sweep, out, slurm, console, engine, progress)
     outcomes = runner.run()
     rows = result_rows(sweep, outcomes, out)
     write_csv(out / "results.csv", result_fields(sweep), rows)

@@ -630,9 +630,9 @@ robots = ["policy-shaping-*"]
 def test_progress_goes_on_in_lines_when_the_output_is_not_a_terminal(
     tmp_path: Path, study_id: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import amps.launcher as launcher_module
+    import amps.progress
 
-    monkeypatch.setattr(launcher_module, "PIPED_PROGRESS_S", 0.0)
+    monkeypatch.setattr(amps.progress, "PIPED_PROGRESS_S", 0.0)
     path = study_file(tmp_path, study_id, 40)
     text = io.StringIO()
     launcher = Launcher(load_study(path), path, tmp_path / "runs", console=Console(file=text))

@@ -208,3 +208,36 @@ def test_a_service_stopped_before_it_handles_the_stop_itself_ends_quietly(
         assert run_main(opening_its_session) == 130
     assert "interrupted (signal 15)" in caplog.text and "Traceback" not in caplog.text
     assert run_main(lambda: 0) == 0
+
+
+ONE_ROBOT_STUDY = '[study]\nid = "one"\nepisodes = 3\n[[robots]]\ncondition = "q_learning"\n'
+
+
+@pytest.mark.parametrize("flag", [[], ["--no-progress"]])
+def test_run_not_on_a_terminal_says_progress_in_plain_lines_or_none(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    flag: list[str],
+) -> None:
+    """Piped (here: captured), `amps run` draws no live bar (no carriage return, no escape
+    code) but says a plain line of progress every PIPED_PROGRESS_S (here: at each episode);
+    --no-progress says none, and still prints the results."""
+    import amps.progress
+
+    monkeypatch.setattr(cli, "stop_on_signals", lambda: None)
+    monkeypatch.setattr(amps.progress, "PIPED_PROGRESS_S", 0.0)
+    path = tmp_path / "one.toml"
+    path.write_text(ONE_ROBOT_STUDY, encoding="utf-8")
+    argv = ["run", str(path), "--engine", "inprocess", "--runs", str(tmp_path / "runs"), *flag]
+    assert cli.main(argv) == 0
+    said = capsys.readouterr()
+    assert "\r" not in said.err + said.out and "\x1b" not in said.err + said.out
+    assert "q_learning (1)" in said.out  # the results table
+    progress = [line for line in said.err.splitlines() if "episodes" in line]
+    if flag:
+        assert progress == []
+    else:
+        lines = [f"one: {n}/3 episodes, 0 labels" for n in range(4)]
+        assert progress[:4] == lines  # the first at once, then one per episode here
+        assert "3/3 episodes" in progress[-1]  # rich's bar, drawn once as it ends

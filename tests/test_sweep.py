@@ -430,3 +430,27 @@ def test_the_sweeps_environment_check_makes_each_environment_once(
     assert len(sweep.points) == 2
     check_environments(sweep)
     assert made == [("amps/CautiousGrid-v0", {"slip": 0.0})]
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("flag", [[], ["--no-progress"]])
+def test_a_piped_sweep_says_progress_in_plain_lines_or_none(
+    tmp_path: Path, flag: list[str]
+) -> None:
+    """Piped, `amps sweep` draws no live bar (no carriage return, no escape code) but says a
+    plain line of progress, the first at once; --no-progress says none, and still reports."""
+    body = (
+        '[sweep]\nid = "piped"\nstudy = "base.toml"\n[[sweep.points]]\ncondition = "q_learning"\n'
+    )
+    path = write_sweep(tmp_path, body, episodes=2)
+    result = amps("sweep", str(path), "--out", str(tmp_path / "out"), *flag)
+    assert result.returncode == 0, result.stdout + result.stderr
+    said = result.stdout + result.stderr
+    assert "\r" not in said and "\x1b" not in said
+    assert "points: 1 done" in result.stdout
+    progress = [line for line in result.stderr.splitlines() if "points" in line]
+    if flag:
+        assert progress == []
+    else:
+        assert progress[0] == "piped: 0/1 points, 1 running, 0 failed"
+        assert "1/1 points" in progress[-1]  # rich's bar, drawn once as it ends
