@@ -739,6 +739,18 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 f"(the store's `refused` view): {shown}{more}.",
             )
         )
+    steps_taken = sum(int(e["steps"]) for run in runs for e in run.episodes)
+    steps_stored = sum(run.counts.get("robot.step", 0) for run in runs)
+    if 0 < steps_stored < steps_taken:
+        blocks.append(
+            (
+                "p",
+                f"**Note: {steps_taken - steps_stored} of the robots' {steps_taken} step events "
+                "are not in the store** (telemetry, sent without backpressure so that a slow "
+                "receiver never holds a robot up, is dropped under load): the timeline is drawn "
+                "from the rest; episodes, labels, queries and requests are not affected.",
+            )
+        )
     restarted = [run.name for run in runs if run.sessions > 1]
     if restarted:
         blocks.append(("p", f"The recorder was restarted during: {', '.join(restarted)}."))

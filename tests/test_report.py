@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sqlite3
 import subprocess
 import sys
 import time
@@ -148,8 +149,23 @@ def test_report_of_a_recorded_study_matches_its_store(
         episode_steps = store.rows("SELECT sum(steps) AS n FROM episodes")[0]["n"]
         requests = store.rows("SELECT * FROM requests")
     # Step events are telemetry (congestion control DROP: one may be dropped on a loaded
-    # machine); the episodes, labels and requests above must all be there.
+    # machine, and the report says how many); the episodes, labels and requests above must
+    # all be there.
     assert 0.9 * episode_steps <= steps <= episode_steps
+    dropped = f"{episode_steps - steps} of the robots' {episode_steps} step events"
+    assert (dropped in (run_dir / "report.md").read_text()) == (steps < episode_steps)
+    lossy = tmp_path / "lossy"
+    lossy.mkdir()
+    shutil.copy(run_dir / "store.sqlite", lossy / "store.sqlite")
+    con = sqlite3.connect(lossy / "store.sqlite")
+    with con:
+        con.execute(
+            "DELETE FROM messages WHERE seq IN "
+            "(SELECT seq FROM messages WHERE type = 'robot.step' LIMIT 5)"
+        )
+    con.close()
+    build_report(lossy)
+    assert f"{episode_steps - steps + 5} of the robots'" in (lossy / "report.md").read_text()
     by_condition = {row["condition"]: row for row in report.conditions}
     assert set(by_condition) == {"policy_shaping", "q_learning"}
     ps = [r for r in report.robots if r.condition == "policy_shaping"]
