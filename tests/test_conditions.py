@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from collections.abc import Iterator
 from itertools import pairwise
@@ -192,6 +193,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"model_labels": "accumulate"},
         {"model_labels": "until_taught"},
         {"ask_next": "policy"},
+        {"ask_after_failure": False},
     ],
     ids=[
         "here",
@@ -208,6 +210,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "accumulate",
         "until-taught",
         "ask-next-policy",
+        "no-ask-after-failure",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -301,3 +304,65 @@ def test_after_a_disapproval_the_next_question_is_the_models_likeliest_action() 
     assert active.next_to_ask(3, {2}) == 3
     robot.belief.p[3] = [0.5, 0.5, 0.5, 0.5]
     assert active.next_to_ask(3, {0}) == 1  # the first of equals
+
+
+def test_after_a_hazard_the_next_request_asks_about_the_pair_that_led_into_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    fall = Transition(state=0, reward=-1.0, terminated=True, truncated=False, hazard=True)
+    robot = bare_robot(study("active_amps", n_states=2))
+    active = condition_class("active_amps")(robot)
+    decided = iter([fall, fall])
+    monkeypatch.setattr(active, "_decide", lambda *_: next(decided))
+    robot.last_pair, robot.last_next = (3, 1), 0
+    robot.model.record(3, 1, 0)
+    active.step(0, 3, True)
+    assert active.recall == [(3, 1)]
+    robot.agent.delta[3, 1] = -1.0  # held bad already: nothing to ask
+    active.step(0, 3, False)
+    assert active.recall == []
+    monkeypatch.undo()
+
+    asked: list[tuple[int, int]] = []
+
+    def ask(state: int, action: int, *_: object) -> FeedbackLabel:
+        asked.append((state, action))
+        robot.stats.queries += 1
+        return FeedbackLabel(
+            query_id="q", robot=robot.name, teacher="t", state=state, action=action, label=-1
+        )
+
+    monkeypatch.setattr(robot, "request_attention", lambda _confidence: "r")
+    monkeypatch.setattr(robot, "release", lambda *_: None)
+    monkeypatch.setattr(robot, "ask", ask)
+    active.recall = [(3, 1)]
+    robot.since_request = robot.threshold.t
+    state = robot.ports.env.reset(0)
+    out = active.step(0, state, True)
+    assert out is not None and asked[0] == (3, 1)  # asked about, not taken again
+    assert len(asked) == 3 and asked[1][0] == asked[2][0] == state  # then its n = 2 questions
+    assert active.recall == ([robot.last_pair] if out.hazard else [])
+    again = condition_class("active_amps")(robot)
+    active.recall = [(5, 2), (6, 0)]
+    again.restore_state(json.loads(json.dumps(active.checkpoint_state())))
+    assert again.recall == [(5, 2), (6, 0)]
+
+
+def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> None:
+    robot = bare_robot(study("active_amps", n_states=2))
+    active = condition_class("active_amps")(robot)
+    robot.episode_pairs.update({(0, 2): 50, (1, 0): 49, (4, 1): 1, (2, 3): 60, (5, 1): 7})
+    robot.agent.delta[[0, 1, 4], [2, 0, 1]] = 1.0  # the loop's approved actions
+    robot.agent.delta[2, 3] = -1.0  # held bad already
+    assert active.failure_pairs(hazard=False) == [(0, 2), (1, 0)]  # Q knows nothing yet
+    robot.agent.q[2] = [0.0, 3.0, 0.0, 1.0]  # experience rates best what the labels hold bad
+    robot.agent.delta[2, 1] = -2.0
+    assert active.failure_pairs(hazard=False) == [(2, 1), (0, 2)]
+    robot.agent.delta[2, 1] = 0.0  # no disagreement: only the approved loop
+    assert active.failure_pairs(hazard=False) == [(0, 2), (1, 0)]
+    robot.last_pair, robot.last_next = (4, 1), 9
+    robot.model.record(4, 1, 9)
+    assert active.failure_pairs(hazard=True) == [(4, 1)]
+    robot.model.record(4, 1, 5)
+    robot.model.record(4, 1, 5)  # mostly it leads elsewhere: the move slipped
+    assert active.failure_pairs(hazard=True) == []

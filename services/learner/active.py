@@ -11,6 +11,10 @@ No Zenoh. The rule that uses them is `ActiveAmps` in conditions.py; in short, at
    walks, on a transition model learned from experience, to the known state where φ is least
    sure and asks there (the paper's planner; measured worse: it walks into hazards and, where
    moves slip, away from the goal).
+   After a failure (a hazard, or an episode that ran out of time) the next request asks first
+   about what it points at, without taking it again (`ask_after_failure`, the default): the
+   action that led into the hazard; after a loop, the approved actions it kept repeating and the
+   action Q rates best where the labels hold it bad.
 2. After a request t moves: with the adaptive schedule (the default) it grows by t_growth when φ
    had predicted (a share `t_agreement` of) the teacher's labels of the request and shrinks back
    towards t_start when it had not, so a robot asks less as its model of the teacher proves

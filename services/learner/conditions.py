@@ -17,6 +17,7 @@ code) asks when some (s, a) is *below* c, and stops asking once φ is confident 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -90,10 +91,13 @@ class Condition:
         confidence: float,
         first: int | None = None,
         skip_confident: bool = False,
+        recall: Sequence[tuple[int, int]] = (),
     ) -> Transition | None:
         """Request attention here; once granted, n questions (see `LearnerParams.ask_about`):
         the first about `first` when given. With `skip_confident`, a later step whose action
-        the model is sure of (κ ≥ c) is taken without a question (still one of the n)."""
+        the model is sure of (κ ≥ c) is taken without a question (still one of the n). With
+        `recall`, (state, action) pairs taken before, it first asks about them (up to n more
+        questions), without taking them again."""
         robot = self.robot
         request_id = robot.request_attention(confidence)
         if request_id is None:
@@ -104,6 +108,24 @@ class Condition:
         c = robot.params.confidence_threshold
         asked = 0
         disapproved_here: set[int] = set()
+
+        def put(at: int, action: int) -> int | None:
+            """Ask about (at, action); the label, counted against the model's prediction."""
+            nonlocal right, answered, asked
+            predicted = 1 if robot.belief.p.item(at, action) >= 0.5 else -1
+            net_before = robot.taught.item(at, action)
+            label = robot.ask(at, action, episode, robot.stats.steps, request_id)
+            asked += 1
+            if label is not None and label.label is not None:
+                answered += 1
+                judged_on = robot.params.t_judged_on
+                right += predicted_right(predicted, label.label, net_before, judged_on)
+            robot.apply_labels()
+            return None if label is None else label.label
+
+        for at, action in recall[: robot.params.n_states]:
+            put(at, action)
+        asked = 0  # the request's n questions about where the robot is follow
         while asked < robot.params.n_states:
             # The robot asks about the action it is about to take (or the one its model is
             # least sure of); an action the teacher disapproves of is not carried out: the
@@ -125,16 +147,7 @@ class Condition:
                 if out.terminated or out.truncated:
                     break
                 continue
-            predicted = 1 if robot.belief.p.item(state, action) >= 0.5 else -1
-            net_before = robot.taught.item(state, action)
-            label = robot.ask(state, action, episode, robot.stats.steps, request_id)
-            asked += 1
-            if label is not None and label.label is not None:
-                answered += 1
-                judged_on = robot.params.t_judged_on
-                right += predicted_right(predicted, label.label, net_before, judged_on)
-            robot.apply_labels()
-            disapproved = label is not None and label.label == -1
+            disapproved = put(state, action) == -1
             if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
                 disapproved_here.add(action)
                 if len(disapproved_here) < robot.env.n_actions:
@@ -265,6 +278,8 @@ class ActiveAmps(Condition):
         """Actions without a request after which the robot asks however sure (unsure_of =
         choice): doubled, up to audit_cap, by each audit the model got right."""
         self.auditing = False
+        self.recall: list[tuple[int, int]] = []
+        """The pairs a failure points at, asked about at the next request (ask_after_failure)."""
 
     def start_episode(self) -> None:
         self.plan = None
@@ -299,21 +314,66 @@ class ActiveAmps(Condition):
                 self.audit_every = p.t_cap
 
     def checkpoint_state(self) -> dict[str, Any]:
-        return {"audit_every": self.audit_every}
+        return {"audit_every": self.audit_every, "recall": self.recall}
 
     def restore_state(self, state: dict[str, Any]) -> None:
         self.audit_every = int(state.get("audit_every", self.robot.params.t_cap))
+        self.recall = [(int(s), int(a)) for s, a in state.get("recall") or []]
 
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
         out = self._decide(episode, state, fresh)
-        if out is not None and out.hazard and self.robot.params.audit_on_hazard:
-            self.audit_every = self.robot.params.t_cap
+        if out is None:
+            return out
+        robot = self.robot
+        if out.hazard and robot.params.audit_on_hazard:
+            self.audit_every = robot.params.t_cap
+        if robot.params.ask_after_failure and (out.hazard or out.truncated):
+            self.recall = self.failure_pairs(out.hazard)
         return out
+
+    def failure_pairs(self, hazard: bool) -> list[tuple[int, int]]:
+        """What a failure points at, up to n pairs: after a hazard, the action that led into it,
+        unless the robot holds it bad already (Δ < 0) or the hazard is not what that action
+        most often led to (a move that slipped). After an episode that ran out of time:
+        in the state it repeated most, the action its own experience rates best (the greedy
+        action of Q) where the labels hold it bad (Δ < 0: experience and labels disagree), then
+        the approved pairs (Δ > 0) it repeated (taken at least twice, most often first: a loop
+        the approved actions keep it in)."""
+        robot = self.robot
+        delta = robot.agent.delta
+        if hazard:
+            s, a = robot.last_pair
+            slipped = robot.model.likely_next(s, a) != robot.last_next
+            return [] if slipped or delta.item(s, a) < 0 else [(s, a)]
+        repeated = [pair for pair, times in robot.episode_pairs.most_common() if times >= 2]
+        if not repeated:
+            return []
+        s, a = repeated[0]
+        best = int(robot.agent.q[s].argmax())
+        pairs = [(s, best)] if best != a and delta.item(s, best) < 0 else []
+        pairs += [pair for pair in repeated if delta.item(*pair) > 0]
+        return pairs[: robot.params.n_states]
 
     def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:
         robot = self.robot
         belief = robot.belief
         c = robot.params.confidence_threshold
+        if self.recall and robot.since_request >= robot.threshold.t:
+            recalled, self.recall = self.recall, []
+            self.auditing = False
+            queries = robot.stats.queries
+            out = self.attention_block(
+                episode,
+                state,
+                min(belief.kappa.item(*pair) for pair in recalled),
+                first=None if robot.params.unsure_of == "state" else self.choose(state),
+                skip_confident=robot.params.unsure_of == "choice",
+                recall=recalled,
+            )
+            if robot.stats.queries == queries:  # not granted: asked at the next request
+                self.recall = recalled
+            if out is not None:
+                return out
         if robot.params.request_at == "here":
             if robot.params.unsure_of == "choice" and robot.params.ask_about != "least_confident":
                 action = self.choose(state)

@@ -30,7 +30,7 @@ import heapq
 import logging
 import queue
 import time
-from collections import OrderedDict, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple, Protocol
@@ -306,6 +306,12 @@ class Robot:
         when the teacher labels the pair."""
         self.clock = 0
         self.since_request = 0
+        self.last_pair = (0, 0)
+        """The (state, action) of the last action taken."""
+        self.last_next = 0
+        """The state it led to."""
+        self.episode_pairs: Counter[tuple[int, int]] = Counter()
+        """How often each (state, action) was taken in this episode."""
         self.snapshots = 0
         self.attending = True
         self.stats = EpisodeStats()
@@ -532,6 +538,8 @@ class Robot:
         if query:
             self.ask(state, action, episode, self.stats.steps, request_id)
         out = self.ports.env.step(action)
+        self.last_pair, self.last_next = (state, action), out.state
+        self.episode_pairs[state, action] += 1
         self.agent.update(state, action, out.reward, out.state, out.terminated)
         self.model.record(state, action, out.state)
         self.known.add(state)
@@ -554,6 +562,7 @@ class Robot:
     def run_episode(self, episode: int) -> None:
         started = time.monotonic()
         seed = self.spec.seed if episode == 0 else None
+        self.episode_pairs.clear()
         self.condition.start_episode()
         env = self.ports.env
         terminated = truncated = False
