@@ -350,6 +350,9 @@ class FeedbackQuery(Message):
     """The attention request this query belongs to, if any."""
     condition: str = ""
     """The robot's learning condition (an oracle's attention schedule may apply to some)."""
+    recalled: bool = False
+    """The robot is not in this state now: it asks about a step it took earlier (what led to a
+    failure) and will not take the action again (protocol 1.4)."""
 
 
 FeedbackValue = Literal[1, -1]

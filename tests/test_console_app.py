@@ -39,12 +39,14 @@ class FakePublisher:
         self.sent: list[Message] = []
         self.connected = True
         self.unsent = 0
+        self.renders: list[tuple[str, int | None]] = []
 
     def publish(self, message: Message) -> bool:
         self.sent.append(message)
         return True
 
     def request_render(self, robot: str, state: int | None, token: int) -> None:
+        self.renders.append((robot, state))
         self.sink.render_arrived(token, EnvRender(robot=robot, state=state, text=GRID), "")
 
     def of(self, cls: type[M]) -> list[M]:
@@ -70,7 +72,9 @@ def request(
     )
 
 
-def query(robot: str, request_id: str | None = None, state: int = 18) -> FeedbackQuery:
+def query(
+    robot: str, request_id: str | None = None, state: int = 18, recalled: bool = False
+) -> FeedbackQuery:
     return FeedbackQuery(
         robot=robot,
         episode=1,
@@ -80,6 +84,7 @@ def query(robot: str, request_id: str | None = None, state: int = 18) -> Feedbac
         action=2,
         action_name="down",
         request_id=request_id,
+        recalled=recalled,
     )
 
 
@@ -121,6 +126,22 @@ async def feed(app: TeacherConsole, pilot: Any, *messages: Message) -> None:
     for m in messages:
         app.post_message(BusEvent(m))
     await pilot.pause()
+
+
+@pytest.mark.asyncio
+async def test_a_question_about_an_earlier_step_shows_that_state_not_the_robot_now() -> None:
+    app, bus = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        r = request("r0", n=2)
+        await feed(app, pilot, r)
+        await pilot.press("n")
+        await feed(app, pilot, query("r0", r.request_id, state=5, recalled=True))
+        await until(lambda: bool(bus().renders))
+        assert bus().renders[-1] == ("r0", 5)  # the state it fell from, drawn as listed
+        await pilot.press("d")
+        await feed(app, pilot, query("r0", r.request_id, state=9))
+        await until(lambda: len(bus().renders) == 2)
+        assert bus().renders[-1] == ("r0", None)  # where it waits now, drawn live
 
 
 @pytest.mark.asyncio

@@ -109,12 +109,12 @@ class Condition:
         asked = 0
         disapproved_here: set[int] = set()
 
-        def put(at: int, action: int) -> int | None:
+        def put(at: int, action: int, recalled: bool = False) -> int | None:
             """Ask about (at, action); the label, counted against the model's prediction."""
             nonlocal right, answered, asked
             predicted = 1 if robot.belief.p.item(at, action) >= 0.5 else -1
             net_before = robot.taught.item(at, action)
-            label = robot.ask(at, action, episode, robot.stats.steps, request_id)
+            label = robot.ask(at, action, episode, robot.stats.steps, request_id, recalled)
             asked += 1
             if label is not None and label.label is not None:
                 answered += 1
@@ -124,7 +124,7 @@ class Condition:
             return None if label is None else label.label
 
         for at, action in recall[: robot.params.n_states]:
-            put(at, action)
+            put(at, action, recalled=True)
         asked = 0  # the request's n questions about where the robot is follow
         while asked < robot.params.n_states:
             # The robot asks about the action it is about to take (or the one its model is

@@ -418,9 +418,16 @@ class Robot:
 
     # -- teaching ---------------------------------------------------------------------------
     def ask(
-        self, state: int, action: int, episode: int, step: int, request_id: str | None
+        self,
+        state: int,
+        action: int,
+        episode: int,
+        step: int,
+        request_id: str | None,
+        recalled: bool = False,
     ) -> FeedbackLabel | None:
-        """Send a feedback query about (state, action) and wait for its label (bounded)."""
+        """Send a feedback query about (state, action) and wait for its label (bounded);
+        `recalled`: about a step taken earlier, not the state the robot is in."""
         query = FeedbackQuery(
             robot=self.name,
             episode=episode,
@@ -431,6 +438,7 @@ class Robot:
             action_name=self.env.action_names[action],
             request_id=request_id,
             condition=self.condition_name,
+            recalled=recalled,
         )
         self.inbox.query_clock[query.query_id] = self.clock
         self.teacher.send_query(query)

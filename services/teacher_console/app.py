@@ -528,13 +528,15 @@ class TeacherConsole(App[None]):
 
     def _request_picture(self, query: FeedbackQuery) -> None:
         self._render_token = next(self._tokens)
+        live = query.request_id is not None and not query.recalled
         cached = self._render_cache.get((query.robot, query.state))
-        if cached is not None and query.request_id is None:
+        if cached is not None and not live:
             self._draw(cached)
             return
         # A robot answering a request waits in the state it asks about: draw it as it is now
-        # (an image where the sim makes one); otherwise the state itself (text).
-        state = None if query.request_id is not None else query.state
+        # (an image where the sim makes one); otherwise (a step it took earlier, or no request)
+        # the state itself (text).
+        state = None if live else query.state
         if self.publisher is not None:
             self.publisher.request_render(query.robot, state, self._render_token)
 
