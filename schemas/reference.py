@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import textwrap
 from typing import Any
 
 from schemas.keys import Keys
@@ -75,12 +77,19 @@ def _type_name(schema: dict[str, Any], defs: dict[str, Any]) -> str:
     return kind + (f" ({', '.join(bounds)})" if bounds else "")
 
 
+def docstring_text(doc: str | None, width: int = 100) -> str:
+    """A docstring as Markdown for the reference: every paragraph whole (not only its first
+    line), filled to `width`."""
+    paragraphs = inspect.cleandoc(doc or "").split("\n\n")
+    return "\n\n".join(textwrap.fill(" ".join(p.split()), width) for p in paragraphs if p.strip())
+
+
 def message_section(cls: type[Message]) -> str:
     schema = cls.model_json_schema(by_alias=True)
     defs = schema.get("$defs", {})
     tag = cls.model_fields["type"].default
     key, direction = WHERE.get(tag, ("", ""))
-    doc = (cls.__doc__ or "").strip().splitlines()[0]
+    doc = docstring_text(cls.__doc__)
     lines = [
         f"### `{tag}` — {cls.__name__}",
         "",
