@@ -226,9 +226,9 @@ def _conditions(_args: argparse.Namespace, _rest: list[str]) -> int:
 
 
 def _protocol(args: argparse.Namespace, _rest: list[str]) -> int:
-    from schemas.reference import protocol_markdown
+    from schemas.reference import protocol_json_schema_text, protocol_markdown
 
-    text = protocol_markdown()
+    text = protocol_json_schema_text() if args.json_schema else protocol_markdown()
     if args.out is None:
         sys.stdout.write(text)
     else:
@@ -401,8 +401,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_conditions)
 
-    p = sub.add_parser("protocol", help="print the protocol reference (Markdown)")
-    p.description = "Print the wire protocol reference, generated from the message models."
+    p = sub.add_parser("protocol", help="print the protocol reference (Markdown or JSON Schema)")
+    p.description = (
+        "Print the wire protocol reference, generated from the message models: Markdown "
+        "(docs/protocol.md), or with --json-schema one JSON Schema of every message "
+        "(docs/protocol.schema.json)."
+    )
+    p.add_argument(
+        "--json-schema",
+        action="store_true",
+        help="print one JSON Schema (draft 2020-12) of every message instead of the Markdown",
+    )
     p.add_argument("--out", type=Path, help="write it to this file instead of stdout")
     p.set_defaults(handler=_protocol)
 

@@ -54,7 +54,7 @@ from schemas.messages import (
     TeacherStatus,
     ValueSnapshot,
 )
-from schemas.reference import protocol_markdown
+from schemas.reference import protocol_json_schema_text, protocol_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -269,6 +269,14 @@ def test_protocol_reference_is_in_sync() -> None:
     committed = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
     assert committed == protocol_markdown(), (
         "docs/protocol.md is stale: run `amps protocol --out docs/protocol.md`"
+    )
+
+
+def test_protocol_json_schema_is_in_sync() -> None:
+    committed = (ROOT / "docs" / "protocol.schema.json").read_text(encoding="utf-8")
+    assert committed == protocol_json_schema_text(), (
+        "docs/protocol.schema.json is stale: run "
+        "`amps protocol --json-schema --out docs/protocol.schema.json`"
     )
 
 
