@@ -365,4 +365,6 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
     assert active.failure_pairs(hazard=True) == [(4, 1)]
     robot.model.record(4, 1, 5)
     robot.model.record(4, 1, 5)  # mostly it leads elsewhere: the move slipped
-    assert active.failure_pairs(hazard=True) == []
+    assert active.failure_pairs(hazard=True) == [(4, 1)]  # the teacher has not approved it
+    robot.taught[4, 1] = 1
+    assert active.failure_pairs(hazard=True) == []  # a good move that slipped
