@@ -168,6 +168,29 @@ def test_robots_at_a_glance() -> None:
     assert sparkline([]) == "" and sparkline([1.0, 1.0]) == "▅▅"
 
 
+def test_a_robots_condition_is_known_before_its_first_episode_ends() -> None:
+    s = ConsoleState("tutor")
+    s.on_request(
+        AttentionRequest(
+            robot="a",
+            n_states=1,
+            confidence=0.5,
+            total_steps=1,
+            wait_s=5.0,
+            condition="active_amps",
+        )
+    )
+    assert s.robots["a"].condition == "active_amps" and s.robots["a"].episode is None
+    s.on_query(
+        FeedbackQuery(
+            robot="b", episode=0, step=0, total_steps=1, state=3, action=1, condition="amps"
+        )
+    )
+    assert s.robots["b"].condition == "amps"
+    s.on_query(query("b"))  # a message that does not name it leaves it known
+    assert s.robots["b"].condition == "amps"
+
+
 def test_distractor_records_time_on_task() -> None:
     clock = Clock()
     d = Distractor("tutor", seed=1, clock=clock, wall=clock)

@@ -246,6 +246,14 @@ class ConsoleState:
         g.total_steps = max(g.total_steps, summary.total_steps)
         g.returns.append(summary.return_)
 
+    def learn_condition(self, robot: str, condition: str) -> RobotGlance:
+        """The robot's glance, with its condition as soon as any message names it (a query or an
+        attention request, before its first episode ends)."""
+        g = self.glance(robot)
+        if condition:
+            g.condition = condition
+        return g
+
     def on_robot_status(self, status: RobotStatus) -> None:
         g = self.glance(status.robot)
         g.phase = status.phase
@@ -261,7 +269,7 @@ class ConsoleState:
         """Queue a request (once); with auto_next, a present idle teacher grants it at once."""
         if request.request_id in self.requests:
             return []
-        self.glance(request.robot)
+        self.learn_condition(request.robot, request.condition)
         self.requests[request.request_id] = RequestEntry(request, arrived_at=self.clock())
         self._prune()
         return self._auto()
@@ -404,7 +412,7 @@ class ConsoleState:
         """Take in a robot's query; True if it changes what the teacher may be shown."""
         if query.query_id in self.answered:
             return False
-        g = self.glance(query.robot)
+        g = self.learn_condition(query.robot, query.condition)
         g.total_steps = max(g.total_steps, query.total_steps)
         g.queries_seen += 1
         open_query = OpenQuery(query, self.clock())
