@@ -312,15 +312,20 @@ def test_after_a_hazard_the_next_request_asks_about_the_pair_that_led_into_it(
     fall = Transition(state=0, reward=-1.0, terminated=True, truncated=False, hazard=True)
     robot = bare_robot(study("active_amps", n_states=2))
     active = condition_class("active_amps")(robot)
-    decided = iter([fall, fall])
+    decided = iter([fall, fall, fall])
     monkeypatch.setattr(active, "_decide", lambda *_: next(decided))
     robot.last_pair, robot.last_next = (3, 1), 0
     robot.model.record(3, 1, 0)
     active.step(0, 3, True)
     assert active.recall == [(3, 1)]
-    robot.agent.delta[3, 1] = -1.0  # held bad already: nothing to ask
+    robot.agent.delta[3, 1] = -1.0  # held bad, and no action approved there: what instead?
+    robot.belief.p[3] = [0.2, 0.9, 0.7, 0.1]
+    active.step(0, 3, False)
+    assert active.recall == [(3, 2)]  # the model's likeliest other than the one taken
+    robot.agent.delta[3, 0] = 1.0  # one approved there: taken by exploration, nothing to ask
     active.step(0, 3, False)
     assert active.recall == []
+    robot.agent.delta[3, 0] = 0.0
     monkeypatch.undo()
 
     asked: list[tuple[int, int]] = []

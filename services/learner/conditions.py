@@ -332,21 +332,27 @@ class ActiveAmps(Condition):
         return out
 
     def failure_pairs(self, hazard: bool) -> list[tuple[int, int]]:
-        """What a failure points at, up to n pairs: after a hazard, the action that led into it,
-        unless the robot holds it bad already (Δ < 0), or the teacher approved it and the
-        hazard is not where it most often led (a good move that slipped). After an episode
-        that ran out of time: in the state it repeated most, the action its own experience
-        rates best (the greedy action of Q) where the labels hold it bad (Δ < 0: experience and
-        labels disagree), then the approved pairs (Δ > 0) it repeated (taken at least twice,
-        most often first: a loop the approved actions keep it in)."""
+        """What a failure points at, up to n pairs. After a hazard, the action that led into
+        it, unless the teacher approved it and the hazard is not where it most often led (a good
+        move that slipped); if the robot held it bad already (Δ < 0) and had no approved action
+        there, instead the action the model thinks the teacher most likely approves. After an
+        episode that ran out of time: in the state it repeated most, the action its own
+        experience rates best (the greedy action of Q) where the labels hold it bad (Δ < 0:
+        experience and labels disagree), then the approved pairs (Δ > 0) it repeated (taken at
+        least twice, most often first: a loop the approved actions keep it in)."""
         robot = self.robot
         delta = robot.agent.delta
         if hazard:
             s, a = robot.last_pair
             slipped = robot.model.likely_next(s, a) != robot.last_next
-            if delta.item(s, a) < 0 or (slipped and robot.taught.item(s, a) > 0):
+            if delta.item(s, a) >= 0:
+                return [] if slipped and robot.taught.item(s, a) > 0 else [(s, a)]
+            if (delta[s] > 0).any():
                 return []
-            return [(s, a)]
+            # Held bad, and taken for want of an approved action there: ask what to do instead,
+            # the action the model thinks the teacher most likely approves.
+            p = robot.belief.p[s].tolist()
+            return [(s, max((b for b in range(len(p)) if b != a), key=lambda b: (p[b], -b)))]
         repeated = [pair for pair, times in robot.episode_pairs.most_common() if times >= 2]
         if not repeated:
             return []
