@@ -147,12 +147,13 @@ class LearnerParams(Strict):
     ask_after_failure: bool = True
     """After a failure, the next attention request asks first about the pairs it points at, in
     the states they were taken in (without taking them again; up to n, before the request's n
-    questions where the robot is): after a hazard, the action that led into it (unless the
-    robot holds it bad already, Δ < 0, or the teacher approved it and it slipped: the hazard is
-    not where it most often led); after an episode that ran out of time, in the state it
-    repeated most, the action its own experience (Q) rates best where the labels hold it bad,
-    then the approved actions it kept repeating. A fall or a loop says where the model, or a
-    stray label it amplifies, may be wrong (deploy/sweeps/active-failure.toml)."""
+    questions where the robot is). After a hazard: the action that led into it, unless the
+    teacher approved it and it slipped (the hazard is not where it most often led); if the robot
+    held it bad already and had no approved action there, the action the model thinks the
+    teacher most likely approves there instead. After an episode that ran out of time: in the
+    state it repeated most, the action its own experience (Q) rates best where the labels hold
+    it bad, then the approved actions it kept repeating. A fall or a loop says where the model,
+    or a stray label it amplifies, may be wrong (deploy/sweeps/active-failure.toml)."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)
