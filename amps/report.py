@@ -2,24 +2,34 @@
 
 Every number comes from the store(s) the recorder wrote (``store.sqlite``), never from a
 process's memory. A run folder holds one store; a sweep folder holds run folders, and the report
-aggregates over all of them. Written into the folder (or ``--out``): ``report.md``,
-``report.html``, ``report.json`` (the headline numbers) and ``figures/*.png``.
+aggregates over the runs of the sweep's results (its results.csv), titled by the sweep (its
+sweep.toml) and with the sweep's own figures. Written into the folder (or ``--out``):
+``report.md``, ``report.html`` (one file: every figure embedded as a data URI),
+``report.json`` (the headline numbers) and ``figures/`` (each figure as PNG and as PDF).
 
 Every measure (normalised return, AUC, final return, agreement, episodes to the teacher's path,
 labels, hazards, mean ± std, smoothing, the Pareto front) is computed by ``amps/measures.py``, as
 for the results `amps run` writes (docs/measures.md), from the stored episode summaries and
-teacher policies. Only the report's own numbers are computed here: waits (request -> grant, or
--> release when never granted), the teacher's time (grant -> release), the feedback model's.
+teacher policies. The statistics across robots (bootstrap confidence intervals, the paired test
+between conditions) are ``amps/stats.py``'s. Only the report's own numbers are computed here:
+waits (request -> grant, or -> release when never granted), the teacher's time (grant ->
+release), the feedback model's.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import contextlib
+import csv
 import html
 import json
 import math
+import re
 import sys
+import tomllib
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +48,9 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
+from amps.stats import PairedTest, bootstrap_ci, paired_test
 from amps.text import count
+from schemas.study import StudyFileError, parse_study
 from services.recorder.store import STORE_NAME, Store, StoreError
 
 MAX_TIMELINE_ROBOTS = 24
@@ -83,6 +95,27 @@ class RunData:
     """Each episode's acting policy (the rule the robot acts by on its own), where sent."""
     refused: list[dict[str, Any]] = field(default_factory=list)
     """Messages a service refused, counted by service and reason (the store's `refused`)."""
+    seeds: dict[str, int] = field(default_factory=dict)
+    """Each robot's seed, from ``study.json`` (none without it): pairs robots across runs."""
+    label: str = ""
+    """The run's name in figures and tables (its sweep point's folder, in a sweep)."""
+    point: str | None = None
+    """The name (label) of the sweep point the run is of, from its ``point.json``, if any."""
+    teacher_kind: str | None = None
+    """The study's teacher, from ``study.json``: "oracle", "human", or None if unknown."""
+    teacher_name: str | None = None
+    """The study's teacher's name, from ``study.json``."""
+    description: str = ""
+    """The study's description, from ``study.json``."""
+
+    @property
+    def oracles(self) -> set[str]:
+        """The teachers of the run known to be oracles: those that served a teacher policy,
+        and the study's teacher if study.json says it is an oracle."""
+        names = {str(p.get("teacher")) for p in self.policies.values() if p.get("teacher")}
+        if self.teacher_kind == "oracle" and self.teacher_name:
+            names.add(self.teacher_name)
+        return names
 
 
 def find_stores(path: Path) -> list[Path]:
@@ -101,6 +134,8 @@ def find_stores(path: Path) -> list[Path]:
 
 def load_run(path: Path, name: str) -> RunData:
     """Read one store; raises StoreError (one line) if it is not a whole study store."""
+    study = read_study_json(path.parent / "study.json")
+    settings = flatten_settings(study)
     with Store.open_readonly(path) as store:
         meta = store.meta()
         episodes = store.rows("SELECT * FROM episodes ORDER BY robot, episode")
@@ -151,7 +186,13 @@ def load_run(path: Path, name: str) -> RunData:
             ),
             start=float(span["start"] or 0.0),
             end=float(span["end"] or 0.0),
-            settings=study_settings(path.parent / "study.json"),
+            settings=settings,
+            seeds=study_seeds(study),
+            label=name,
+            point=point_label(path.parent),
+            teacher_kind=(study.get("teacher") or {}).get("kind"),
+            teacher_name=(study.get("teacher") or {}).get("name"),
+            description=str((study.get("study") or {}).get("description") or ""),
             refused=store.rows(
                 "SELECT json_extract(payload, '$.service') AS service, "
                 "json_extract(payload, '$.reason') AS reason, count(*) AS n FROM messages "
@@ -163,12 +204,23 @@ def load_run(path: Path, name: str) -> RunData:
 IGNORED_SETTINGS = ("study.id", "study.seed", "study.description")
 
 
-def study_settings(path: Path) -> dict[str, Any]:
-    """The study file's fields as dotted paths (robot groups' counts and ids left out)."""
+def read_study_json(path: Path) -> dict[str, Any]:
+    """The resolved study the launcher wrote beside the store (``study.json``), or {}."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+    return data if isinstance(data, dict) else {}
+
+
+def study_settings(path: Path) -> dict[str, Any]:
+    """The study file's fields as dotted paths (robot groups' counts and ids left out)."""
+    return flatten_settings(read_study_json(path))
+
+
+def flatten_settings(data: dict[str, Any]) -> dict[str, Any]:
+    """A study's fields as dotted paths, each value as JSON (robot groups' counts and ids, and
+    the study's id, seed and description, left out)."""
     flat: dict[str, Any] = {}
 
     def walk(prefix: str, value: Any) -> None:
@@ -188,14 +240,47 @@ def study_settings(path: Path) -> dict[str, Any]:
     return {k: v for k, v in flat.items() if k not in IGNORED_SETTINGS}
 
 
-def group_names(runs: list[RunData]) -> dict[str, str]:
-    """Per run, what tells it apart from the others (settings that differ), for group labels."""
+def study_seeds(data: dict[str, Any]) -> dict[str, int]:
+    """Each robot's seed, as the launcher gave it (`StudySpec.robot_runs`); {} if the study
+    does not read back."""
+    if not data:
+        return {}
+    try:
+        spec = parse_study(data, "study.json")
+    except StudyFileError:
+        return {}
+    return {run.robot: run.seed for run in spec.robot_runs()}
+
+
+def point_label(run_dir: Path) -> str | None:
+    """The name of the sweep point a run folder is of (``points/<point>/runs/<study>/<time>/``,
+    its ``point.json``), or None."""
+    try:
+        info = json.loads((point_folder(run_dir) / "point.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return str(info["label"]) if isinstance(info, dict) and "label" in info else None
+
+
+def point_folder(run_dir: Path) -> Path:
+    """The sweep point's folder a run folder would be in (``points/<point>/runs/<study>/<t>``)."""
+    return run_dir.parent.parent.parent
+
+
+def differing_settings(runs: list[RunData]) -> dict[str, dict[str, Any]]:
+    """Per run, the settings whose values differ between the runs (what tells groups apart)."""
     keys = sorted({k for run in runs for k in run.settings})
     differing = [k for k in keys if len({run.settings.get(k) for run in runs}) > 1]
+    return {run.name: {k: run.settings.get(k, "-") for k in differing} for run in runs}
+
+
+def group_names(runs: list[RunData]) -> dict[str, str]:
+    """Per run, what tells it apart from the others (settings that differ), for group labels."""
+    differing = differing_settings(runs)
     names = {}
     for run in runs:
-        if differing:
-            names[run.name] = ", ".join(f"{k}={run.settings.get(k, '-')}" for k in differing)
+        if differing[run.name]:
+            names[run.name] = ", ".join(f"{k}={v}" for k, v in differing[run.name].items())
         elif len({r.study for r in runs}) > 1 and not any(r.settings for r in runs):
             names[run.name] = run.study
         else:
@@ -203,14 +288,85 @@ def group_names(runs: list[RunData]) -> dict[str, str]:
     return names
 
 
-def load_runs(path: Path) -> list[RunData]:
+@dataclass
+class SweepInfo:
+    """What a sweep folder (`amps sweep`'s output, amps/sweep.py) says of itself."""
+
+    folder: Path
+    id: str
+    description: str
+    reference: str | None
+    """The condition (or point name) the sweep's ratios are taken against, if it names one."""
+    run_dirs: set[Path] | None
+    """The run folders of the sweep's results (results.csv's, or the points' done markers);
+    None if the folder lists neither."""
+    has_results: bool
+    """Whether results.csv is there (the sweep figure is drawn from it)."""
+    has_summary: bool
+    """Whether sweep_summary.csv is there (the fronts are drawn from it)."""
+    text: str = ""
+    """The sweep file, as the folder keeps it."""
+
+
+def read_sweep(folder: Path) -> SweepInfo | None:
+    """The sweep a folder holds (its copy of the sweep file, ``sweep.toml``), or None if it is
+    not a sweep's folder."""
+    if not folder.is_dir() or not (folder / "sweep.toml").is_file():
+        return None
+    text = ""
+    try:
+        text = (folder / "sweep.toml").read_text(encoding="utf-8")
+        meta = tomllib.loads(text).get("sweep")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        meta = None
+    meta = meta if isinstance(meta, dict) else {}
+    reference = meta.get("reference")
+    run_dirs: set[Path] | None = None
+    results = folder / "results.csv"
+    if results.is_file():
+        with results.open(encoding="utf-8", newline="") as f:
+            run_dirs = {(folder / row["run_dir"]).resolve() for row in csv.DictReader(f)}
+    else:
+        markers = sorted(folder.glob("points/*/done"))
+        if markers:
+            run_dirs = set()
+            for marker in markers:
+                with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+                    done = json.loads(marker.read_text(encoding="utf-8"))
+                    run_dirs.add((folder / done["run_dir"]).resolve())
+    return SweepInfo(
+        folder=folder,
+        id=str(meta.get("id") or folder.name),
+        description=str(meta.get("description") or ""),
+        reference=str(reference) if reference else None,
+        run_dirs=run_dirs,
+        has_results=results.is_file(),
+        has_summary=(folder / "sweep_summary.csv").is_file(),
+        text=text,
+    )
+
+
+def load_runs(path: Path, sweep: SweepInfo | None = None) -> tuple[list[RunData], list[Path]]:
+    """The runs of every store under `path`; of a sweep, only those of its results (its
+    results.csv, else its points' done markers). Also the stores left out."""
     stores = find_stores(path)
+    left_out: list[Path] = []
+    if sweep is not None and sweep.run_dirs:
+        kept = [s for s in stores if s.parent.resolve() in sweep.run_dirs]
+        if kept:
+            left_out = [s for s in stores if s not in kept]
+            stores = kept
     base = path if path.is_dir() else path.parent
     runs = []
     for store in stores:
         name = str(store.parent.relative_to(base)) if store.parent != base else base.name
         runs.append(load_run(store, name or base.name))
-    return runs
+    # In a sweep, a run is named by its point's folder (unless two runs share one).
+    points = [point_folder(run.path.parent).name if run.point else None for run in runs]
+    for run, point in zip(runs, points, strict=True):
+        if point is not None and points.count(point) == 1:
+            run.label = point
+    return runs, left_out
 
 
 # ------------------------------------------------------------------------------------------
@@ -234,6 +390,14 @@ class RobotResult:
     measures: RobotMeasures
     granted: int = 0
     waits: list[float] = field(default_factory=list)
+    seed: int | None = None
+    """The robot's seed (from study.json), which pairs it with robots of other conditions."""
+    settings: dict[str, Any] = field(default_factory=dict)
+    """The settings that tell its group apart from the others (see `differing_settings`)."""
+    point: str | None = None
+    """The name of the sweep point it ran in, if any."""
+    has_policy: bool = True
+    """Whether a teacher policy is stored for the robot (none when a person taught)."""
 
     @property
     def auc(self) -> float | None:
@@ -258,14 +422,23 @@ class RobotResult:
 
     @property
     def performance(self) -> float:
-        """AUC if every robot of the report is normalised, else mean raw return."""
+        """AUC if every robot of the report is normalised, else mean raw return (the effort
+        figure's y axis, labelled as such)."""
         auc = self.measures.auc
         return auc if self.normalised and auc is not None else self.measures.mean_return
+
+    def value(self, measure: str) -> float | None:
+        """A headline measure (`HEADLINE`) of the robot; None where it has none (no AUC
+        without a teacher policy)."""
+        if measure == "auc":
+            return self.measures.auc
+        return float(getattr(self.measures, measure))
 
 
 def robot_results(runs: list[RunData]) -> list[RobotResult]:
     """Every robot of every run; curves normalised only if every robot's can be."""
     names = group_names(runs)
+    differing = differing_settings(runs)
     measured = []
     for run in runs:
         by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -304,6 +477,10 @@ def robot_results(runs: list[RunData]) -> list[RobotResult]:
                 measures=m,
                 granted=sum(r["granted_at"] is not None for r in reqs),
                 waits=[w for w in (request_wait(r) for r in reqs) if w is not None],
+                seed=run.seeds.get(robot),
+                settings=differing[run.name],
+                point=run.point,
+                has_policy=robot in run.policies,
             )
         )
     return results
@@ -315,15 +492,36 @@ def request_wait(req: dict[str, Any]) -> float | None:
     return None if end is None else max(0.0, float(end) - float(req["requested_at"]))
 
 
-def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
-    """The headline numbers per condition: mean and std across robots (seeds)."""
+HEADLINE = [("auc", "AUC"), ("labels", "labels"), ("hazards", "hazards")]
+HEADLINE += [("final_return", "final return")]
+"""The measures given with a confidence interval and tested between conditions: (key, name)."""
+
+
+def by_group(results: list[RobotResult]) -> dict[str, list[RobotResult]]:
     groups: dict[str, list[RobotResult]] = defaultdict(list)
     for r in results:
         groups[r.group].append(r)
+    return dict(sorted(groups.items()))
+
+
+def group_values(rs: list[RobotResult], measure: str) -> list[float] | None:
+    """The measure over the robots, or None unless every robot has it."""
+    values = [r.value(measure) for r in rs]
+    return None if any(v is None for v in values) else [float(v) for v in values if v is not None]
+
+
+def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
+    """The headline numbers per condition: mean and std across robots (seeds), and for the
+    `HEADLINE` measures the bootstrap 95% confidence interval of the mean (`<measure>_ci`;
+    None for one robot, or where not every robot has the measure)."""
     rows = []
-    for group, rs in sorted(groups.items()):
+    for group, rs in by_group(results).items():
         c = summarise_condition([r.measures for r in rs])
         waits = [w for r in rs for w in r.waits]
+        cis = {}
+        for measure, _ in HEADLINE:
+            values = group_values(rs, measure)
+            cis[f"{measure}_ci"] = None if values is None else bootstrap_ci(values)
         rows.append(
             {
                 "condition": group,
@@ -332,7 +530,6 @@ def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
                 "episodes": int(c.episodes),
                 "auc": c.auc,
                 "mean_return": c.mean_return,
-                "performance": mean_std([r.performance for r in rs]),
                 "final_return": c.final_return,
                 "final_normalised_return": c.final_normalised_return,
                 "episodes_to_teacher_path": c.reached_text(),
@@ -346,9 +543,96 @@ def condition_rows(results: list[RobotResult]) -> list[dict[str, Any]]:
                 "acting_to_path": c.acting_reached_text(),
                 "acting_agreement": c.final_acting_agreement,
                 "median_wait_s": float(np.median(waits)) if waits else None,
+                "robots_with_auc": sum(r.auc is not None for r in rs),
+                **cis,
             }
         )
     return rows
+
+
+@dataclass
+class Comparison:
+    """A condition (group) against its reference, robot by robot where they share a seed."""
+
+    group: str
+    reference: str
+    seeds: list[int]
+    """The seeds both have a robot of (the pairs)."""
+    tests: dict[str, PairedTest | None]
+    """Per `HEADLINE` measure, the paired test of group - reference; None where a robot of the
+    pairs has no value (no AUC without a teacher policy)."""
+
+    def numbers(self) -> dict[str, Any]:
+        """For report.json."""
+        return {
+            "condition": self.group,
+            "reference": self.reference,
+            "seeds": self.seeds,
+            "tests": {
+                measure: None if t is None else {**asdict(t), "smallest_p": t.smallest_p}
+                for measure, t in self.tests.items()
+            },
+        }
+
+
+def reference_name(results: list[RobotResult], asked: str | None = None) -> str | None:
+    """The condition the others are tested against: `asked` (a sweep's reference, a condition
+    or a point name) if some robot has it, else `amps` if some robot ran it, else the first
+    condition."""
+    conditions = sorted({r.condition for r in results})
+    if not conditions:
+        return None
+    if asked is not None and any(asked in (r.condition, r.point) for r in results):
+        return asked
+    return "amps" if "amps" in conditions else conditions[0]
+
+
+def comparisons(
+    results: list[RobotResult], reference: str | None
+) -> tuple[list[Comparison], list[str]]:
+    """Each group against its reference group, paired by seed; also, for each group that gets
+    no test, why. A group's reference group is the reference condition's (or point's) group
+    whose settings agree with it on those that tell the reference groups apart (one grid value
+    against the same grid value), if there is exactly one; groups of the reference are not
+    tested."""
+    if reference is None:
+        return [], []
+    groups = by_group(results)
+    refs = [g for g, rs in groups.items() if any(reference in (r.condition, r.point) for r in rs)]
+    settings = {g: rs[0].settings for g, rs in groups.items()}
+    varying = sorted(
+        {k for g in refs for k in settings[g] if len({settings[o].get(k) for o in refs}) > 1}
+    )
+    out: list[Comparison] = []
+    untested: list[str] = []
+    for group, rs in groups.items():
+        if group in refs:
+            continue
+        matching = [
+            g for g in refs if all(settings[g].get(k) == settings[group].get(k) for k in varying)
+        ]
+        if len(matching) != 1:
+            untested.append(f"{group}: no single reference group has its settings")
+            continue
+        (ref,) = matching
+        mine, theirs = _by_seed(rs), _by_seed(groups[ref])
+        seeds = sorted(set(mine) & set(theirs))
+        if not seeds:
+            untested.append(f"{group}: no robot shares a seed with one of {ref}")
+            continue
+        tests: dict[str, PairedTest | None] = {}
+        for measure, _ in HEADLINE:
+            x = group_values([mine[s] for s in seeds], measure)
+            y = group_values([theirs[s] for s in seeds], measure)
+            tests[measure] = None if x is None or y is None else paired_test(x, y)
+        out.append(Comparison(group, ref, seeds, tests))
+    return out, untested
+
+
+def _by_seed(rs: list[RobotResult]) -> dict[int, RobotResult]:
+    """The group's robots by seed, leaving out seeds two of its robots share (no one pair)."""
+    seeds = [r.seed for r in rs]
+    return {r.seed: r for r in rs if r.seed is not None and seeds.count(r.seed) == 1}
 
 
 def union_length(intervals: list[tuple[float, float]]) -> float:
@@ -379,7 +663,8 @@ def subtract(
 
 def teacher_time(run: RunData) -> list[dict[str, Any]]:
     """Per teacher of a run: seconds attending (grant -> release), waited for (a request
-    pending, not attending), free (the rest of the study's span), labels and grants."""
+    pending, not attending), free (the rest of the study's span), labels and grants, and
+    whether it is an oracle (for which the times do not apply)."""
     teachers: set[str] = {lab["teacher"] for lab in run.labels if lab["teacher"]}
     teachers |= {r["teacher"] for r in run.requests if r["teacher"]}
     teachers |= {s["teacher"] for s in run.teacher_status if s.get("teacher")}
@@ -420,6 +705,8 @@ def teacher_time(run: RunData) -> list[dict[str, Any]]:
                 ),
                 "granted": len(mine),
                 "distractor_score": scores.get(teacher),
+                "oracle": teacher in run.oracles,
+                "label": run.label,
             }
         )
     return rows
@@ -450,6 +737,11 @@ def calibration(runs: list[RunData]) -> dict[str, list[tuple[float, float]]]:
 # ------------------------------------------------------------------------------------------
 
 
+PAPER_RC = {"pdf.fonttype": 42, "ps.fonttype": 42, "svg.fonttype": "none"}
+"""Fonts embedded as TrueType in PDFs (no Type 3 fonts, which some publishers refuse), text
+kept as text in SVGs."""
+
+
 def _pyplot() -> Any:
     import matplotlib
 
@@ -459,13 +751,22 @@ def _pyplot() -> Any:
     return plt
 
 
-def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
+def _finish(fig: Any, path: Path, formats: Sequence[str] = ()) -> None:
+    """Save the figure to `path` and beside it in each of `formats` ("pdf", "svg"), nothing
+    cut off at its edges, and close it."""
+    plt = _pyplot()
+    with plt.rc_context(PAPER_RC):
+        for target in [path, *(path.with_suffix(f".{fmt}") for fmt in formats)]:
+            fig.savefig(target, bbox_inches="tight", pad_inches=0.05)
+    plt.close(fig)
+
+
+def plot_learning_curves(
+    results: list[RobotResult], path: Path, formats: Sequence[str] = ()
+) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
-    groups: dict[str, list[RobotResult]] = defaultdict(list)
-    for r in results:
-        groups[r.group].append(r)
-    for group, rs in sorted(groups.items()):
+    for group, rs in by_group(results).items():
         band = curve_band([r.curve for r in rs])
         (line,) = ax.plot(band.x, band.mean, label=f"{group} ({count(len(rs), 'robot')})")
         ax.fill_between(
@@ -476,20 +777,19 @@ def plot_learning_curves(results: list[RobotResult], path: Path) -> None:
         ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
         ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy")
     ax.set_xlabel("episode")
-    ax.set_ylabel("normalised return" if normalised else "return")
+    ax.set_ylabel("normalised return" if normalised else "return (raw: no teacher policy)")
     ax.set_title("learning curves (moving average; band: ±1 std across robots)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    _finish(fig, path, formats)
 
 
-def plot_effort(results: list[RobotResult], front: list[int], path: Path) -> None:
+def plot_effort(
+    results: list[RobotResult], front: list[int], path: Path, formats: Sequence[str] = ()
+) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    groups = sorted({r.group for r in results})
-    for group in groups:
+    for group in by_group(results):
         pts = [(r.labels, r.performance) for r in results if r.group == group]
         ax.scatter([p[0] for p in pts], [p[1] for p in pts], label=group, alpha=0.8)
     if front:
@@ -498,22 +798,27 @@ def plot_effort(results: list[RobotResult], front: list[int], path: Path) -> Non
         ax.step(xs, ys, where="post", color="black", linewidth=1, label="Pareto front")
         ax.scatter(xs, ys, facecolors="none", edgecolors="black", s=120, linewidths=1.2)
     ax.set_xlabel("teacher effort: teacher labels the robot received")
-    ax.set_ylabel("AUC (normalised return)" if results[0].normalised else "mean return")
+    ax.set_ylabel(
+        "AUC (normalised return)"
+        if results[0].normalised
+        else "mean return (raw: no teacher policy, no AUC)"
+    )
     ax.set_title("teacher effort against robot performance (one point per robot)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    _finish(fig, path, formats)
 
 
-def plot_timeline(run: RunData, path: Path) -> list[str]:
+def plot_timeline(run: RunData, path: Path, formats: Sequence[str] = ()) -> list[str]:
     """Per robot: labels (ticks: green good, red bad, grey none), requests' waits (orange)
     and attended spans (blue). Returns the robots drawn."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     plt = _pyplot()
     robots = sorted({ep["robot"] for ep in run.episodes} | {lab["robot"] for lab in run.labels})
     robots = robots[:MAX_TIMELINE_ROBOTS]
-    fig, ax = plt.subplots(figsize=(10, 1 + 0.45 * max(1, len(robots))), dpi=110)
+    fig, ax = plt.subplots(figsize=(10, 1.2 + 0.45 * max(1, len(robots))), dpi=110)
     t0 = run.start
     colours = {1: "tab:green", -1: "tab:red", None: "tab:grey"}
     for row, robot in enumerate(robots):
@@ -537,20 +842,37 @@ def plot_timeline(run: RunData, path: Path) -> list[str]:
     ax.set_yticks(range(len(robots)), robots)
     ax.set_ylim(-0.7, len(robots) - 0.3)
     ax.set_xlabel("seconds since the study's first robot message")
-    ax.set_title(
-        f"{run.name}: labels (green +1, red -1, grey none), waits (orange), attending (blue)"
+    ax.set_title(f"timeline of {run.label}", loc="left", fontsize="medium")
+
+    def tick(colour: str, label: str) -> Line2D:
+        return Line2D(
+            [], [], color=colour, label=label, marker="|", linestyle="none", markersize=10,
+            markeredgewidth=1.5,
+        )  # fmt: skip
+
+    handles = [
+        tick("tab:green", "label +1"),
+        tick("tab:red", "label −1"),
+        tick("tab:grey", "no answer"),
+        Patch(color="tab:orange", alpha=0.6, label="request waiting"),
+        Patch(color="tab:blue", alpha=0.6, label="teacher attending"),
+    ]
+    ax.legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        fontsize="small",
+        frameon=False,
     )
     ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(fig, path, formats)
     return robots
 
 
-def plot_teacher_time(rows: list[dict[str, Any]], path: Path) -> None:
+def plot_teacher_time(rows: list[dict[str, Any]], path: Path, formats: Sequence[str] = ()) -> None:
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 1.2 + 0.5 * len(rows)), dpi=110)
-    names = [f"{r['run']} / {r['teacher']}" for r in rows]
+    fig, ax = plt.subplots(figsize=(8, 1.4 + 0.5 * len(rows)), dpi=110)
+    names = [f"{r['label']} / {r['teacher']}" for r in rows]
     left = np.zeros(len(rows))
     for part, colour in (
         ("attending_s", "tab:blue"),
@@ -562,15 +884,16 @@ def plot_teacher_time(rows: list[dict[str, Any]], path: Path) -> None:
         left += share
     ax.set_xlim(0, 1)
     ax.set_xlabel("share of the study's time")
-    ax.set_title("how the teacher's time was spent")
-    ax.legend(loc="lower right", fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ax.set_title("how the teacher's time was spent", loc="left", fontsize="medium")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    _finish(fig, path, formats)
 
 
 def plot_model(
-    runs: list[RunData], pairs: dict[str, list[tuple[float, float]]], path: Path
+    runs: list[RunData],
+    pairs: dict[str, list[tuple[float, float]]],
+    path: Path,
+    formats: Sequence[str] = (),
 ) -> None:
     plt = _pyplot()
     fig, (ax, ax_c) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=110)
@@ -620,8 +943,7 @@ def plot_model(
     if pairs:
         ax_c.legend(fontsize="small")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(fig, path, formats)
 
 
 # ------------------------------------------------------------------------------------------
@@ -629,7 +951,9 @@ def plot_model(
 # ------------------------------------------------------------------------------------------
 
 Block = tuple[str, Any]
-"""("h1"|"h2"|"p"|"table"|"img", content); a table is (header, rows), an image (path, alt)."""
+"""("h1"|"h2"|"p"|"pre"|"table"|"img", content); a table is (header, rows), an image (path, alt)
+with its path relative to the report's folder. In a paragraph, **bold** and `code` are marked
+up as in Markdown."""
 
 
 def _fmt(value: Any, digits: int = 2) -> str:
@@ -643,6 +967,23 @@ def _fmt(value: Any, digits: int = 2) -> str:
     return str(value)
 
 
+def _fmt_ci(stats: tuple[float, float] | None, ci: tuple[float, float] | None, digits: int) -> str:
+    """'0.865 [0.861, 0.869]': the mean and its confidence interval; the mean alone for one
+    robot; n/a without a mean."""
+    if stats is None:
+        return "n/a"
+    mean = f"{stats[0]:.{digits}f}"
+    return mean if ci is None else f"{mean} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
+
+def _fmt_p(p: float) -> str:
+    return "< 0.0001" if p < 1e-4 else f"{p:.4f}" if p < 0.01 else f"{p:.3f}"
+
+
+DIGITS = {"auc": 3, "labels": 1, "hazards": 1, "final_return": 2}
+"""Decimals of each headline measure in the tables."""
+
+
 def to_markdown(blocks: list[Block]) -> str:
     out = []
     for kind, content in blocks:
@@ -652,6 +993,8 @@ def to_markdown(blocks: list[Block]) -> str:
             out.append(f"## {content}\n")
         elif kind == "p":
             out.append(f"{content}\n")
+        elif kind == "pre":
+            out.append(f"```\n{content.strip(chr(10))}\n```\n")
         elif kind == "img":
             src, alt = content
             out.append(f"![{alt}]({src})\n")
@@ -663,16 +1006,48 @@ def to_markdown(blocks: list[Block]) -> str:
     return "\n".join(out)
 
 
-def to_html(blocks: list[Block], title: str) -> str:
+def _inline(text: str) -> str:
+    """A paragraph's text as HTML: escaped, with **bold** and `code` marked up."""
+    escaped = html.escape(text)
+    escaped = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", escaped)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", escaped)
+
+
+def data_uri(path: Path) -> str:
+    """A figure as a data URI (base64), for a page that needs no other file."""
+    kind = {".png": "image/png", ".svg": "image/svg+xml"}.get(path.suffix, "image/png")
+    return f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"
+
+
+HTML_STYLE = (
+    "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;line-height:1.4}"
+    "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;padding:4px 8px;"
+    "text-align:right;white-space:nowrap}td:first-child,th:first-child{text-align:left}"
+    ".wide{overflow-x:auto}"
+    "figure{margin:1em 0}img{max-width:100%;height:auto}figcaption{color:#555;font-size:90%}"
+    "code{background:#f4f4f4;padding:0 2px}pre{background:#f4f4f4;padding:0.5em;overflow-x:auto}"
+    "@media print{body{max-width:none;margin:0}figure,table{break-inside:avoid}}"
+)
+
+
+def to_html(blocks: list[Block], title: str, base: Path) -> str:
+    """The page, one file that needs no other: every figure (a file under `base`) is embedded
+    as a data URI."""
     body = []
     for kind, content in blocks:
         if kind in ("h1", "h2"):
             body.append(f"<{kind}>{html.escape(content)}</{kind}>")
         elif kind == "p":
-            body.append(f"<p>{html.escape(content)}</p>")
+            body.append(f"<p>{_inline(content)}</p>")
+        elif kind == "pre":
+            body.append(f"<pre>{html.escape(content.strip(chr(10)))}</pre>")
         elif kind == "img":
             src, alt = content
-            body.append(f'<p><img src="{html.escape(src)}" alt="{html.escape(alt)}"></p>')
+            body.append(
+                f'<figure><img src="{data_uri(base / src)}" alt="{html.escape(alt)}">'
+                f"<figcaption>{html.escape(alt)} (<code>{html.escape(src)}</code>, also as PDF)"
+                "</figcaption></figure>"
+            )
         elif kind == "table":
             header, rows = content
             head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
@@ -680,15 +1055,16 @@ def to_html(blocks: list[Block], title: str) -> str:
                 "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>"
                 for row in rows
             )
-            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
-    style = (
-        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:4px 8px;"
-        "text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}"
-    )
+            body.append(
+                f"<div class='wide'><table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody>"
+                "</table></div>"
+            )
     return (
-        f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}"
-        f"</title><style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+        f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+        f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>{html.escape(title)}</title><style>{HTML_STYLE}</style></head><body>\n"
+        + "\n".join(body)
+        + "\n</body></html>\n"
     )
 
 
@@ -701,31 +1077,368 @@ class Report:
     conditions: list[dict[str, Any]]
     robots: list[RobotResult]
     teachers: list[dict[str, Any]]
+    title: str = ""
+    comparisons: list[Comparison] = field(default_factory=list)
+    reference: str | None = None
+
+
+FIGURE_FORMATS = ("pdf",)
+"""Each figure is written as PNG (embedded in report.html) and in these formats, for papers."""
+
+
+class Figures:
+    """The report's figures in ``figures/``: each as PNG and as PDF."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.folder = out / "figures"
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.files: list[Path] = []
+
+    def path(self, name: str) -> Path:
+        return self.folder / f"{name}.png"
+
+    def added(self, name: str, alt: str) -> Block:
+        """Note the figure `name` as drawn (PNG and `FIGURE_FORMATS`); its image block."""
+        png = self.path(name)
+        self.files += [png, *(png.with_suffix(f".{fmt}") for fmt in FIGURE_FORMATS)]
+        return ("img", (f"figures/{png.name}", alt))
+
+
+def headline_blocks(conditions: list[dict[str, Any]]) -> list[Block]:
+    """The headline measures per condition, each with its confidence interval."""
+    header = ["condition", "robots", *(f"{name} [95% CI]" for _, name in HEADLINE)]
+    rows = [
+        [
+            row["condition"],
+            str(row["robots"]),
+            *(
+                _fmt_ci(row[measure], row[f"{measure}_ci"], DIGITS[measure])
+                for measure, _ in HEADLINE
+            ),
+        ]
+        for row in conditions
+    ]
+    return [
+        ("h2", "Headline numbers per condition"),
+        (
+            "p",
+            "The mean across robots (seeds) and, in brackets, the bootstrap 95% confidence "
+            "interval of the mean (percentile bootstrap, 10,000 resamples, seeded: the report "
+            "repeats exactly; none for a single robot; with a handful of robots it is "
+            "narrower than it should be). The measures of docs/measures.md. AUC: mean "
+            "normalised return over the episodes (0 a random policy, 1 the teacher's), n/a "
+            "unless a teacher policy is stored for every robot of the condition; labels: "
+            "teacher labels the robot received; hazards: hazardous events (falls) per robot; "
+            "final return: mean raw return of the last 10% of episodes.",
+        ),
+        ("table", (header, rows)),
+    ]
+
+
+def more_blocks(conditions: list[dict[str, Any]]) -> list[Block]:
+    """The other measures per condition, mean ± std across robots."""
+    header = ["condition", "episodes", "mean return", "to path", "queries", "requests"]
+    header += ["agreement", "acting: path", "acting: agr.", "wait (s)"]
+    rows = [
+        [
+            row["condition"],
+            str(row["episodes"]),
+            _fmt(row["mean_return"]),
+            row["episodes_to_teacher_path"],
+            _fmt(row["queries"], 1),
+            _fmt(row["requests"], 1),
+            _fmt(row["agreement"]),
+            row["acting_to_path"],
+            _fmt(row["acting_agreement"]),
+            _fmt(row["median_wait_s"]),
+        ]
+        for row in conditions
+    ]
+    return [
+        ("h2", "More measures per condition"),
+        (
+            "p",
+            "Mean ± std across robots. Mean return: raw return over all episodes; to path: "
+            "median episode from which the greedy policy keeps to the teacher's path (robots "
+            "that got there); queries: the robot's questions; requests: its attention "
+            "requests; agreement: final share of states where the greedy action is one the "
+            "teacher approves; acting: path and agreement of the rule the robot acts by on its "
+            "own (AMPS and Active AMPS keep to approved actions); wait: median seconds from "
+            "request to grant.",
+        ),
+        ("table", (header, rows)),
+    ]
+
+
+def test_blocks(
+    results: list[RobotResult],
+    reference: str | None,
+    why: str,
+    tested: list[Comparison],
+    untested: list[str],
+) -> list[Block]:
+    """The paired tests of each condition against the reference, or why there are none."""
+    blocks: list[Block] = [("h2", "Tests between conditions")]
+    if reference is None or len(by_group(results)) < 2:
+        blocks.append(("p", "One condition only: nothing to test."))
+        return blocks
+    blocks.append(
+        (
+            "p",
+            f"Each condition against the reference, `{reference}` ({why}), robot by robot: a "
+            "pair is a robot of each that ran with the same seed (a sweep gives every point "
+            "the same seeds, so a pair shares its environment's and learner's random "
+            "streams; a condition run over a grid is tested against the reference at the "
+            "same grid values). Difference: mean over the pairs of condition − reference, "
+            "with its bootstrap 95% confidence interval. p: two-sided paired sign-flip "
+            "permutation test of the mean difference (under no difference, each pair's "
+            "difference is as likely to have either sign; exact, over all 2^n sign patterns, "
+            "up to 20 pairs, else over 100,000 random ones), not corrected for multiple "
+            "comparisons. With n pairs no p can be below 2/2^n: 0.5 for 2 pairs, 0.0625 for "
+            "5, 0.002 for 10.",
+        )
+    )
+    if tested:
+        header = ["condition", "reference", "measure", "pairs", "difference [95% CI]", "p"]
+        rows = []
+        for c in tested:
+            for measure, name in HEADLINE:
+                t = c.tests[measure]
+                digits = DIGITS[measure]
+                if t is None:
+                    rows.append([c.group, c.reference, name, str(len(c.seeds)), "n/a", "n/a"])
+                    continue
+                diff = f"{t.mean_difference:+.{digits}f}"
+                if t.ci is not None:
+                    diff += f" [{t.ci[0]:+.{digits}f}, {t.ci[1]:+.{digits}f}]"
+                p = _fmt_p(t.p) + ("" if t.exact else " (sampled)")
+                rows.append([c.group, c.reference, name, str(t.pairs), diff, p])
+        blocks.append(("table", (header, rows)))
+    if untested:
+        no_seed = any("shares a seed" in u for u in untested)
+        blocks.append(
+            (
+                "p",
+                "Not tested: "
+                + "; ".join(untested)
+                + (
+                    ". In one study every robot has a seed of its own (the study's seed plus "
+                    "its index), so robots of two conditions share seeds only across runs "
+                    "seeded alike, as the points of a sweep are."
+                    if no_seed
+                    else "."
+                ),
+            )
+        )
+    return blocks
+
+
+def policy_warning(results: list[RobotResult]) -> Block | None:
+    """Said loudly when a robot has no AUC: which, and what is shown instead."""
+    missing = [r for r in results if not r.has_policy]
+    flat = [r for r in results if r.has_policy and r.auc is None]
+    parts = []
+    if missing:
+        where = ", ".join(
+            f"{sum(r.group == g for r in missing)} of {g}"
+            for g in dict.fromkeys(r.group for r in missing)
+        )
+        everyone = len(missing) == len(results)
+        parts.append(
+            (
+                "**No AUC: no teacher policy is stored for any robot** (a person taught: "
+                "there is no ground truth to measure against, docs/console.md)."
+                if everyone
+                else f"**No AUC for {len(missing)} of {count(len(results), 'robot')}: no "
+                f"teacher policy is stored for them** ({where})."
+            )
+            + " A condition with such a robot has its AUC, agreement and episodes to the "
+            "teacher's path shown as n/a, not replaced by another number; the learning curves "
+            "and the effort figure show the raw return instead, and say so on their axes."
+        )
+    if flat:
+        parts.append(
+            f"**No AUC for {count(len(flat), 'robot')} whose teacher policy does no better than "
+            "a random policy** (its expected return equals the random policy's): no normalised "
+            "return to measure by."
+        )
+    return ("p", " ".join(parts)) if parts else None
+
+
+def sweep_blocks(sweep: SweepInfo, figures: Figures) -> list[Block]:
+    """The sweep's own figures, drawn by amps/sweep.py from its results.csv and
+    sweep_summary.csv: AUC against labels per robot run, and each task's fronts."""
+    from amps.sweep import plot_fronts, plot_sweep, read_summaries
+
+    blocks: list[Block] = []
+    if sweep.has_results:
+        with (sweep.folder / "results.csv").open(encoding="utf-8", newline="") as f:
+            rows: list[dict[str, Any]] = list(csv.DictReader(f))
+        path = figures.path("sweep")
+        title = f"{sweep.id}: AUC against labels"
+        if all(plot_sweep(rows, p, title) for p in _with_formats(path)):
+            blocks += [
+                ("h2", "The sweep: AUC against labels"),
+                figures.added("sweep", "AUC against labels, one dot per robot run"),
+                (
+                    "p",
+                    "The sweep's own figure (as `amps sweep` draws sweep.png), from its "
+                    "results.csv: each robot run at its labels and AUC, coloured by "
+                    "condition, one marker per base study.",
+                ),
+            ]
+    if sweep.has_summary:
+        path = figures.path("fronts")
+        table: list[dict[str, Any]] = list(read_summaries([sweep.folder / "sweep_summary.csv"]))
+        title = f"{sweep.id}: AUC against labels, per point of the sweep"
+        if all(plot_fronts(table, p, title) for p in _with_formats(path)):
+            blocks += [
+                ("h2", "The sweep's fronts"),
+                figures.added("fronts", "AUC against labels per point"),
+                (
+                    "p",
+                    "From the sweep's sweep_summary.csv: each point of the sweep at its mean "
+                    "labels and mean AUC over its seeds (bars: std), one panel per base "
+                    "study; the line joins each condition's Pareto front (no other point of "
+                    "it has fewer labels and a higher AUC).",
+                ),
+            ]
+    return blocks
+
+
+def _with_formats(png: Path) -> list[Path]:
+    return [png, *(png.with_suffix(f".{fmt}") for fmt in FIGURE_FORMATS)]
+
+
+def teacher_blocks(teachers: list[dict[str, Any]], figures: Figures) -> list[Block]:
+    """The teacher's time, for teachers whose time counts; for an oracle, its labels and
+    grants, and why its time does not apply."""
+    blocks: list[Block] = [("h2", "The teacher's time")]
+    if not teachers:
+        blocks.append(("p", "No teacher took part."))
+        return blocks
+    timed = [t for t in teachers if not t["oracle"]]
+    oracles = [t for t in teachers if t["oracle"]]
+    if timed:
+        plot_teacher_time(timed, figures.path("teacher_time"), FIGURE_FORMATS)
+        blocks.append(figures.added("teacher_time", "how the teacher's time was spent"))
+        header = ["run / teacher", "span (s)", "attending (s)", "waited for (s)", "free (s)"]
+        header += ["labels", "no answer", "requests granted", "distractor score"]
+        rows = [
+            [
+                f"{t['label']} / {t['teacher']}",
+                _fmt(t["span_s"], 1),
+                _fmt(t["attending_s"], 1),
+                _fmt(t["waiting_s"], 1),
+                _fmt(t["free_s"], 1),
+                str(t["labels"]),
+                str(t["unanswered"]),
+                str(t["granted"]),
+                _fmt(t["distractor_score"]),
+            ]
+            for t in timed
+        ]
+        blocks.append(("table", (header, rows)))
+        blocks.append(
+            (
+                "p",
+                "Attending: time between a grant and its release; waited for: a robot's "
+                "request pending while the teacher did not attend; free: the rest of the span "
+                "from the first to the last robot message. The distractor score (problems "
+                "answered right of all answered, and the time spent on them) is shown when a "
+                "person taught at the console.",
+            )
+        )
+    if oracles:
+        totals: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        for t in oracles:
+            for key in ("labels", "unanswered", "granted"):
+                totals[t["teacher"]][key] += int(t[key])
+            totals[t["teacher"]]["runs"] += 1
+        blocks.append(
+            (
+                "p",
+                "An oracle answers at once and, in a repeatable study, its time is counted in "
+                "the robots' actions, not the clock's: time attending, waited for and free "
+                "does not apply to it, and is not shown. Its effort is the labels it gave and "
+                "the attention requests it granted:",
+            )
+        )
+        header = ["oracle", "runs", "labels", "no answer", "requests granted"]
+        rows = [
+            [name, str(n["runs"]), str(n["labels"]), str(n["unanswered"]), str(n["granted"])]
+            for name, n in sorted(totals.items())
+        ]
+        blocks.append(("table", (header, rows)))
+    return blocks
 
 
 def build_report(source: Path, out: Path | None = None) -> Report:
     """Read the store(s) under `source` and write the report into `out` (default: `source`,
     or its folder when `source` is a store file)."""
-    runs = load_runs(source)
+    sweep = read_sweep(source)
+    runs, left_out = load_runs(source, sweep)
     out = out or (source if source.is_dir() else source.parent)
-    figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    figures = Figures(out)
+    with _pyplot().rc_context(PAPER_RC):
+        return _build(source, out, figures, runs, left_out, sweep)
+
+
+def _build(
+    source: Path,
+    out: Path,
+    figures: Figures,
+    runs: list[RunData],
+    left_out: list[Path],
+    sweep: SweepInfo | None,
+) -> Report:
     results = robot_results(runs)
     conditions = condition_rows(results)
     teachers = [row for run in runs for row in teacher_time(run)]
-    files: list[Path] = []
-    title = f"Study report: {', '.join(sorted({run.study for run in runs}))}"
+    if sweep is not None:
+        title = f"Sweep report: {sweep.id}"
+        description = sweep.description
+    else:
+        title = f"Study report: {', '.join(sorted({run.study for run in runs}))}"
+        description = "; ".join(sorted({run.description for run in runs if run.description}))
     blocks: list[Block] = [("h1", title)]
+    if description:
+        blocks.append(("p", description))
     total = sum(sum(run.counts.values()) for run in runs)
-    blocks.append(
-        (
-            "p",
-            f"From {len(runs)} recorded run(s), {total} stored messages "
-            f"({', '.join(str(run.path) for run in runs[:5])}"
-            f"{', ...' if len(runs) > 5 else ''}). Every number here is read from the store.",
+    if sweep is not None:
+        blocks.append(
+            (
+                "p",
+                f"From the {count(len(runs), 'run')} of the sweep's results (its results.csv) "
+                f"below {source}: {total} stored messages. Every number here is read from "
+                "the stores, but for the sweep's own two figures, drawn from its CSV files as "
+                "`amps sweep` draws them. The sweep file (the folder's sweep.toml):",
+            )
         )
-    )
-    refused = [(run.name, row) for run in runs for row in run.refused]
+        blocks.append(("pre", sweep.text))
+    else:
+        where = ", ".join(str(run.path) for run in runs[:5]) + (", ..." if len(runs) > 5 else "")
+        blocks.append(
+            (
+                "p",
+                f"From {count(len(runs), 'recorded run')}, {total} stored messages ({where}). "
+                "Every number here is read from the store.",
+            )
+        )
+    if left_out:
+        blocks.append(
+            (
+                "p",
+                f"**Left out: {count(len(left_out), 'store')} below the folder, not of the "
+                "sweep's results** (an interrupted or failed run of a point, or a point of an "
+                "earlier version of the sweep): "
+                + ", ".join(str(p.parent.relative_to(source)) for p in left_out[:5])
+                + (", ..." if len(left_out) > 5 else "")
+                + ".",
+            )
+        )
+    refused = [(run.label, row) for run in runs for row in run.refused]
     if refused:
         n = sum(int(row["n"]) for _, row in refused)
         shown = "; ".join(
@@ -751,177 +1464,84 @@ def build_report(source: Path, out: Path | None = None) -> Report:
                 "from the rest; episodes, labels, queries and requests are not affected.",
             )
         )
-    restarted = [run.name for run in runs if run.sessions > 1]
+    restarted = [run.label for run in runs if run.sessions > 1]
     if restarted:
         blocks.append(("p", f"The recorder was restarted during: {', '.join(restarted)}."))
+    warning = policy_warning(results)
+    if warning is not None:
+        blocks.append(warning)
 
-    blocks.append(("h2", "Headline numbers per condition"))
+    asked = sweep.reference if sweep is not None else None
+    reference = reference_name(results, asked)
+    if reference is not None and reference == asked:
+        why = "the sweep's reference"
+    elif reference == "amps":
+        why = "AMPS, the reference when it ran"
+    else:
+        why = "the first condition; no AMPS robot ran"
+    tested, untested = comparisons(results, reference)
     if results:
-        normalised = results[0].normalised
-        blocks.append(
-            (
-                "p",
-                "Mean ± std across robots (seeds); the measures of docs/measures.md. "
-                + (
-                    "AUC: mean normalised return (0 random, 1 the teacher's policy)"
-                    if normalised
-                    else "Mean return: raw (no teacher policy stored for every robot, no AUC)"
-                )
-                + "; final return: mean of the last 10% of episodes (raw); to path: median "
-                "episode from which the greedy policy keeps to the teacher's path (robots that "
-                "got there); acting: path and agreement of the rule the robot acts by on its "
-                "own (AMPS and Active AMPS keep to approved actions); labels: teacher labels the "
-                "robots received; wait: median seconds from request to grant.",
-            )
-        )
-        header = [
-            "condition",
-            "robots",
-            "episodes",
-            "AUC" if normalised else "mean return",
-            "final return",
-            "to path",
-            "labels",
-            "queries",
-            "requests",
-            "hazards",
-            "agreement",
-            "acting: path",
-            "acting: agr.",
-            "wait (s)",
-        ]
-        rows = [
-            [
-                row["condition"],
-                str(row["robots"]),
-                str(row["episodes"]),
-                _fmt(row["auc"] if normalised else row["mean_return"], 3),
-                _fmt(row["final_return"]),
-                row["episodes_to_teacher_path"],
-                _fmt(row["labels"], 1),
-                _fmt(row["queries"], 1),
-                _fmt(row["requests"], 1),
-                _fmt(row["hazards"], 1),
-                _fmt(row["agreement"]),
-                row["acting_to_path"],
-                _fmt(row["acting_agreement"]),
-                _fmt(row["median_wait_s"]),
-            ]
-            for row in conditions
-        ]
-        blocks.append(("table", (header, rows)))
+        blocks += headline_blocks(conditions)
+        blocks += test_blocks(results, reference, why, tested, untested)
+        blocks += more_blocks(conditions)
 
-        path = figures / "learning_curves.png"
-        plot_learning_curves(results, path)
-        files.append(path)
-        blocks += [
-            ("h2", "Learning curves"),
-            ("img", ("figures/learning_curves.png", "learning curves")),
-        ]
+        plot_learning_curves(results, figures.path("learning_curves"), FIGURE_FORMATS)
+        blocks += [("h2", "Learning curves"), figures.added("learning_curves", "learning curves")]
 
         front = pareto_front([(float(r.labels), r.performance) for r in results])
-        path = figures / "effort_performance.png"
-        plot_effort(results, front, path)
-        files.append(path)
+        plot_effort(results, front, figures.path("effort_performance"), FIGURE_FORMATS)
+        measure = "AUC" if results[0].normalised else "mean raw return"
         blocks += [
             ("h2", "Teacher effort against robot performance"),
-            ("img", ("figures/effort_performance.png", "effort against performance")),
+            figures.added("effort_performance", "effort against performance"),
             (
                 "p",
-                "On the Pareto front (no robot needed fewer labels for a higher AUC): "
+                f"On the Pareto front (no robot needed fewer labels for a higher {measure}): "
                 + ", ".join(f"{results[i].robot} ({results[i].group})" for i in front)
                 + ".",
             ),
         ]
-        summary = source / "sweep_summary.csv" if source.is_dir() else None
-        if summary is not None and summary.exists():
-            from amps.sweep import plot_fronts, read_summaries
-
-            path = figures / "fronts.png"
-            if plot_fronts(
-                read_summaries([summary]), path, "AUC against labels, per point of the sweep"
-            ):
-                files.append(path)
-                blocks += [
-                    ("h2", "The sweep's fronts"),
-                    ("img", ("figures/fronts.png", "AUC against labels per point")),
-                    (
-                        "p",
-                        "Each point of the sweep at its mean labels and mean AUC over its seeds "
-                        "(bars: std), one panel per base study; the line joins each "
-                        "condition's Pareto front (no other point of it has fewer labels and a "
-                        "higher AUC).",
-                    ),
-                ]
+        if sweep is not None:
+            blocks += sweep_blocks(sweep, figures)
     else:
         blocks.append(("p", "No episode was recorded: no learning curves."))
 
     blocks.append(("h2", "Timelines"))
-    for run in runs[:MAX_TIMELINE_RUNS]:
-        name = "timeline.png" if len(runs) == 1 else f"timeline-{_slug(run.name)}.png"
-        path = figures / name
-        drawn = plot_timeline(run, path)
-        files.append(path)
-        blocks.append(("img", (f"figures/{name}", f"timeline of {run.name}")))
+    eventful = [run for run in runs if run.labels or run.requests]
+    for run in eventful[:MAX_TIMELINE_RUNS]:
+        name = "timeline" if len(runs) == 1 else f"timeline-{_slug(run.label)}"
+        drawn = plot_timeline(run, figures.path(name), FIGURE_FORMATS)
+        blocks.append(figures.added(name, f"timeline of {run.label}"))
         if len(drawn) == MAX_TIMELINE_ROBOTS:
             blocks.append(("p", f"(first {MAX_TIMELINE_ROBOTS} robots only)"))
-    if len(runs) > MAX_TIMELINE_RUNS:
+    if len(eventful) > MAX_TIMELINE_RUNS:
         blocks.append(("p", f"Timelines of the first {MAX_TIMELINE_RUNS} runs only."))
-
-    blocks.append(("h2", "The teacher's time"))
-    if teachers:
-        path = figures / "teacher_time.png"
-        plot_teacher_time(teachers, path)
-        files.append(path)
-        blocks.append(("img", ("figures/teacher_time.png", "teacher time")))
-        header = [
-            "run / teacher",
-            "span (s)",
-            "attending (s)",
-            "waited for (s)",
-            "free (s)",
-            "labels",
-            "no answer",
-            "requests granted",
-            "distractor score",
-        ]
-        rows = [
-            [
-                f"{t['run']} / {t['teacher']}",
-                _fmt(t["span_s"], 1),
-                _fmt(t["attending_s"], 1),
-                _fmt(t["waiting_s"], 1),
-                _fmt(t["free_s"], 1),
-                str(t["labels"]),
-                str(t["unanswered"]),
-                str(t["granted"]),
-                _fmt(t["distractor_score"]),
-            ]
-            for t in teachers
-        ]
-        blocks.append(("table", (header, rows)))
+    if len(eventful) < len(runs):
+        quiet = [run.label for run in runs if not (run.labels or run.requests)]
         blocks.append(
             (
                 "p",
-                "Attending: time between a grant and its release; waited for: a robot's "
-                "request pending while the teacher did not attend; free: the rest of the span "
-                "from the first to the last robot message. An oracle answers in no time, so "
-                "its effort is its labels and grants. The distractor score (problems answered "
-                "right of all answered, and the time spent on them) is shown when a person "
-                "taught at the console.",
+                f"No timeline of {count(len(quiet), 'run')} with no label and no request "
+                f"(nothing to draw): {', '.join(quiet[:5])}{', ...' if len(quiet) > 5 else ''}.",
             )
         )
-    else:
-        blocks.append(("p", "No teacher took part."))
+    blocks.append(
+        (
+            "p",
+            "Wall-clock time, as the store received the messages. A study run in process "
+            "(`--engine inprocess`, a sweep's default) runs its robots one after another, and "
+            "an oracle answers at once.",
+        )
+    )
+
+    blocks += teacher_blocks(teachers, figures)
 
     blocks.append(("h2", "The feedback model"))
     pairs = calibration(runs)
     has_reports = any(rep["accuracy"] is not None for run in runs for rep in run.reports)
     if has_reports or pairs:
-        path = figures / "model.png"
-        plot_model(runs, pairs, path)
-        files.append(path)
-        blocks.append(("img", ("figures/model.png", "feedback model")))
+        plot_model(runs, pairs, figures.path("model"), FIGURE_FORMATS)
+        blocks.append(figures.added("model", "feedback model"))
         model_rows = model_table(runs, pairs)
         blocks.append(
             (
@@ -952,30 +1572,60 @@ def build_report(source: Path, out: Path | None = None) -> Report:
     else:
         blocks.append(("p", "No feedback model report was recorded (no trainer, or no oracle)."))
 
+    pngs = [f for f in figures.files if f.suffix == ".png"]
+    blocks += [
+        ("h2", "Figures for a paper"),
+        (
+            "p",
+            "Every figure of this report is in `figures/`, as PNG (the ones embedded in "
+            "report.html, which needs no other file) and as PDF, with its fonts embedded as "
+            "TrueType: " + ", ".join(f"`{p.stem}`" for p in pngs) + ". The numbers are in "
+            "report.json.",
+        ),
+    ]
+
     md = out / "report.md"
     md.write_text(to_markdown(blocks), encoding="utf-8")
     page = out / "report.html"
-    page.write_text(to_html(blocks, title), encoding="utf-8")
+    page.write_text(to_html(blocks, title, out), encoding="utf-8")
     numbers = out / "report.json"
     numbers.write_text(
         json.dumps(
             {
+                "title": title,
+                "sweep": None
+                if sweep is None
+                else {"id": sweep.id, "description": sweep.description, "reference": asked},
                 "conditions": conditions,
+                "reference": reference,
+                "comparisons": [c.numbers() for c in tested],
+                "untested": untested,
                 "robots": [robot_numbers(r) for r in results],
                 "teachers": teachers,
+                "left_out": [str(p) for p in left_out],
             },
             indent=2,
         ),
         encoding="utf-8",
     )
-    return Report(out, [md, page, numbers, *files], conditions, results, teachers)
+    return Report(
+        out,
+        [md, page, numbers, *figures.files],
+        conditions,
+        results,
+        teachers,
+        title,
+        tested,
+        reference,
+    )
 
 
 def robot_numbers(r: RobotResult) -> dict[str, Any]:
-    """A robot's numbers for report.json: its measures, and its requests granted."""
+    """A robot's numbers for report.json: its measures, its seed and its requests granted."""
     return {
         "run": r.run,
         "group": r.group,
+        "seed": r.seed,
         "normalised": r.normalised,
         **asdict(r.measures),
         "granted": r.granted,
@@ -1025,8 +1675,11 @@ def _slug(text: str) -> str:
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
-        "Write a study's report (Markdown, HTML, PNG figures) from its recorded store: learning "
-        "curves, effort against performance, timelines, the teacher's time, the feedback model."
+        "Write a study's (or a sweep's) report from its recorded store(s): report.md, "
+        "report.html (one file, figures embedded), report.json and figures/ (PNG and PDF). "
+        "Headline measures with bootstrap 95% confidence intervals, paired tests between "
+        "conditions across seeds, learning curves, effort against performance, a sweep's own "
+        "figures, timelines, the teacher's time, the feedback model."
     )
     parser.add_argument(
         "folder", type=Path, help=f"a run folder, a sweep folder of run folders, or a {STORE_NAME}"
