@@ -8,7 +8,9 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import pytest
-from textual.widgets import DataTable
+from rich.table import Table
+from rich.text import Text
+from textual.widgets import DataTable, Static
 
 from schemas.messages import (
     AttentionGrant,
@@ -23,12 +25,19 @@ from schemas.messages import (
     RobotStatus,
     TeacherStatus,
 )
-from services.teacher_console.app import BusConnection, BusEvent, HelpScreen, TeacherConsole
+from services.teacher_console.app import (
+    KEY_HELP,
+    BusConnection,
+    BusEvent,
+    HelpScreen,
+    TeacherConsole,
+)
 from services.teacher_console.bridge import Sink
 from services.teacher_console.settings import ConsoleSettings
 
 M = TypeVar("M", bound=Message)
-GRID = ".........\n.#######.\n@.......G\nHHHHHHHHH"
+GRID = "  (down)\n.........\n.#######.\n@.......G\nHHHHHHHHH\n"
+"""amps/CautiousGrid-v0's drawing of a state, as the simulator sends it."""
 
 
 class FakePublisher:
@@ -65,10 +74,15 @@ def make_console(**settings: object) -> tuple[TeacherConsole, Callable[[], FakeP
 
 
 def request(
-    robot: str, n: int = 1, confidence: float = 0.4, wait_s: float = 30.0
+    robot: str, n: int = 1, confidence: float = 0.4, wait_s: float = 30.0, condition: str = ""
 ) -> AttentionRequest:
     return AttentionRequest(
-        robot=robot, n_states=n, confidence=confidence, total_steps=7, wait_s=wait_s
+        robot=robot,
+        n_states=n,
+        confidence=confidence,
+        total_steps=7,
+        wait_s=wait_s,
+        condition=condition,
     )
 
 
@@ -88,10 +102,10 @@ def query(
     )
 
 
-def episode(robot: str, n: int, ret: float) -> EpisodeSummary:
+def episode(robot: str, n: int, ret: float, condition: str = "policy_shaping") -> EpisodeSummary:
     return EpisodeSummary(
         robot=robot,
-        condition="policy_shaping",
+        condition=condition,
         episode=n,
         episodes_total=20,
         return_=ret,
@@ -269,8 +283,11 @@ async def test_help_screen_lists_every_key() -> None:
     async with app.run_test(size=SIZE) as pilot:
         await pilot.press("question_mark")
         assert isinstance(app.screen, HelpScreen)
-        keys = app.screen.query_one("#help-keys", DataTable)
-        assert keys.row_count >= 9
+        keys = app.screen.query_one("#help-keys", Static).content
+        assert isinstance(keys, Table) and keys.row_count == len(KEY_HELP) >= 9
+        legends = str(app.screen.query_one("#help-legends", Static).content)
+        for symbol in ("@ robot", "H pit", "G goal", "S start", "# wall", "C cliff", "H hole"):
+            assert symbol in legends
         await pilot.press("escape")
         assert not isinstance(app.screen, HelpScreen)
         await pilot.press("f1")
@@ -375,3 +392,66 @@ async def test_stop_event_closes_the_console() -> None:
         stop.set()
         await until(lambda: bool(made[0].of(TeacherStatus)) and not app.is_running)
     assert made[0].of(TeacherStatus)[-1].present is False
+
+
+@pytest.mark.asyncio
+async def test_a_robots_condition_shows_before_its_first_episode_ends() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, request("active-amps-0", condition="active_amps"))
+        robots = app.query_one("#robots", DataTable)
+        await until(lambda: robots.row_count == 1)
+        row = robots.get_row_at(0)
+        assert row[0] == "active-amps-0" and row[1] == "active_amps" and row[2] == "-"
+
+
+@pytest.mark.asyncio
+async def test_away_shows_no_label_keys() -> None:
+    app, _ = make_console()
+    async with app.run_test(size=SIZE) as pilot:
+        await feed(app, pilot, query("r0"))
+
+        def proposal() -> str:
+            return str(app.query_one("#proposal", Static).content)
+
+        await until(lambda: "approve" in proposal())
+        await pilot.press("p")
+        await until(lambda: "away" in proposal())
+        assert "approve" not in proposal() and "down" in proposal()  # the action, no keys
+        await pilot.press("p")
+        await until(lambda: "approve" in proposal())
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("size", [(120, 40), (80, 24)], ids=["120x40", "80x24"])
+async def test_every_column_key_and_status_word_fits(size: tuple[int, int]) -> None:
+    from textual.widgets._footer import FooterKey
+
+    app, _ = make_console()
+    async with app.run_test(size=size) as pilot:
+        await feed(
+            app,
+            pilot,
+            episode("policy-shaping-0", 0, -3.0),
+            request("active-amps-1", condition="active_amps"),
+            query("policy-shaping-0"),
+        )
+        await pilot.press("w", "w")  # active-amps-1, then policy-shaping-0
+        queue = app.query_one("#queue", DataTable)
+        robots = app.query_one("#robots", DataTable)
+        await until(lambda: queue.row_count == 1 and robots.row_count == 2)
+        assert {"robot", "conf", "states", "waiting", "left"} <= {k.value for k in queue.columns}
+        wanted = {"robot", "condition", "episode", "returns", "labels", "pending"}
+        assert wanted <= {k.value for k in robots.columns}
+        for table in (queue, robots):  # the columns fit: no horizontal scrolling
+            assert table.virtual_size.width <= table.scrollable_content_region.width
+            for column in table.columns.values():
+                assert len(column.label.plain) <= column.width
+        status = str(app.query_one("#status", Static).content)
+        assert "watching: " in status and "labels given: 0" in status
+        keys = {"a", "d", "s", "n", "p", "w", "o", "question_mark", "ctrl+q"}
+        await until(lambda: keys <= {key.key for key in app.query(FooterKey)})
+        footer = app.query_one("Footer")
+        assert sum(key.outer_size.width for key in app.query(FooterKey)) <= footer.size.width
+        pane = app.query_one("#active-pane")
+        await until(lambda: "@ robot" in Text.from_markup(str(pane.border_subtitle)).plain)

@@ -1,4 +1,5 @@
-"""Snapshots of the console's main screens (pytest-textual-snapshot)."""
+"""Snapshots of the console's main screens (pytest-textual-snapshot), at the two common terminal
+sizes: 120x40 and 80x24. Every column, key and legend must be there, uncut, at both."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from tests.test_console_app import episode, make_console, query, request
 
 pytest.importorskip("pytest_textual_snapshot")
 
-SIZE = (120, 40)
+SIZES = pytest.mark.parametrize("size", [(120, 40), (80, 24)], ids=["120x40", "80x24"])
 
 
 class FrozenClock:
@@ -34,27 +35,38 @@ def busy_console() -> TeacherConsole:
 
 
 async def fill(pilot: Any) -> None:
+    """The robots of deploy/studies/human.toml: two policy-shaping robots some episodes in, two
+    Active AMPS robots in their first episode (their condition known from their requests), one
+    of which gave up waiting twice."""
     app: TeacherConsole = pilot.app
     clock = app.state.clock
-    for i, name in enumerate(["arm-0", "arm-1", "arm-2", "arm-3"]):
-        for n, ret in enumerate([-12.0, -8.0, -5.0 + i, -1.0, 2.0 - i]):
+    for i, name in enumerate(["policy-shaping-0", "policy-shaping-1"]):
+        for n, ret in enumerate([-112.0, -108.0, -25.0 + i, -11.0, 2.0 - i]):
             app.post_message(BusEvent(episode(name, n, ret)))
     await pilot.pause()
-    gone = request("arm-3", wait_s=5)
-    for name, conf in [("arm-1", 0.42), ("arm-2", 0.13), ("arm-3", 0.77)]:
-        app.post_message(BusEvent(request(name, n=3, confidence=conf)))
+    for _ in range(2):
+        gone = request("active-amps-1", wait_s=5, condition="active_amps")
+        app.post_message(BusEvent(gone))
         await pilot.pause()
-        clock.now += 2.5  # type: ignore[attr-defined]
-    app.post_message(BusEvent(gone))
-    await pilot.pause()
-    app.post_message(
-        BusEvent(
-            AttentionRelease(
-                request_id=gone.request_id, robot="arm-3", by="arm-3", reason="expired"
+        clock.now += 6.0  # type: ignore[attr-defined]
+        app.post_message(
+            BusEvent(
+                AttentionRelease(
+                    request_id=gone.request_id,
+                    robot="active-amps-1",
+                    by="active-amps-1",
+                    reason="expired",
+                )
             )
         )
-    )
-    await pilot.pause()
+        await pilot.pause()
+    for name, conf in [("active-amps-0", 0.42), ("active-amps-1", 0.13)]:
+        app.post_message(BusEvent(request(name, n=3, confidence=conf, condition="active_amps")))
+        await pilot.pause()
+        clock.now += 2.5  # type: ignore[attr-defined]
+    app.state.glance("policy-shaping-0").labels_given = 31
+    app.state.glance("policy-shaping-1").labels_given = 27
+    app.state.labels_given = 58
 
 
 async def settle(pilot: Any) -> None:
@@ -79,25 +91,42 @@ async def idle(pilot: Any) -> None:
     await settle(pilot)
 
 
+async def away_watching(pilot: Any) -> None:
+    """Away, watching a policy-shaping robot whose action waits for a label."""
+    await fill(pilot)
+    pilot.app.post_message(BusEvent(query("policy-shaping-0")))
+    await pilot.press("w", "w", "w", "p")
+    await settle(pilot)
+
+
 async def lost(pilot: Any) -> None:
     await fill(pilot)
     pilot.app.post_message(BusConnection(False))
     await settle(pilot)
 
 
-def test_snapshot_queue(snap_compare: Any) -> None:
-    assert snap_compare(busy_console(), terminal_size=SIZE, run_before=idle)
+@SIZES
+def test_snapshot_queue(snap_compare: Any, size: tuple[int, int]) -> None:
+    assert snap_compare(busy_console(), terminal_size=size, run_before=idle)
 
 
-def test_snapshot_serving_a_request(snap_compare: Any) -> None:
-    assert snap_compare(busy_console(), terminal_size=SIZE, run_before=serving)
+@SIZES
+def test_snapshot_serving_a_request(snap_compare: Any, size: tuple[int, int]) -> None:
+    assert snap_compare(busy_console(), terminal_size=size, run_before=serving)
 
 
-def test_snapshot_bus_lost(snap_compare: Any) -> None:
-    assert snap_compare(busy_console(), terminal_size=SIZE, run_before=lost)
+@SIZES
+def test_snapshot_away_watching(snap_compare: Any, size: tuple[int, int]) -> None:
+    assert snap_compare(busy_console(), terminal_size=size, run_before=away_watching)
 
 
-def test_snapshot_help(snap_compare: Any) -> None:
+@SIZES
+def test_snapshot_bus_lost(snap_compare: Any, size: tuple[int, int]) -> None:
+    assert snap_compare(busy_console(), terminal_size=size, run_before=lost)
+
+
+@SIZES
+def test_snapshot_help(snap_compare: Any, size: tuple[int, int]) -> None:
     assert snap_compare(
-        busy_console(), terminal_size=SIZE, press=["question_mark"], run_before=settle
+        busy_console(), terminal_size=size, press=["question_mark"], run_before=settle
     )

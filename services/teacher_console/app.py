@@ -14,11 +14,12 @@ import time
 from collections.abc import Callable
 from typing import ClassVar, ParamSpec
 
+from rich.table import Table
 from rich.text import Text
-from textual import on
+from textual import events, on
 from textual.app import App, ComposeResult
 from textual.binding import Binding, BindingType
-from textual.containers import Horizontal, Vertical
+from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.css.query import NoMatches
 from textual.message import Message as TextualMessage
 from textual.screen import ModalScreen
@@ -36,12 +37,30 @@ from schemas.messages import (
     RobotStatus,
 )
 from services.teacher_console.bridge import Publisher, Sink
+from services.teacher_console.layout import (
+    EXPIRED,
+    GAP,
+    QUEUE,
+    ROBOTS,
+    SHORT_CONDITIONS,
+    Column,
+    fit_columns,
+    fit_condition,
+    fit_line,
+    fit_text,
+)
+from services.teacher_console.legend import LEGENDS, Legend, legend_for
 from services.teacher_console.picture import png_to_text
 from services.teacher_console.settings import ConsoleSettings
 from services.teacher_console.state import ConsoleState, Distractor, sparkline
 
 TICK_S = 0.25
 """How often waiting times, expiries and the tables are brought up to date."""
+NARROW = 100
+"""Below this many columns the footer is compact (and leaves out the command palette's key)."""
+LOW = 32
+"""Below this many rows the answer box is one line (no border)."""
+PROBLEMS = "Problems (when no robot needs you)"
 
 
 class BusEvent(TextualMessage):
@@ -96,13 +115,24 @@ class HelpScreen(ModalScreen[None]):
     ]
 
     def compose(self) -> ComposeResult:
-        with Vertical(id="help"):
-            yield Static("Keys", classes="title")
-            table: DataTable[str] = DataTable(id="help-keys", show_cursor=False)
-            table.add_columns("key", "what it does")
+        with VerticalScroll(id="help"):
+            yield Static("Keys (↓ for what the picture shows)", classes="title")
+            keys = Table(box=None, padding=(0, 1), show_edge=False, header_style="bold")
+            keys.add_column("key", no_wrap=True)
+            keys.add_column("what it does")
             for key, what in KEY_HELP:
-                table.add_row(key, what)
-            yield table
+                keys.add_row(key, what)
+            yield Static(keys, id="help-keys")
+            yield Static("What the picture shows", classes="title")
+            legends = Text("\n").join(
+                Text.assemble((f"{legend.name}\n", "italic"), legend.line()) for legend in LEGENDS
+            )
+            yield Static(legends, id="help-legends")
+            yield Static("Short names in the robots table", classes="title")
+            shorts = " · ".join(
+                f"{short} = {name}" for name, short in SHORT_CONDITIONS.items() if short != name
+            )
+            yield Static(shorts, id="help-conditions")
             yield Static("Esc closes this screen.", classes="hint")
 
     def action_dismiss_help(self) -> None:
@@ -134,45 +164,109 @@ def while_shown(method: Callable[P, None]) -> Callable[P, None]:
     return redraw
 
 
-def add_columns(table: DataTable[str], *columns: tuple[str, int]) -> None:
-    """Columns of fixed widths: the layout does not move as rows come and go."""
-    for label, width in columns:
-        table.add_column(label, width=width, key=label)
+Row = tuple[str, dict[str, str | Text]]
+"""A table row: its key (unique in the table) and its value for each column's key."""
 
 
-def keyed(rows: list[tuple[str, ...]]) -> list[tuple[str, ...]]:
-    """Rows whose first cells may repeat (a robot with two requests), made unique as keys."""
-    seen: dict[str, int] = {}
-    out: list[tuple[str, ...]] = []
-    for row in rows:
-        n = seen.get(row[0], 0)
-        seen[row[0]] = n + 1
-        out.append(((row[0] if n == 0 else f"{row[0]} ({n + 1})"), *row[1:]))
-    return out
+class Refitted(TextualMessage):
+    """A table's columns changed with its width: its rows are to be filled again."""
+
+
+class PaneResized(TextualMessage):
+    """A pane's size changed: what is fitted to its width is to be fitted again."""
+
+
+class Pane(Vertical):
+    """A pane that says when its size changes (a Resize does not reach the app)."""
+
+    def on_resize(self) -> None:
+        self.post_message(PaneResized())
+
+
+class FittedTable(DataTable[str | Text]):
+    """A table whose columns are chosen for its width from `layouts` (see layout.py): fixed
+    widths, so that nothing moves as rows come and go, and no column is cut."""
+
+    DEFAULT_CSS = """
+    FittedTable {
+        scrollbar-size-vertical: 1;
+        overflow-x: hidden;
+    }
+    """
+
+    def __init__(self, layouts: tuple[tuple[Column, ...], ...], *, id: str) -> None:
+        super().__init__(id=id, show_cursor=False, cell_padding=0)
+        self.layouts = layouts
+        self.fitted: tuple[Column, ...] = ()
+        self.refit(0)
+
+    def on_resize(self, event: events.Resize) -> None:
+        if self.refit(event.size.width):
+            self.post_message(Refitted())
+
+    def refit(self, width: int) -> bool:
+        """Choose the columns for `width` cells; True if they changed (the rows are cleared)."""
+        columns = fit_columns(self.layouts, width) if width else self.layouts[0]
+        if columns == self.fitted:
+            return False
+        self.fitted = columns
+        self.clear(columns=True)
+        for column in columns:
+            self.add_column(column.header, width=column.width + GAP, key=column.key)
+        return True
+
+    def width_of(self, key: str) -> int:
+        """The width of the column `key` (0 if this layout leaves it out)."""
+        return next((c.width for c in self.fitted if c.key == key), 0)
+
+    def cells(self, values: dict[str, str | Text]) -> list[str | Text]:
+        """A row's values for the columns shown, each cut to its column's width (a styled
+        value keeps its style)."""
+        out: list[str | Text] = []
+        for c in self.fitted:
+            value = values.get(c.key, "")
+            plain = value.plain if isinstance(value, Text) else value
+            if c.key == "condition":
+                cut = fit_condition(plain, c.width)
+            else:
+                cut = fit_text(plain, c.width, c.cut)
+            out.append(Text(cut, style=value.style) if isinstance(value, Text) else cut)
+        return out
+
+
+def watched(name: str, width: int) -> Text:
+    """The watched robot's name: marked where there is room, else in reverse video only."""
+    marked = f"{name} ◀" if len(name) + 2 <= width else name
+    return Text(marked, style="reverse")
 
 
 def format_s(seconds: float) -> str:
-    seconds = max(0.0, seconds)
+    """A duration in at most 5 cells: 42s, 9m05s, 12m, 3h05."""
+    seconds = int(max(0.0, seconds))
     if seconds < 60:
-        return f"{int(seconds)}s"
-    return f"{int(seconds // 60)}m{int(seconds % 60):02d}s"
+        return f"{seconds}s"
+    if seconds < 600:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m"
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}"
 
 
-def sync_table(table: DataTable[str], rows: list[tuple[str, ...]]) -> None:
-    """Show `rows` (first cell: the row's key), touching only the cells that changed."""
-    keys = [row[0] for row in rows]
+def sync_table(table: FittedTable, rows: list[Row]) -> None:
+    """Show `rows`, touching only the cells that changed."""
+    keys = [key for key, _ in rows]
     current = [key.value for key in table.rows]
     if keys != current:
         table.clear()
-        for row in rows:
-            table.add_row(*row, key=row[0])
+        for key, values in rows:
+            table.add_row(*table.cells(values), key=key)
         return
     columns = list(table.columns)
-    for row in rows:
-        old = table.get_row(row[0])
-        for column, value, before in zip(columns, row, old, strict=False):
+    for key, values in rows:
+        old = table.get_row(key)
+        for column, value, before in zip(columns, table.cells(values), old, strict=False):
             if value != before:
-                table.update_cell(row[0], column, value)
+                table.update_cell(key, column, value)
 
 
 class TeacherConsole(App[None]):
@@ -185,7 +279,7 @@ class TeacherConsole(App[None]):
         Binding("d", "label(-1)", "Disapprove", priority=True),
         Binding("s", "skip", "Skip", priority=True),
         Binding("n", "next", "Next", priority=True),
-        Binding("p", "toggle_present", "Present/away", priority=True),
+        Binding("p", "toggle_present", "Away/back", priority=True),
         Binding("w", "watch", "Watch", priority=True),
         Binding("o", "order", "Order", priority=True),
         Binding("question_mark,f1", "help", "Help", priority=True),
@@ -231,6 +325,7 @@ class TeacherConsole(App[None]):
         self._render_cache: dict[tuple[str, int], EnvRender] = {}
         self._tables_dirty = True
         self._last_status: tuple[bool, str | None, int] | None = None
+        self._legend: Legend | None = None
         self.sub_title = f"teacher {settings.teacher} · study {settings.study}"
 
     # -- the Sink: called on Zenoh's threads, so only post ----------------------------------
@@ -251,16 +346,10 @@ class TeacherConsole(App[None]):
         with Horizontal(id="top"):
             with Vertical(id="queue-pane"):
                 yield Static("Queue", id="queue-title", classes="title")
-                queue: DataTable[str] = DataTable(id="queue", show_cursor=False)
-                add_columns(
-                    queue, ("robot", 16), ("conf", 5), ("states", 6), ("waiting", 7), ("left", 6)
-                )
-                yield queue
+                yield FittedTable(QUEUE, id="queue")
                 yield Static("Expired (the robot gave up waiting)", classes="title")
-                expired: DataTable[str] = DataTable(id="expired", show_cursor=False)
-                add_columns(expired, ("robot", 16), ("waited", 7), ("ago", 7))
-                yield expired
-            with Vertical(id="active-pane"):
+                yield FittedTable(EXPIRED, id="expired")
+            with Pane(id="active-pane"):
                 yield Static(id="active-title", classes="title")
                 yield Static(id="picture")
                 yield Static(id="proposal")
@@ -268,21 +357,10 @@ class TeacherConsole(App[None]):
         with Horizontal(id="bottom"):
             with Vertical(id="robots-pane"):
                 yield Static("Robots", classes="title")
-                robots: DataTable[str] = DataTable(id="robots", show_cursor=False)
-                add_columns(
-                    robots,
-                    ("robot", 16),
-                    ("condition", 14),
-                    ("episode", 9),
-                    ("returns", 20),
-                    ("last", 7),
-                    ("labels", 6),
-                    ("pending", 7),
-                )
-                yield robots
+                yield FittedTable(ROBOTS, id="robots")
             if self.settings.distractor:
-                with Vertical(id="distractor-pane"):
-                    yield Static("Problems (while no robot needs you)", classes="title")
+                with Pane(id="distractor-pane"):
+                    yield Static(PROBLEMS, id="problems-title", classes="title")
                     yield Static(id="problem")
                     yield AnswerInput(
                         placeholder="answer, then Enter",
@@ -304,6 +382,37 @@ class TeacherConsole(App[None]):
         self._publish_status(force=True)
         if self.settings.distractor:
             self.query_one("#answer", Input).focus()
+        self._fit_to(self.size.width, self.size.height)
+
+    def on_resize(self, event: events.Resize) -> None:
+        self._fit_to(event.size.width, event.size.height)
+
+    @while_shown
+    def _fit_to(self, width: int, height: int) -> None:
+        """What depends on the terminal's size beyond the tables' columns: a compact footer on
+        a narrow terminal (every key kept), a one-line answer box on a low one."""
+        footer = self.query_one(Footer)
+        narrow = width < NARROW
+        if footer.compact != narrow:
+            footer.compact = narrow
+            footer.show_command_palette = not narrow
+            footer.refresh(recompose=True)
+        if self.settings.distractor:
+            self.query_one("#answer", Input).compact = height < LOW
+
+    @on(PaneResized)
+    @while_shown
+    def _fit_panes(self) -> None:
+        """What depends on the panes' widths once they are laid out."""
+        if self.settings.distractor:
+            title = self.query_one("#problems-title", Static)
+            title.update(PROBLEMS if title.content_size.width >= len(PROBLEMS) else "Problems")
+        self._show_legend()
+        self._refresh_active()
+
+    @on(Refitted)
+    def _on_refitted(self) -> None:
+        self._refresh_tables()
 
     # -- sending ----------------------------------------------------------------------------
     def send(self, messages: list[Message]) -> None:
@@ -480,16 +589,36 @@ class TeacherConsole(App[None]):
     @while_shown
     def _refresh_status(self) -> None:
         s = self.state
-        active = s.active
-        parts = [
-            "[b green]● PRESENT[/]" if s.present else "[b yellow]○ AWAY[/]",
-            f"serving {active.robot}" if active else "serving nobody",
-            f"{len(s.queue())} waiting",
-            f"order: {s.policy}",
-            f"watching: {s.watching or '-'}",
-            f"labels given: {s.labels_given}",
-        ]
-        self.query_one("#status", Static).update("  │  ".join(parts))
+        status = self.query_one("#status", Static)
+        width = status.content_size.width or max(1, self.size.width - 2)
+        serving = s.active.robot if s.active else None
+        waiting = f"{len(s.queue())} waiting"
+        labels = f"labels given: {s.labels_given}"
+
+        def line(sep: str, name: int, order: bool) -> str:
+            parts = [
+                f"serving {fit_text(serving, name, 'middle')}" if serving else "serving nobody",
+                waiting,
+                *([f"order: {s.policy}"] if order else []),
+                f"watching: {fit_text(s.watching, name, 'middle') if s.watching else '-'}",
+                labels,
+            ]
+            return sep + sep.join(parts)
+
+        # Longest first: the queue's title says its order too, so that goes before any word.
+        presence = ("● PRESENT", "b green") if s.present else ("○ AWAY", "b yellow")
+        rest = fit_line(
+            [
+                line("  │  ", 32, True),
+                line(" │ ", 32, True),
+                line(" │ ", 32, False),
+                line(" │ ", 12, False),
+                line(" │ ", 9, False),
+                line("│", 9, False),
+            ],
+            width - len(presence[0]),
+        )
+        status.update(Text.assemble(presence, rest))
 
     @while_shown
     def _refresh_active(self) -> None:
@@ -506,25 +635,44 @@ class TeacherConsole(App[None]):
             title = f"Watching {s.watching} · waiting for its next action"
         else:
             title = "No robot needs you now"
-        self.query_one("#active-title", Static).update(title)
+        shown = self.query_one("#active-title", Static)
+        width = shown.content_size.width
+        shown.update(fit_line([title, title.split(" · ")[0]], width) if width else title)
         proposal = self.query_one("#proposal", Static)
         if query is None:
-            proposal.update(
-                "Press n to take the next request." if s.queue() and active is None else ""
-            )
+            if not s.present:
+                proposal.update("You are away: press [b]p[/] to come back.")
+            elif s.queue() and active is None:
+                proposal.update("Press [b]n[/] to take the next request.")
+            else:
+                proposal.update("")
             self.shown_query_id = None
             self._render_token = 0
             self._show_picture(Text(""))
         else:
-            name = query.action_name or f"action {query.action}"
-            proposal.update(
-                f"Proposed: [b]{name}[/] (action {query.action}) in state {query.state}"
-                "    [b]a[/] approve · [b]d[/] disapprove · [b]s[/] skip"
-            )
+            proposal.update(self._proposal(query, proposal.content_size.width))
             if query.query_id != self.shown_query_id:
                 self.shown_query_id = query.query_id
                 self._request_picture(query)
         self._refresh_status()
+
+    def _proposal(self, query: FeedbackQuery, width: int) -> Text:
+        """The action to judge and the keys that judge it, on two lines; while away, no keys
+        but the one that comes back."""
+        name = query.action_name or f"action {query.action}"
+        what = Text.assemble("Proposed: ", (name, "bold"))
+        number = f" (action {query.action})" if query.action_name else ""
+        where = f" in state {query.state}"
+        if width and what.cell_len + len(number) + len(where) > width:
+            number = ""
+        what.append(number + where + "\n")
+        if self.state.present:
+            keys = [("a", "approve"), ("d", "disapprove"), ("s", "skip")]
+            for i, (key, does) in enumerate(keys):
+                what.append_text(Text.assemble(" · " if i else "", (key, "bold"), f" {does}"))
+        else:
+            what.append_text(Text.assemble("You are away: press ", ("p", "bold"), " to label."))
+        return what
 
     def _request_picture(self, query: FeedbackQuery) -> None:
         self._render_token = next(self._tokens)
@@ -547,53 +695,80 @@ class TeacherConsole(App[None]):
             size = picture.content_size
             image = png_to_text(render.image_png_base64, size.width, max(4, size.height))
             if image is not None:
-                self._show_picture(image)
+                self._show_picture(image, render.text, image=True)
                 return
-        self._show_picture(Text(render.text))
+        self._show_picture(Text.from_ansi(render.text), render.text)
 
     @while_shown
-    def _show_picture(self, content: Text) -> None:
+    def _show_picture(self, content: Text, drawing: str | None = None, image: bool = False) -> None:
+        """Show a picture, with the legend of the environment's drawing (`drawing`: its text)."""
         self.query_one("#picture", Static).update(content)
+        self._legend = legend_for(drawing, image) if drawing is not None else None
+        self._show_legend()
+
+    @while_shown
+    def _show_legend(self) -> None:
+        """The picture's legend, on the lower border of its pane (no row taken from it)."""
+        pane = self.query_one("#active-pane")
+        legend = self._legend
+        pane.border_subtitle = legend.line(max(8, pane.outer_size.width - 6)) if legend else None
 
     @while_shown
     def _refresh_tables(self) -> None:
         self._tables_dirty = False
         s = self.state
         now = s.clock()
-        queue_rows: list[tuple[str, ...]] = [
+        queue_rows: list[Row] = [
             (
-                entry.robot,
-                f"{entry.request.confidence:.2f}",
-                str(entry.request.n_states),
-                format_s(entry.waited(now)),
-                format_s(entry.time_left(now)),
+                entry.request_id,
+                {
+                    "robot": entry.robot,
+                    "conf": f"{entry.request.confidence:.2f}",
+                    "states": str(entry.request.n_states),
+                    "waiting": format_s(entry.waited(now)),
+                    "left": format_s(entry.time_left(now)),
+                },
             )
             for entry in s.queue()
         ]
-        sync_table(self.query_one("#queue", DataTable), keyed(queue_rows))
+        sync_table(self.query_one("#queue", FittedTable), queue_rows)
         title = f"Queue · {len(queue_rows)} waiting · order: {s.policy}"
         self.query_one("#queue-title", Static).update(title)
-        expired_rows: list[tuple[str, ...]] = [
-            (entry.robot, format_s(entry.waited(now)), format_s(now - (entry.ended_at or now)))
+        expired_rows: list[Row] = [
+            (
+                entry.request_id,
+                {
+                    "robot": entry.robot,
+                    "waited": format_s(entry.waited(now)),
+                    "ago": format_s(now - (entry.ended_at or now)),
+                },
+            )
             for entry in s.expired()
         ]
-        sync_table(self.query_one("#expired", DataTable), keyed(expired_rows))
-        robot_rows: list[tuple[str, ...]] = []
+        sync_table(self.query_one("#expired", FittedTable), expired_rows)
+        robots = self.query_one("#robots", FittedTable)
+        spark = robots.width_of("returns")
+        robot_rows: list[Row] = []
         for name in sorted(s.robots):
             g = s.robots[name]
             episode = "-" if g.episode is None else f"{g.episode + 1}/{g.episodes_total or '?'}"
             robot_rows.append(
                 (
-                    name + (" ◀" if s.watching == name else ""),
-                    g.condition or "-",
-                    episode,
-                    sparkline(g.returns, 20),
-                    f"{g.returns[-1]:.1f}" if g.returns else "-",
-                    str(g.labels_given),
-                    str(s.pending_for(name)),
+                    name,
+                    {
+                        "robot": watched(name, robots.width_of("robot"))
+                        if s.watching == name
+                        else name,
+                        "condition": g.condition or "-",
+                        "episode": episode,
+                        "returns": sparkline(g.returns, spark),
+                        "last": f"{g.returns[-1]:.1f}" if g.returns else "-",
+                        "labels": str(g.labels_given),
+                        "pending": str(s.pending_for(name)),
+                    },
                 )
             )
-        sync_table(self.query_one("#robots", DataTable), robot_rows)
+        sync_table(robots, robot_rows)
         self._refresh_status()
 
     @while_shown
