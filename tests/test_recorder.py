@@ -350,10 +350,19 @@ def test_recorder_killed_and_restarted_keeps_what_it_acknowledged(
         assert acknowledged <= set(stored_label_ids(path))
         proc = recorder_process(path, endpoint, log)
         wait_alive(bus, "recorder/recorder")
-        # The sender retries everything (as a teacher without acknowledgements would).
-        for i in range(total):
-            bus.publish(bus.keys.label("oracle", "r0"), label(i))
-        time.sleep(0.5)
+        # The sender retries what is not stored yet (as a teacher without acknowledgements
+        # would), in bounded rounds: the first may go out before the new recorder's
+        # subscription has reached the router.
+        deadline = time.monotonic() + 60
+        missing = list(range(total))
+        while missing and time.monotonic() < deadline:
+            for i in missing:
+                bus.publish(bus.keys.label("oracle", "r0"), label(i))
+            round_ends = time.monotonic() + 5
+            while missing and time.monotonic() < round_ends:
+                time.sleep(0.05)
+                stored = set(stored_label_ids(path))
+                missing = [i for i in missing if label(i).label_id not in stored]
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
