@@ -12,7 +12,7 @@ from typing import Any
 from rich.console import Console
 from rich.markup import escape
 
-from amps.progress import PIPED_PROGRESS_S
+from amps.progress import PIPED_PROGRESS_S, stdout_console
 from amps.text import count
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stop_on_signals()  # SIGTERM stops a study like Ctrl-C: everything ended, partial results kept
-    out = Console() if sys.stdout.isatty() else Console(width=120)
+    out = stdout_console()
     try:
         result = run_study_file(
             args.study,
@@ -80,7 +80,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stop_on_signals()  # SIGTERM stops a study like Ctrl-C: everything ended, partial results kept
-    out = Console() if sys.stdout.isatty() else Console(width=120)
+    out = stdout_console()
     try:
         sweep = load_sweep(args.sweep)
         check_environments(sweep)  # before any point starts, as `amps run` does of a study
@@ -187,7 +187,7 @@ def _fronts(args: argparse.Namespace, _rest: list[str]) -> int:
 def _check(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import check_environments
 
-    out = Console() if sys.stdout.isatty() else Console(width=120)
+    out = stdout_console()
     try:
         spec = load_study(args.study)
         check_environments(spec, str(args.study))
@@ -437,7 +437,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from amps.report import add_report_arguments, report_main
 
-    p = sub.add_parser("report", help="write a study's report (Markdown, HTML, figures)")
+    p = sub.add_parser(
+        "report",
+        help="write a study's or a sweep's report (Markdown, one HTML file, PNG and PDF figures)",
+    )
     add_report_arguments(p)
     p.set_defaults(handler=lambda a, _r: report_main(a))
 

@@ -9,11 +9,16 @@ plain line of progress now and then, so that a log shows the run going. `--no-pr
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 
 from rich.console import Console
 from rich.progress import Progress, ProgressColumn
+
+PIPED_WIDTH = 250
+"""Columns the results tables may take when the output is not a terminal (a log file, a pipe):
+wide enough that no column of the widest table is cut."""
 
 PIPED_PROGRESS_S = 30.0
 """With the output not on a terminal, a line of progress this often (the first at once)."""
@@ -43,3 +48,8 @@ class PipedLines:
         if self.on and time.monotonic() - self._said_at >= self.every_s:
             self._said_at = time.monotonic()
             self.console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+
+def stdout_console() -> Console:
+    """The console results are printed on: the terminal's width, or PIPED_WIDTH when piped."""
+    return Console() if sys.stdout.isatty() else Console(width=PIPED_WIDTH)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import sys
 import textwrap
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from amps.measures import pareto_front
+from amps.progress import stdout_console
 from amps.text import count
 
 SUMMARY = "sweep_summary.csv"
@@ -586,7 +586,7 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
 def recommend_main(args: argparse.Namespace) -> int:
     """`amps recommend`: 0 with a choice for every study, 1 when some study has none, 2 on bad
     input (one line on stderr)."""
-    out = Console() if sys.stdout.isatty() else Console(width=120)
+    out = stdout_console()
     err = Console(stderr=True)
     try:
         budget = Budget(labels=args.labels, auc=args.auc)

@@ -258,6 +258,7 @@ condition = "policy_shaping"
     assert (out / "fronts.png").stat().st_size > 1000
     assert all(r["final_acting_agreement"] != "" for r in rows)
     assert "policy_shaping" in first.stdout and "2 done" in first.stdout
+    assert "…" not in first.stdout  # piped: the results table is printed whole
     markers = sorted(out.glob("points/*/done"))
     assert len(markers) == 2
     stamps = [m.stat().st_mtime_ns for m in markers]
