@@ -12,7 +12,7 @@ from typing import Any
 from rich.console import Console
 from rich.markup import escape
 
-from amps.progress import PIPED_PROGRESS_S, stdout_console
+from amps.progress import PIPED_PROGRESS_S, stderr_console, stdout_console
 from amps.text import count
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
@@ -106,7 +106,7 @@ def _sweep(args: argparse.Namespace, _rest: list[str]) -> int:
             sweep,
             folder,
             parallel,
-            Console(stderr=True),
+            stderr_console(),
             engine=args.engine,
             progress=not args.no_progress,
         )
@@ -158,7 +158,7 @@ def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: 
             sweep,
             folder,
             1,
-            Console(stderr=True),
+            stderr_console(),
             engine=args.engine,
             slurm=options,
             progress=not args.no_progress,
@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="validate the sweep file and list its points (and which have finished); run nothing",
     )
-    _no_progress_flag(p, "points")
+    _no_progress_flag(p, "episodes and points")
     p.add_argument(
         "--backend",
         choices=("local", "slurm"),

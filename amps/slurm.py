@@ -29,12 +29,13 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from amps.progress import PipedLines, progress_bar
 from amps.sweep import (
     PROCESSES_POINT_CORES,
+    PROGRESS_NAME,
     STOP_TIMEOUT_S,
+    EpisodeTally,
     Outcome,
     Point,
     SlurmSettings,
@@ -48,6 +49,7 @@ from amps.sweep import (
     point_env,
     run_folders,
     settle_point,
+    sweep_columns,
     write_point,
 )
 from amps.text import count
@@ -129,6 +131,7 @@ def run_point_task(folder: str, out: str, engine: str) -> str:
     point_dir, out_dir = Path(folder), Path(out)
     job = own_job_id()
     (point_dir / "failed").unlink(missing_ok=True)
+    (point_dir / PROGRESS_NAME).unlink(missing_ok=True)  # an earlier, unfinished run's
     before = run_folders(point_dir)
     with (point_dir / "amps-run.log").open("wb") as log:
         child = subprocess.Popen(
@@ -137,7 +140,7 @@ def run_point_task(folder: str, out: str, engine: str) -> str:
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=point_env(),
+            env=point_env(point_dir),  # its episodes done, in the point's folder
             preexec_fn=_ignore_warning_signal,
         )
         try:
@@ -338,7 +341,7 @@ class SlurmSweep:
         for point in points:
             folder = self.point_dir(point)
             write_point(folder, self.sweep, point)
-            for stale in ("failed", "slurm.json"):
+            for stale in ("failed", "slurm.json", PROGRESS_NAME):
                 (folder / stale).unlink(missing_ok=True)
             folders.append(str(folder))
         settings = self.options.settings
@@ -390,25 +393,25 @@ class SlurmSweep:
         return tasks
 
     def _watch(self, tasks: list[_Task]) -> None:
-        columns = (
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn(
-                "points · {task.fields[running]} running · {task.fields[queued]} · "
-                "{task.fields[failed]} failed"
-            ),
-            TimeElapsedColumn(),
-        )
+        columns = sweep_columns(self.console.width, queued=True)
         active = list(tasks)
         failed = 0
+        points = len(self.sweep.points)
+        # Each task's `amps run` keeps its episodes done in its point's folder, on the shared
+        # filesystem, read here once a poll: the bar goes by episodes, as a local sweep's. A
+        # filesystem that shows other nodes' writes late makes the count lag, never wrong;
+        # a task whose node cannot write there counts when its point is done.
+        tally = EpisodeTally.of(self.sweep.points, every_s=0.0)
+        for kept in self.outcomes.values():
+            tally.finished(kept.point)
         lines = PipedLines(self.console, self.progress)
         bar = progress_bar(*columns, console=self.console, show=self.progress)
         with bar, _sigterm_as_interrupt():
             progress = bar.add_task(
                 self.sweep.meta.id,
-                total=len(self.sweep.points),
-                completed=len(self.outcomes),
+                total=tally.total,
+                completed=tally.completed,
+                points=f"{len(self.outcomes)}/{points}",
                 running=0,
                 queued=f"{len(active)} queued",
                 failed=0,
@@ -429,12 +432,16 @@ class SlurmSweep:
                             highlight=False,
                         )
                         silent_since = time.monotonic()
+                    if self.progress:
+                        tally.read({t.point.digest: self.point_dir(t.point) for t in active})
                     for task in list(active):
                         outcome = self._check(task, states)
                         if outcome is None:
                             continue
                         active.remove(task)
                         self.outcomes[task.point.digest] = outcome
+                        if outcome.status == "done":
+                            tally.finished(task.point)
                         if outcome.status == "failed":
                             failed += 1
                             bar.console.print(
@@ -443,7 +450,6 @@ class SlurmSweep:
                                 highlight=False,
                                 soft_wrap=True,
                             )
-                        bar.advance(progress)
                     running = sum(t.state in RUNNING_STATES for t in active)
                     waiting = [t for t in active if t.state not in RUNNING_STATES]
                     reasons = sorted({t.reason for t in waiting} - {"", "None", "(null)"})
@@ -457,14 +463,16 @@ class SlurmSweep:
                         )
                     bar.update(
                         progress,
+                        completed=tally.completed,
+                        points=f"{len(self.outcomes)}/{points}",
                         running=running,
                         queued=f"{len(waiting)} queued"
                         + (f" ({', '.join(reasons)})" if reasons else ""),
                         failed=failed,
                     )
                     lines.say(
-                        f"{self.sweep.meta.id}: {len(self.outcomes)}/{len(self.sweep.points)} "
-                        f"points, {running} running, {len(waiting)} queued, {failed} failed"
+                        f"{self.sweep.meta.id}: {tally.line(len(self.outcomes), points)}, "
+                        f"{running} running, {len(waiting)} queued, {failed} failed"
                     )
                     if active:
                         time.sleep(self.options.poll_s)

@@ -34,8 +34,9 @@ A dotted path names a field of the study file (`learner.tau`, `teacher.consisten
 to the sweep. Every generated point is validated as a study before anything runs.
 
 Output folder (default `runs/sweeps/<id>/`): `points/<name>-<hash>/` per point, holding
-`study.toml` (the resolved study), `amps-run.log`, `runs/` (the study's run folder) and `done` once
-it finished; the hash is of the resolved study, so an edited point runs afresh.
+`study.toml` (the resolved study), `amps-run.log`, `runs/` (the study's run folder),
+`progress.json` (its episodes done so far, which the sweep's progress adds up) and `done` once it
+finished; the hash is of the resolved study, so an edited point runs afresh.
 """
 
 from __future__ import annotations
@@ -65,11 +66,19 @@ import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
 from rich import box
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+from rich.measure import Measurement
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from amps.measures import pareto_front
-from amps.progress import PipedLines, progress_bar
+from amps.progress import PROGRESS_FILE, PipedLines, progress_bar, read_progress
 from amps.results import mean_std, write_csv
 from amps.text import count
 from schemas.keys import check_id
@@ -437,14 +446,14 @@ def _point_context() -> Any:
 
 def _run_point(args: list[str], log_path: str, root: str) -> None:
     """A point's `amps run`, in a child of the fork server: its own session (Ctrl-C reaches the
-    sweep only), no stdin, its output to the point's log."""
+    sweep only), no stdin, its output to the point's log (its folder's amps-run.log)."""
     os.setsid()
     devnull = os.open(os.devnull, os.O_RDONLY)
     log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(devnull, 0)
     os.dup2(log, 1)
     os.dup2(log, 2)
-    os.environ.update(point_env())
+    os.environ.update(point_env(Path(log_path).parent))
     os.chdir(root)
     from amps.cli import main
 
@@ -513,8 +522,69 @@ def point_argv(folder: Path, engine: str) -> list[str]:
     ]
 
 
-def point_env() -> dict[str, str]:
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"}
+PROGRESS_NAME = "progress.json"
+"""In a point's folder: the episodes its `amps run` has done so far (amps/progress.py), which
+the sweep's progress adds up."""
+
+
+def point_env(folder: Path | None = None) -> dict[str, str]:
+    """The environment of a point's `amps run`; with its `folder`, one that keeps its episodes
+    done in the folder's PROGRESS_NAME."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "120"}
+    env.pop(PROGRESS_FILE, None)
+    if folder is not None:
+        env[PROGRESS_FILE] = str(folder / PROGRESS_NAME)
+    return env
+
+
+def point_episodes(point: Point) -> int:
+    """The episodes of a point: its robots' episodes, summed."""
+    return sum(run.episodes for run in point.spec.robot_runs())
+
+
+@dataclass
+class EpisodeTally:
+    """A sweep's episodes done out of its total (robots × episodes over every point): a
+    finished point's all of them, a running point's as many as its `amps run` last wrote in
+    its folder's PROGRESS_NAME (read at most every `every_s`), a point that failed or was
+    stopped what it reached. Cheap: a small file per running point, once a second."""
+
+    totals: dict[str, int]
+    """Each point's episodes, by its digest."""
+    every_s: float = 1.0
+    done: dict[str, int] = field(default_factory=dict)
+    _read_at: float = -math.inf
+
+    @classmethod
+    def of(cls, points: list[Point], every_s: float = 1.0) -> EpisodeTally:
+        return cls({p.digest: point_episodes(p) for p in points}, every_s)
+
+    @property
+    def total(self) -> int:
+        return sum(self.totals.values())
+
+    @property
+    def completed(self) -> int:
+        return sum(min(n, self.totals[digest]) for digest, n in self.done.items())
+
+    def finished(self, point: Point) -> None:
+        """The point finished: all its episodes are done."""
+        self.done[point.digest] = self.totals[point.digest]
+
+    def read(self, folders: dict[str, Path], force: bool = False) -> None:
+        """Read the episodes done of the running points (their folders, by digest)."""
+        now = time.monotonic()
+        if not force and now - self._read_at < self.every_s:
+            return
+        self._read_at = now
+        for digest, folder in folders.items():
+            episodes = read_progress(folder / PROGRESS_NAME)
+            if episodes is not None:
+                self.done[digest] = episodes
+
+    def line(self, points_done: int, points: int) -> str:
+        """'12/40 episodes, 1/2 points'."""
+        return f"{self.completed}/{self.total} episodes, {points_done}/{points} points"
 
 
 def run_folders(folder: Path) -> set[Path]:
@@ -541,6 +611,32 @@ def failure_detail(log_path: Path, code: int | str) -> str:
     """A failed point's first line (exit code, log path), then its log's last lines."""
     tail = _tail(log_path, LOG_TAIL)
     return f"exit code {code}; its log: {log_path}\n" + "\n".join(f"    {t}" for t in tail)
+
+
+WIDE_BAR = 110
+"""From this many columns, the sweep's bar shows the sweep's id and the time elapsed too."""
+
+
+def sweep_columns(width: int, queued: bool = False) -> list[ProgressColumn]:
+    """The sweep's bar: episodes done of all, points done of all, how many run (and with
+    `queued`, wait in the queue) and failed, the time left. At WIDE_BAR columns or more also
+    the sweep's id and the time elapsed, and a longer bar; narrower, the line fits 80 columns
+    (with `queued`, without the bar)."""
+    status = "episodes · {task.fields[points]} points · {task.fields[running]} running"
+    if queued:
+        status += " · {task.fields[queued]}"
+    status += " · {task.fields[failed]} failed"
+    wide = width >= WIDE_BAR
+    columns: list[ProgressColumn] = []
+    if wide:
+        columns += [TextColumn("[bold]{task.description}"), BarColumn(bar_width=40)]
+    elif not queued:
+        columns.append(BarColumn(bar_width=10))
+    columns += [MofNCompleteColumn(), TextColumn(status)]
+    if wide:
+        columns.append(TimeElapsedColumn())
+    columns.append(TimeRemainingColumn())
+    return columns
 
 
 @dataclass
@@ -574,6 +670,7 @@ class SweepRunner:
     def _start(self, point: Point) -> _Running:
         folder = self.point_dir(point)
         write_point(folder, self.sweep, point)
+        (folder / PROGRESS_NAME).unlink(missing_ok=True)  # an earlier, unfinished run's
         log = (folder / "amps-run.log").open("wb")
         before = run_folders(folder)
         if self.engine == "inprocess":
@@ -586,7 +683,7 @@ class SweepRunner:
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=point_env(),
+            env=point_env(folder),
             start_new_session=True,  # Ctrl-C reaches the sweep only; it stops the points itself
         )
         return _Running(point, process, log, before)
@@ -613,21 +710,21 @@ class SweepRunner:
                 self.outcomes[point.digest] = Outcome(point, "cached", run_dir)
         pending.sort(key=expected_cost, reverse=True)  # the longest first: a shorter tail
         running: list[_Running] = []
-        columns = (
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("points · {task.fields[running]} running · {task.fields[failed]} failed"),
-            TimeElapsedColumn(),
-        )
+        # both engines' points count their episodes (their `amps run`'s bar keeps them in the
+        # point's PROGRESS_NAME), so the bar goes by episodes, the points beside it
+        tally = EpisodeTally.of(points)
+        for outcome in self.outcomes.values():
+            tally.finished(outcome.point)
         failed = 0
         lines = PipedLines(self.console, self.progress)
+        columns = sweep_columns(self.console.width)
         bar = progress_bar(*columns, console=self.console, show=self.progress)
         with bar, _sigterm_as_interrupt():
             task = bar.add_task(
                 self.sweep.meta.id,
-                total=len(points),
-                completed=len(self.outcomes),
+                total=tally.total,
+                completed=tally.completed,
+                points=f"{len(self.outcomes)}/{len(points)}",
                 running=0,
                 failed=0,
             )
@@ -635,6 +732,8 @@ class SweepRunner:
                 while pending or running:
                     while pending and len(running) < self.parallel:
                         running.append(self._start(pending.pop(0)))
+                    if self.progress:
+                        tally.read({r.point.digest: self.point_dir(r.point) for r in running})
                     for item in list(running):
                         code = item.process.poll()
                         if code is None:
@@ -642,6 +741,8 @@ class SweepRunner:
                         running.remove(item)
                         outcome = self._finish(item, code)
                         self.outcomes[item.point.digest] = outcome
+                        if outcome.status == "done":
+                            tally.finished(item.point)
                         if outcome.status == "failed":
                             failed += 1
                             bar.console.print(
@@ -649,10 +750,15 @@ class SweepRunner:
                                 f"{outcome.detail}",
                                 highlight=False,
                             )
-                        bar.advance(task)
-                    bar.update(task, running=len(running), failed=failed)
+                    bar.update(
+                        task,
+                        completed=tally.completed,
+                        points=f"{len(self.outcomes)}/{len(points)}",
+                        running=len(running),
+                        failed=failed,
+                    )
                     lines.say(
-                        f"{self.sweep.meta.id}: {len(self.outcomes)}/{len(points)} points, "
+                        f"{self.sweep.meta.id}: {tally.line(len(self.outcomes), len(points))}, "
                         f"{len(running)} running, {failed} failed"
                     )
                     time.sleep(0.2)
@@ -879,20 +985,19 @@ def _pm(entry: dict[str, Any], measure: str, fmt: str) -> str:
 
 
 def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -> None:
-    """One table per base study: each point's measures, mean ± std across its runs."""
+    """One table per base study: each point's measures, mean ± std across its runs. On a
+    terminal too narrow for all its columns, the table is printed in parts, one under the
+    other, each with the point's column: no column cut or left out."""
     ref = sweep.meta.reference
     headers = ["runs", "AUC", "×ref" if ref else "", "labels", "×ref" if ref else ""]
     headers += ["to path", "agree", "req.", "model", "hazards"]
+    headers = ["point", *(h for h in headers if h)]
     for study in dict.fromkeys(e["study"] for e in table):
         entries = [e for e in table if e["study"] == study]
         title = f"{sweep.meta.id} · {study} ({entries[0]['env']})" + (
             f"; ref = {ref}" if ref else ""
         )
-        out = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-        out.add_column("point", min_width=18, overflow="fold")
-        for header in headers:
-            if header:
-                out.add_column(header, justify="right", no_wrap=True)
+        rows = []
         for entry in entries:
             cells = [entry["point"], str(entry["runs"]), _pm(entry, "auc", ".2f")]
             if ref:
@@ -907,8 +1012,10 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
             cells.append(_mean(entry, "attention_requests"))
             cells.append(_mean(entry, "model_labels"))
             cells.append(_pm(entry, "hazards", ".1f"))
-            out.add_row(*cells)
-        console.print(out)
+            rows.append(cells)
+        more = f"{sweep.meta.id} · {study} (continued)"
+        for part in fitting_tables(console, title, headers, rows, more):
+            console.print(part)
     console.print(
         "AUC: mean normalised return over the episodes (0 = a random policy, 1 = the teacher's); "
         "labels, req. (attention requests), model (labels the feedback model gave), hazards: "
@@ -918,6 +1025,49 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
         + (f"; ×ref: ratio of the means to {ref}'s." if ref else "."),
         style="dim",
     )
+
+
+def fitting_tables(
+    console: Console,
+    title: str,
+    headers: list[str],
+    rows: list[list[str]],
+    continued: str | None = None,
+) -> list[Table]:
+    """The table of `headers` and `rows` (its first column the row's name, the others
+    numbers), or if it is wider than `console`, its columns in as few parts as fit, each
+    part with the first column; the parts after the first titled `continued` (default: the
+    title, continued)."""
+
+    def table(columns: list[int], first: bool) -> Table:
+        out = Table(
+            title=title if first else (continued or f"{title} (continued)"),
+            title_justify="left",
+            box=box.SIMPLE_HEAD,
+            pad_edge=False,
+        )
+        for i in columns:
+            if i == 0:
+                out.add_column(headers[0], min_width=min(18, console.width // 4), overflow="fold")
+            else:
+                out.add_column(headers[i], justify="right", no_wrap=True)
+        for row in rows:
+            out.add_row(*(row[i] for i in columns))
+        return out
+
+    def fits(columns: list[int]) -> bool:
+        wide = console.options.update(width=100_000)  # the table's own width, unclamped
+        return Measurement.get(console, wide, table(columns, True)).maximum <= console.width
+
+    everything = list(range(len(headers)))
+    if fits(everything):
+        return [table(everything, True)]
+    parts: list[list[int]] = [[0]]
+    for i in everything[1:]:
+        if len(parts[-1]) > 1 and not fits([*parts[-1], i]):
+            parts.append([0])
+        parts[-1].append(i)
+    return [table(columns, n == 0) for n, columns in enumerate(parts)]
 
 
 def _mean(entry: dict[str, Any], measure: str) -> str:
@@ -1111,9 +1261,10 @@ def describe(console: Console, sweep: Sweep, out: Path) -> None:
     """List the sweep's points, and which have finished in `out`."""
     runner = SweepRunner(sweep, out.resolve(), 1, console)
     robots = sum(len(p.spec.robot_runs()) for p in sweep.points)
+    episodes = sum(point_episodes(p) for p in sweep.points)
     console.print(
-        f"{sweep.path}: valid; {count(len(sweep.points), 'point')}, {count(robots, 'robot run')}; "
-        f"output in {out}",
+        f"{sweep.path}: valid; {count(len(sweep.points), 'point')}, {count(robots, 'robot run')}, "
+        f"{count(episodes, 'episode')}; output in {out}",
         highlight=False,
     )
     table = Table(title_justify="left")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
+import json
 import os
 import signal
 import subprocess
@@ -13,8 +15,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from rich.console import Console
 
-from amps.sweep import SweepFileError, load_sweep, study_toml, summarise
+from amps.progress import write_progress
+from amps.sweep import (
+    PROGRESS_NAME,
+    EpisodeTally,
+    SweepFileError,
+    fitting_tables,
+    load_sweep,
+    study_toml,
+    summarise,
+    sweep_columns,
+)
 from schemas.study import load_study
 from tests.helpers import ROOT, amps, amps_unchecked, processes_with, running_amps, write_sweep
 
@@ -453,5 +466,79 @@ def test_a_piped_sweep_says_progress_in_plain_lines_or_none(
     if flag:
         assert progress == []
     else:
-        assert progress[0] == "piped: 0/1 points, 1 running, 0 failed"
-        assert "1/1 points" in progress[-1]  # rich's bar, drawn once as it ends
+        assert progress[0] == "piped: 0/20 episodes, 0/1 points, 1 running, 0 failed"
+        # rich's bar, drawn once as it ends, whole (the error output is not a terminal either)
+        assert "20/20 episodes · 1/1 points · 0 running · 0 failed" in progress[-1]
+        assert "…" not in progress[-1]
+    # the point's `amps run` kept its episodes done where the sweep reads them
+    [kept] = (tmp_path / "out").glob("points/*/progress.json")
+    assert json.loads(kept.read_text()) == {"completed": 20, "total": 20}  # 10 robots × 2
+
+
+# ------------------------------------------------------------------------------------------
+# Progress by episodes, tables that fit.
+# ------------------------------------------------------------------------------------------
+
+
+def test_the_sweeps_progress_counts_episodes_of_finished_and_running_points(
+    tmp_path: Path,
+) -> None:
+    body = (
+        '[sweep]\nid = "tally"\nstudy = "base.toml"\nseeds = 2\n'
+        '[[sweep.points]]\ncondition = "q_learning"\n'
+        '[[sweep.points]]\ncondition = "policy_shaping"\n'
+        '[[sweep.points]]\ncondition = "amps"\n'
+    )
+    sweep = load_sweep(write_sweep(tmp_path, body, episodes=30))
+    first, second, third = sweep.points
+    tally = EpisodeTally.of(sweep.points, every_s=3600.0)
+    assert (tally.total, tally.completed) == (3 * 2 * 30, 0)  # robots × episodes, all points
+    tally.finished(first)
+    folders = {p.digest: tmp_path / p.digest for p in (second, third)}
+    for folder in folders.values():
+        folder.mkdir()
+    write_progress(folders[second.digest] / PROGRESS_NAME, 17, 60)
+    tally.read(folders)
+    assert tally.completed == 60 + 17
+    write_progress(folders[second.digest] / PROGRESS_NAME, 25, 60)
+    write_progress(folders[third.digest] / PROGRESS_NAME, 99, 60)  # more than it has: capped
+    tally.read(folders)
+    assert tally.completed == 60 + 17  # not read again within every_s
+    tally.read(folders, force=True)
+    assert tally.completed == 60 + 25 + 60
+    assert tally.line(1, 3) == "145/180 episodes, 1/3 points"
+
+
+@pytest.mark.parametrize("queued", [False, True])
+def test_the_sweeps_bar_fits_80_columns(queued: bool) -> None:
+    from rich.progress import Progress
+
+    for width in (80, 120):
+        out = io.StringIO()
+        console = Console(file=out, width=width, force_terminal=True, color_system=None)
+        bar = Progress(*sweep_columns(width, queued), console=console)
+        fields = {"points": "3/20", "running": 2, "failed": 1, "queued": "2 queued"}
+        bar.add_task("a-sweep", total=4000, completed=1234, **fields)
+        console.print(bar.get_renderable())
+        line = out.getvalue().rstrip("\n")
+        assert "1234/4000 episodes · 3/20 points · 2 running" in line and "1 failed" in line
+        assert "…" not in line and len(line) <= width
+        assert ("a-sweep" in line) == (width >= 110)
+
+
+def test_a_table_too_wide_for_the_terminal_is_printed_in_parts() -> None:
+    headers = ["point", *(f"measure {i}" for i in range(10))]
+    rows = [["policy_shaping lr=0.1", *(f"{i}.25 ± 0.01" for i in range(10))]]
+    for width in (80, 120, 250):
+        out = io.StringIO()
+        console = Console(file=out, width=width)
+        parts = fitting_tables(console, "title", headers, rows, "title (continued)")
+        assert len(parts) == (1 if width == 250 else len(parts))
+        for part in parts:
+            console.print(part)
+        text = out.getvalue()
+        assert "…" not in text and max(len(line) for line in text.splitlines()) <= width
+        for cell in [*headers[1:], *rows[0][1:]]:
+            assert text.count(cell) == 1, (width, cell)  # every column once, whole
+        assert text.count("policy_shaping lr=0.1") == len(parts)
+        assert (len(parts) > 1) == (width < 200)
