@@ -247,19 +247,36 @@ def _no_progress_flag(parser: argparse.ArgumentParser, unit: str) -> None:
     )
 
 
+class CommandsFormatter(argparse.HelpFormatter):
+    """argparse's help, with every command's one-line help on its name's line: Python before
+    3.13 leaves the commands' own indentation out of the room it keeps for their names, so the
+    longest names (`recommend`, `conditions`) went on a line of their own."""
+
+    def add_argument(self, action: argparse.Action) -> None:
+        super().add_argument(action)
+        if isinstance(action, argparse._SubParsersAction) and action.help is not argparse.SUPPRESS:
+            names = [len(self._format_action_invocation(a)) for a in action._get_subactions()]
+            indent = self._current_indent + self._indent_increment
+            self._action_max_length = max(self._action_max_length, max(names, default=0) + indent)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="amps",
+        formatter_class=CommandsFormatter,
         description="Active Attention-Modified Policy Shaping: robots that learn from a busy "
         "teacher. Run a study, or start one of its services.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run a study: sim, teacher and learners, then results")
+    p = sub.add_parser("run", help="run a study file, then write and print its results")
     p.description = (
-        "Run a study file: starts the simulator, the teacher and one learner per robot as "
-        "separate processes on a loopback Zenoh endpoint, shows progress, and writes the "
-        "results (CSV and a learning-curve PNG) into a new run folder."
+        "Run a study file: its services (the simulator, the teacher, a learner per robot, "
+        "the recorder, and the trainer when a condition uses the feedback model) as separate "
+        "processes over a loopback Zenoh endpoint, "
+        "or with --engine inprocess their cores in this one process. Shows progress, then "
+        "writes the results (CSV files, learning-curve PNGs and the study's store) into a new "
+        "run folder and prints them."
     )
     p.add_argument("study", type=Path, help="study file (TOML), e.g. deploy/studies/demo.toml")
     p.add_argument(
@@ -292,8 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.description = (
         "Run a sweep file: one study per condition × parameter combination × seed block, each "
         "by `amps run` in a subprocess, several at a time. Finished points are kept and not "
-        "run again. Writes results.csv (one row per robot run), sweep_summary.csv and "
-        "sweep.png into the output folder. The file format is in docs/measures.md."
+        "run again. Writes results.csv (one row per robot run), sweep_summary.csv, sweep.png "
+        "and fronts.png into the output folder. The file format is in docs/measures.md."
     )
     p.add_argument("sweep", type=Path, help="sweep file (TOML), e.g. deploy/sweeps/smoke.toml")
     p.add_argument(
@@ -367,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_sweep)
 
-    p = sub.add_parser("fronts", help="draw the AUC-vs-labels fronts of one or more sweeps")
+    p = sub.add_parser("fronts", help="draw the AUC-against-labels fronts of one or more sweeps")
     p.description = (
         "Draw each base study's AUC against labels, one dot per sweep point (mean ± std over "
         "its seeds), with each condition's Pareto front, from the sweep_summary.csv of one or "
@@ -380,12 +397,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     from amps.recommend import add_recommend_arguments, recommend_main
 
-    p = sub.add_parser("recommend", help="the sweep point to run for a labels or AUC budget")
+    p = sub.add_parser("recommend", help="pick the sweep point that fits a labels or AUC budget")
     add_recommend_arguments(p)
     p.set_defaults(handler=lambda a, _r: recommend_main(a))
 
-    p = sub.add_parser("check", help="validate a study file and list its robots")
-    p.description = "Validate a study file and list the robots it would run."
+    p = sub.add_parser("check", help="check a study file as `amps run` does, and list its robots")
+    p.description = (
+        "Check a study file with the checks `amps run` makes before it starts anything (every "
+        "field, and each environment made with its arguments), then list the robots it "
+        "would run. Exit code 2, with the file and field in one line, if it would not run."
+    )
     p.add_argument("study", type=Path, help="study file (TOML)")
     p.set_defaults(handler=_check)
 
@@ -418,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     from amps.hosts import add_security_arguments, security_main
     from amps.router import add_probe_arguments, add_router_arguments, probe_main, router_main
 
-    p = sub.add_parser("router", help="run the study's Zenoh router (TLS, access control)")
+    p = sub.add_parser("router", help="run a study's Zenoh router (TLS, access control)")
     p.description = "Run a Zenoh session in router mode, the hub of a study across hosts."
     add_router_arguments(p)
     p.set_defaults(handler=lambda a, _r: router_main(a))
@@ -428,7 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_probe_arguments(p)
     p.set_defaults(handler=lambda a, _r: probe_main(a))
 
-    p = sub.add_parser("security", help="a study's CA, certificates, passwords, access rules")
+    p = sub.add_parser(
+        "security", help="make a study's CA, certificates, passwords and access rules"
+    )
     p.description = "Create a study's security bundle for a deployment across hosts."
     security_sub = p.add_subparsers(dest="security_command", required=True, metavar="COMMAND")
     p = security_sub.add_parser("init", help="create the bundle from the study's [hosts]")
@@ -437,10 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from amps.report import add_report_arguments, report_main
 
-    p = sub.add_parser(
-        "report",
-        help="write a study's or a sweep's report (Markdown, one HTML file, PNG and PDF figures)",
-    )
+    p = sub.add_parser("report", help="write a run's or a sweep's report: HTML, Markdown, figures")
     add_report_arguments(p)
     p.set_defaults(handler=lambda a, _r: report_main(a))
 
@@ -453,10 +473,10 @@ def build_parser() -> argparse.ArgumentParser:
     services = {
         "sim": "serve environments (the simulator service)",
         "learner": "run one robot (the learner service)",
-        "oracle": "the headless teacher (the oracle service)",
-        "trainer": "the feedback-model trainer (the trainer service)",
+        "oracle": "answer as a scripted teacher (the oracle service)",
+        "trainer": "train the feedback model (the trainer service)",
         "recorder": "record every message of a study (the recorder service)",
-        "console": "the teacher console (a terminal UI for a human teacher)",
+        "console": "teach the robots from a terminal (the teacher console)",
     }
     for name, text in services.items():
         p = sub.add_parser(name, help=text, add_help=False)
