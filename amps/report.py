@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from amps.measures import (
+    SMOOTHING_STEPS,
     RobotMeasures,
     curve_band,
     labels_given,
@@ -45,10 +46,12 @@ from amps.measures import (
     measure_episode,
     normalised_curve,
     pareto_front,
+    smooth,
+    smoothing_window,
     summarise_condition,
     summarise_robot,
 )
-from amps.stats import PairedTest, bootstrap_ci, paired_test
+from amps.stats import RESAMPLES, PairedTest, bootstrap_band, bootstrap_ci, paired_test
 from amps.text import count
 from schemas.study import StudyFileError, parse_study
 from services.recorder.store import STORE_NAME, Store, StoreError
@@ -761,27 +764,83 @@ def _finish(fig: Any, path: Path, formats: Sequence[str] = ()) -> None:
     plt.close(fig)
 
 
+BAND_POINTS = 200
+"""The learning curves' confidence band is computed at up to this many episodes along each curve
+(evenly spaced, the first and the last among them): the curves are moving averages, so the band
+drawn straight between those episodes shows what the band at every episode would."""
+BAND_LABEL = "band: bootstrap 95% CI\nof the mean across robots"
+"""The learning curves' legend entry for the band."""
+
+
+def curve_ci(curves: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A group's learning-curve band: (episodes, low, high), the bootstrap 95% confidence
+    interval (amps/stats.py) of the mean across robots of their moving-average curves, the very
+    curves whose mean is drawn (amps/measures.py's `curve_band`), at up to BAND_POINTS
+    episodes. None for one robot, which gives no interval."""
+    band = curve_band(curves)
+    length = len(band.x)
+    window = smoothing_window(length)
+    smoothed = np.array([smooth(c, window) for c in band.raw])
+    columns = np.unique(np.linspace(0, length - 1, min(length, BAND_POINTS)).round().astype(int))
+    ci = bootstrap_band(smoothed[:, columns])
+    if ci is None:
+        return None
+    return band.x[columns], ci[0], ci[1]
+
+
 def plot_learning_curves(
     results: list[RobotResult], path: Path, formats: Sequence[str] = ()
 ) -> None:
+    """Each condition's mean learning curve across its robots, with the bootstrap 95%
+    confidence interval of that mean as a band (none for a condition of one robot)."""
+    from matplotlib.patches import Patch
+
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+    banded = False
     for group, rs in by_group(results).items():
-        band = curve_band([r.curve for r in rs])
+        curves = [r.curve for r in rs]
+        band = curve_band(curves)
         (line,) = ax.plot(band.x, band.mean, label=f"{group} ({count(len(rs), 'robot')})")
-        ax.fill_between(
-            band.x, band.mean - band.std, band.mean + band.std, color=line.get_color(), alpha=0.2
-        )
+        ci = curve_ci(curves)
+        if ci is not None:
+            x, lo, hi = ci
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+            banded = True
     normalised = bool(results) and results[0].normalised
     if normalised:
         ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
         ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy")
+    handles, labels = ax.get_legend_handles_labels()
+    if banded:
+        handles.append(Patch(color="grey", alpha=0.25, linewidth=0))
+        labels.append(BAND_LABEL)
     ax.set_xlabel("episode")
     ax.set_ylabel("normalised return" if normalised else "return (raw: no teacher policy)")
-    ax.set_title("learning curves (moving average; band: ±1 std across robots)")
+    ax.set_title(
+        "learning curves: mean across robots (moving average)"
+        + ("; band: bootstrap 95% CI of the mean" if banded else "")
+    )
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    ax.legend(
+        handles,
+        labels,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        fontsize="small",
+        frameon=False,
+    )
     _finish(fig, path, formats)
+
+
+LEARNING_CURVES_CAPTION = (
+    "Each line is the mean across a condition's robots (seeds) of their learning curves, each "
+    f"a trailing moving average over 1/{SMOOTHING_STEPS} of the episodes. The band is the "
+    "bootstrap 95% confidence interval of that mean (percentile bootstrap over the robots, "
+    f"{RESAMPLES:,} resamples, seeded, at up to {BAND_POINTS} episodes along the curve), not "
+    "the spread of the robots: none for a condition of one robot, and with a handful of seeds "
+    "narrower than it should be."
+)
 
 
 def plot_effort(
@@ -1486,7 +1545,11 @@ def _build(
         blocks += more_blocks(conditions)
 
         plot_learning_curves(results, figures.path("learning_curves"), FIGURE_FORMATS)
-        blocks += [("h2", "Learning curves"), figures.added("learning_curves", "learning curves")]
+        blocks += [
+            ("h2", "Learning curves"),
+            figures.added("learning_curves", "learning curves"),
+            ("p", LEARNING_CURVES_CAPTION),
+        ]
 
         front = pareto_front([(float(r.labels), r.performance) for r in results])
         plot_effort(results, front, figures.path("effort_performance"), FIGURE_FORMATS)

@@ -4,6 +4,9 @@ numpy only (scipy is not a dependency of the project). Both are seeded, so a rep
 from the same store prints the same intervals and p-values.
 
 - `bootstrap_ci`: the percentile bootstrap interval of the mean across robots (seeds).
+- `bootstrap_band`: the same interval at every episode of a set of curves (robots × episodes),
+  each resample taking whole robots, so that at each episode it is `bootstrap_ci` of that
+  episode's values, drawn from the same resamples.
 - `paired_test`: the paired sign-flip permutation test of the mean difference: under the null
   hypothesis that the two conditions do equally well on each seed, each paired difference is as
   likely to have either sign; the p-value (two-sided) is the share of the 2^n sign patterns whose
@@ -55,6 +58,43 @@ def bootstrap_ci(
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def resample_counts(n: int, resamples: int = RESAMPLES, seed: int = SEED) -> np.ndarray:
+    """How often each of `n` values is drawn in each of `resamples` bootstrap samples
+    (resamples × n), from the very draws `bootstrap_ci` makes with the same seed."""
+    rng = np.random.default_rng(seed)
+    counts = np.empty((resamples, n))
+    for start in range(0, resamples, _CHUNK):
+        size = min(_CHUNK, resamples - start)
+        drawn = rng.integers(0, n, size=(size, n)) + n * np.arange(size)[:, None]
+        counts[start : start + size] = np.bincount(drawn.ravel(), minlength=size * n).reshape(
+            size, n
+        )
+    return counts
+
+
+def bootstrap_band(
+    curves: np.ndarray | Sequence[Sequence[float]],
+    confidence: float = CONFIDENCE,
+    resamples: int = RESAMPLES,
+    seed: int = SEED,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The percentile bootstrap confidence interval of the mean across the rows of `curves`
+    (robots × episodes), at every column: (low, high), each one value per column. Each
+    resample draws whole rows, so at each column the interval is `bootstrap_ci` of that
+    column (the same draws; equal up to rounding). None for fewer than two rows."""
+    data = np.asarray(curves, dtype=float)
+    if data.ndim != 2 or data.shape[0] < 2:
+        return None
+    n = data.shape[0]
+    means = resample_counts(n, resamples, seed) @ data / n  # resamples × columns
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha], axis=0)
+    # a column where every robot has the same value has that value as its interval
+    same = np.all(data == data[0], axis=0)
+    lo[same], hi[same] = data[0, same], data[0, same]
+    return lo, hi
 
 
 @dataclass(frozen=True)

@@ -49,3 +49,23 @@ def test_the_paired_sign_flip_test_on_known_cases() -> None:
     many = paired_test(list(np.linspace(-0.5, 2.0, 25)), [0.0] * 25)
     assert not many.exact and 0 < many.p < 0.01
     assert paired_test(list(np.linspace(-0.5, 2.0, 25)), [0.0] * 25) == many
+
+
+def test_the_band_is_the_interval_of_each_episode_from_the_same_resamples() -> None:
+    from amps.stats import bootstrap_band
+
+    curves = np.random.default_rng(3).normal(0.0, 1.0, (7, 30))
+    curves[:, 5] = 0.25  # every robot the same at one episode
+    band = bootstrap_band(curves)
+    assert band is not None
+    lo, hi = band
+    assert lo.shape == hi.shape == (30,)
+    for episode in range(30):
+        expected = bootstrap_ci(curves[:, episode])
+        assert expected is not None
+        assert (lo[episode], hi[episode]) == pytest.approx(expected, abs=1e-12)
+    assert (lo[5], hi[5]) == (0.25, 0.25)
+    assert np.all(lo <= curves.mean(axis=0)) and np.all(curves.mean(axis=0) <= hi)
+    assert bootstrap_band(curves[:1]) is None  # one robot: no interval
+    again = bootstrap_band(curves)
+    assert again is not None and np.array_equal(again[0], lo)  # seeded
