@@ -6,10 +6,80 @@ import contextlib
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from schemas.keys import SimOp
+    from services.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
+
+WAIT_S = 60.0
+"""How long a test waits for something that must happen before it fails: generous, for a
+loaded machine; every wait returns as soon as its condition holds."""
+
+
+def wait_for(
+    condition: Callable[..., object], timeout: float = WAIT_S, every: float = 0.02
+) -> bool:
+    """Wait until `condition()` is true, for at most `timeout` seconds (and so many rounds);
+    whether it is. The test asserts what it needs after."""
+    deadline = time.monotonic() + timeout
+    for _ in range(int(timeout / every) + 2):  # bounded in count as well as in time
+        if condition():
+            return True
+        if time.monotonic() > deadline:
+            break
+        time.sleep(every)
+    return bool(condition())
+
+
+def wait_until(
+    condition: Callable[..., object], what: str, timeout: float = WAIT_S, every: float = 0.02
+) -> None:
+    """Wait until `condition()` is true; AssertionError naming `what` after `timeout` s."""
+    if not wait_for(condition, timeout, every):
+        raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def matching(entity: Any) -> bool:
+    """Whether a Zenoh publisher or querier has something matching its key now (the stubs
+    call `matching_status` a bool: it is a MatchingStatus)."""
+    return bool(entity.matching_status.matching)
+
+
+def wait_subscribed(bus: Bus, key: str, timeout: float = WAIT_S) -> None:
+    """Wait until `bus`'s session knows a subscriber to `key` (Zenoh's matching status): from
+    then on, what it publishes on `key` is routed to it. A subscriber of `bus` itself counts
+    too: ask from the session that publishes, with the subscriber on another."""
+    publisher = bus.session.declare_publisher(key)
+    try:
+        wait_until(lambda: matching(publisher), f"a subscriber to {key}", timeout)
+    finally:
+        publisher.undeclare()
+
+
+def wait_served(bus: Bus, key: str, timeout: float = WAIT_S) -> None:
+    """Wait until `bus`'s session knows a queryable that answers `key` (matching status): from
+    then on, its requests on `key` are routed to it (its own queryables count too)."""
+    querier = bus.session.declare_querier(key)
+    try:
+        wait_until(lambda: matching(querier), f"a queryable of {key}", timeout)
+    finally:
+        querier.undeclare()
+
+
+SIM_OPS: tuple[SimOp, ...] = ("describe", "reset", "step", "render", "model")
+"""What the sim answers, each on `Keys.sim(robot, op)`."""
+
+
+def wait_sim(bus: Bus, robot: str = "r0", timeout: float = WAIT_S) -> None:
+    """Wait until `bus` can reach the sim's queryables of every op for `robot`."""
+    for op in SIM_OPS:
+        wait_served(bus, bus.keys.sim(robot, op), timeout)
 
 
 def amps(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
