@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,7 @@ import pytest
 from schemas.messages import EnvResetRequest, EnvStepRequest, ErrorReply, FeedbackLabel
 from services.bus import RemoteError, RequestTimeout, ZenohOptions, zenoh_config
 from tests.conftest import BusFactory
+from tests.helpers import WAIT_S, wait_for, wait_served, wait_subscribed
 
 pytestmark = pytest.mark.zenoh
 
@@ -59,7 +59,7 @@ def test_request_reply_and_errors(make_bus: BusFactory) -> None:
         return ErrorReply(code="invalid_action", message=f"{key}: {req.action}")
 
     server.serve("amps/t/sim/*/step", EnvStepRequest, handle)
-    time.sleep(0.3)
+    wait_served(client, "amps/t/sim/r0/step")
     with pytest.raises(RemoteError) as info:
         client.request("amps/t/sim/r0/step", EnvStepRequest(robot="r0", action=4), ErrorReply)
     assert info.value.code == "invalid_action"
@@ -75,15 +75,13 @@ def test_garbage_is_counted_and_dropped(make_bus: BusFactory) -> None:
     listener, sender = make_bus("teacher", "l"), make_bus("robot", "s")
     got: list[FeedbackLabel] = []
     listener.subscribe("amps/t/teacher/*/label/*", FeedbackLabel, lambda m, _k: got.append(m))
-    time.sleep(0.3)
     key = "amps/t/teacher/x/label/r0"
+    wait_subscribed(sender, key)
     for payload in [b"", b"junk", b"{}", b'{"protocol":"9.0"}', b"[]"]:
         sender.session.put(key, payload)
     good = FeedbackLabel(robot="r0", teacher="x", state=0, action=0, label=1)
     sender.publish(key, good)
-    deadline = time.monotonic() + 3
-    while (not got or listener.rejected_total < 5) and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_for(lambda: got and listener.rejected_total >= 5)
     assert got == [good]
     assert listener.rejected[key] == 5
 
@@ -91,12 +89,9 @@ def test_garbage_is_counted_and_dropped(make_bus: BusFactory) -> None:
 def test_liveliness_shows_who_is_up(make_bus: BusFactory) -> None:
     watcher = make_bus("launcher", "w")
     other = make_bus("sim", "sim")
-    time.sleep(0.3)
-    assert {"launcher/w", "sim/sim"} <= watcher.alive()
+    assert not watcher.wait_alive({"launcher/w", "sim/sim"}, WAIT_S)
     other.close()
-    deadline = time.monotonic() + 3
-    while "sim/sim" in watcher.alive() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: "sim/sim" not in watcher.alive(timeout=0.5), every=0.05)
     assert "sim/sim" not in watcher.alive()
 
 
@@ -112,9 +107,9 @@ def test_handler_errors_do_not_kill_the_subscriber(make_bus: BusFactory) -> None
         seen.set()
 
     listener.subscribe("amps/t/x", FeedbackLabel, handler)
-    time.sleep(0.3)
+    wait_subscribed(sender, "amps/t/x")
     for _ in range(2):
         sender.publish(
             "amps/t/x", FeedbackLabel(robot="r", teacher="t", state=0, action=0, label=1)
         )
-    assert seen.wait(3)
+    assert seen.wait(WAIT_S)
