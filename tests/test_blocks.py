@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 import warnings
 
 import numpy as np
@@ -53,6 +52,7 @@ from services.sim.envs.blocks.symbolic import (
     apply,
 )
 from tests.conftest import BusFactory
+from tests.helpers import wait_sim
 
 SAFE_ROUTE = [
     "pick blue",
@@ -331,7 +331,7 @@ def test_png_encoder_round_trips_through_matplotlib() -> None:
 @pytest.mark.zenoh
 def test_sim_service_serves_the_blocks_task(make_bus: BusFactory, sim_service: object) -> None:
     client = make_bus("learner", "r0")
-    time.sleep(0.3)
+    wait_sim(client)
     k = client.keys
     desc = client.request(
         k.sim("r0", "describe"),

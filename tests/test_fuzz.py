@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from schemas import DecodeError, Keys, decode, decode_any, encode
-from schemas.keys import misplaced
+from schemas.keys import SimOp, misplaced
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -39,7 +39,7 @@ from services.recorder.service import run as run_recorder
 from services.recorder.store import ID_FIELDS, Store, StoreError
 from services.trainer.service import run as run_trainer
 from tests.conftest import BusFactory
-from tests.test_integration import wait_for
+from tests.helpers import wait_for, wait_sim, wait_subscribed
 
 pytestmark = pytest.mark.zenoh
 
@@ -109,7 +109,6 @@ def test_ten_thousand_bad_payloads_per_key(
         t.start()
     vandal = make_bus("vandal", "vandal")
     k = vandal.keys
-    time.sleep(0.5)
     rng = random.Random(7)
     try:
         listened: list[tuple[Bus, str, type[Message]]] = [
@@ -120,6 +119,8 @@ def test_ten_thousand_bad_payloads_per_key(
             (trainer_bus, k.values("r0"), ValueSnapshot),
             (trainer_bus, k.label("oracle", "r0"), FeedbackLabel),
         ]
+        for _, key, _ in listened:  # the oracle and the trainer are up and listening
+            wait_subscribed(vandal, key)
         for bus, key, cls in listened:
             data = payloads(rng, PER_KEY)
             undecodable = sum(1 for payload in data if not decodes(payload, cls))
@@ -506,9 +507,9 @@ def test_the_sim_answers_ten_thousand_bad_queries_per_key(
     sim_bus, _ = sim_service
     vandal = make_bus("vandal", "vandal")
     k = vandal.keys
-    time.sleep(0.3)
+    wait_sim(vandal)
     rng = random.Random(5)
-    served: list[tuple[str, type[Message]]] = [
+    served: list[tuple[SimOp, type[Message]]] = [
         ("describe", EnvDescribeRequest),
         ("reset", EnvResetRequest),
         ("step", EnvStepRequest),

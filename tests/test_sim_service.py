@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from schemas.messages import (
@@ -20,6 +18,7 @@ from schemas.messages import (
 )
 from services.bus import Bus, RemoteError
 from tests.conftest import BusFactory
+from tests.helpers import wait_sim
 
 pytestmark = pytest.mark.zenoh
 
@@ -28,7 +27,7 @@ pytestmark = pytest.mark.zenoh
 def sim_and_client(make_bus: BusFactory, sim_service: tuple[Bus, object]) -> tuple[Bus, Bus]:
     sim, _ = sim_service
     client = make_bus("learner", "r0")
-    time.sleep(0.3)
+    wait_sim(client)
     return sim, client
 
 
