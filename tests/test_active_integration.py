@@ -19,7 +19,8 @@ from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec, Trainer
 from services.learner.service import run as run_learner
 from services.trainer.service import run as run_trainer
 from tests.conftest import BusFactory
-from tests.test_integration import start_oracle, wait_for
+from tests.helpers import wait_for
+from tests.test_integration import start_oracle
 
 pytestmark = pytest.mark.zenoh
 

@@ -11,11 +11,11 @@ import pytest
 
 from schemas.messages import EpisodeSummary, FeedbackLabel, Receipt, ReceiptRequest, TakenLabels
 from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
-from services.bus import RequestTimeout
 from services.learner.core import PolicyShapingAgent
 from services.learner.service import run as run_learner
 from services.oracle.service import run as run_oracle
 from tests.conftest import BusFactory
+from tests.helpers import WAIT_S, wait_for, wait_served
 
 pytestmark = pytest.mark.zenoh
 
@@ -87,7 +87,8 @@ def start_oracle(
         target=run_oracle, args=(bus, spec), kwargs={"stop": stop}, daemon=True
     )
     thread.start()
-    time.sleep(0.3)
+    # Its queryables are declared last (`services.oracle.service.run`): up, listening.
+    wait_served(bus, bus.keys.labels_given(spec.name, "probe"))
     return stop, thread
 
 
@@ -109,12 +110,6 @@ def run_robots(make_bus: BusFactory, runs: list[RobotRun]) -> dict[str, PolicySh
     if errors:
         raise errors[0]
     return agents
-
-
-def wait_for(predicate, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < deadline:
-        time.sleep(0.02)
 
 
 def test_policy_shaping_with_the_oracle_two_robots(study) -> None:  # type: ignore[no-untyped-def]
@@ -238,20 +233,10 @@ def test_the_oracles_ledger_keeps_each_robots_last_labels(
         run_robots(make_bus, [robot("ps-0", episodes=2)])
         wait_for(lambda: len(labels) > 10)
         asker = make_bus("trainer", "t")
-        assert not asker.wait_alive({"teacher/oracle"}, 30.0)
-        # A fresh session may not have the oracle's queryable routed yet: ask until answered.
-        reply = None
-        deadline = time.monotonic() + 30.0
-        while reply is None:
-            try:
-                reply = asker.request(
-                    asker.keys.labels_given("oracle", "ps-0"),
-                    LabelsRequest(robot="ps-0", since=0.0),
-                    LabelsReply,
-                )
-            except RequestTimeout:
-                if time.monotonic() > deadline:
-                    raise
+        key = asker.keys.labels_given("oracle", "ps-0")
+        # A fresh session may not have the oracle's queryable routed yet: ask once it has.
+        wait_served(asker, key)
+        reply = asker.request(key, LabelsRequest(robot="ps-0", since=0.0), LabelsReply, WAIT_S)
     finally:
         stop.set()
         thread.join(5)
@@ -286,9 +271,15 @@ def test_a_robot_refuses_labels_that_are_not_its_to_take(study) -> None:  # type
     ]
     done = threading.Event()
 
+    def refused() -> bool:
+        return all(any(why in r for r in reasons) for _k, _p, why in cases)
+
     def send() -> None:
-        for _ in range(100):  # bounded: until the robot has refused each case once
-            if done.is_set():
+        # bounded, in count and in time: until the robot has refused each case once (it may
+        # take a while to subscribe on a loaded machine)
+        deadline = time.monotonic() + WAIT_S
+        for _ in range(int(WAIT_S / 0.02)):
+            if done.is_set() or refused() or time.monotonic() > deadline:
                 return
             for key, payload, _why in cases:
                 outsider.session.put(key, payload)
@@ -303,6 +294,6 @@ def test_a_robot_refuses_labels_that_are_not_its_to_take(study) -> None:  # type
         sender.join(5)
         stop.set()
         thread.join(5)
-    wait_for(lambda: all(any(why in r for r in reasons) for _k, _p, why in cases))
+    wait_for(refused)
     for _key, _payload, why in cases:
         assert any(why in r for r in reasons), (why, reasons[:5])

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,8 @@ from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
 from services.learner.checkpoint import CheckpointError, CheckpointStore
 from services.learner.service import run as run_learner
 from tests.conftest import BusFactory
-from tests.test_integration import start_oracle, wait_for
+from tests.helpers import wait_for, wait_sim, wait_until
+from tests.test_integration import start_oracle
 
 pytestmark = pytest.mark.zenoh
 
@@ -96,15 +96,13 @@ def test_kill_9_mid_study_and_resume(tmp_path: Path, endpoint: str, make_bus: Bu
     observer.subscribe(observer.keys.episode("*"), EpisodeSummary, lambda m, _: episodes.append(m))
     try:
         start("services.sim", "--study", "t", *flags)
-        time.sleep(1.0)
+        wait_sim(observer, "ps-0")
         ckpts = tmp_path / "ckpt"
         learner = start(
             "services.learner", "--spec", str(spec_file), "--checkpoints", str(ckpts), *flags
         )
-        deadline = time.monotonic() + 60
-        while not (ckpts / "ps-0.npz").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
+        # a checkpoint, and the episode it was written after heard
+        wait_until(lambda: (ckpts / "ps-0.npz").exists() and episodes, "a checkpoint")
         os.kill(learner.pid, signal.SIGKILL)
         learner.wait(10)
         seen_before_kill = len(episodes)
