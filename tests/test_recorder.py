@@ -43,6 +43,7 @@ from services.recorder.store import (
     record_of,
 )
 from tests.conftest import BusFactory
+from tests.helpers import WAIT_S, wait_for, wait_subscribed, wait_until
 from tests.test_schemas import EXAMPLES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,16 +175,30 @@ def test_damaged_and_foreign_files_get_a_clear_error(tmp_path: Path) -> None:
 # -- the service over in-process Zenoh --------------------------------------------------------
 
 
+def wait_recorded(sender: Bus) -> None:
+    """Wait until the recorder's subscriber to every key of the study has reached `sender`'s
+    session (a key only the recorder hears: what `sender` publishes from then on is recorded)."""
+    wait_subscribed(sender, f"{sender.keys.root}/test/recorder-probe")
+
+
 @contextlib.contextmanager
-def recording(bus: Bus, path: Path) -> Iterator[Recorder]:
-    """A recorder on `bus`, listening, stopped (drained, closed) at the end."""
+def recording(bus: Bus, path: Path, *senders: Bus) -> Iterator[Recorder]:
+    """A recorder on `bus`, listening (its subscriber known to every one of `senders`),
+    stopped (drained, closed) at the end."""
     recorder = Recorder(bus, RecorderConfig(store=path, drain_s=0.2))
     recorder.start()
-    time.sleep(0.2)  # the subscriber reaches the other sessions
     try:
+        for sender in senders:
+            wait_recorded(sender)
         yield recorder
     finally:
         recorder.stop()
+
+
+def stored(path: Path, sql: str) -> list[dict[str, object]]:
+    """Rows of the store at `path` as a reader sees them while the recorder writes."""
+    with Store.open_readonly(path, check=False) as store:
+        return store.rows(sql)
 
 
 @pytest.mark.zenoh
@@ -192,18 +207,23 @@ def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_p
     n = 20
     sent = [fresh(m) for _ in range(n) for m in EXAMPLES]
     published = [m for m in sent if home_of(m) is not None]
-    with recording(make_bus("recorder", "recorder"), tmp_path / "s.sqlite") as recorder:
+    path = tmp_path / "s.sqlite"
+    with recording(make_bus("recorder", "recorder"), path, publisher) as recorder:
         for m in sent:
             publisher.publish(home_of(m) or key_of(m), m)
         publisher.session.put("amps/t/robot/r0/step", b"{not json")
-        time.sleep(0.3)
-        assert recorder.flush(5)
+
+        def garbage_refused() -> bool:  # sent last: what came before is in the store too
+            refusals = stored(path, "SELECT key FROM refused")
+            return any(r["key"] == "amps/t/robot/r0/step" for r in refusals)
+
+        wait_until(lambda: recorder.flush(5) and garbage_refused(), "the garbage refused")
     homes_used = {home_of(m) for m in published}
     # a robot's answers sent again are stored as the labels they are too: not what this counts
     resent = {lab.label_id for m in sent if isinstance(m, TakenLabels) for lab in m.labels}
-    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+    with Store.open_readonly(path) as store:
         counts = store.counts()
-        stored = [
+        kept = [
             message
             for _, _, key, _, p in store.iter_messages()
             if key in homes_used
@@ -214,8 +234,8 @@ def test_recorder_stores_every_message_of_every_type(make_bus: BusFactory, tmp_p
     assert [(r["service"], r["key"], r["reason"]) for r in rejected] == [
         (r["service"], r["key"], r["reason"]) for r in refused
     ]
-    assert stored == published  # n of every published type, in order, each as sent
-    assert len({type(m) for m in stored}) == len(homes(Keys("t")))
+    assert kept == published  # n of every published type, in order, each as sent
+    assert len({type(m) for m in kept}) == len(homes(Keys("t")))
     assert counts["alive.join"] >= 2
     assert any(r["key"] == "amps/t/robot/r0/step" for r in rejected)
     # a query's or a reply's type, published: refused with the reason, not stored
@@ -232,11 +252,13 @@ def test_labels_a_robot_refused_are_left_out_of_the_labels_view(
 ) -> None:
     teacher, robot = make_bus("oracle", "oracle"), make_bus("learner", "r0")
     path = tmp_path / "s.sqlite"
-    with recording(make_bus("recorder", "recorder"), path) as recorder:
+    with recording(make_bus("recorder", "recorder"), path, teacher, robot) as recorder:
         for i in range(3):
             teacher.publish(teacher.keys.label("oracle", "r0"), label(i))
-        time.sleep(0.3)
-        assert recorder.flush(5)
+        wait_until(
+            lambda: recorder.flush(5) and len(stored(path, "SELECT * FROM labels")) == 3,
+            "the three labels stored",
+        )
         request = ReceiptRequest(
             robot="r0", labels_taken=["label-00000", "label-00002"], labels_refused=["label-00001"]
         )
@@ -280,14 +302,15 @@ def test_recorder_asks_the_oracle_for_its_policy_when_a_robot_is_done(
     teacher.serve(
         teacher.keys.teacher_policy("oracle", "*"), TeacherPolicyRequest, lambda _req, _key: policy
     )
-    with recording(make_bus("recorder", "recorder"), tmp_path / "s.sqlite") as recorder:
+    path = tmp_path / "s.sqlite"
+    with recording(make_bus("recorder", "recorder"), path, teacher) as recorder:
         done = RobotStatus(robot="r0", phase="done", episodes_done=1, episodes_total=1)
         teacher.publish(teacher.keys.robot_status("r0"), done)
-        deadline = time.monotonic() + 5
-        while "r0" not in recorder.stats.policies and time.monotonic() < deadline:
-            time.sleep(0.02)
-        time.sleep(0.3)
-    with Store.open_readonly(tmp_path / "s.sqlite") as store:
+        wait_until(
+            lambda: recorder.flush(5) and stored(path, "SELECT * FROM teacher_policies"),
+            "the teacher policy stored",
+        )
+    with Store.open_readonly(path) as store:
         (row,) = store.rows("SELECT * FROM teacher_policies")
     assert row["robot"] == "r0" and row["expected_return"] == -1.0
     assert row["random_return"] == -50.0
@@ -314,12 +337,13 @@ def recorder_process(path: Path, endpoint: str, log: Path) -> subprocess.Popen[b
     )
 
 
-def wait_alive(bus: Bus, name: str, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while name not in bus.alive(timeout=0.3):
-        assert time.monotonic() < deadline, f"{name} did not come up"
-        time.sleep(0.05)
-    time.sleep(0.2)
+def wait_alive(bus: Bus, name: str, proc: subprocess.Popen[bytes]) -> None:
+    """Wait until the recorder process `proc` is up and its subscriber has reached `bus`."""
+    wait_until(
+        lambda: proc.poll() is not None or name in bus.alive(timeout=0.3), f"{name} up", every=0.05
+    )
+    assert proc.poll() is None, f"{name} exited with {proc.returncode}"
+    wait_recorded(bus)
 
 
 def stored_label_ids(path: Path) -> list[str]:
@@ -336,24 +360,22 @@ def test_recorder_killed_and_restarted_keeps_what_it_acknowledged(
     total = 600
     proc = recorder_process(path, endpoint, log)
     try:
-        wait_alive(bus, "recorder/recorder")
+        wait_alive(bus, "recorder/recorder", proc)
         for i in range(total // 2):
             bus.publish(bus.keys.label("oracle", "r0"), label(i))
             time.sleep(0.001)
-        deadline = time.monotonic() + 10
-        while len(stored_label_ids(path)) < total // 4 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_for(lambda: len(stored_label_ids(path)) >= total // 4)
         acknowledged = set(stored_label_ids(path))  # committed: a reader sees them
         assert len(acknowledged) >= total // 4
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         assert acknowledged <= set(stored_label_ids(path))
         proc = recorder_process(path, endpoint, log)
-        wait_alive(bus, "recorder/recorder")
+        wait_alive(bus, "recorder/recorder", proc)
         # The sender retries what is not stored yet (as a teacher without acknowledgements
         # would), in bounded rounds: the first may go out before the new recorder's
         # subscription has reached the router.
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + WAIT_S
         missing = list(range(total))
         while missing and time.monotonic() < deadline:
             for i in missing:
@@ -420,7 +442,7 @@ def test_replay_republishes_a_recorded_study(make_bus: BusFactory, tmp_path: Pat
     watcher = make_bus("test", "watcher", study="t2")
     got: list[tuple[Message, str]] = []
     watcher.subscribe_any("amps/t2/**", lambda m, k: got.append((m, k)))
-    time.sleep(0.3)
+    wait_subscribed(player, "amps/t2/teacher/oracle/label/r0")
 
     def publish(key: str, payload: bytes) -> bool:
         player.publish(key, decode_any(payload))
@@ -428,9 +450,7 @@ def test_replay_republishes_a_recorded_study(make_bus: BusFactory, tmp_path: Pat
 
     with Store.open_readonly(tmp_path / "s.sqlite") as store:
         result = replay(store, publish, speed=0, study="t2")
-    deadline = time.monotonic() + 5
-    while len(got) < len(sent) and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_for(lambda: len(got) >= len(sent))
     assert result.published == 50
     assert [m for m, _ in got] == sent
     assert {k for _, k in got} == {"amps/t2/teacher/oracle/label/r0"}

@@ -10,7 +10,6 @@ import shutil
 import sqlite3
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from html.parser import HTMLParser
 from pathlib import Path
@@ -64,12 +63,20 @@ ROOT = Path(__file__).resolve().parents[1]
 def record_study(make_bus: BusFactory, run_dir: Path) -> None:
     """Two policy-shaping and two Q-learning robots with the oracle, recorded; plus an attention
     request and a model report published by hand (no service makes them yet)."""
-    recorder = Recorder(make_bus("recorder", "recorder"), RecorderConfig(run_dir / "store.sqlite"))
+    from tests.helpers import wait_until
+    from tests.test_recorder import stored, wait_recorded
+
+    path = run_dir / "store.sqlite"
+    recorder = Recorder(make_bus("recorder", "recorder"), RecorderConfig(path))
     recorder.start()
-    time.sleep(0.2)
     stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0))
     side = make_bus("test", "side")
+
+    def recorded(what: str, sql: str) -> None:
+        wait_until(lambda: recorder.flush(5) and stored(path, sql), what)
+
     try:
+        wait_recorded(side)
         runs = [
             robot("ps-0", seed=1, episodes=6),
             robot("ps-1", seed=2, episodes=6),
@@ -81,14 +88,17 @@ def record_study(make_bus: BusFactory, run_dir: Path) -> None:
             robot="ps-0", n_states=2, confidence=0.2, total_steps=5, wait_s=2.0
         )
         side.publish(side.keys.attention_request("ps-0"), request)
-        time.sleep(0.1)
+        # each stored before the next is sent: requested, granted, released, in that order
+        mine = f"SELECT * FROM requests WHERE request_id = '{request.request_id}'"
+        recorded("the attention request", mine)
         grant = AttentionGrant(request_id=request.request_id, robot="ps-0", teacher="oracle")
         side.publish(side.keys.grant("oracle", "ps-0"), grant)
-        time.sleep(0.2)
+        recorded("its grant", mine + " AND granted_at IS NOT NULL")
         release = AttentionRelease(
             request_id=request.request_id, robot="ps-0", by="oracle", reason="done"
         )
         side.publish(side.keys.attention_release("ps-0"), release)
+        recorded("its release", mine + " AND released_at IS NOT NULL")
         report = ModelReport(
             robot="ps-0",
             trainer="trainer",
@@ -112,10 +122,12 @@ def record_study(make_bus: BusFactory, run_dir: Path) -> None:
             kappa=[[0.5] * 4] * 64,
         )
         side.publish(side.keys.predictions("trainer", "ps-0"), predictions)
-        deadline = time.monotonic() + 10
-        while len(recorder.stats.policies) < 4 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
+        recorded("the model report", "SELECT 1 FROM model_reports")
+        recorded("the predictions", "SELECT 1 FROM messages WHERE type = 'trainer.predictions'")
+        recorded(
+            "every robot's teacher policy",
+            "SELECT 1 FROM teacher_policies GROUP BY 1 HAVING count(*) >= 4",
+        )
     finally:
         stop.set()
         thread.join(5)
