@@ -46,6 +46,7 @@ from schemas.messages import (
 from schemas.study import StudySpec, parse_study
 from services.bus import Bus, RequestTimeout, ZenohOptions, free_tcp_endpoint
 from services.sim.service import serve
+from tests.helpers import WAIT_S, wait_for, wait_sim, wait_subscribed
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -241,7 +242,10 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
     router = threading.Thread(target=run_router, args=(config, stop), daemon=True)
     router.start()
     try:
-        time.sleep(0.3)
+        # up once a client gets in (a client waits for its router: bounded, 30 s)
+        zenoh.open(
+            zenoh_config_of(bundle.hosts["lab"] / "zenoh" / "launcher.launcher.json5")
+        ).close()
         yield Deployment(spec, bundle.hosts, f"tls/127.0.0.1:{port}")
     finally:
         stop.set()
@@ -290,10 +294,19 @@ def _collect(bus: Bus, key: str) -> list[FeedbackLabel]:
     return got
 
 
-def _wait(predicate: object, timeout: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < deadline:  # type: ignore[operator]
-        time.sleep(0.02)
+def _through(sender: Bus, receiver: Bus) -> None:
+    """Wait until everything `sender` sent so far has passed the router to `receiver`, or been
+    refused there: a marker `sender` may send (on its errors key), sent after it, arrives at
+    `receiver` (one link each way, each in order)."""
+    key = sender.keys.errors(sender.name)
+    seen = threading.Event()
+    marker = receiver.session.declare_subscriber(key, lambda _sample: seen.set())
+    try:
+        wait_subscribed(sender, key)
+        sender.session.put(key, b"marker")
+        assert seen.wait(WAIT_S), f"{sender.name}'s marker did not reach {receiver.name}"
+    finally:
+        marker.undeclare()
 
 
 def test_only_teachers_publish_labels(deployment: Deployment) -> None:
@@ -303,13 +316,14 @@ def test_only_teachers_publish_labels(deployment: Deployment) -> None:
     teacher = d.bus("lab", "teacher.oracle", "teacher", "oracle")
     with _buses(r0, r1, teacher):
         got = _collect(r0, r0.keys.label("*", "r-0"))
-        time.sleep(0.3)
         key = r0.keys.label("oracle", "r-0")
+        for sender in (r1, teacher):  # r1 too: its label is sent, and refused by the router
+            wait_subscribed(sender, key)
         fake = FeedbackLabel(robot="r-0", teacher="oracle", state=0, action=0, label=1)
         r1.publish(key, fake.model_copy(update={"label_id": "from-robot"}))
         teacher.publish(key, fake.model_copy(update={"label_id": "from-teacher"}))
-        _wait(lambda: got)
-        time.sleep(0.3)
+        _through(r1, r0)
+        wait_for(lambda: got)
         assert [m.label_id for m in got] == ["from-teacher"]
 
 
@@ -321,15 +335,16 @@ def test_robot_cannot_publish_another_robots_step(deployment: Deployment) -> Non
     with _buses(r0, r1, watcher):
         got: list[str] = []
         watcher.subscribe(watcher.keys.step_event("*"), StepEvent, lambda _m, k: got.append(k))
-        time.sleep(0.3)
+        for sender in (r0, r1):
+            wait_subscribed(sender, sender.keys.step_event("r-0"))
         event = StepEvent(
             robot="r-0", episode=0, step=0, total_steps=0, state=0, action=0, reward=0.0,
             next_state=1, terminated=False, truncated=False,
         )  # fmt: skip
         r1.publish(r1.keys.step_event("r-0"), event)
         r0.publish(r0.keys.step_event("r-0"), event)
-        _wait(lambda: got)
-        time.sleep(0.3)
+        _through(r1, watcher)
+        wait_for(lambda: got)
         assert got == ["amps/sec/robot/r-0/step"]
 
 
@@ -340,7 +355,7 @@ def test_only_the_sim_answers_steps(deployment: Deployment) -> None:
     with _buses(r0, r1):
         rogue = EnvStepReply(robot="r-0", state=7, reward=99.0, terminated=True, truncated=False)
         r1.serve(r1.keys.sim("r-0", "step"), EnvStepRequest, lambda _m, _k: rogue)
-        time.sleep(0.3)
+        _through(r1, r0)  # the router has had (and refused) r1's queryable
         with pytest.raises(RequestTimeout):
             r0.request(r0.keys.sim("r-0", "step"), EnvStepRequest(robot="r-0", action=0),
                        EnvStepReply, timeout=1.0)  # fmt: skip
@@ -349,7 +364,7 @@ def test_only_the_sim_answers_steps(deployment: Deployment) -> None:
         with _buses(sim_bus):
             simulator = serve(sim_bus)
             try:
-                time.sleep(0.3)
+                wait_sim(r0, "r-0")
                 described = r0.request(
                     r0.keys.sim("r-0", "describe"),
                     EnvDescribeRequest(robot="r-0", env_id="amps/CautiousGrid-v0", seed=0),
@@ -380,10 +395,16 @@ def test_user_bound_to_its_host_certificate(deployment: Deployment, tmp_path: Pa
     path.write_text(json.dumps(conf))
     r0 = d.bus("robot-a", "robot.r-0", "learner", "r-0")
     impostor = Bus(ZenohOptions(mode="client", config=path), "sec", "teacher", "oracle")
-    with _buses(r0, impostor):
+    teacher = d.bus("lab", "teacher.oracle", "teacher", "oracle")  # the real one, on its host
+    with _buses(r0, impostor, teacher):
         got = _collect(r0, r0.keys.label("*", "r-0"))
-        time.sleep(0.3)
+        key = r0.keys.label("oracle", "r-0")
+        wait_subscribed(teacher, key)
         fake = FeedbackLabel(robot="r-0", teacher="oracle", state=0, action=0, label=1)
-        impostor.publish(r0.keys.label("oracle", "r-0"), fake)
+        impostor.publish(key, fake)
+        # The real teacher's label, sent after, arrives (r0 hears labels); a grace for the
+        # impostor's, which nothing the impostor may send can follow: that may only pass.
+        teacher.publish(key, fake.model_copy(update={"label_id": "real"}))
+        wait_for(lambda: got)
         time.sleep(0.5)
-        assert got == []
+        assert [m.label_id for m in got] == ["real"]
