@@ -70,8 +70,10 @@ async def fill(pilot: Any) -> None:
 
 
 async def settle(pilot: Any) -> None:
-    """Let every posted message (and the picture) land, whatever the machine's load."""
-    await pilot.pause(0.2)
+    """Let every posted message (and the picture) land, whatever the machine's load: no
+    fixed pause, each waits until the screen has processed what is pending."""
+    await pilot.pause()
+    await pilot.wait_for_scheduled_animations()
     pilot.app._refresh_tables()
     await pilot.pause()
 

@@ -38,6 +38,7 @@ from services.teacher_console.app import TeacherConsole
 from services.teacher_console.bridge import Bridge, Publisher, Sink
 from services.teacher_console.settings import ConsoleSettings
 from tests.conftest import BusFactory
+from tests.helpers import WAIT_S, matching, wait_for
 from tests.test_fuzz import PER_KEY, payloads, spray
 
 pytestmark = pytest.mark.zenoh
@@ -72,11 +73,24 @@ def console(bus: Bus, **settings: Any) -> tuple[TeacherConsole, list[RecordingBr
     return app, bridges
 
 
-async def wait_until(pilot: Any, done: Callable[[], bool], timeout: float = 10.0) -> None:
+async def wait_until(pilot: Any, done: Callable[[], bool], timeout: float = WAIT_S) -> None:
     deadline = time.monotonic() + timeout
     while not done():
         assert time.monotonic() < deadline, "timed out"
         await pilot.pause(0.01)
+
+
+async def wait_heard(pilot: Any, bus: Bus, *keys: str) -> None:
+    """Until `bus`'s session knows a subscriber to each of `keys` (the console's: Zenoh's
+    matching status), so that what it publishes there reaches the console. What `bus` itself
+    subscribes to does not tell, as its own subscribers match too; but the console knows
+    those before anything `bus` publishes after declaring them (one link, in order)."""
+    publishers = [bus.session.declare_publisher(key) for key in keys]
+    try:
+        await wait_until(pilot, lambda: all(matching(p) for p in publishers))
+    finally:
+        for publisher in publishers:
+            publisher.undeclare()
 
 
 async def teach(
@@ -142,7 +156,7 @@ def test_console_teaches_real_learners(make_bus: BusFactory, sim_service: object
     assert len(labels) == len(pressed) > 20
     assert len({m.label_id for m in labels}) == len(labels)
     assert len({m.query_id for m in labels}) == len(labels)  # one label per query
-    time.sleep(0.3)
+    wait_for(lambda: len(summaries) >= sum(spec.episodes for spec in runs))  # all heard
     for spec in runs:
         agent = agents[spec.robot]
         expected = np.zeros_like(agent.delta)
@@ -246,7 +260,11 @@ def test_attention_flow_with_fake_robots(make_bus: BusFactory) -> None:
     async def drive() -> None:
         async with app.run_test(size=SIZE) as pilot:
             await wait_until(pilot, lambda: app.connected)
-            await pilot.pause(0.3)
+            for robot in robots:
+                k = robot.bus.keys
+                await wait_heard(
+                    pilot, robot.bus, k.attention_request(robot.name), k.query(robot.name)
+                )
             threads = [
                 threading.Thread(target=ask, args=(robots[0], 3, 0.5, 20.0)),
                 threading.Thread(target=ask, args=(robots[1], 1, 0.1, 20.0)),
@@ -290,7 +308,8 @@ def test_skip_reaches_the_robot(make_bus: BusFactory) -> None:
     async def drive() -> None:
         async with app.run_test(size=SIZE) as pilot:
             await wait_until(pilot, lambda: app.connected)
-            await pilot.pause(0.3)
+            k = robot.bus.keys
+            await wait_heard(pilot, robot.bus, k.attention_request("r0"), k.query("r0"))
             t = threading.Thread(target=lambda: outcome.append(robot.ask(2, 0.2, 20.0)))
             t.start()
             await wait_until(pilot, lambda: bool(app.state.queue()))
@@ -348,11 +367,20 @@ def test_console_survives_garbage(make_bus: BusFactory) -> None:
     async def drive() -> None:
         async with app.run_test(size=SIZE) as pilot:
             await wait_until(pilot, lambda: app.connected)
-            await pilot.pause(0.3)
+            # The robot's own subscribers match its release and grant keys, so matching
+            # cannot tell those two: the console declares its release subscriber before its
+            # query one (declarations come in order), its grant one just after its status
+            # one; and grant garbage is sprayed last.
+            heard = [
+                key
+                for key in keys
+                if key not in (k.attention_release("r0"), k.grant("mentor", "r0"))
+            ]
+            await wait_heard(pilot, robot.bus, *heard)
             for key in keys:
                 spray(robot.bus, key, junk)
             expected = len(keys) * len(junk)
-            await wait_until(pilot, lambda: teacher_bus.rejected_total >= expected, timeout=60)
+            await wait_until(pilot, lambda: teacher_bus.rejected_total >= expected, timeout=180)
             assert teacher_bus.rejected_total == expected
             assert app.state.requests == {} and app.state.robots == {}
             t = threading.Thread(target=lambda: outcome.append(robot.ask(1, 0.2, 20.0)))
@@ -388,7 +416,7 @@ def test_lost_bus_banner_and_reconnection(endpoint: str) -> None:
         async def drive() -> None:
             async with app.run_test(size=SIZE) as pilot:
                 await wait_until(pilot, lambda: app.connected)
-                await pilot.pause(0.3)
+                await wait_heard(pilot, hub, hub.keys.attention_request("r1"), hub.keys.query("r0"))
                 hub.publish(
                     hub.keys.attention_request("r1"),
                     AttentionRequest(
@@ -400,16 +428,15 @@ def test_lost_bus_banner_and_reconnection(endpoint: str) -> None:
                 await wait_until(pilot, lambda: app.shown_query_id == q.query_id)
                 hub.close()
                 await wait_until(pilot, lambda: not app.connected)
-                await pilot.pause(0.3)
                 banner = app.query_one("#banner")
-                assert banner.display and "LOST" in str(banner.render())
+                await wait_until(pilot, lambda: banner.display and "LOST" in str(banner.render()))
                 await pilot.press("a")  # while the bus is away: kept, sent on reconnection
                 await wait_until(pilot, lambda: "1 message(s) will be sent" in str(banner.render()))
                 back = listener()
                 back.subscribe(
                     back.keys.label("*", "r0"), FeedbackLabel, lambda m, _: received.append(m)
                 )
-                await wait_until(pilot, lambda: app.connected, timeout=15)
+                await wait_until(pilot, lambda: app.connected)
                 await wait_until(pilot, lambda: len(received) >= 1)
                 await wait_until(pilot, lambda: not app.query_one("#banner").display)
                 assert len(app.state.queue()) == 1
