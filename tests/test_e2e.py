@@ -12,7 +12,9 @@ import sys
 import time
 import uuid
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import pytest
 from rich.console import Console
@@ -22,7 +24,15 @@ from amps.results import Collector
 from schemas.messages import EpisodeSummary, FeedbackLabel
 from schemas.study import load_study
 from services.recorder.store import Store
-from tests.helpers import ROOT, amps, cmdline, processes_with, running_amps, teaching
+from tests.helpers import (
+    ROOT,
+    amps,
+    cmdline,
+    processes_with,
+    running_amps,
+    teaching,
+    wait_until,
+)
 
 pytestmark = pytest.mark.e2e
 
@@ -311,6 +321,36 @@ def pid_of(study_id: str, module: str) -> int | None:
     return None
 
 
+READY = {
+    "services.sim": ("sim", "serving study"),
+    "services.oracle": ("oracle", "teaching study"),
+    "services.trainer": ("trainer", " for study "),
+    "services.recorder": ("recorder", "recording study"),
+}
+"""Each service's log (logs/NAME.log, appended to when it is started again) and what it
+writes there once it is up."""
+
+
+def up_again(proc: subprocess.Popen[str], runs: Path, study_id: str, module: str) -> bool:
+    """Whether `module` has come up a second time in the study `proc` runs (its log says so),
+    or the study is over."""
+    name, ready = READY[module]
+    logs = list(runs.glob(f"{study_id}/*/logs/{name}.log"))
+    up = logs[0].read_text(errors="replace").count(ready) if logs else 0
+    return up >= 2 or proc.poll() is not None
+
+
+def wait_store(runs: Path, study_id: str, proc: subprocess.Popen[Any]) -> None:
+    """Wait until the recorder of the host `proc` runs has made its store under `runs`: it is
+    connected, so the host's router is up."""
+    wait_until(
+        lambda: proc.poll() is not None or list(runs.glob(f"{study_id}/*/store.sqlite")),
+        f"a store in {runs}",
+        every=0.2,
+    )
+    assert proc.poll() is None, f"amps run exited with {proc.returncode}"
+
+
 def test_every_service_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
     """kill -9 the sim, the oracle, the trainer and the recorder, one after another, mid-study:
     the study completes, every robot's episodes are all there, every label counted once."""
@@ -354,7 +394,9 @@ condition = "active_amps"
                 if new is not None and new != pid:
                     break
                 time.sleep(0.1)
-            time.sleep(1.5)
+            # up again before the next is killed (or the study is over)
+            again = partial(up_again, proc, runs, study_id, module)
+            wait_until(again, f"{module} up again", every=0.1)
         out, _ = proc.communicate(timeout=240)
     assert len(killed) == 4, f"the study ended before every service was killed: {killed}"
     assert proc.returncode == 0, out
@@ -478,7 +520,7 @@ def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str)
             return 0
 
     with host("lab") as lab:
-        time.sleep(3)
+        wait_store(tmp_path / "runs-lab", study_id, lab)
         with host("robots") as robots:
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and episodes_stored() < 20:
@@ -615,7 +657,7 @@ robots = ["policy-shaping-*"]
     lab_runs, robot_runs = tmp_path / "runs-lab", tmp_path / "runs-robots"
     lab_args = ["run", str(path), "--host", "lab", "--runs", str(lab_runs)]
     with teaching(*lab_args, "--security", str(sec / "hosts" / "lab")) as teacher:
-        time.sleep(3)
+        wait_store(lab_runs, study_id, teacher.proc)
         robot_args = ["run", str(path), "--host", "robots", "--runs", str(robot_runs)]
         with running_amps(*robot_args, "--security", str(sec / "hosts" / "robots")) as robots:
             robots_out, _ = robots.communicate(timeout=180)
