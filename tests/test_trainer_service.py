@@ -316,11 +316,11 @@ def test_a_restarted_trainer_catches_up(make_bus: BusFactory, learner: FakeLearn
         learner.send_features()
         learner.send_labels(rule_labels())
         learner.predictions.wait_for(lambda m: m.labels_used == len(rule_labels()))
-    count = len(learner.predictions.messages)
     before = learner.predictions.messages[-1]
     learner.send_values(5)
-    time.sleep(0.2)
-    assert len(learner.predictions.messages) == count  # nobody is training
+    time.sleep(0.2)  # a while for an answer that must not come
+    # nobody is training (a last prediction of the stopped trainer may still come in)
+    assert not any(m.values_seq == 5 for m in learner.predictions.messages)
     with running_trainer(make_bus):
         again = learner.send_features()  # the learner's periodic re-publication
         assert again.labels_used == 0
