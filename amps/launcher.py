@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import zenoh
+from rich.box import HEAVY_HEAD
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -33,7 +34,6 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
-from rich.table import Table
 
 from amps.processes import ProcessGroup, ServiceDied
 from amps.progress import PipedLines, progress_bar
@@ -50,7 +50,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
-from amps.text import count
+from amps.text import count, fitting_tables
 from schemas import DecodeError, decode
 from schemas.messages import (
     EpisodeSummary,
@@ -687,6 +687,9 @@ def _store_rows(run_dir: Path, sql: str) -> list[Any]:
 
 
 def print_table(console: Console, result: RunResult) -> None:
+    """The results per condition, a legend and the files written. On a terminal too narrow
+    for all the columns, the table is printed in parts, each with the condition's column:
+    every cell whole (piped, the console is PIPED_WIDTH wide and it is one table)."""
     if not result.collected:
         console.print(
             "this host's share of the study is done; the results are collected and written on "
@@ -694,26 +697,28 @@ def print_table(console: Console, result: RunResult) -> None:
             soft_wrap=True,
         )
         return
-    table = Table(title="Results per condition (robots)", title_justify="left")
-    table.add_column("condition", no_wrap=True)
-    for column in ("final ret.", "AUC", "to path", "agr.", "acting path", "acting agr."):
-        table.add_column(column, justify="right")
-    table.add_column("labels", justify="right")
-    table.add_column("hazards", justify="right")
+    headers = ["condition", "final ret.", "AUC", "to path", "agr.", "acting path"]
+    headers += ["acting agr.", "labels", "hazards"]
+    rows = []
     for row in result.table:
         agreement, acting = row["final_agreement"], row.get("final_acting_agreement")
-        table.add_row(
-            f"{row['condition']} ({row['robots']})",
-            f"{row['final_return']:.1f}",
-            "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
-            str(row["episodes_to_teacher_path"]),
-            "n/a" if agreement is None else f"{agreement:.0%}",
-            str(row.get("acting_to_path", "n/a")),
-            "n/a" if acting is None else f"{acting:.0%}",
-            f"{row['labels']:.0f}",
-            f"{row['hazards']:.1f}",
+        rows.append(
+            [
+                f"{row['condition']} ({row['robots']})",
+                f"{row['final_return']:.1f}",
+                "n/a" if row["auc"] is None else f"{row['auc']:.2f} ± {row['auc_std']:.2f}",
+                str(row["episodes_to_teacher_path"]),
+                "n/a" if agreement is None else f"{agreement:.0%}",
+                str(row.get("acting_to_path", "n/a")),
+                "n/a" if acting is None else f"{acting:.0%}",
+                f"{row['labels']:.0f}",
+                f"{row['hazards']:.1f}",
+            ]
         )
-    console.print(table)
+    # too wide for the terminal: in parts, one under the other, each with the condition
+    title, continued = "Results per condition (robots)", "Results per condition (continued)"
+    for part in fitting_tables(console, title, headers, rows, continued, HEAVY_HEAD, True):
+        console.print(part)
     console.print(
         "final ret.: mean return of the last 10% of episodes; AUC: mean normalised return "
         "(0 = random policy, 1 = the teacher's); to path: median episode from which the greedy "

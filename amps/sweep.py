@@ -64,9 +64,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
-from rich import box
 from rich.console import Console
-from rich.measure import Measurement
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -80,7 +78,7 @@ from rich.table import Table
 from amps.measures import pareto_front
 from amps.progress import PROGRESS_FILE, PipedLines, progress_bar, read_progress
 from amps.results import mean_std, write_csv
-from amps.text import count
+from amps.text import count, fitting_tables
 from schemas.keys import check_id
 from schemas.study import (
     Condition,
@@ -1025,49 +1023,6 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
         + (f"; ×ref: ratio of the means to {ref}'s." if ref else "."),
         style="dim",
     )
-
-
-def fitting_tables(
-    console: Console,
-    title: str,
-    headers: list[str],
-    rows: list[list[str]],
-    continued: str | None = None,
-) -> list[Table]:
-    """The table of `headers` and `rows` (its first column the row's name, the others
-    numbers), or if it is wider than `console`, its columns in as few parts as fit, each
-    part with the first column; the parts after the first titled `continued` (default: the
-    title, continued)."""
-
-    def table(columns: list[int], first: bool) -> Table:
-        out = Table(
-            title=title if first else (continued or f"{title} (continued)"),
-            title_justify="left",
-            box=box.SIMPLE_HEAD,
-            pad_edge=False,
-        )
-        for i in columns:
-            if i == 0:
-                out.add_column(headers[0], min_width=min(18, console.width // 4), overflow="fold")
-            else:
-                out.add_column(headers[i], justify="right", no_wrap=True)
-        for row in rows:
-            out.add_row(*(row[i] for i in columns))
-        return out
-
-    def fits(columns: list[int]) -> bool:
-        wide = console.options.update(width=100_000)  # the table's own width, unclamped
-        return Measurement.get(console, wide, table(columns, True)).maximum <= console.width
-
-    everything = list(range(len(headers)))
-    if fits(everything):
-        return [table(everything, True)]
-    parts: list[list[int]] = [[0]]
-    for i in everything[1:]:
-        if len(parts[-1]) > 1 and not fits([*parts[-1], i]):
-            parts.append([0])
-        parts[-1].append(i)
-    return [table(columns, n == 0) for n, columns in enumerate(parts)]
 
 
 def _mean(entry: dict[str, Any], measure: str) -> str:
