@@ -6,6 +6,10 @@ spacing divided by ``--speed`` (``--speed 0``: as fast as possible); a gap longe
 study segment, so a replay does not mix with a live study of the same id. Liveliness rows are
 not replayed (they are not messages); payloads this version cannot decode are skipped and
 counted. Ctrl-C stops cleanly.
+
+Progress (amps/progress.py, as `amps run` shows it) goes to the error output: on a terminal a
+live bar; elsewhere (piped, to a file) a plain line at the start and every PIPED_PROGRESS_S,
+and the bar once as it ends; ``--no-progress`` shows neither.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from amps.progress import PIPED_PROGRESS_S, PipedLines, progress_bar, stderr_console
 from schemas import DecodeError, check_id, decode_any
 from schemas.keys import InvalidIdError
 from services.recorder.store import STORE_NAME, Store, StoreError
@@ -44,6 +49,11 @@ def rekey(key: str, study: str | None) -> str:
     return "/".join([parts[0], study, *parts[2:]]) if len(parts) == 3 else key
 
 
+def message_count(store: Store) -> int:
+    """The messages a replay of `store` goes through: its rows but the liveliness ones."""
+    return store.count() - store.count("alive.join") - store.count("alive.leave")
+
+
 def replay(
     store: Store,
     publish: Callable[[str, bytes], bool],
@@ -55,9 +65,7 @@ def replay(
     clock: Callable[[], float] = time.monotonic,
 ) -> ReplayResult:
     """Publish every stored message with `publish(key, payload)` (False: skipped), paced."""
-    result = ReplayResult(
-        total=store.count() - store.count("alive.join") - store.count("alive.leave")
-    )
+    result = ReplayResult(total=message_count(store))
     previous: float | None = None
     due = clock()
     try:
@@ -105,14 +113,18 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"longest pause between two messages, in seconds (default: {MAX_GAP_S})",
     )
     parser.add_argument("--study", help="publish under this study id instead of the recorded one")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="show no progress: neither the live bar of messages replayed (on a terminal) nor "
+        f"the line of progress every {PIPED_PROGRESS_S:.0f} s (when the output is not a "
+        "terminal: piped, to a file, CI); errors and the count replayed are still printed",
+    )
     add_zenoh_arguments(parser)
 
 
 def replay_main(args: argparse.Namespace) -> int:
     """`amps replay`: 0 when every message went out, 130 on Ctrl-C, 2 on a bad store."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-
     from services.bus import Bus, ZenohOptions
 
     if args.speed < 0 or args.max_gap < 0:
@@ -136,25 +148,47 @@ def replay_main(args: argparse.Namespace) -> int:
                     return False
                 return True
 
-            columns = (BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-            with Progress(*columns, disable=args.no_progress, transient=False) as bar:
-                task = bar.add_task("replay", total=None)
-
-                def progress(done: int) -> None:
-                    if done % 50 == 0:
-                        bar.update(task, completed=done)
-
-                bar.update(task, total=max(1, store.count()))
-                result = replay(
-                    store, publish, args.speed, args.max_gap, args.study, progress=progress
-                )
-                bar.update(task, total=max(1, result.total), completed=result.published)
+            result = _replay_with_progress(store, publish, args, study)
     print(
         f"replayed {result.published} of {result.total} messages"
         + (f" ({result.skipped} skipped: not decodable)" if result.skipped else "")
         + (" (interrupted)" if result.interrupted else "")
     )
     return 130 if result.interrupted else 0
+
+
+def _replay_with_progress(
+    store: Store, publish: Callable[[str, bytes], bool], args: argparse.Namespace, study: str
+) -> ReplayResult:
+    """`replay`, with its progress on the error output (see the module's docstring)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
+    console, show = stderr_console(), not args.no_progress
+    total = message_count(store)
+    lines = PipedLines(console, show)
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("messages"),
+        TimeElapsedColumn(),
+    )
+
+    def line(done: int) -> str:
+        return f"replay of {study}: {done}/{total} messages"
+
+    with progress_bar(*columns, console=console, show=show) as bar:
+        task = bar.add_task(f"replay of {study}", total=max(1, total))
+        lines.say(line(0))
+
+        def progress(done: int) -> None:
+            if done % 50 == 0:
+                bar.update(task, completed=done)
+            lines.say(line(done))
+
+        result = replay(store, publish, args.speed, args.max_gap, args.study, progress=progress)
+        bar.update(task, completed=result.published + result.skipped)
+    return result
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
