@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -116,15 +117,23 @@ def processes_with(marker: str) -> list[int]:
 def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
     """`amps ARGS` started in the background (stdout and stderr together, as text; `env` its
     environment when given); killed, by its pid, if it is still running when the block ends —
-    also when the test fails."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amps.cli", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-    )
+    also when the test fails. Ctrl-C (SIGINT) reaches it even when the tests run in the
+    background of a shell, which starts them with SIGINT ignored: a child would inherit that."""
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "amps.cli", *args],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield proc
     finally:
