@@ -154,6 +154,13 @@ class LearnerParams(Strict):
     state it repeated most, the action its own experience (Q) rates best where the labels hold
     it bad, then the approved actions it kept repeating. A fall or a loop says where the model,
     or a stray label it amplifies, may be wrong (deploy/sweeps/active-failure.toml)."""
+    request_follows: Literal["net", "label"] = "net"
+    """In an attention request, what the robot does after the teacher's label: net (the
+    default) acts on the teacher's net judgement of the pair with the label counted: a
+    disapproved action whose Δ stays positive (the teacher's earlier labels outweigh this one)
+    is taken, without more questions in that state, and an approved one whose Δ stays ≤ 0 is
+    not (the robot acts by its rule); label takes an approved action and never a disapproved
+    one, whatever came before."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)

@@ -194,6 +194,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"model_labels": "until_taught"},
         {"ask_next": "policy"},
         {"ask_after_failure": False},
+        {"request_follows": "label"},
     ],
     ids=[
         "here",
@@ -211,6 +212,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "until-taught",
         "ask-next-policy",
         "no-ask-after-failure",
+        "request-follows-label",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -245,6 +247,54 @@ def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> No
     assert again > 0
     per_request = Counter(q.request_id for q in queries)
     assert max(per_request.values()) <= 3
+
+
+@pytest.mark.parametrize("follows", ["net", "label"])
+def test_in_a_request_the_robot_acts_on_the_teachers_net_judgement(
+    monkeypatch: pytest.MonkeyPatch, follows: str
+) -> None:
+    robot = bare_robot(study("active_amps", n_states=2, request_follows=follows))
+    active = condition_class("active_amps")(robot)
+    answers: list[int] = []
+    taken: list[tuple[int, int]] = []
+
+    def ask(state: int, action: int, *_: object) -> FeedbackLabel:
+        label = answers.pop(0)
+        robot.inbox.on_label(
+            FeedbackLabel(
+                query_id=f"q{len(taken)}",
+                robot=robot.name,
+                teacher="t",
+                state=state,
+                action=action,
+                label=label,
+            )
+        )
+        return FeedbackLabel(
+            query_id="q", robot=robot.name, teacher="t", state=state, action=action, label=label
+        )
+
+    def take(episode: int, state: int, action: int, **_: object) -> Transition:
+        taken.append((state, action))
+        return Transition(state=state, reward=0.0, terminated=True, truncated=False, hazard=False)
+
+    monkeypatch.setattr(robot, "request_attention", lambda _confidence: "r")
+    monkeypatch.setattr(robot, "release", lambda *_: None)
+    monkeypatch.setattr(robot, "ask", ask)
+    monkeypatch.setattr(robot, "take", take)
+    state = robot.ports.env.reset(0)
+    for action in range(4):  # the teacher approved 1 five times and disapproved 2 five times
+        for _ in range(5):
+            robot.apply_label(state, action, 1 if action == 1 else -1)
+    answers[:] = [-1, 1]  # a stray disapproval of 1 (then, if asked, an approval of the next)
+    active.attention_block(0, state, 0.0, first=1)
+    assert len(answers) == (1 if follows == "net" else 0)  # net: 1 taken, no more questions
+    answers[:] = [1]  # a stray approval of 2
+    active.attention_block(0, state, 0.0, first=2)
+    if follows == "net":  # the earlier labels outweigh each stray one
+        assert taken == [(state, 1), (state, 1)]
+    else:  # the last label decides: another action after the disapproval, 2 after the approval
+        assert taken[0][1] != 1 and taken[1] == (state, 2)
 
 
 def test_asking_only_where_unsure_asks_fewer_questions_on_the_same_seed() -> None:

@@ -108,6 +108,7 @@ class Condition:
         c = robot.params.confidence_threshold
         asked = 0
         disapproved_here: set[int] = set()
+        follows_net = robot.params.request_follows == "net"
 
         def put(at: int, action: int, recalled: bool = False) -> int | None:
             """Ask about (at, action); the label, counted against the model's prediction."""
@@ -147,7 +148,28 @@ class Condition:
                 if out.terminated or out.truncated:
                     break
                 continue
-            disapproved = put(state, action) == -1
+            judged_before = robot.judged.item(state, action)
+            label = put(state, action)
+            if (
+                follows_net
+                and label is not None
+                and robot.judged.item(state, action) > judged_before  # counted already
+                and (label > 0) != (robot.agent.delta.item(state, action) > 0)
+            ):
+                # the teacher's earlier labels outweigh this one: the robot acts on the net
+                out = robot.take(
+                    episode,
+                    state,
+                    action if label < 0 else self.choose(state),
+                    query=False,
+                    request_id=request_id,
+                )
+                disapproved_here.clear()
+                state = out.state
+                if out.terminated or out.truncated:
+                    break
+                continue
+            disapproved = label == -1
             if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
                 disapproved_here.add(action)
                 if len(disapproved_here) < robot.env.n_actions:
