@@ -161,6 +161,11 @@ class LearnerParams(Strict):
     is taken, without more questions in that state, and an approved one whose Δ stays ≤ 0 is
     not (the robot acts by its rule); label takes an approved action and never a disapproved
     one, whatever came before."""
+    labels_settle: bool = False
+    """With unsure_of = choice: a pair whose teacher labels settle it counts as sure, however
+    unsure φ is of it (the posterior that the action is good, given the teacher's net judgement
+    there and the consistency C, is at least (1 + c)/2 away from even: with C = c = 0.9, two
+    more labels one way than the other)."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)

@@ -195,6 +195,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"ask_next": "policy"},
         {"ask_after_failure": False},
         {"request_follows": "label"},
+        {"labels_settle": True},
     ],
     ids=[
         "here",
@@ -213,6 +214,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "ask-next-policy",
         "no-ask-after-failure",
         "request-follows-label",
+        "labels-settle",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -401,6 +403,43 @@ def test_after_a_hazard_the_next_request_asks_about_the_pair_that_led_into_it(
     active.recall = [(5, 2), (6, 0)]
     again.restore_state(json.loads(json.dumps(active.checkpoint_state())))
     assert again.recall == [(5, 2), (6, 0)]
+
+
+def test_what_the_teachers_labels_settle_is_not_asked_again(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    robot = bare_robot(study("active_amps", n_states=2, labels_settle=True, t_cap=1))
+    active = condition_class("active_amps")(robot)
+    s0 = robot.ports.env.reset(0)
+    robot.apply_label(s0, 2, 1)
+    assert robot.settled(s0, 2) == pytest.approx(0.8)  # one label, C = 0.9: not settled (c = 0.9)
+    robot.apply_label(s0, 2, 1)
+    assert robot.settled(s0, 2) == pytest.approx(80 / 82)  # two: settled, whatever φ says
+    assert robot.confidence(s0, 2) >= 0.9 > robot.belief.kappa.item(s0, 2)
+    robot.apply_label(s0, 2, -1)
+    assert robot.confidence(s0, 2) < 0.9  # one more against: open again
+    robot.apply_label(s0, 2, 1)
+    # a loop counts as a label against its pairs: asked about while that unsettles them
+    robot.episode_pairs.update({(s0, 2): 50, (s0 + 1, 0): 49})
+    robot.agent.delta[s0 + 1, 0] = 1.0
+    assert active.failure_pairs(hazard=False) == [(s0, 2), (s0 + 1, 0)]
+    robot.apply_label(s0, 2, 1)  # three labels more for than against: settled even so
+    assert active.failure_pairs(hazard=False) == [(s0 + 1, 0)]
+    # nor audited: where φ is sure, and the labels settle the action, no request
+    requests: list[float] = []
+    monkeypatch.setattr(robot, "request_attention", lambda confidence: requests.append(confidence))
+    monkeypatch.setattr(active, "choose", lambda _state: 2)
+    robot.belief.kappa[s0, 2] = 1.0
+    robot.since_request = 10_000
+    active._decide(0, robot.ports.env.reset(0), True)
+    assert requests == []
+    robot.belief.kappa[s0, 2] = 0.0  # φ unsure, but the labels settle it: no request either
+    active._decide(0, robot.ports.env.reset(0), True)
+    assert requests == []
+    monkeypatch.setattr(active, "choose", lambda _state: 1)
+    robot.belief.kappa[s0, 1] = 1.0  # φ sure, the teacher never said: audited
+    active._decide(0, robot.ports.env.reset(0), True)
+    assert len(requests) == 1
 
 
 def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> None:

@@ -140,8 +140,10 @@ class Condition:
                 action, first = first, None
             else:
                 action = self.choose(state)
-            skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
-            if skip and robot.belief.kappa.item(state, action) >= c:
+            skip = (asked > 0 or bool(recall)) and (
+                skip_confident or robot.params.block_questions == "unsure"
+            )
+            if skip and robot.confidence(state, action) >= c:
                 asked += 1
                 out = robot.take(episode, state, action, query=False, request_id=request_id)
                 state = out.state
@@ -382,6 +384,11 @@ class ActiveAmps(Condition):
         best = int(robot.agent.q[s].argmax())
         pairs = [(s, best)] if best != a and delta.item(s, best) < 0 else []
         pairs += [pair for pair in repeated if delta.item(*pair) > 0]
+        if robot.params.labels_settle:
+            # the loop counts as one label against its pairs: one the teacher's labels settle
+            # even so is not asked about again (on slippery tasks, a safe move repeated as it slips)
+            c = robot.params.confidence_threshold
+            pairs = [pair for pair in pairs if robot.settled(*pair, against=1) < c]
         return pairs[: robot.params.n_states]
 
     def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:
@@ -408,11 +415,14 @@ class ActiveAmps(Condition):
             if robot.params.unsure_of == "choice" and robot.params.ask_about != "least_confident":
                 action = self.choose(state)
                 if robot.since_request >= robot.threshold.t:
-                    confidence = belief.kappa.item(state, action)
+                    confidence = robot.confidence(state, action)
                     # Sure of it: still asked once audit_every actions have passed without a
                     # request, so that a confidently wrong model (a stray label) is found out.
                     self.auditing = confidence >= c
-                    if not self.auditing or robot.since_request >= self.audit_every:
+                    due = robot.since_request >= self.audit_every and not (
+                        robot.params.labels_settle and robot.settled(state, action) >= c
+                    )  # an audit checks φ, not what the teacher's labels settled
+                    if not self.auditing or due:
                         out = self.attention_block(
                             episode, state, confidence, first=action, skip_confident=True
                         )

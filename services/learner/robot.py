@@ -339,6 +339,20 @@ class Robot:
     def uses_model(self) -> bool:
         return self.condition.uses_model
 
+    def confidence(self, state: int, action: int) -> float:
+        """How sure the robot is of the teacher's judgement of (state, action): φ's κ, or, with
+        `labels_settle`, what the teacher's own labels there settle, when that is more."""
+        kappa = self.belief.kappa.item(state, action)
+        return max(kappa, self.settled(state, action)) if self.params.labels_settle else kappa
+
+    def settled(self, state: int, action: int, against: int = 0) -> float:
+        """How far the teacher's own labels of (state, action) settle it: |2P − 1|, P the
+        posterior that the action is good given their net judgement, under the consistency C;
+        `against`: with that many labels' worth of evidence against it."""
+        odds = self.params.consistency / (1.0 - self.params.consistency)
+        net = max(0, abs(self.taught.item(state, action)) - against)
+        return 1.0 - 2.0 / (1.0 + odds**net)
+
     @property
     def teacher(self) -> TeacherPort:
         assert self.ports.teacher is not None
