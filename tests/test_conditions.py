@@ -425,6 +425,12 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
     assert active.failure_pairs(hazard=False) == [(s0, 2), (s0 + 1, 0)]
     robot.apply_label(s0, 2, 1)  # three labels more for than against: settled even so
     assert active.failure_pairs(hazard=False) == [(s0 + 1, 0)]
+    assert active.failure_pairs(hazard=False) == [(s0, 2), (s0 + 1, 0)]  # a second loop
+    again = condition_class("active_amps")(robot)
+    again.restore_state(json.loads(json.dumps(active.checkpoint_state())))
+    assert again.loops == active.loops
+    robot.apply_label(s0, 2, 1)  # the teacher's label: the loops start again from none
+    assert active.failure_pairs(hazard=False) == [(s0 + 1, 0)]
     # nor audited: where φ is sure, and the labels settle the action, no request
     requests: list[float] = []
     monkeypatch.setattr(robot, "request_attention", lambda confidence: requests.append(confidence))

@@ -304,6 +304,9 @@ class ActiveAmps(Condition):
         self.auditing = False
         self.recall: list[tuple[int, int]] = []
         """The pairs a failure points at, asked about at the next request (ask_after_failure)."""
+        self.loops: dict[tuple[int, int], tuple[int, int]] = {}
+        """With labels_settle: per pair a loop pointed at, the teacher's labels of it then and
+        the loops since."""
 
     def start_episode(self) -> None:
         self.plan = None
@@ -338,11 +341,13 @@ class ActiveAmps(Condition):
                 self.audit_every = p.t_cap
 
     def checkpoint_state(self) -> dict[str, Any]:
-        return {"audit_every": self.audit_every, "recall": self.recall}
+        loops = [[s, a, judged, n] for (s, a), (judged, n) in self.loops.items()]
+        return {"audit_every": self.audit_every, "recall": self.recall, "loops": loops}
 
     def restore_state(self, state: dict[str, Any]) -> None:
         self.audit_every = int(state.get("audit_every", self.robot.params.t_cap))
         self.recall = [(int(s), int(a)) for s, a in state.get("recall") or []]
+        self.loops = {(int(s), int(a)): (int(j), int(n)) for s, a, j, n in state.get("loops") or []}
 
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
         out = self._decide(episode, state, fresh)
@@ -385,10 +390,19 @@ class ActiveAmps(Condition):
         pairs = [(s, best)] if best != a and delta.item(s, best) < 0 else []
         pairs += [pair for pair in repeated if delta.item(*pair) > 0]
         if robot.params.labels_settle:
-            # the loop counts as one label against its pairs: one the teacher's labels settle
-            # even so is not asked about again (on slippery tasks, a safe move repeated as it slips)
+            # Each loop a pair was in since the teacher last labelled it counts as one label
+            # against it; one the teacher's labels settle even so is not asked about yet (on
+            # slippery tasks, a safe move repeated as it slips).
             c = robot.params.confidence_threshold
-            pairs = [pair for pair in pairs if robot.settled(*pair, against=1) < c]
+            asked = []
+            for pair in pairs:
+                judged = robot.judged.item(*pair)
+                since, loops = self.loops.get(pair, (judged, 0))
+                loops = loops + 1 if since == judged else 1
+                self.loops[pair] = (judged, loops)
+                if robot.settled(*pair, against=loops) < c:
+                    asked.append(pair)
+            pairs = asked
         return pairs[: robot.params.n_states]
 
     def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:
