@@ -166,6 +166,9 @@ class LearnerParams(Strict):
     unsure φ is of it (the posterior that the action is good, given the teacher's net judgement
     there and the consistency C, is at least (1 + c)/2 away from even: with C = c = 0.9, two
     more labels one way than the other)."""
+    settle_consistency: Literal["estimated", "assumed"] = "estimated"
+    """With labels_settle, the consistency the teacher's labels are weighed by: estimated (from
+    how often two labels of one pair agree, starting from C) or assumed (C itself)."""
     n_states: int = Field(default=3, ge=1, le=100)
     """n: states asked about in one attention request."""
     model_label_weight: float = Field(default=1.0, gt=0.0, le=1.0)

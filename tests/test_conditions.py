@@ -7,6 +7,7 @@ from collections import Counter
 from collections.abc import Iterator
 from itertools import pairwise
 
+import numpy as np
 import pytest
 
 from amps.inprocess import Engine
@@ -408,7 +409,9 @@ def test_after_a_hazard_the_next_request_asks_about_the_pair_that_led_into_it(
 def test_what_the_teachers_labels_settle_is_not_asked_again(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    robot = bare_robot(study("active_amps", n_states=2, labels_settle=True, t_cap=1))
+    robot = bare_robot(
+        study("active_amps", n_states=2, labels_settle=True, settle_consistency="assumed", t_cap=1)
+    )
     active = condition_class("active_amps")(robot)
     s0 = robot.ports.env.reset(0)
     robot.apply_label(s0, 2, 1)
@@ -446,6 +449,21 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
     robot.belief.kappa[s0, 1] = 1.0  # φ sure, the teacher never said: audited
     active._decide(0, robot.ports.env.reset(0), True)
     assert len(requests) == 1
+
+
+@pytest.mark.parametrize("consistency", [0.7, 0.9])
+def test_the_teachers_consistency_is_estimated_from_its_labels(consistency: float) -> None:
+    robot = bare_robot(study("active_amps", labels_settle=True, consistency=0.9))
+    assert robot.consistency_estimate() == pytest.approx(0.9)  # no labels yet: the assumed C
+    rng = np.random.default_rng(0)
+    for state in range(robot.env.n_states):
+        for _ in range(20):
+            robot.apply_label(state, 1, 1 if rng.random() < consistency else -1)
+    assert robot.consistency_estimate() == pytest.approx(consistency, abs=0.05)
+    assumed = bare_robot(study("active_amps", labels_settle=True, settle_consistency="assumed"))
+    assumed.apply_label(0, 1, 1)
+    assumed.apply_label(0, 1, -1)
+    assert assumed.consistency_estimate() == 0.9
 
 
 def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> None:

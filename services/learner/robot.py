@@ -66,6 +66,12 @@ RECENT_IDS = 2_000
 again after a lost router, or given again to a restarted robot since its last checkpoint)."""
 
 
+SETTLE_PRIOR = 20.0
+"""Pairs of labels the assumed consistency counts for in the consistency estimate."""
+MAX_CONSISTENCY = 0.999
+"""The estimate's ceiling: a teacher never wrong so far may still be."""
+
+
 class Transition(NamedTuple):
     """What one action did."""
 
@@ -296,6 +302,9 @@ class Robot:
         self.inbox = inbox or LabelInbox()
         self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
         self.taught = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
+        self.stats_labels = 0
+        """Teacher labels counted so far (keys the consistency estimate's cache)."""
+        self._consistency = (-1, p.consistency)
         """The sum of the teacher's labels per (s, a): its net judgement there."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions)
@@ -349,9 +358,29 @@ class Robot:
         """How far the teacher's own labels of (state, action) settle it: |2P − 1|, P the
         posterior that the action is good given their net judgement, under the consistency C;
         `against`: with that many labels' worth of evidence against it."""
-        odds = self.params.consistency / (1.0 - self.params.consistency)
+        consistency = self.consistency_estimate()
+        odds = consistency / (1.0 - consistency)
         net = max(0, abs(self.taught.item(state, action)) - against)
         return 1.0 - 2.0 / (1.0 + odds**net)
+
+    def consistency_estimate(self) -> float:
+        """The teacher's consistency as its labels show it (`settle_consistency = estimated`):
+        from how often two labels of one pair agree, C² + (1 − C)², with the assumed C counted
+        as SETTLE_PRIOR agreeing or disagreeing pairs of labels; else the assumed C."""
+        assumed = self.params.consistency
+        if self.params.settle_consistency == "assumed":
+            return assumed
+        if self._consistency[0] != self.stats_labels:
+            n = self.judged
+            positive = (n + self.taught) // 2
+            negative = n - positive
+            agree = float((positive * (positive - 1) + negative * (negative - 1)).sum())
+            pairs = float((n * (n - 1)).sum())
+            prior = assumed**2 + (1.0 - assumed) ** 2
+            share = (agree + SETTLE_PRIOR * prior) / (pairs + SETTLE_PRIOR)
+            estimate = 0.5 * (1.0 + np.sqrt(max(0.0, 2.0 * share - 1.0)))
+            self._consistency = (self.stats_labels, float(min(estimate, MAX_CONSISTENCY)))
+        return self._consistency[1]
 
     @property
     def teacher(self) -> TeacherPort:
@@ -520,6 +549,7 @@ class Robot:
     def apply_label(self, state: int, action: int, label: int) -> None:
         self.judged[state, action] += 1
         self.taught[state, action] += label
+        self.stats_labels += 1
         stood_in = self.model_delta.item(state, action)
         # defer: what the model added stays while the teacher's net judgement agrees with it
         keep = self.params.model_labels == "defer" and stood_in * self.taught[state, action] > 0
