@@ -429,9 +429,10 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
     robot.apply_label(s0, 2, 1)  # three labels more for than against: settled even so
     assert active.failure_pairs(hazard=False) == [(s0 + 1, 0)]
     assert active.failure_pairs(hazard=False) == [(s0, 2), (s0 + 1, 0)]  # a second loop
-    again = condition_class("active_amps")(robot)
-    again.restore_state(json.loads(json.dumps(active.checkpoint_state())))
-    assert again.loops == active.loops
+    kept, saved = dict(robot.strikes), json.dumps(active.checkpoint_state())
+    robot.strikes = {}
+    condition_class("active_amps")(robot).restore_state(json.loads(saved))
+    assert robot.strikes == kept
     robot.apply_label(s0, 2, 1)  # the teacher's label: the loops start again from none
     assert active.failure_pairs(hazard=False) == [(s0 + 1, 0)]
     # nor audited: where φ is sure, and the labels settle the action, no request

@@ -304,9 +304,6 @@ class ActiveAmps(Condition):
         self.auditing = False
         self.recall: list[tuple[int, int]] = []
         """The pairs a failure points at, asked about at the next request (ask_after_failure)."""
-        self.loops: dict[tuple[int, int], tuple[int, int]] = {}
-        """With labels_settle: per pair a loop pointed at, the teacher's labels of it then and
-        the loops since."""
 
     def start_episode(self) -> None:
         self.plan = None
@@ -341,13 +338,15 @@ class ActiveAmps(Condition):
                 self.audit_every = p.t_cap
 
     def checkpoint_state(self) -> dict[str, Any]:
-        loops = [[s, a, judged, n] for (s, a), (judged, n) in self.loops.items()]
-        return {"audit_every": self.audit_every, "recall": self.recall, "loops": loops}
+        strikes = [[s, a, judged, n] for (s, a), (judged, n) in self.robot.strikes.items()]
+        return {"audit_every": self.audit_every, "recall": self.recall, "strikes": strikes}
 
     def restore_state(self, state: dict[str, Any]) -> None:
         self.audit_every = int(state.get("audit_every", self.robot.params.t_cap))
         self.recall = [(int(s), int(a)) for s, a in state.get("recall") or []]
-        self.loops = {(int(s), int(a)): (int(j), int(n)) for s, a, j, n in state.get("loops") or []}
+        self.robot.strikes = {
+            (int(s), int(a)): (int(j), int(n)) for s, a, j, n in state.get("strikes") or []
+        }
 
     def step(self, episode: int, state: int, fresh: bool) -> Transition | None:
         out = self._decide(episode, state, fresh)
@@ -356,6 +355,8 @@ class ActiveAmps(Condition):
         robot = self.robot
         if out.hazard and robot.params.audit_on_hazard:
             self.audit_every = robot.params.t_cap
+        if out.hazard and robot.params.labels_settle:
+            robot.strike(*robot.last_pair)  # a fall counts as a label against the move
         if robot.params.ask_after_failure and (out.hazard or out.truncated):
             self.recall = self.failure_pairs(out.hazard)
         return out
@@ -390,19 +391,13 @@ class ActiveAmps(Condition):
         pairs = [(s, best)] if best != a and delta.item(s, best) < 0 else []
         pairs += [pair for pair in repeated if delta.item(*pair) > 0]
         if robot.params.labels_settle:
-            # Each loop a pair was in since the teacher last labelled it counts as one label
-            # against it; one the teacher's labels settle even so is not asked about yet (on
-            # slippery tasks, a safe move repeated as it slips).
+            # The loop counts as one label against each of its pairs (`Robot.strike`); one the
+            # teacher's labels settle even so is not asked about yet (on slippery tasks, a safe
+            # move repeated as it slips).
             c = robot.params.confidence_threshold
-            asked = []
             for pair in pairs:
-                judged = robot.judged.item(*pair)
-                since, loops = self.loops.get(pair, (judged, 0))
-                loops = loops + 1 if since == judged else 1
-                self.loops[pair] = (judged, loops)
-                if robot.settled(*pair, against=loops) < c:
-                    asked.append(pair)
-            pairs = asked
+                robot.strike(*pair)
+            pairs = [pair for pair in pairs if robot.settled(*pair) < c]
         return pairs[: robot.params.n_states]
 
     def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:

@@ -305,6 +305,8 @@ class Robot:
         self.stats_labels = 0
         """Teacher labels counted so far (keys the consistency estimate's cache)."""
         self._consistency = (-1, p.consistency)
+        self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
+        """With labels_settle: per pair, the teacher's labels of it and the failures since."""
         """The sum of the teacher's labels per (s, a): its net judgement there."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions)
@@ -354,14 +356,25 @@ class Robot:
         kappa = self.belief.kappa.item(state, action)
         return max(kappa, self.settled(state, action)) if self.params.labels_settle else kappa
 
-    def settled(self, state: int, action: int, against: int = 0) -> float:
+    def settled(self, state: int, action: int) -> float:
         """How far the teacher's own labels of (state, action) settle it: |2P − 1|, P the
-        posterior that the action is good given their net judgement, under the consistency C;
-        `against`: with that many labels' worth of evidence against it."""
+        posterior that the action is good given their net judgement, under the consistency C,
+        with each failure it led to since the teacher last labelled it counted as a label
+        against (`strike`)."""
         consistency = self.consistency_estimate()
         odds = consistency / (1.0 - consistency)
-        net = max(0, abs(self.taught.item(state, action)) - against)
+        net = max(0, abs(self.taught.item(state, action)) - self.strikes_against(state, action))
         return 1.0 - 2.0 / (1.0 + odds**net)
+
+    def strikes_against(self, state: int, action: int) -> int:
+        """Failures (falls, loops) (state, action) led to since the teacher last labelled it."""
+        judged, strikes = self.strikes.get((state, action), (-1, 0))
+        return strikes if judged == self.judged.item(state, action) else 0
+
+    def strike(self, state: int, action: int) -> None:
+        """Count one failure against (state, action)."""
+        judged = self.judged.item(state, action)
+        self.strikes[(state, action)] = (judged, self.strikes_against(state, action) + 1)
 
     def consistency_estimate(self) -> float:
         """The teacher's consistency as its labels show it (`settle_consistency = estimated`):
