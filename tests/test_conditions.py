@@ -455,12 +455,13 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
 @pytest.mark.parametrize("consistency", [0.7, 0.9])
 def test_the_teachers_consistency_is_estimated_from_its_labels(consistency: float) -> None:
     robot = bare_robot(study("active_amps", labels_settle=True, consistency=0.9))
-    assert robot.consistency_estimate() == pytest.approx(0.9)  # no labels yet: the assumed C
+    assert robot.consistency_estimate() < 0.6  # no labels yet: not trusted to settle anything
     rng = np.random.default_rng(0)
     for state in range(robot.env.n_states):
         for _ in range(20):
             robot.apply_label(state, 1, 1 if rng.random() < consistency else -1)
-    assert robot.consistency_estimate() == pytest.approx(consistency, abs=0.05)
+    estimate = robot.consistency_estimate()  # a lower bound, close below with 700 repeats
+    assert consistency - 0.08 < estimate < consistency
     assumed = bare_robot(study("active_amps", labels_settle=True, settle_consistency="assumed"))
     assumed.apply_label(0, 1, 1)
     assumed.apply_label(0, 1, -1)

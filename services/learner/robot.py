@@ -66,8 +66,11 @@ RECENT_IDS = 2_000
 again after a lost router, or given again to a restarted robot since its last checkpoint)."""
 
 
-SETTLE_PRIOR = 20.0
-"""Pairs of labels the assumed consistency counts for in the consistency estimate."""
+SETTLE_PRIOR = 4.0
+"""Repeated labels the assumed consistency counts for in the consistency estimate."""
+SETTLE_Z = 1.645
+"""The estimate is the one-sided 95% lower bound of the teachers' agreement: a teacher is
+trusted to settle a pair only once its labels show it consistent."""
 MAX_CONSISTENCY = 0.999
 """The estimate's ceiling: a teacher never wrong so far may still be."""
 
@@ -377,9 +380,9 @@ class Robot:
         self.strikes[(state, action)] = (judged, self.strikes_against(state, action) + 1)
 
     def consistency_estimate(self) -> float:
-        """The teacher's consistency as its labels show it (`settle_consistency = estimated`):
-        from how often two labels of one pair agree, C² + (1 − C)², with the assumed C counted
-        as SETTLE_PRIOR agreeing or disagreeing pairs of labels; else the assumed C."""
+        """The teacher's consistency as its labels show it (`settle_consistency = estimated`),
+        from how often two labels of one pair agree (C² + (1 − C)²), at a lower bound; else the
+        assumed C."""
         assumed = self.params.consistency
         if self.params.settle_consistency == "assumed":
             return assumed
@@ -390,7 +393,12 @@ class Robot:
             agree = float((positive * (positive - 1) + negative * (negative - 1)).sum())
             pairs = float((n * (n - 1)).sum())
             prior = assumed**2 + (1.0 - assumed) ** 2
-            share = (agree + SETTLE_PRIOR * prior) / (pairs + SETTLE_PRIOR)
+            share = (agree / pairs) if pairs else prior
+            # pessimistic: the share's lower bound, its spread from the repeated labels (each
+            # label of a pair after its first), with the assumed C as SETTLE_PRIOR more of them
+            repeats = float(np.maximum(n - 1, 0).sum())
+            share = (repeats * share + SETTLE_PRIOR * prior) / (repeats + SETTLE_PRIOR)
+            share -= SETTLE_Z * np.sqrt(share * (1.0 - share) / (repeats + SETTLE_PRIOR))
             estimate = 0.5 * (1.0 + np.sqrt(max(0.0, 2.0 * share - 1.0)))
             self._consistency = (self.stats_labels, float(min(estimate, MAX_CONSISTENCY)))
         return self._consistency[1]
