@@ -140,10 +140,7 @@ class Condition:
                 action, first = first, None
             else:
                 action = self.choose(state)
-            # with labels_settle, after recalled questions the first step's too is asked only
-            # where unsure
-            later = asked > 0 or (bool(recall) and robot.params.labels_settle)
-            skip = later and (skip_confident or robot.params.block_questions == "unsure")
+            skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
             if skip and robot.confidence(state, action) >= c:
                 asked += 1
                 out = robot.take(episode, state, action, query=False, request_id=request_id)
