@@ -104,6 +104,8 @@ class RunData:
     """The run's name in figures and tables (its sweep point's folder, in a sweep)."""
     point: str | None = None
     """The name (label) of the sweep point the run is of, from its ``point.json``, if any."""
+    base: str | None = None
+    """The study the sweep point is of (its ``point.json``'s base: the task), if any."""
     teacher_kind: str | None = None
     """The study's teacher, from ``study.json``: "oracle", "human", or None if unknown."""
     teacher_name: str | None = None
@@ -193,6 +195,7 @@ def load_run(path: Path, name: str) -> RunData:
             seeds=study_seeds(study),
             label=name,
             point=point_label(path.parent),
+            base=point_base(path.parent),
             teacher_kind=(study.get("teacher") or {}).get("kind"),
             teacher_name=(study.get("teacher") or {}).get("name"),
             description=str((study.get("study") or {}).get("description") or ""),
@@ -255,14 +258,27 @@ def study_seeds(data: dict[str, Any]) -> dict[str, int]:
     return {run.robot: run.seed for run in spec.robot_runs()}
 
 
-def point_label(run_dir: Path) -> str | None:
-    """The name of the sweep point a run folder is of (``points/<point>/runs/<study>/<time>/``,
-    its ``point.json``), or None."""
+def point_info(run_dir: Path) -> dict[str, Any]:
+    """The ``point.json`` of the sweep point a run folder is of
+    (``points/<point>/runs/<study>/<time>/``), or {}."""
     try:
         info = json.loads((point_folder(run_dir) / "point.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        return None
-    return str(info["label"]) if isinstance(info, dict) and "label" in info else None
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def point_label(run_dir: Path) -> str | None:
+    """The name of the sweep point a run folder is of (its ``point.json``'s label), or None."""
+    info = point_info(run_dir)
+    return str(info["label"]) if "label" in info else None
+
+
+def point_base(run_dir: Path) -> str | None:
+    """The study (base) of the sweep point a run folder is of, from its ``point.json``, or
+    None."""
+    base = point_info(run_dir).get("base")
+    return str(base) if base else None
 
 
 def point_folder(run_dir: Path) -> Path:
@@ -401,6 +417,9 @@ class RobotResult:
     """The name of the sweep point it ran in, if any."""
     has_policy: bool = True
     """Whether a teacher policy is stored for the robot (none when a person taught)."""
+    task: str = ""
+    """The task the robot learnt (its sweep point's study, else its study or env id), which
+    gives it its panel in the figures; see `task_names`."""
 
     @property
     def auc(self) -> float | None:
@@ -442,6 +461,7 @@ def robot_results(runs: list[RunData]) -> list[RobotResult]:
     """Every robot of every run; curves normalised only if every robot's can be."""
     names = group_names(runs)
     differing = differing_settings(runs)
+    tasks = task_names(runs)
     measured = []
     for run in runs:
         by_robot: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -484,9 +504,36 @@ def robot_results(runs: list[RunData]) -> list[RobotResult]:
                 settings=differing[run.name],
                 point=run.point,
                 has_policy=robot in run.policies,
+                task=tasks[run.name],
             )
         )
     return results
+
+
+def _unquoted(value: Any) -> str:
+    """A setting's value (JSON, as `flatten_settings` keeps it) as short text: strings bare."""
+    text = str(value)
+    if len(text) >= 2 and text.startswith('"') and text.endswith('"'):
+        with contextlib.suppress(ValueError):
+            return str(json.loads(text))
+    return text
+
+
+def task_names(runs: list[RunData]) -> dict[str, str]:
+    """Per run, the task it is of: its sweep point's study (base), else its study's id, else
+    its env id; with the env id added where one such name covers runs of several envs."""
+    named = {}
+    for run in runs:
+        env = _unquoted(run.settings["env.id"]) if "env.id" in run.settings else ""
+        study = run.base or (run.study if run.study not in ("", "?") else "")
+        named[run.name] = (study or env, env)
+    envs: dict[str, set[str]] = defaultdict(set)
+    for name, env in named.values():
+        envs[name].add(env)
+    return {
+        run: f"{name} ({env})" if len(envs[name]) > 1 and env and env != name else name
+        for run, (name, env) in named.items()
+    }
 
 
 def request_wait(req: dict[str, Any]) -> float | None:
@@ -788,48 +835,153 @@ def curve_ci(curves: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray,
     return band.x[columns], ci[0], ci[1]
 
 
+def by_task(results: Sequence[RobotResult]) -> dict[str, list[RobotResult]]:
+    """The robots per task (`RobotResult.task`; "" when unknown), tasks in name order."""
+    tasks: dict[str, list[RobotResult]] = defaultdict(list)
+    for r in results:
+        tasks[getattr(r, "task", "")].append(r)
+    return dict(sorted(tasks.items()))
+
+
+def short_labels(results: Sequence[RobotResult]) -> dict[str, str]:
+    """Per group of the robots of one task, a short name for figures: its sweep point's name
+    (else its condition), and the settings in which it differs from the task's other groups,
+    those where its value is not the one most of them share, e.g. ``amps
+    present_actions=100 away_actions=100`` (the settings that differ between tasks, such as
+    the env, are left to the panel's title)."""
+    groups = by_group(list(results))
+    base = {
+        g: str(getattr(rs[0], "point", None) or getattr(rs[0], "condition", None) or g)
+        for g, rs in groups.items()
+    }
+    settings = {g: dict(getattr(rs[0], "settings", None) or {}) for g, rs in groups.items()}
+    keys = sorted({k for values in settings.values() for k in values})
+    values = {g: {k: settings[g].get(k, "-") for k in keys} for g in groups}
+    differing = [k for k in keys if len({values[g][k] for g in groups}) > 1]
+    common: dict[str, Any] = {}
+    for k in differing:
+        tally: dict[Any, int] = defaultdict(int)
+        for g in groups:
+            tally[values[g][k]] += 1
+        ranked = sorted(tally.values(), reverse=True)
+        if ranked[0] > ranked[1]:
+            common[k] = max(tally, key=lambda v: tally[v])
+    ends = [k.rsplit(".", 1)[-1] for k in differing]
+    shown = {k: end if ends.count(end) == 1 else k for k, end in zip(differing, ends, strict=True)}
+
+    def label(g: str, keys: list[str]) -> str:
+        return " ".join([base[g], *(f"{shown[k]}={_unquoted(values[g][k])}" for k in keys)])
+
+    labels = {g: label(g, [k for k in differing if values[g][k] != common.get(k)]) for g in groups}
+    for g in groups:  # two groups named alike: every differing setting, else the whole group
+        if list(labels.values()).count(labels[g]) > 1:
+            labels[g] = label(g, differing)
+    for g in groups:
+        if list(labels.values()).count(labels[g]) > 1:
+            labels[g] = g
+    return labels
+
+
 def plot_learning_curves(
     results: list[RobotResult], path: Path, formats: Sequence[str] = ()
 ) -> None:
     """Each condition's mean learning curve across its robots, with the bootstrap 95%
-    confidence interval of that mean as a band (none for a condition of one robot)."""
+    confidence interval of that mean as a band (none for a condition of one robot): one panel
+    per task (a sweep's studies), sharing the y axis, each curve named by `short_labels`."""
     from matplotlib.patches import Patch
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
-    banded = False
-    for group, rs in by_group(results).items():
-        curves = [r.curve for r in rs]
-        band = curve_band(curves)
-        (line,) = ax.plot(band.x, band.mean, label=f"{group} ({count(len(rs), 'robot')})")
-        ci = curve_ci(curves)
-        if ci is not None:
-            x, lo, hi = ci
-            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-            banded = True
+    tasks = by_task(results)
+    panels = max(1, len(tasks))
+    cols = min(panels, 3)
+    rows = math.ceil(panels / cols)
+    if panels == 1:
+        fig, ax0 = plt.subplots(figsize=(9, 4.5), dpi=110)
+        axes = [ax0]
+    else:
+        fig, grid = plt.subplots(
+            rows,
+            cols,
+            figsize=(5.4 * cols, 3.6 * rows + 0.8),
+            dpi=110,
+            sharey=True,
+            squeeze=False,
+            layout="constrained",
+        )
+        axes = list(grid.flat)
+        for ax in axes[panels:]:
+            ax.set_visible(False)
     normalised = bool(results) and results[0].normalised
-    if normalised:
-        ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
-        ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy")
-    handles, labels = ax.get_legend_handles_labels()
+    colours: dict[str, str] = {}
+    drawn: list[list[Any]] = []
+    banded = False
+    for ax, (task, rs_task) in zip(axes, tasks.items(), strict=False):
+        names = short_labels(rs_task)
+        drawn.append([])
+        for group, rs in by_group(rs_task).items():
+            curves = [r.curve for r in rs]
+            band = curve_band(curves)
+            colour = colours.setdefault(names[group], f"C{len(colours) % 10}")
+            label = f"{names[group]} ({count(len(rs), 'robot')})"
+            (line,) = ax.plot(band.x, band.mean, color=colour, label=label)
+            drawn[-1].append(line)
+            ci = curve_ci(curves)
+            if ci is not None:
+                x, lo, hi = ci
+                ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+                banded = True
+        if normalised:
+            ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="teacher's policy")
+            ax.axhline(0.0, color="grey", linestyle=":", linewidth=1, label="random policy")
+        ax.set_xlabel("episode")
+        ax.grid(alpha=0.3)
+        if panels > 1:
+            ax.set_title(task or "?", fontsize="medium")
+    handles, labels = axes[0].get_legend_handles_labels()
     if banded:
         handles.append(Patch(color="grey", alpha=0.25, linewidth=0))
         labels.append(BAND_LABEL)
-    ax.set_xlabel("episode")
-    ax.set_ylabel("normalised return" if normalised else "return (raw: no teacher policy)")
-    ax.set_title(
-        "learning curves: mean across robots (moving average)"
-        + ("; band: bootstrap 95% CI of the mean" if banded else "")
+    ylabel = "normalised return" if normalised else "return (raw: no teacher policy)"
+    title = "learning curves: mean across robots (moving average)" + (
+        "; band: bootstrap 95% CI of the mean" if banded else ""
     )
-    ax.grid(alpha=0.3)
-    ax.legend(
-        handles,
-        labels,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        fontsize="small",
-        frameon=False,
-    )
+    if panels == 1:
+        axes[0].set_ylabel(ylabel)
+        axes[0].set_title(title)
+        axes[0].legend(
+            handles,
+            labels,
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.0),
+            fontsize="small",
+            frameon=False,
+        )
+    else:
+        for i, (ax, lines) in enumerate(zip(axes, drawn, strict=False)):
+            if i % cols == 0:
+                ax.set_ylabel(ylabel)
+            ax.legend(
+                handles=lines,
+                loc="upper center",
+                bbox_to_anchor=(0.5, -0.16),
+                fontsize="small",
+                frameon=False,
+            )
+        shared = [
+            (h, t.replace("\n", " "))
+            for h, t in zip(handles, labels, strict=True)
+            if h not in drawn[0]
+        ]
+        fig.suptitle(title)
+        if shared:
+            fig.legend(
+                [h for h, _ in shared],
+                [t for _, t in shared],
+                loc="outside lower center",
+                ncols=len(shared),
+                fontsize="small",
+                frameon=False,
+            )
     _finish(fig, path, formats)
 
 
@@ -848,9 +1000,19 @@ def plot_effort(
 ) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    for group in by_group(results):
-        pts = [(r.labels, r.performance) for r in results if r.group == group]
-        ax.scatter([p[0] for p in pts], [p[1] for p in pts], label=group, alpha=0.8)
+    tasks = by_task(results)
+    markers = "osD^v<>Pp*"
+    for i, (task, rs_task) in enumerate(tasks.items()):
+        names = short_labels(rs_task)
+        for group, rs in by_group(rs_task).items():
+            label = f"{task}: {names[group]}" if len(tasks) > 1 else names[group]
+            ax.scatter(
+                [r.labels for r in rs],
+                [r.performance for r in rs],
+                label=label,
+                alpha=0.8,
+                marker=markers[i % len(markers)],
+            )
     if front:
         xs = [results[i].labels for i in front]
         ys = [results[i].performance for i in front]
