@@ -135,6 +135,9 @@ class Collector:
     policies: dict[str, TeacherPolicy] = field(default_factory=dict)
     _answered: dict[str, str] = field(default_factory=dict)
     """Each answered query's label id."""
+    _refused: set[tuple[str, str]] = field(default_factory=set)
+    """(robot, label id) of the labels a robot refused: left out also when they arrive after
+    the robot said so (a label reaches the robot and this collector by different links)."""
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_episode(self, msg: EpisodeSummary, _key: str) -> None:
@@ -144,6 +147,8 @@ class Collector:
     def on_label(self, msg: FeedbackLabel, _key: str) -> None:
         """Each label once (by id), and one answer per query, as a robot takes them."""
         with self._lock:
+            if (msg.robot, msg.label_id) in self._refused:
+                return
             if msg.query_id is not None:
                 if msg.query_id in self._answered:
                     return
@@ -184,6 +189,7 @@ class Collector:
         with self._lock:
             for label_id in request.labels_refused:
                 label = self.labels.get(label_id)
+                self._refused.add((request.robot, label_id))
                 if label is not None and label.robot == request.robot:
                     del self.labels[label_id]
             episodes = sorted(self.episodes.get(request.robot, ()))

@@ -40,6 +40,7 @@ from services.recorder.store import (
     alive_record,
     record_of,
     refused_labels_record,
+    taken_labels_record,
 )
 
 log = logging.getLogger(__name__)
@@ -110,6 +111,8 @@ class Recorder:
         """Each robot's label ids committed in this session (for receipts)."""
         self._refusals_stored: dict[str, set[str]] = {}
         """Answers each robot refused, as stored (receipt requests repeat them)."""
+        self._taken_stored: dict[str, set[str]] = {}
+        """Answers each robot took in, as stored (receipt requests repeat them)."""
         self._stored_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
@@ -136,14 +139,20 @@ class Recorder:
 
     def receipt(self, request: ReceiptRequest, key: str) -> Receipt:
         """Which of the robot's episode summaries are committed to the store (and, stored, the
-        answers it refused, so that the labels view leaves them out)."""
+        answers it refused and those it took, so that the labels view holds what the robot
+        applied: not a refused answer, nor another answer to a query than the one it took,
+        such as one that never reached it from a teacher killed as it sent it)."""
         with self._stored_lock:
-            if segment(key, -1) == request.robot and request.labels_refused:
-                noted = self._refusals_stored.setdefault(request.robot, set())
-                new = [i for i in request.labels_refused if i not in noted]
-                if new:
-                    noted.update(new)
-                    self.queue.put(refused_labels_record(request.robot, new, key, time.time()))
+            if segment(key, -1) == request.robot:
+                for ids, noted, row in (
+                    (request.labels_refused, self._refusals_stored, refused_labels_record),
+                    (request.labels_taken, self._taken_stored, taken_labels_record),
+                ):
+                    seen = noted.setdefault(request.robot, set())
+                    new = [i for i in ids if i not in seen]
+                    if new:
+                        seen.update(new)
+                        self.queue.put(row(request.robot, new, key, time.time()))
             episodes = sorted(self.episodes_stored.get(request.robot, ()))
             stored = self.labels_stored.get(request.robot, set())
             missing = [i for i in request.labels_taken if i not in stored]

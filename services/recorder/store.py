@@ -49,6 +49,9 @@ ALIVE_LEAVE = "alive.leave"
 LABELS_REFUSED = "labels.refused"
 """A robot's answers refused (after its last episode, or not its to take), from its receipt
 requests: left out of the `labels` view, as out of labels.csv."""
+LABELS_TAKEN = "labels.taken"
+"""The answers a robot took in, from its receipt requests: of the answers to one query, the
+`labels` view keeps the one the robot took (another, that never reached it, is not its)."""
 
 
 class StoreError(RuntimeError):
@@ -128,6 +131,13 @@ SELECT seq, received_at, sent_at, robot,
 FROM messages WHERE type = 'robot.step';
 
 CREATE VIEW IF NOT EXISTS labels AS
+WITH taken AS (
+    SELECT a.robot AS robot, json_extract(a.payload, '$.query_id') AS query_id,
+           a.msg_id AS label_id
+    FROM messages t CROSS JOIN json_each(t.payload, '$.labels') AS ids CROSS JOIN messages a
+    WHERE t.type = 'labels.taken' AND a.type = 'feedback.label' AND a.msg_id IS NOT NULL
+      AND a.msg_id = ids.value AND a.robot = t.robot
+)
 SELECT seq, received_at, sent_at, robot, msg_id AS label_id,
        json_extract(payload, '$.query_id') AS query_id,
        json_extract(payload, '$.teacher') AS teacher,
@@ -138,7 +148,10 @@ SELECT seq, received_at, sent_at, robot, msg_id AS label_id,
        json_extract(payload, '$.attending') AS attending
 FROM messages m WHERE type = 'feedback.label'
 AND msg_id NOT IN (SELECT value FROM messages r, json_each(r.payload, '$.labels')
-                   WHERE r.type = 'labels.refused' AND r.robot = m.robot);
+                   WHERE r.type = 'labels.refused' AND r.robot = m.robot)
+AND (msg_id IN (SELECT label_id FROM taken)
+     OR NOT EXISTS (SELECT 1 FROM taken WHERE taken.robot = m.robot
+                    AND taken.query_id = json_extract(m.payload, '$.query_id')));
 
 CREATE VIEW IF NOT EXISTS queries AS
 SELECT seq, received_at, sent_at, robot, msg_id AS query_id,
@@ -234,6 +247,12 @@ def refused_labels_record(robot: str, label_ids: list[str], key: str, at: float)
     """The row for answers a robot refused (its receipt request named them)."""
     payload = json.dumps({"type": LABELS_REFUSED, "robot": robot, "labels": label_ids})
     return Record(at, key, LABELS_REFUSED, robot, None, None, payload)
+
+
+def taken_labels_record(robot: str, label_ids: list[str], key: str, at: float) -> Record:
+    """The row for answers a robot took in (its receipt request named them)."""
+    payload = json.dumps({"type": LABELS_TAKEN, "robot": robot, "labels": label_ids})
+    return Record(at, key, LABELS_TAKEN, robot, None, None, payload)
 
 
 def _connect(path: Path, readonly: bool) -> sqlite3.Connection:

@@ -1,0 +1,124 @@
+"""Every count of the labels is the robot's: labels.csv (the launcher's collector) and the store's
+`labels` view hold exactly the answers a robot took in, one per query.
+
+The case that broke it: the oracle killed as it sent an answer. In a peer network the answer can
+reach the recorder and the launcher and not the robot, which, having no answer, asks again; the
+restarted oracle, which remembers no answer, gives one anew under a new id, and the robot takes
+that one. The store had both, so it counted one label more than the robot did."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from amps.results import Collector
+from schemas.messages import FeedbackLabel, ReceiptRequest, TakenLabels
+from services.learner.robot import LabelInbox
+from services.learner.service import BusEvents
+from services.recorder.store import Store, record_of, taken_labels_record
+from tests.conftest import BusFactory
+from tests.helpers import wait_served, wait_subscribed, wait_until
+from tests.test_recorder import recording, stored
+
+
+def answer(label_id: str, query_id: str | None, value: int = 1) -> FeedbackLabel:
+    return FeedbackLabel(
+        label_id=label_id,
+        query_id=query_id,
+        robot="r0",
+        teacher="oracle",
+        state=0,
+        action=1,
+        label=value,
+    )
+
+
+LABEL_KEY = "amps/t/teacher/oracle/label/r0"
+
+
+def view_ids(store: Store) -> list[str]:
+    return [r["label_id"] for r in store.rows("SELECT label_id FROM labels ORDER BY seq")]
+
+
+def test_the_labels_view_keeps_of_a_querys_answers_the_one_the_robot_took(tmp_path: Path) -> None:
+    lost = answer("a-lost", "q1")  # sent by the killed oracle: reached the store, not the robot
+    again = answer("a-again", "q1", -1)  # the restarted oracle's answer to the query asked again
+    other = answer("b", "q2")
+    unasked = answer("c", None)
+    twice = [answer("d1", "q3"), answer("d2", "q3")]  # a query the robot names no answer for
+    with Store.create_or_append(tmp_path / "s.sqlite", study="t") as store:
+        store.append(record_of(LABEL_KEY, m, m.model_dump_json(), 1.0) for m in (lost, again))
+        assert view_ids(store) == ["a-lost", "a-again"]  # before the robot said which it took
+        store.append(
+            record_of(LABEL_KEY, m, m.model_dump_json(), 2.0) for m in (other, unasked, *twice)
+        )
+        key = "amps/t/collector/recorder/receipt/r0"
+        store.append([taken_labels_record("r0", ["a-again", "b", "c"], key, 3.0)])
+        store.append([taken_labels_record("r0", ["a-again"], key, 4.0)])  # named again: harmless
+        assert view_ids(store) == ["a-again", "b", "c", "d1", "d2"]
+        # another robot's word does not touch r0's answers
+        store.append([taken_labels_record("r1", ["a-lost"], key, 5.0)])
+        assert view_ids(store) == ["a-again", "b", "c", "d1", "d2"]
+
+
+def test_the_launcher_leaves_out_a_refused_label_that_comes_after_the_robot_said_so() -> None:
+    collector = Collector()
+    late = answer("late", "q1")
+    receipt = collector.receipt(ReceiptRequest(robot="r0", labels_refused=["late"]), "")
+    assert receipt.labels_missing == []
+    collector.on_label(late, LABEL_KEY)  # by a slower link than the robot's
+    assert collector.labels == {}
+    # another robot cannot refuse r0's labels
+    collector.receipt(ReceiptRequest(robot="r1", labels_refused=["kept"]), "")
+    collector.on_label(answer("kept", "q2"), LABEL_KEY)
+    assert list(collector.labels) == ["kept"]
+
+
+@pytest.mark.zenoh
+def test_an_answer_that_never_reached_the_robot_is_in_no_count(
+    make_bus: BusFactory, tmp_path: Path
+) -> None:
+    """The robot, the launcher's collector and the recorder on one in-process network; the
+    killed oracle's last answer reaches the collectors only, the robot takes the restarted
+    oracle's; once the robot has had its receipts, both collectors hold what it took."""
+    teacher, robot = make_bus("teacher", "oracle"), make_bus("learner", "r0")
+    launcher = make_bus("launcher", "launcher")
+    collector = Collector()
+    keys = launcher.keys
+    launcher.subscribe(keys.label("*", "*"), FeedbackLabel, collector.on_label)
+    launcher.subscribe(keys.taken_labels("*"), TakenLabels, collector.on_taken)
+    launcher.serve(keys.receipt("launcher", "*"), ReceiptRequest, collector.receipt)
+    path = tmp_path / "s.sqlite"
+    with recording(make_bus("recorder", "recorder"), path, teacher, robot) as recorder:
+        wait_subscribed(teacher, keys.label("oracle", "r0"))
+        wait_subscribed(robot, keys.taken_labels("r0"))
+        for name in ("launcher", "recorder"):
+            wait_served(robot, keys.receipt(name, "r0"))
+        lost, again, other = answer("a-lost", "q1"), answer("a-again", "q1", -1), answer("b", "q2")
+        for label in (lost, again, other):
+            teacher.publish(keys.label("oracle", "r0"), label)
+
+        def heard() -> bool:
+            rows = stored(path, "SELECT msg_id FROM messages WHERE type = 'feedback.label'")
+            return recorder.flush(5) and len(rows) == 3 and len(collector.labels) == 2
+
+        wait_until(heard, "the three answers at the recorder, two at the launcher")
+        assert set(collector.labels) == {"a-lost", "b"}  # the first answer to q1 it heard
+        events = BusEvents(robot, "r0")
+        inbox = LabelInbox(on_taken=events.took, on_refused=events.refuse)
+        inbox.on_label(again)  # what reached the robot
+        inbox.on_label(other)
+        inbox.drain()
+        assert inbox.received == 2
+        events.note_collectors()
+        assert events.collectors == {"launcher", "recorder"}
+        started = time.monotonic()
+        assert events.confirm_delivery(wait_s=30)
+        assert time.monotonic() - started < 30
+        assert recorder.flush(5)
+    assert set(collector.labels) == {"a-again", "b"}
+    with Store.open_readonly(path) as store:
+        assert sorted(view_ids(store)) == ["a-again", "b"]
+        assert store.count("feedback.label") == 3  # every answer is kept in the store
