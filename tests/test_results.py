@@ -255,7 +255,7 @@ def test_plot_legends_say_1_robot_and_2_robots(tmp_path: Path, legends: list[str
         SimpleNamespace(group="q_learning", curve=[1.0, 0.0], normalised=True),
     ]
     plot_report_curves(cast(list[RobotResult], results), tmp_path / "report.png")
-    curves = [t for t in legends if "robot" in t]
+    curves = [t for t in legends if "robot" in t and "95% CI" not in t]  # not the band's entry
     assert curves == [
         "policy_shaping (1 robot)",
         "q_learning (2 robots)",
