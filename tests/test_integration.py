@@ -9,13 +9,23 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from schemas.messages import EpisodeSummary, FeedbackLabel, Receipt, ReceiptRequest, TakenLabels
+from schemas.messages import (
+    EpisodeSummary,
+    FeedbackLabel,
+    FeedbackQuery,
+    Receipt,
+    ReceiptRequest,
+    TakenLabels,
+)
 from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
+from services.bus import Bus
 from services.learner.core import PolicyShapingAgent
+from services.learner.robot import REPEATABLE_WAIT_S
 from services.learner.service import run as run_learner
 from services.oracle.service import run as run_oracle
+from services.sim.service import Simulator
 from tests.conftest import BusFactory
-from tests.helpers import WAIT_S, wait_for, wait_served
+from tests.helpers import WAIT_S, wait_for, wait_served, wait_subscribed
 
 pytestmark = pytest.mark.zenoh
 
@@ -297,3 +307,39 @@ def test_a_robot_refuses_labels_that_are_not_its_to_take(study) -> None:  # type
     wait_for(refused)
     for _key, _payload, why in cases:
         assert any(why in r for r in reasons), (why, reasons[:5])
+
+
+def test_a_robot_waiting_for_an_answer_is_not_stalled_by_a_sim_that_forgot_it(
+    make_bus: BusFactory, sim_service: tuple[Bus, Simulator]
+) -> None:
+    """The sim restarted (forgetting the robot's environment) before the oracle had built the
+    robot's teacher policy from the sim's model: the oracle cannot answer, and the robot,
+    waiting for an answer (repeatable: up to REPEATABLE_WAIT_S), does not step to find out.
+    Asking again, it has the sim describe its environment anew: it is answered at once."""
+    _, simulator = sim_service
+    spec = robot("ps-0", episodes=1).model_copy(
+        update={"repeatable": True, "learner": LearnerParams(label_timeout_s=0.5)}
+    )
+    learner_bus = make_bus("learner", spec.robot)
+    asked = threading.Event()
+    watcher = make_bus("test", "watcher")
+    query_key = watcher.keys.query(spec.robot)
+    watcher.subscribe(query_key, FeedbackQuery, lambda _query, _key: asked.set())
+    wait_subscribed(learner_bus, query_key)
+    done: list[PolicyShapingAgent] = []
+    learner = threading.Thread(
+        target=lambda: done.append(run_learner(learner_bus, spec)), daemon=True
+    )
+    started = time.monotonic()
+    learner.start()
+    assert asked.wait(WAIT_S), "the robot asked nothing"  # waiting: no teacher yet
+    simulator.slots.clear()  # as a restarted sim: it knows no robot until one describes
+    stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0, likelihood=1.0))
+    try:
+        learner.join(WAIT_S)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert done, "the robot did not finish its episode"
+    assert time.monotonic() - started < REPEATABLE_WAIT_S / 2
+    assert spec.robot in simulator.slots

@@ -13,6 +13,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from schemas.codec import encode
@@ -101,11 +102,15 @@ def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S)
         )
 
 
-def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescription:
-    """Ask the sim for the robot's environment, waiting for the sim to come up."""
-    request = EnvDescribeRequest(
+def describe_request(run: RobotRun) -> EnvDescribeRequest:
+    return EnvDescribeRequest(
         robot=run.robot, env_id=run.env.id, env_kwargs=run.env.kwargs, seed=run.seed
     )
+
+
+def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescription:
+    """Ask the sim for the robot's environment, waiting for the sim to come up."""
+    request = describe_request(run)
     deadline = time.monotonic() + wait_s
     while True:
         try:
@@ -154,13 +159,30 @@ class BusEnv:
         log.info("robot %s: simulator back; the interrupted episode ends here", self.spec.robot)
 
 
+def keep_env(bus: Bus, run: RobotRun) -> None:
+    """Make sure the sim holds the robot's environment (describe is idempotent there): a
+    restarted sim forgets it until asked, and until then the oracle, which builds the robot's
+    teacher policy from the sim's model, cannot answer its queries, while the robot, waiting
+    for an answer, does not step and so does not find out. Its episode ends at its next step,
+    as after any restart of the sim."""
+    try:
+        bus.request(bus.keys.sim(run.robot, "describe"), describe_request(run), EnvDescription)
+    except (RequestTimeout, RemoteError) as exc:
+        log.debug("robot %s: no simulator to describe its environment: %s", run.robot, exc)
+
+
 class BusTeacher:
     """The robot's teacher on the bus: queries out, grants and status in."""
 
-    def __init__(self, bus: Bus, spec: RobotRun) -> None:
+    def __init__(
+        self, bus: Bus, spec: RobotRun, unanswered: Callable[[], None] | None = None
+    ) -> None:
         self.bus, self.spec = bus, spec
         self.grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
         self.teacher_present = True
+        self.unanswered = unanswered
+        """Called before a query the teacher has not answered is sent again."""
+        self._last_query: str | None = None
 
     def connect(self, on_label: Callable[[FeedbackLabel, str], None]) -> None:
         k, name = self.bus.keys, self.spec.robot
@@ -184,6 +206,9 @@ class BusTeacher:
         return self.teacher_present
 
     def send_query(self, query: FeedbackQuery) -> None:
+        if query.query_id == self._last_query and self.unanswered is not None:
+            self.unanswered()
+        self._last_query = query.query_id
         self.bus.publish(self.bus.keys.query(self.spec.robot), query)
 
     def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
@@ -437,7 +462,11 @@ class Robot(RobotCore):
         self.bus = bus
         self.bus_events = BusEvents(bus, spec.robot)
         condition = condition_class(spec.condition)
-        self.bus_teacher = BusTeacher(bus, spec) if condition.uses_teacher else None
+        self.bus_teacher = (
+            BusTeacher(bus, spec, unanswered=partial(keep_env, bus, spec))
+            if condition.uses_teacher
+            else None
+        )
         self.bus_model = (
             BusModel(bus, spec, (env.n_states, env.n_actions)) if condition.uses_model else None
         )
