@@ -414,15 +414,22 @@ condition = "active_amps"
             "SELECT robot, count(DISTINCT episode) FROM episodes GROUP BY robot"
         )
         assert dict(stored.fetchall()) == {"policy-shaping-0": 400, "active-amps-0": 400}
-        [(stored_labels,)] = store.con.execute(
-            "SELECT count(DISTINCT label_id) FROM labels WHERE label IS NOT NULL"
-        ).fetchall()
+        stored_ids = {
+            label_id
+            for (label_id,) in store.con.execute(
+                "SELECT DISTINCT label_id FROM labels WHERE label IS NOT NULL"
+            )
+        }
     finally:
         store.close()
     with (run_dir / "labels.csv").open() as f:
-        given = sum(1 for r in csv.DictReader(f) if r["label"] != "")
+        given = {r["label_id"] for r in csv.DictReader(f) if r["label"] != ""}
     counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
-    assert counted == given == stored_labels
+    # the killed oracle's last answer may have reached the recorder and not its robot, which
+    # took the restarted oracle's answer to the query asked again: counted once, that one
+    counts = {"learners": counted, "labels.csv": len(given), "store": len(stored_ids)}
+    assert len(set(counts.values())) == 1, counts
+    assert stored_ids == given
 
 
 class TwoHosts:
