@@ -50,11 +50,7 @@ def bootstrap_ci(
         return None
     if np.all(data == data[0]):
         return float(data[0]), float(data[0])
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples)
-    for start in range(0, resamples, _CHUNK):
-        size = min(_CHUNK, resamples - start)
-        means[start : start + size] = data[rng.integers(0, n, size=(size, n))].mean(axis=1)
+    means = resample_counts(n, resamples, seed) @ data / n
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
@@ -62,7 +58,7 @@ def bootstrap_ci(
 
 def resample_counts(n: int, resamples: int = RESAMPLES, seed: int = SEED) -> np.ndarray:
     """How often each of `n` values is drawn in each of `resamples` bootstrap samples
-    (resamples × n), from the very draws `bootstrap_ci` makes with the same seed."""
+    (resamples × n), seeded: `bootstrap_ci` and `bootstrap_band` draw the same samples."""
     rng = np.random.default_rng(seed)
     counts = np.empty((resamples, n))
     for start in range(0, resamples, _CHUNK):
@@ -83,7 +79,7 @@ def bootstrap_band(
     """The percentile bootstrap confidence interval of the mean across the rows of `curves`
     (robots × episodes), at every column: (low, high), each one value per column. Each
     resample draws whole rows, so at each column the interval is `bootstrap_ci` of that
-    column (the same draws; equal up to rounding). None for fewer than two rows."""
+    column (the same draws). None for fewer than two rows."""
     data = np.asarray(curves, dtype=float)
     if data.ndim != 2 or data.shape[0] < 2:
         return None

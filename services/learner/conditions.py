@@ -150,32 +150,22 @@ class Condition:
                 continue
             judged_before = robot.judged.item(state, action)
             label = put(state, action)
-            if (
+            # request_follows = net: where the teacher's earlier labels outweigh this one (it is
+            # counted, and Δ's sign disagrees with it), the robot acts on the net judgement
+            overruled = (
                 follows_net
                 and label is not None
-                and robot.judged.item(state, action) > judged_before  # counted already
+                and robot.judged.item(state, action) > judged_before
                 and (label > 0) != (robot.agent.delta.item(state, action) > 0)
-            ):
-                # the teacher's earlier labels outweigh this one: the robot acts on the net
-                out = robot.take(
-                    episode,
-                    state,
-                    action if label < 0 else self.choose(state),
-                    query=False,
-                    request_id=request_id,
-                )
-                disapproved_here.clear()
-                state = out.state
-                if out.terminated or out.truncated:
-                    break
-                continue
-            disapproved = label == -1
+            )
+            disapproved = label == -1 and not overruled
             if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
                 disapproved_here.add(action)
                 if len(disapproved_here) < robot.env.n_actions:
                     continue
+            refused = (label == -1) != overruled  # not carried out: the rule acts instead
             disapproved_here.clear()
-            if disapproved:
+            if refused:
                 action = self.choose(state)
             out = robot.take(episode, state, action, query=False, request_id=request_id)
             state = out.state

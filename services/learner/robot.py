@@ -305,12 +305,12 @@ class Robot:
         self.inbox = inbox or LabelInbox()
         self.judged = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
         self.taught = np.zeros((env.n_states, env.n_actions), dtype=np.int64)
-        self.stats_labels = 0
+        """The sum of the teacher's labels per (s, a): its net judgement there."""
+        self.labels_counted = 0
         """Teacher labels counted so far (keys the consistency estimate's cache)."""
         self._consistency = (-1, p.consistency)
         self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
         """With labels_settle: per pair, the teacher's labels of it and the failures since."""
-        """The sum of the teacher's labels per (s, a): its net judgement there."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
@@ -386,7 +386,7 @@ class Robot:
         assumed = self.params.consistency
         if self.params.settle_consistency == "assumed":
             return assumed
-        if self._consistency[0] != self.stats_labels:
+        if self._consistency[0] != self.labels_counted:
             n = self.judged
             positive = (n + self.taught) // 2
             negative = n - positive
@@ -400,7 +400,7 @@ class Robot:
             share = (repeats * share + SETTLE_PRIOR * prior) / (repeats + SETTLE_PRIOR)
             share -= SETTLE_Z * np.sqrt(share * (1.0 - share) / (repeats + SETTLE_PRIOR))
             estimate = 0.5 * (1.0 + np.sqrt(max(0.0, 2.0 * share - 1.0)))
-            self._consistency = (self.stats_labels, float(min(estimate, MAX_CONSISTENCY)))
+            self._consistency = (self.labels_counted, float(min(estimate, MAX_CONSISTENCY)))
         return self._consistency[1]
 
     @property
@@ -570,7 +570,7 @@ class Robot:
     def apply_label(self, state: int, action: int, label: int) -> None:
         self.judged[state, action] += 1
         self.taught[state, action] += label
-        self.stats_labels += 1
+        self.labels_counted += 1
         stood_in = self.model_delta.item(state, action)
         # defer: what the model added stays while the teacher's net judgement agrees with it
         keep = self.params.model_labels == "defer" and stood_in * self.taught[state, action] > 0
