@@ -139,6 +139,19 @@ class Collector:
     """(robot, label id) of the labels a robot refused: left out also when they arrive after
     the robot said so (a label reaches the robot and this collector by different links)."""
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _given: int = 0
+    """How many of `labels` carry a label (not a skip): kept as they change, since progress asks
+    for it several times a second and a study can hold tens of thousands of labels."""
+
+    def _keep(self, label: FeedbackLabel) -> None:
+        self._drop(label.label_id)
+        self.labels[label.label_id] = label
+        self._given += label.label is not None
+
+    def _drop(self, label_id: str) -> None:
+        old = self.labels.pop(label_id, None)
+        if old is not None:
+            self._given -= old.label is not None
 
     def on_episode(self, msg: EpisodeSummary, _key: str) -> None:
         with self._lock:
@@ -153,7 +166,8 @@ class Collector:
                 if msg.query_id in self._answered:
                     return
                 self._answered[msg.query_id] = msg.label_id
-            self.labels.setdefault(msg.label_id, msg)
+            if msg.label_id not in self.labels:
+                self._keep(msg)
 
     def on_taken(self, msg: TakenLabels, key: str) -> None:
         """Answers a robot took that this collector lacked: each stands as its query's answer
@@ -167,9 +181,9 @@ class Collector:
                 if label.query_id is not None:
                     other = self._answered.get(label.query_id)
                     if other is not None and other != label.label_id:
-                        self.labels.pop(other, None)
+                        self._drop(other)
                     self._answered[label.query_id] = label.label_id
-                self.labels[label.label_id] = label
+                self._keep(label)
 
     def on_status(self, msg: RobotStatus, _key: str) -> None:
         with self._lock:
@@ -181,7 +195,7 @@ class Collector:
 
     def labels_given(self) -> int:
         with self._lock:
-            return sum(1 for lab in self.labels.values() if lab.label is not None)
+            return self._given
 
     def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
         """Which of the robot's episode summaries have arrived here, and which of the answers
@@ -191,7 +205,7 @@ class Collector:
                 label = self.labels.get(label_id)
                 self._refused.add((request.robot, label_id))
                 if label is not None and label.robot == request.robot:
-                    del self.labels[label_id]
+                    self._drop(label_id)
             episodes = sorted(self.episodes.get(request.robot, ()))
             missing = [i for i in request.labels_taken if i not in self.labels]
         return Receipt(
