@@ -452,6 +452,18 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
     assert len(requests) == 1
 
 
+def test_a_bad_label_settles_only_where_some_action_is_approved() -> None:
+    robot = bare_robot(study("active_amps", labels_settle=True, settle_consistency="assumed"))
+    s0 = robot.ports.env.reset(0)
+    for action in range(robot.env.n_actions):  # every action held bad, the right one by strays
+        for _ in range(3):
+            robot.apply_label(s0, action, -1)
+    assert all(robot.settled(s0, a) == 0.0 for a in range(robot.env.n_actions))
+    for _ in range(5):
+        robot.apply_label(s0, 1, 1)  # the teacher approves one: the others settle as bad
+    assert robot.settled(s0, 1) > 0.9 and robot.settled(s0, 0) > 0.9
+
+
 @pytest.mark.parametrize("consistency", [0.7, 0.9])
 def test_the_teachers_consistency_is_estimated_from_its_labels(consistency: float) -> None:
     robot = bare_robot(study("active_amps", labels_settle=True, consistency=0.9))

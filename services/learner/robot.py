@@ -363,10 +363,15 @@ class Robot:
         """How far the teacher's own labels of (state, action) settle it: |2P − 1|, P the
         posterior that the action is good given their net judgement, under the consistency C,
         with each failure it led to since the teacher last labelled it counted as a label
-        against (`strike`)."""
+        against (`strike`). Held bad, a pair settles only where the teacher's labels approve
+        some action of the state: until then what to do there instead is still open (a stray
+        label against the one right action, with every other held bad, would settle a loop)."""
+        taught = self.taught.item(state, action)
+        if taught < 0 and not self.taught[state].max() > 0:
+            return 0.0
         consistency = self.consistency_estimate()
         odds = consistency / (1.0 - consistency)
-        net = max(0, abs(self.taught.item(state, action)) - self.strikes_against(state, action))
+        net = max(0, abs(taught) - self.strikes_against(state, action))
         return 1.0 - 2.0 / (1.0 + odds**net)
 
     def strikes_against(self, state: int, action: int) -> int:
