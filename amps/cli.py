@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +37,37 @@ def _positive_float(text: str) -> float:
     return value
 
 
+_TCP_ENDPOINT = re.compile(r"^tcp/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):([0-9]{1,5})$")
+
+
+def listen_endpoint(text: str) -> str:
+    """`amps run --listen`'s endpoint, checked: `tcp/HOST:PORT` with an address (IPv4, IPv6 in
+    brackets, or a name) and a port of 1-65535; an error that says what to give otherwise."""
+    example = "give tcp/HOST:PORT, e.g. tcp/127.0.0.1:7450"
+    if "/" not in text:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a Zenoh endpoint: {example}")
+    protocol = text.split("/", 1)[0]
+    if protocol != "tcp":
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a study on one machine listens on plain tcp, not {protocol!r} ({example}; "
+            "TLS across machines: docs/deploy.md)"
+        )
+    found = _TCP_ENDPOINT.match(text)
+    if found is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP endpoint: {example}")
+    host, port = found.group(1), int(found.group(2))
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: port {port} is not one of 1-65535 (leave out --listen for a free one)"
+        )
+    if host.strip("[]") in ("0.0.0.0", "::"):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give the address to listen on (127.0.0.1, or one of this machine's), not "
+            "every interface"
+        )
+    return text
+
+
 def _run(args: argparse.Namespace, _rest: list[str]) -> int:
     from amps.launcher import StudyFailed, print_table, run_study_file
 
@@ -52,6 +84,7 @@ def _run(args: argparse.Namespace, _rest: list[str]) -> int:
             insecure=args.insecure,
             engine=args.engine,
             progress=not args.no_progress,
+            listen=args.listen,
         )
     except StudyFileError as exc:
         out.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
@@ -120,6 +153,7 @@ SLURM_FLAGS = (
     "--mem-gb",
     "--cpus-per-task",
     "--array-parallelism",
+    "--points-per-task",
     "--on-interrupt",
 )
 """The flags of `amps sweep --backend slurm` (each, but --on-interrupt, a `[sweep.slurm]` field)."""
@@ -145,6 +179,7 @@ def _sweep_on_slurm(args: argparse.Namespace, out: Console, sweep: Any, folder: 
         "mem_gb": args.mem_gb,
         "cpus_per_task": args.cpus_per_task,
         "array_parallelism": args.array_parallelism,
+        "points_per_task": args.points_per_task,
     }
     settings = sweep.meta.slurm.model_copy(update={k: v for k, v in flags.items() if v is not None})
     options = SlurmOptions(settings, on_interrupt=args.on_interrupt or "ask")
@@ -273,10 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.description = (
         "Run a study file: its services (the simulator, the teacher, a learner per robot, "
         "the recorder, and the trainer when a condition uses the feedback model) as separate "
-        "processes over a loopback Zenoh endpoint, "
+        "processes over a loopback Zenoh endpoint (it says which; --listen chooses it), "
         "or with --engine inprocess their cores in this one process. Shows progress, then "
         "writes the results (CSV files, learning-curve PNGs and the study's store) into a new "
-        "run folder and prints them."
+        'run folder and prints them. With an outside teacher ([teacher] kind = "external") '
+        "it starts everything but the teacher, writes the teacher's Zenoh configuration into "
+        "the run folder (teacher-zenoh.json5) and waits for the teacher to join."
     )
     p.add_argument("study", type=Path, help="study file (TOML), e.g. deploy/studies/demo.toml")
     p.add_argument(
@@ -289,6 +326,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="processes",
         help="processes: every service its own process over Zenoh (default); inprocess: the "
         "same cores in this one process, no bus (oracle studies; same numbers, much faster)",
+    )
+    p.add_argument(
+        "--listen",
+        type=listen_endpoint,
+        metavar="ENDPOINT",
+        help="the Zenoh endpoint the study listens on, e.g. tcp/127.0.0.1:7450 (default: a free "
+        "loopback port); where an outside teacher connects",
     )
     p.add_argument("--host", metavar="NAME", help="run this host's share of a study across hosts")
     p.add_argument(
@@ -374,6 +418,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         metavar="N",
         help="at most N of the array's tasks run at the same time (default 64)",
+    )
+    slurm.add_argument(
+        "--points-per-task",
+        type=_positive_int,
+        metavar="N",
+        help="points each task runs, one after the other (default 1; --time-min is the task's)",
     )
     slurm.add_argument(
         "--on-interrupt",

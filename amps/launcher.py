@@ -1,25 +1,31 @@
 """`amps run STUDY.toml`: a whole study on one machine, each service its own process.
 
-The launcher opens a Zenoh peer listening on a free loopback port; the sim, the oracle and one
-learner per robot connect to it (multicast scouting off). It shows a progress bar, and at the end
-(or on Ctrl-C, or when a service dies) stops every process it started, by pid, and writes the
-results into a fresh run folder.
+The launcher opens a Zenoh peer listening on a free loopback port (or where `--listen` says),
+and says where; the sim, the oracle and one learner per robot connect to it (multicast scouting
+off). With an outside teacher (`[teacher] kind = "external"`) it starts everything but the
+teacher, writes the teacher's Zenoh configuration into the run folder and waits for the teacher's
+liveliness token before any robot starts. It shows a progress bar, and at the end (or on Ctrl-C,
+or when a service dies) stops every process it started, by pid, and writes the results into a
+fresh run folder.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import errno
 import io
 import json
 import logging
 import shutil
+import socket
 import sqlite3
 import sys
 import termios
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from ipaddress import ip_address
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -50,6 +56,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
+from amps.security import client_config, copy_config, write_config
 from amps.text import count, fitting_tables
 from schemas import DecodeError, decode
 from schemas.messages import (
@@ -67,6 +74,7 @@ from schemas.study import StudyFileError, StudySpec, load_study
 if TYPE_CHECKING:
     from amps.hosts import HostPlan
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
+from services.bus.config import CLIENT_CONNECT_TIMEOUT_MS, CLIENT_RETRY
 from services.recorder.store import STORE_NAME, Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -118,6 +126,10 @@ def _stop_recorder_last(procs: ProcessGroup, bus: Bus | None = None) -> None:
 
 CONSOLE = "console"
 """The teacher console's process name."""
+TEACHER_CONFIG = "teacher-zenoh.json5"
+"""The Zenoh configuration an outside teacher joins the study with, in the run folder."""
+TEACHER_NOTICE_S = 60.0
+"""While waiting for an outside teacher, say so again this often."""
 
 
 class StudyFailed(RuntimeError):
@@ -200,6 +212,7 @@ class Launcher:
         console: Console | None = None,
         verbose: bool = False,
         progress: bool = True,
+        listen: str | None = None,
     ) -> None:
         self.spec = spec
         self.study_file = study_file
@@ -208,6 +221,9 @@ class Launcher:
         self.verbose = verbose
         self.progress = progress
         """Show progress (amps/progress.py): a live bar on a terminal, else a line now and then."""
+        self.listen = listen
+        """The endpoint the study listens on, on one machine (`--listen`); None: a free
+        loopback port."""
         self.collector = Collector()
 
     def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
@@ -273,15 +289,22 @@ class Launcher:
         spec = self.spec
         run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
-        endpoint = free_tcp_endpoint()
+        endpoint = self.listen or free_tcp_endpoint()
+        external = spec.teacher is not None and spec.teacher.kind == "external"
         if host is None:
             plan = self.local_plan(endpoint)
-            bus: Bus | None = Bus(
-                ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
-                spec.study.id,
-                "launcher",
-                "launcher",
-            )
+            try:
+                bus: Bus | None = Bus(
+                    ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
+                    spec.study.id,
+                    "launcher",
+                    "launcher",
+                )
+            except zenoh.ZError as exc:
+                raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
+            self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
+            if external:
+                self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
             robots = spec.robot_runs()
         else:
             waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
@@ -297,6 +320,15 @@ class Launcher:
             bus = None
             local = set(host.robots)
             robots = [r for r in spec.robot_runs() if host.collects_results or r.robot in local]
+            where = "listens" if host.router is not None else "is"
+            self.console.print(
+                f"study {spec.study.id}: the study's router {where} at {host.router_endpoint}",
+                soft_wrap=True,
+            )
+            if external:
+                placed = [s for s in host.services if s.principal.role == "teacher"]
+                for service in placed:  # the teacher's own configuration, with its password
+                    self._invite_teacher(copy_config(service.config, run_dir / TEACHER_CONFIG))
         interrupted = False
         try:
             if host is not None and host.router is not None and host.router.command:
@@ -320,12 +352,14 @@ class Launcher:
                 if role == "teacher" and person:  # a person: the console, in this terminal
                     console_flags = flags
                     continue
-                if role == "robot":
+                if role == "robot" or (role == "teacher" and external):
                     continue
                 procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
                 needed.add(f"{role}/{name}")
             if bus is not None and host is None:
                 self._wait_for_services(bus, procs, needed)
+                if external:
+                    self._wait_for_teacher(bus, procs)
             for process, role, name, flags in plan:
                 if role == "robot":
                     procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
@@ -353,7 +387,7 @@ class Launcher:
                     learners=learners,
                     collecting=bus is not None,
                 )
-                if bus is not None:
+                if bus is not None and not external:  # (one that serves a policy: the store)
                     self._fetch_policies(bus, names)
         except KeyboardInterrupt:
             interrupted = True
@@ -391,6 +425,34 @@ class Launcher:
                 + f" (their logs are in {procs.log_dir})"
             )
         self.console.print(f"services up after {time.monotonic() - started:.0f} s")
+
+    def _invite_teacher(self, config: Path) -> None:
+        """Say where an outside teacher's Zenoh configuration is, and how to join."""
+        assert self.spec.teacher is not None
+        study, name = self.spec.study.id, self.spec.teacher.name
+        self.console.print(
+            f"an outside teacher named {name} may join study {study} now, with the Zenoh "
+            f"configuration {config} (what it must do: docs/protocol.md, 'An outside "
+            f"teacher'); for one: python examples/outside_teacher.py --config {config} "
+            f"--study {study} --name {name}",
+            soft_wrap=True,
+            highlight=False,
+        )
+
+    def _wait_for_teacher(self, bus: Bus, procs: ProcessGroup) -> None:
+        """Wait, for as long as it takes (Ctrl-C stops the study), for an outside teacher's
+        liveliness token; a service that dies meanwhile fails the study at once."""
+        assert self.spec.teacher is not None
+        name = self.spec.teacher.name
+        started = time.monotonic()
+        self.console.print(f"waiting for the teacher {name} to join (Ctrl-C to stop)…")
+        while bus.wait_alive({f"teacher/{name}"}, TEACHER_NOTICE_S, between=procs.check):
+            waited = time.monotonic() - started
+            self.console.print(
+                f"[yellow]still waiting for the teacher {name} ({waited:.0f} s): its liveliness "
+                f"token is {bus.keys.alive('teacher', name)}[/]"
+            )
+        self.console.print(f"the teacher {name} joined after {time.monotonic() - started:.0f} s")
 
     def run_inprocess(self) -> RunResult:
         """Run the whole study in this process (amps/inprocess.py): the same cores, no bus."""
@@ -742,6 +804,61 @@ def print_table(console: Console, result: RunResult) -> None:
             console.print(f"  {name:<20} {path}", soft_wrap=True)
 
 
+OPEN_LISTEN_WARNING = (
+    "--listen names an address other machines may reach, and a study on one machine runs "
+    "WITHOUT TLS, passwords or access control: anyone who can reach it can read every message "
+    "and publish labels. Across machines, place the services with [hosts] (docs/deploy.md)."
+)
+
+
+def _endpoint_address(endpoint: str) -> tuple[str, int]:
+    """The host and port of a `tcp/HOST:PORT` endpoint (IPv6 hosts in brackets)."""
+    address = endpoint.split("/", 1)[1]
+    host, port = address.rsplit(":", 1)
+    return host.strip("[]"), int(port)
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a `tcp/HOST:PORT` endpoint is on this machine's loopback only."""
+    host = _endpoint_address(endpoint)[0]
+    if host == "localhost":
+        return True
+    try:
+        return ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_can_listen(endpoint: str) -> None:
+    """StudyFailed, saying why, when this machine cannot listen on `endpoint` now (its port is
+    in use, its address is not one of this machine's): before anything of the study starts."""
+    host, port = _endpoint_address(endpoint)
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            # as a listener does: a port left in TIME_WAIT is free, one listened on is not
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((host, port))
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            why = "its port is in use (another study or program listens there): pick another"
+            raise StudyFailed(f"cannot listen on {endpoint}: {why}") from None
+        reason = exc.strerror or str(exc)
+        raise StudyFailed(f"cannot listen on {endpoint}: {reason}") from None
+
+
+def write_teacher_config(run_dir: Path, spec: StudySpec, endpoint: str) -> Path:
+    """An outside teacher's Zenoh configuration, in the run folder: a client of the study's
+    endpoint (listening nowhere, multicast and gossip scouting off), that waits for it and
+    reconnects as the study's own services do."""
+    conf = client_config([endpoint])
+    conf["connect"]["timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
+    conf["connect"]["retry"] = dict(CLIENT_RETRY)
+    assert spec.teacher is not None
+    what = f"an outside teacher ({spec.teacher.name}) joining at {endpoint}"
+    return write_config(run_dir / TEACHER_CONFIG, conf, spec.study.id, what, by="amps run")
+
+
 def check_environments(
     spec: StudySpec, source: str, arguments: bool = True, checked: set[str] | None = None
 ) -> None:
@@ -788,13 +905,26 @@ def run_study_file(
     insecure: bool = False,
     engine: Engine = "processes",
     progress: bool = True,
+    listen: str | None = None,
 ) -> RunResult:
     """Run a study file: all of it on this machine (as separate processes over Zenoh, or in
-    this process), or with `host`, that host's share; `progress` off shows none."""
+    this process), or with `host`, that host's share; `progress` off shows none. `listen`:
+    the endpoint the study listens on, on one machine (default: a free loopback port)."""
+    if listen is not None and host is not None:
+        raise StudyFailed(
+            "--listen is for a study on one machine: across hosts the study's router listens "
+            "where its [hosts] entry says (address, router_port)"
+        )
+    if listen is not None and engine == "inprocess":
+        raise StudyFailed("--listen is for --engine processes: in process nothing listens")
     if host is None:
         spec = load_study(path)
         check_environments(spec, str(path))  # before any robot starts, as `amps check` does
-        launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress)
+        if listen is not None:
+            check_can_listen(listen)
+        launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress, listen=listen)
+        if listen is not None and not is_loopback_endpoint(listen):
+            launcher.console.print(f"[bold red]{escape(OPEN_LISTEN_WARNING)}[/]", highlight=False)
         return launcher.run_inprocess() if engine == "inprocess" else launcher.run()
     if engine == "inprocess":
         raise StudyFailed("--engine inprocess runs a study on one machine: leave out --host")

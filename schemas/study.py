@@ -233,9 +233,12 @@ class LearnerParams(Strict):
 
 
 class TeacherSpec(Strict):
-    kind: Literal["oracle", "human"] = "oracle"
-    """Who teaches: the headless oracle, or a person at the teacher console (the oracle-only
-    fields below are then ignored)."""
+    kind: Literal["oracle", "human", "external"] = "oracle"
+    """Who teaches: the headless oracle; a person at the teacher console; or an outside program
+    that joins the study over Zenoh by the protocol alone (docs/protocol.md, "An outside
+    teacher"): `amps run` starts everything but the teacher and waits for it to join. With a
+    person or an outside program the oracle-only fields below are ignored, and time is the wall
+    clock's."""
     name: str = "oracle"
     """The teacher's name on the bus."""
     policy: Literal["optimal", "cautious"] = "cautious"
