@@ -1,0 +1,199 @@
+"""A study taught by an outside program (`[teacher] kind = "external"`): `amps run --listen`
+starts everything but the teacher, writes the teacher's Zenoh configuration, and waits; the
+example teacher (examples/outside_teacher.py: zenoh and the standard library only) joins with
+it, and every label it sends is the study's, once."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from amps.cli import listen_endpoint
+from amps.launcher import TEACHER_CONFIG, Launcher, write_teacher_config
+from schemas.study import parse_study
+from services.bus import free_tcp_endpoint
+from services.recorder.store import STORE_NAME, Store
+from tests.helpers import ROOT, WAIT_S, amps, processes_with, running_amps, wait_until
+
+EXAMPLE = ROOT / "examples" / "outside_teacher.py"
+
+
+def external_study(path: Path, study_id: str, episodes: int = 3) -> Path:
+    """A study an outside teacher named "outside" teaches: a policy-shaping robot (a query
+    every action) and an Active AMPS robot (attention requests, then queries)."""
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = {episodes}
+[teacher]
+kind = "external"
+name = "outside"
+[[robots]]
+condition = "policy_shaping"
+[[robots]]
+condition = "active_amps"
+""",
+        encoding="utf-8",
+    )
+    return path
+
+
+@pytest.fixture
+def study_id() -> Iterator[str]:
+    sid = f"ext-{uuid.uuid4().hex[:8]}"
+    yield sid
+    for pid in processes_with(sid):  # only processes this test started, found by its own id
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_external_is_a_teacher_kind_in_wall_clock_time_with_no_teacher_process() -> None:
+    raw = {
+        "study": {"id": "s"},
+        "teacher": {"kind": "external", "name": "outside"},
+        "robots": [{"condition": "policy_shaping"}],
+    }
+    spec = parse_study(raw)
+    assert spec.teacher is not None and spec.teacher.kind == "external"
+    assert not spec.repeatable  # time is the wall clock's, as with a person
+    assert [r.teacher for r in spec.robot_runs()] == ["outside"]
+    plan = Launcher(spec, None, Path("unused")).local_plan("tcp/127.0.0.1:7450")
+    assert [role for _, role, _, _ in plan] == ["recorder", "sim", "robot"]
+
+
+def test_the_teacher_configuration_is_a_loopback_client_zenoh_reads(tmp_path: Path) -> None:
+    spec = parse_study(
+        {
+            "study": {"id": "s"},
+            "teacher": {"kind": "external", "name": "outside"},
+            "robots": [{"condition": "policy_shaping"}],
+        }
+    )
+    path = write_teacher_config(tmp_path, spec, "tcp/127.0.0.1:7450")
+    assert path == tmp_path / TEACHER_CONFIG
+    conf = zenoh.Config.from_file(str(path))  # read as the teacher reads it; no session opened
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7450"]
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+NOT_ENDPOINTS = ["bogus", "127.0.0.1:7450", "tls/127.0.0.1:7450", "tcp/127.0.0.1:0"]
+NOT_ENDPOINTS += ["tcp/127.0.0.1:70000", "tcp/127.0.0.1", "tcp/0.0.0.0:7450", "tcp/[::]:7450"]
+NOT_ENDPOINTS += ["tcp/127.0.0.1:7450#iface=lo"]
+
+
+@pytest.mark.parametrize("text", NOT_ENDPOINTS)
+def test_listen_refuses_what_is_not_a_tcp_endpoint_with_a_port(text: str) -> None:
+    with pytest.raises(argparse.ArgumentTypeError):
+        listen_endpoint(text)
+
+
+def test_listen_takes_addresses_and_names() -> None:
+    for text in ("tcp/127.0.0.1:7450", "tcp/[::1]:7450", "tcp/localhost:7450"):
+        assert listen_endpoint(text) == text
+
+
+def test_a_malformed_endpoint_or_a_port_in_use_is_an_error_not_a_traceback(
+    tmp_path: Path,
+) -> None:
+    study = external_study(tmp_path / "study.toml", "ext-refused")
+    runs = tmp_path / "runs"
+    bad = amps("run", str(study), "--listen", "127.0.0.1:7450", "--runs", str(runs))
+    assert bad.returncode == 2
+    assert "give tcp/HOST:PORT" in bad.stderr and "Traceback" not in bad.stderr
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        busy = amps("run", str(study), "--listen", f"tcp/127.0.0.1:{port}", "--runs", str(runs))
+    assert busy.returncode == 1, busy.stdout + busy.stderr
+    assert "port is in use" in busy.stdout
+    assert "Traceback" not in busy.stdout + busy.stderr
+    assert not runs.exists(), "nothing starts before the endpoint is known to be free"
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with path.open(encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.e2e
+def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_once(
+    tmp_path: Path, study_id: str
+) -> None:
+    episodes = 3
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    study = external_study(tmp_path / "study.toml", study_id, episodes)
+    runs, sent_log = tmp_path / "runs", tmp_path / "sent.jsonl"
+    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
+    teacher: subprocess.Popen[bytes] | None = None
+    teacher_out = (tmp_path / "teacher.out").open("wb")
+    try:
+        with running_amps(*args) as study_proc:
+            configs: list[Path] = []
+
+            def written() -> bool:
+                configs[:] = list(runs.glob(f"{study_id}/*/{TEACHER_CONFIG}"))
+                return bool(configs) or study_proc.poll() is not None
+
+            wait_until(written, "the teacher's Zenoh configuration in the run folder")
+            assert configs, study_proc.communicate(timeout=WAIT_S)[0]
+            flags = ["--study", study_id, "--name", "outside", "--log", str(sent_log)]
+            teacher = subprocess.Popen(
+                [sys.executable, str(EXAMPLE), "--config", str(configs[0]), *flags],
+                cwd=tmp_path,  # nothing of the project on its path: zenoh and the stdlib only
+                stdout=teacher_out,
+                stderr=subprocess.STDOUT,
+            )
+            out, _ = study_proc.communicate(timeout=240)
+            assert study_proc.returncode == 0, out
+        # the study over, the launcher's token goes and the teacher ends by itself
+        assert teacher.wait(timeout=WAIT_S) == 0, (tmp_path / "teacher.out").read_text()
+    finally:
+        if teacher is not None and teacher.poll() is None:  # by pid, also when the test failed
+            teacher.kill()
+            teacher.wait()
+        teacher_out.close()
+    said = (tmp_path / "teacher.out").read_text()
+    assert f"listens on {endpoint}" in out
+    assert "the teacher outside joined" in out
+    [run_dir] = list((runs / study_id).iterdir())
+    rows = _csv(run_dir / "episodes.csv")
+    assert sorted((r["robot"], int(r["episode"])) for r in rows) == [
+        (robot, e) for robot in ("active-amps-0", "policy-shaping-0") for e in range(episodes)
+    ]
+    sent = [json.loads(line) for line in sent_log.read_text(encoding="utf-8").splitlines()]
+    assert sent, said
+    assert all(lab["teacher"] == "outside" and lab["label"] == 1 for lab in sent)
+
+    def rows_of(labels: list[dict[str, object]]) -> list[tuple[str, ...]]:
+        fields = ("label_id", "query_id", "robot", "state", "action", "label")
+        return sorted(tuple(str(lab[f]) for f in fields) for lab in labels)
+
+    recorded = _csv(run_dir / "labels.csv")
+    assert rows_of(list(recorded)) == rows_of(sent)  # each label sent, once, and no other
+    with Store.open_readonly(run_dir / STORE_NAME) as store:
+        stored = [dict(r) for r in store.rows("SELECT * FROM labels")]
+        granted = list(store.rows("SELECT * FROM requests WHERE teacher = 'outside'"))
+    assert rows_of(stored) == rows_of(sent)
+    counted = sum(int(r["labels_positive"]) + int(r["labels_negative"]) for r in rows)
+    assert counted == len(sent), "the robots took each label once"
+    assert granted, "the Active AMPS robot's attention requests were granted"
+    assert f"{len(sent)} labels sent" in said
+    assert not processes_with(study_id), "processes left behind"
