@@ -59,6 +59,104 @@ WHERE: dict[str, tuple[str, str]] = {
 }
 
 
+OUTSIDE_TEACHER = """## An outside teacher
+
+A study's teacher can be any program that speaks this protocol (`[teacher] kind = "external"`
+in the study file); `examples/outside_teacher.py` is one, in Python with only `zenoh` and the
+standard library. What it must do, and what it may:
+
+**Joining.** `amps run STUDY.toml --listen tcp/127.0.0.1:7450` starts every service but the
+teacher and writes `teacher-zenoh.json5` into the run folder: a Zenoh client configuration that
+connects to that endpoint (multicast and gossip scouting off, listening nowhere), which
+`zenoh.Config.from_file` reads. (Across hosts, `amps run --host HOST` on the host the study
+places the teacher on copies the teacher's own configuration from the study's security bundle
+there instead: TLS, and the user `teacher.NAME` with its password.) Open the session with it;
+never with Zenoh's default configuration.
+
+**Liveliness: who waits for whom.** Every running service holds a liveliness token
+`amps/STUDY/alive/ROLE/NAME`: `sim/sim`, `recorder/recorder`, `trainer/NAME`, `learner/ROBOT`,
+`launcher/launcher`, and the teacher's `teacher/NAME`, NAME being the study's `[teacher] name`.
+
+1. The launcher starts the sim, the recorder and the trainer, and waits for their tokens.
+2. It then waits, for as long as it takes, for `teacher/NAME`. A teacher declares its
+   subscriptions (and queryables) first and its token last: the robots start once the token is
+   seen, and their first queries follow at once. (Across hosts, each robot waits up to 120 s for
+   the tokens of the services the study places on hosts, the teacher's among them.)
+3. The robots run. A teacher that goes away mid-study stops no one: each query then waits the
+   robot's `label_timeout_s` (5 s by default) and goes unanswered, each attention request its
+   `wait_s`.
+4. The study is over when the launcher's token `launcher/launcher` goes.
+
+**Feedback queries** (every condition that uses a teacher). A robot publishes a
+`feedback.query` and waits up to `label_timeout_s` for the answer; the teacher publishes one
+`feedback.label` (keys without their `amps/STUDY/`):
+
+```
+robot ROBOT                                    teacher NAME
+  feedback.query              ───────────▶
+    on robot/ROBOT/query
+                              ◀───────────   feedback.label, the query's query_id
+                                               on teacher/NAME/label/ROBOT
+```
+
+The label carries the query's `query_id`, `robot`, `state` and `action`, `teacher` = NAME (a
+robot refuses a label from another teacher than the study's, on another teacher's key, or of a
+state or action it does not have), a fresh `label_id`, and `label` +1, -1, or null for no
+answer. A robot takes one answer per query: a second label for the same query is refused and
+counted nowhere; a query asked again (the same `query_id`) gets the same label again, with the
+same `label_id`, which does no harm. A label that comes after the robot stopped waiting is still
+taken (as of the robot's next step), unless the robot is done. A query with `recalled: true` is
+about a step the robot took earlier. A robot acts in wall-clock time with such a teacher: it
+does not wait longer than `label_timeout_s`, and its run does not repeat exactly.
+
+**Attention requests** (`active_amps`, `random_requests`). The robot asks for attention; once
+granted it asks up to `n_states` queries, each naming the request, and releases it:
+
+```
+robot ROBOT                                    teacher NAME
+  attention.request           ───────────▶
+    on robot/ROBOT/attention/request
+                              ◀───────────   attention.grant, the request's request_id
+                                               on teacher/NAME/grant/ROBOT
+                                             (or attention.release, reason "away", by NAME,
+                                               on robot/ROBOT/attention/release)
+  feedback.query, request_id  ───────────▶
+                              ◀───────────   feedback.label
+  ... up to n_states queries ...
+  attention.release           ───────────▶
+    reason "done", by ROBOT, on robot/ROBOT/attention/release
+```
+
+A request neither granted nor refused within its `wait_s` ends with the robot's own
+`attention.release` (reason "expired"); it asks again later. A teacher serving several robots
+may grant one request at a time and keep the rest waiting.
+
+**What a teacher must answer, and what it may.**
+
+- `feedback.query` (robots): must answer, with one `feedback.label` each.
+- `attention.request` (Active AMPS robots): must grant (`attention.grant`) or refuse
+  (`attention.release`, reason "away").
+- `teacher.status` (the teacher's own): optional. Robots take the teacher as present until a
+  status says `present: false`; while it does, the robots that ask about every action
+  (`policy_shaping`, `amps`, `active_amps_no_requests`) ask nothing.
+- `feedback.labels.request` (a restarted robot; queryable `teacher/NAME/labels/ROBOT`):
+  optional. Unanswered, the labels given while the robot was down are lost to it.
+- `teacher.policy.request` (the trainer, the recorder; queryable `teacher/NAME/policy/ROBOT`):
+  optional; the oracle answers it. Without it the normalised returns, the AUC, the agreement
+  and the feedback model's accuracy are left blank, as with a person.
+- `teacher.distractor`: the console's (a person's other work); not for a program.
+
+Every message a teacher sends must arrive (congestion control BLOCK), as one UTF-8 JSON object
+with its `type`, `protocol` ("major.minor") and `sent_at`. Across hosts the router's access
+rules let the user `teacher.NAME` publish under `amps/STUDY/teacher/NAME/` and on any robot's
+`attention/release`, answer queries under `amps/STUDY/teacher/NAME/`, and ask the sim for
+`model` and `render` (docs/deploy.md).
+
+"""
+"""What a teacher that is an outside program must do: the reference's hand-written part on
+teachers."""
+
+
 def _type_name(schema: dict[str, Any], defs: dict[str, Any]) -> str:
     if "$ref" in schema:
         return schema["$ref"].rsplit("/", 1)[-1]
@@ -120,8 +218,8 @@ def protocol_markdown() -> str:
     """The whole reference as Markdown."""
     head = f"""# Active AMPS wire protocol, version {PROTOCOL_VERSION}
 
-Generated by `amps protocol` from the models in `schemas/messages.py`; a test keeps this file in
-sync with them. Do not edit it by hand.
+Generated by `amps protocol` from the models in `schemas/messages.py` (the prose from
+`schemas/reference.py`); a test keeps this file in sync with them. Do not edit it by hand.
 
 The same messages as one machine-readable JSON Schema (draft 2020-12) are in
 `docs/protocol.schema.json`, printed by `amps protocol --json-schema` and kept in sync the same
@@ -164,7 +262,7 @@ Ids (study, robot, teacher) are 1-64 characters of letters, digits, `_`, `-` and
    with a `feedback.label` naming the query. Each label has its own id, and a learner counts a
    label id once, however often it arrives.
 
-## Messages
+{OUTSIDE_TEACHER}## Messages
 
 """
     return head + "\n".join(message_section(cls) for cls in ALL_MESSAGES)
