@@ -328,7 +328,7 @@ class Launcher:
             if external:
                 placed = [s for s in host.services if s.principal.role == "teacher"]
                 for service in placed:  # the teacher's own configuration, with its password
-                    self._invite_teacher(copy_config(service.config, run_dir / TEACHER_CONFIG))
+                    self._invite_teacher(copy_teacher_config(service.config, run_dir, spec))
         interrupted = False
         try:
             if host is not None and host.router is not None and host.router.command:
@@ -847,16 +847,37 @@ def check_can_listen(endpoint: str) -> None:
         raise StudyFailed(f"cannot listen on {endpoint}: {reason}") from None
 
 
+def _patient(conf: dict[str, Any]) -> dict[str, Any]:
+    """A client configuration that waits for its router and reconnects as the study's own
+    services do (Zenoh's client gives up at once when its router is not up yet)."""
+    connect = conf.setdefault("connect", {})
+    connect.setdefault("timeout_ms", CLIENT_CONNECT_TIMEOUT_MS)
+    connect.setdefault("retry", dict(CLIENT_RETRY))
+    return conf
+
+
 def write_teacher_config(run_dir: Path, spec: StudySpec, endpoint: str) -> Path:
     """An outside teacher's Zenoh configuration, in the run folder: a client of the study's
-    endpoint (listening nowhere, multicast and gossip scouting off), that waits for it and
-    reconnects as the study's own services do."""
-    conf = client_config([endpoint])
-    conf["connect"]["timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
-    conf["connect"]["retry"] = dict(CLIENT_RETRY)
+    endpoint (listening nowhere, multicast and gossip scouting off)."""
+    conf = _patient(client_config([endpoint]))
     assert spec.teacher is not None
     what = f"an outside teacher ({spec.teacher.name}) joining at {endpoint}"
     return write_config(run_dir / TEACHER_CONFIG, conf, spec.study.id, what, by="amps run")
+
+
+def copy_teacher_config(source: Path, run_dir: Path, spec: StudySpec) -> Path:
+    """The teacher's own configuration from the study's security bundle (TLS, its user and
+    password: owner-only), in the run folder, made to wait for the router as
+    `write_teacher_config`'s does; a file not as `amps security` writes it is copied as is."""
+    path = run_dir / TEACHER_CONFIG
+    text = source.read_text(encoding="utf-8")
+    try:
+        conf = json.loads("\n".join(x for x in text.splitlines() if not x.startswith("//")))
+    except ValueError:
+        return copy_config(source, path)
+    assert spec.teacher is not None
+    what = f"the outside teacher {spec.teacher.name}, from {source}"
+    return write_config(path, _patient(conf), spec.study.id, what, by="amps run --host")
 
 
 def check_environments(

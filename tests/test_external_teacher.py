@@ -31,7 +31,7 @@ from tests.helpers import ROOT, WAIT_S, amps, processes_with, running_amps, wait
 EXAMPLE = ROOT / "examples" / "outside_teacher.py"
 
 
-def external_study(path: Path, study_id: str, episodes: int = 3) -> Path:
+def external_study(path: Path, study_id: str, episodes: int = 3, hosts: str = "") -> Path:
     """A study an outside teacher named "outside" teaches: a policy-shaping robot (a query
     every action) and an Active AMPS robot (attention requests, then queries)."""
     path.write_text(
@@ -46,7 +46,7 @@ name = "outside"
 condition = "policy_shaping"
 [[robots]]
 condition = "active_amps"
-""",
+{hosts}""",
         encoding="utf-8",
     )
     return path
@@ -132,53 +132,50 @@ def _csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-@pytest.mark.e2e
-def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_once(
-    tmp_path: Path, study_id: str
-) -> None:
-    episodes = 3
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    study = external_study(tmp_path / "study.toml", study_id, episodes)
-    runs, sent_log = tmp_path / "runs", tmp_path / "sent.jsonl"
-    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
-    teacher: subprocess.Popen[bytes] | None = None
-    teacher_out = (tmp_path / "teacher.out").open("wb")
-    try:
-        with running_amps(*args) as study_proc:
-            configs: list[Path] = []
+def wait_config(runs: Path, study_id: str, proc: subprocess.Popen[str]) -> Path:
+    """The teacher's Zenoh configuration `amps run` writes into its run folder, waited for."""
+    found: list[Path] = []
 
-            def written() -> bool:
-                configs[:] = list(runs.glob(f"{study_id}/*/{TEACHER_CONFIG}"))
-                return bool(configs) or study_proc.poll() is not None
+    def written() -> bool:
+        found[:] = list(runs.glob(f"{study_id}/*/{TEACHER_CONFIG}"))
+        return bool(found) or proc.poll() is not None
 
-            wait_until(written, "the teacher's Zenoh configuration in the run folder")
-            assert configs, study_proc.communicate(timeout=WAIT_S)[0]
-            flags = ["--study", study_id, "--name", "outside", "--log", str(sent_log)]
-            teacher = subprocess.Popen(
-                [sys.executable, str(EXAMPLE), "--config", str(configs[0]), *flags],
-                cwd=tmp_path,  # nothing of the project on its path: zenoh and the stdlib only
-                stdout=teacher_out,
-                stderr=subprocess.STDOUT,
-            )
-            out, _ = study_proc.communicate(timeout=240)
-            assert study_proc.returncode == 0, out
-        # the study over, the launcher's token goes and the teacher ends by itself
-        assert teacher.wait(timeout=WAIT_S) == 0, (tmp_path / "teacher.out").read_text()
-    finally:
-        if teacher is not None and teacher.poll() is None:  # by pid, also when the test failed
-            teacher.kill()
-            teacher.wait()
-        teacher_out.close()
-    said = (tmp_path / "teacher.out").read_text()
-    assert f"listens on {endpoint}" in out
-    assert "the teacher outside joined" in out
-    [run_dir] = list((runs / study_id).iterdir())
+    wait_until(written, f"the teacher's Zenoh configuration in {runs}")
+    assert found, proc.communicate(timeout=WAIT_S)[0]
+    return found[0]
+
+
+@contextlib.contextmanager
+def outside_teacher(config: Path, study_id: str, folder: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """The example teacher, joining with `config` (its output in `folder`/teacher.out, the
+    labels it sent in `folder`/sent.jsonl); killed by its pid if it still runs when the block
+    ends, also when the test fails."""
+    flags = ["--study", study_id, "--name", "outside", "--log", str(folder / "sent.jsonl")]
+    with (folder / "teacher.out").open("wb") as out:
+        teacher = subprocess.Popen(
+            [sys.executable, str(EXAMPLE), "--config", str(config), *flags],
+            cwd=folder,  # nothing of the project on its path: zenoh and the stdlib only
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            yield teacher
+        finally:
+            if teacher.poll() is None:
+                teacher.kill()
+                teacher.wait()
+
+
+def check_sent_labels_recorded(run_dir: Path, folder: Path, episodes: int) -> None:
+    """Both robots ran every episode; the labels the teacher sent are those of labels.csv, of
+    the store and of the robots' counts, each exactly once; the teacher granted requests."""
+    said = (folder / "teacher.out").read_text()
     rows = _csv(run_dir / "episodes.csv")
     assert sorted((r["robot"], int(r["episode"])) for r in rows) == [
         (robot, e) for robot in ("active-amps-0", "policy-shaping-0") for e in range(episodes)
     ]
-    sent = [json.loads(line) for line in sent_log.read_text(encoding="utf-8").splitlines()]
+    lines = (folder / "sent.jsonl").read_text(encoding="utf-8").splitlines()
+    sent = [json.loads(line) for line in lines]
     assert sent, said
     assert all(lab["teacher"] == "outside" and lab["label"] == 1 for lab in sent)
 
@@ -196,4 +193,73 @@ def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_o
     assert counted == len(sent), "the robots took each label once"
     assert granted, "the Active AMPS robot's attention requests were granted"
     assert f"{len(sent)} labels sent" in said
+
+
+@pytest.mark.e2e
+def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_once(
+    tmp_path: Path, study_id: str
+) -> None:
+    episodes = 3
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    study = external_study(tmp_path / "study.toml", study_id, episodes)
+    runs = tmp_path / "runs"
+    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
+    with running_amps(*args) as study_proc:
+        config = wait_config(runs, study_id, study_proc)
+        with outside_teacher(config, study_id, tmp_path) as teacher:
+            out, _ = study_proc.communicate(timeout=240)
+            assert study_proc.returncode == 0, out
+            # the study over, the launcher's token goes and the teacher ends by itself
+            assert teacher.wait(timeout=WAIT_S) == 0, (tmp_path / "teacher.out").read_text()
+    assert f"listens on {endpoint}" in out
+    assert "the teacher outside joined" in out
+    [run_dir] = list((runs / study_id).iterdir())
+    check_sent_labels_recorded(run_dir, tmp_path, episodes)
+    assert not processes_with(study_id), "processes left behind"
+
+
+@pytest.mark.e2e
+def test_an_outside_teacher_joins_a_study_across_hosts_with_its_tls_credentials(
+    tmp_path: Path, study_id: str
+) -> None:
+    """Two hosts on loopback, TLS, passwords and access control on: the host the study places
+    the teacher on starts no teacher and writes the teacher's own configuration (its
+    certificate, user and password) into its run folder; the example joins with it."""
+    episodes = 3
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    hosts = f"""
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {port}
+services = ["teacher", "sim", "recorder", "trainer"]
+[hosts.robots]
+address = "127.0.0.1"
+robots = ["*"]
+"""
+    study = external_study(tmp_path / "study.toml", study_id, episodes, hosts)
+    sec = tmp_path / "security"
+    init = amps("security", "init", str(study), "--out", str(sec))
+    assert init.returncode == 0, init.stdout + init.stderr
+    lab_runs, robot_runs = tmp_path / "runs-lab", tmp_path / "runs-robots"
+    lab_args = ["run", str(study), "--host", "lab", "--runs", str(lab_runs), "--no-progress"]
+    robot_args = ["run", str(study), "--host", "robots", "--runs", str(robot_runs), "--no-progress"]
+    with running_amps(*lab_args, "--security", str(sec / "hosts" / "lab")) as lab:
+        config = wait_config(lab_runs, study_id, lab)
+        text = config.read_text(encoding="utf-8")
+        assert "tls/127.0.0.1" in text and "teacher.outside" in text
+        assert config.stat().st_mode & 0o077 == 0, "it holds a password: owner-only"
+        with (
+            outside_teacher(config, study_id, tmp_path) as teacher,
+            running_amps(*robot_args, "--security", str(sec / "hosts" / "robots")) as robots,
+        ):
+            robots_out, _ = robots.communicate(timeout=240)
+            assert robots.returncode == 0, robots_out
+            lab_out, _ = lab.communicate(timeout=120)
+            assert lab.returncode == 0, lab_out
+            assert teacher.wait(timeout=WAIT_S) == 0, (tmp_path / "teacher.out").read_text()
+    [run_dir] = list((lab_runs / study_id).iterdir())
+    assert not list((run_dir / "logs").glob("oracle*")), "no teacher started on its host"
+    check_sent_labels_recorded(run_dir, tmp_path, episodes)
     assert not processes_with(study_id), "processes left behind"
