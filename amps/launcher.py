@@ -461,8 +461,8 @@ class Launcher:
         spec = self.spec
         if spec.teacher is not None and spec.teacher.kind != "oracle":
             raise StudyFailed(
-                "--engine inprocess runs oracle studies only: a person teaches over the bus "
-                "(use --engine processes)"
+                "--engine inprocess runs oracle studies only: a person or an outside program "
+                "teaches over the bus (use --engine processes)"
             )
         run_dir = self.prepare_run_dir()
         store = StoreWriter(run_dir / STORE_NAME, spec.study.id)
