@@ -1,5 +1,5 @@
-"""Discrete environments for the simulator: our cautious grid, the blocks task, and a task
-wrapper over toy-text."""
+"""Discrete environments for the simulator: our cautious grid, the blocks task, each task's
+declaration (specs.py) and the task wrapper that serves it (tasks.py)."""
 
 from services.sim.envs.grid import CautiousGridEnv, InvalidLayoutError
 from services.sim.envs.registration import (
@@ -8,6 +8,7 @@ from services.sim.envs.registration import (
     CAUTIOUS_GRID_ID,
     register_envs,
 )
+from services.sim.envs.specs import TaskSpec, register_task
 from services.sim.envs.tasks import (
     DiscreteTask,
     EpisodeNotStartedError,
@@ -37,9 +38,11 @@ __all__ = [
     "ModelUnavailableError",
     "StepOutcome",
     "TaskError",
+    "TaskSpec",
     "TransitionModel",
     "UnknownEnvironmentError",
     "list_environments",
     "make_task",
     "register_envs",
+    "register_task",
 ]

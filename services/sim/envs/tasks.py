@@ -1,8 +1,9 @@
-"""One discrete-task interface over Gymnasium toy-text environments.
+"""One discrete-task interface over Gymnasium environments with Discrete spaces.
 
 A ``DiscreteTask`` steps an environment by integer states and actions, names its actions, gives
 each state a feature vector that lets a classifier generalise across similar states, flags
-hazardous transitions (cliff falls, pits, holes) and exports the true transition model.
+hazardous transitions (cliff falls, pits, holes) and exports the true transition model, each as
+the task's declaration in ``specs.py`` says.
 """
 
 from __future__ import annotations
@@ -10,37 +11,19 @@ from __future__ import annotations
 import importlib.util
 import inspect
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import load_env_creator
-from gymnasium.envs.toy_text.cliffwalking import CliffWalkingEnv
-from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
-from gymnasium.envs.toy_text.taxi import TaxiEnv
 
-from services.sim.envs.blocks.env import BlocksEnv
-from services.sim.envs.grid import CautiousGridEnv
-from services.sim.envs.registration import (
-    BLOCKS_ID,
-    BLOCKS_SYMBOLIC_ID,
-    CAUTIOUS_GRID_ID,
-    register_envs,
-)
+from services.sim.envs.registration import BLOCKS_ID, register_envs
+from services.sim.envs.specs import TASKS, TaskSpec, spec_of, state_id_features
 
-TaskKind = Literal["cliff", "grid", "frozenlake", "taxi", "blocks", "generic"]
-
-SUPPORTED_IDS: tuple[str, ...] = (
-    "CliffWalking-v1",
-    "FrozenLake-v1",
-    "Taxi-v3",
-    CAUTIOUS_GRID_ID,
-    BLOCKS_SYMBOLIC_ID,
-    BLOCKS_ID,
-)
+SUPPORTED_IDS: tuple[str, ...] = tuple(env_id for spec in TASKS for env_id in spec.ids)
 NEEDS_MUJOCO: frozenset[str] = frozenset({BLOCKS_ID})
 # Ids accepted in place of one another when the installed Gymnasium lacks the one asked for.
 ID_ALIASES: dict[str, tuple[str, ...]] = {
@@ -49,14 +32,6 @@ ID_ALIASES: dict[str, tuple[str, ...]] = {
     "Taxi-v3": ("Taxi-v4",),
     "Taxi-v4": ("Taxi-v3",),
 }
-ACTION_NAMES: dict[TaskKind, list[str]] = {
-    "cliff": ["up", "right", "down", "left"],
-    "grid": ["up", "right", "down", "left"],
-    "frozenlake": ["left", "down", "right", "up"],
-    "taxi": ["south", "north", "east", "west", "pickup", "dropoff"],
-}
-CLIFF_REWARD = -100.0
-ONE_HOT_MAX_STATES = 64
 
 
 class TaskError(Exception):
@@ -125,9 +100,6 @@ class StepOutcome(NamedTuple):
 
 
 _INTEGER_TYPES = (int, np.integer)
-
-TABLE_STEPPED: frozenset[str] = frozenset({"cliff", "frozenlake", "grid"})
-"""Kinds whose step is exactly a draw from their P table (see DiscreteTask._table_step)."""
 
 
 def resolve_env_id(env_id: str) -> str:
@@ -275,90 +247,14 @@ def make_task(env_id: str, seed: int | None = None, **env_kwargs: Any) -> Discre
         raise
 
 
-def _kind_of(unwrapped: gym.Env[Any, Any]) -> TaskKind:
-    if isinstance(unwrapped, CautiousGridEnv):
-        return "grid"
-    if isinstance(unwrapped, BlocksEnv):
-        return "blocks"
-    if isinstance(unwrapped, CliffWalkingEnv):
-        return "cliff"
-    if isinstance(unwrapped, FrozenLakeEnv):
-        return "frozenlake"
-    if isinstance(unwrapped, TaxiEnv):
-        return "taxi"
-    return "generic"
-
-
-def _grid_geometry(unwrapped: Any, kind: TaskKind) -> tuple[int, int, np.ndarray]:
-    """(rows, cols, hazard-cell mask over states) of a grid-shaped environment."""
-    if kind == "cliff":
-        nrow, ncol = (int(n) for n in unwrapped.shape)
-        cliff = getattr(unwrapped, "_cliff", None)
-        if cliff is None:
-            cliff = np.zeros((nrow, ncol), dtype=bool)
-            cliff[-1, 1:-1] = True
-        return nrow, ncol, np.asarray(cliff, dtype=bool).ravel()
-    if kind == "grid":
-        return int(unwrapped.nrow), int(unwrapped.ncol), np.asarray(unwrapped.pit_mask, bool)
-    desc = np.asarray(unwrapped.desc)
-    return int(unwrapped.nrow), int(unwrapped.ncol), (desc == b"H").ravel()
-
-
-def _grid_features(nrow: int, ncol: int, hazard_cells: np.ndarray) -> np.ndarray:
-    rows, cols = np.divmod(np.arange(nrow * ncol), ncol)
-    hazard_rows, hazard_cols = np.divmod(np.flatnonzero(hazard_cells), ncol)
-    max_distance = max(nrow - 1 + ncol - 1, 1)
-    if hazard_rows.size:
-        distance = (
-            np.abs(rows[:, None] - hazard_rows[None, :])
-            + np.abs(cols[:, None] - hazard_cols[None, :])
-        ).min(axis=1) / max_distance
-    else:
-        distance = np.ones(nrow * ncol)
-    return np.column_stack(
-        [rows / max(nrow - 1, 1), cols / max(ncol - 1, 1), distance.astype(np.float64)]
-    )
-
-
-def _taxi_features(unwrapped: Any, n_states: int) -> tuple[np.ndarray, list[str]]:
-    n_locs = len(unwrapped.locs)
-    loc_names = ["R", "G", "Y", "B"] if n_locs == 4 else [f"loc{i}" for i in range(n_locs)]
-    names = [
-        "taxi_row",
-        "taxi_col",
-        *(f"passenger_at_{name}" for name in loc_names),
-        "passenger_in_taxi",
-        *(f"destination_{name}" for name in loc_names),
-    ]
-    nrow = ncol = 5
-    matrix = np.zeros((n_states, len(names)))
-    for s in range(n_states):
-        taxi_row, taxi_col, passenger, destination = unwrapped.decode(s)
-        matrix[s, 0] = taxi_row / (nrow - 1)
-        matrix[s, 1] = taxi_col / (ncol - 1)
-        matrix[s, 2 + passenger] = 1.0
-        matrix[s, 3 + n_locs + destination] = 1.0
-    return matrix, names
-
-
-def _generic_features(n_states: int) -> tuple[np.ndarray, list[str]]:
-    ids = np.arange(n_states, dtype=np.float64)
-    columns = [ids / max(n_states - 1, 1)]
-    names = ["state_id"]
-    if n_states <= ONE_HOT_MAX_STATES:
-        columns.extend(np.eye(n_states).T)
-        names.extend(f"is_state_{s}" for s in range(n_states))
-    return np.column_stack(columns), names
-
-
-def _certain(unwrapped: Any) -> bool:
+def _certain(table: Any, unwrapped: Any) -> bool:
     """Every transition of the table certain and one start state: no random draw changes what
     happens, so the table step may skip the draws (the trajectories stay the env's own)."""
     start = getattr(unwrapped, "initial_state_distrib", None)
     if start is not None and np.count_nonzero(start) != 1:
         return False
     return all(
-        len(outcomes) == 1 for by_action in unwrapped.P.values() for outcomes in by_action.values()
+        len(outcomes) == 1 for by_action in table.values() for outcomes in by_action.values()
     )
 
 
@@ -370,7 +266,8 @@ def _outcome(transition: Any, unwrapped: Any, action: int) -> tuple[int, float, 
 
 
 class DiscreteTask:
-    """A Gymnasium environment with Discrete spaces, seen through integer states and actions."""
+    """A Gymnasium environment with Discrete spaces, seen through integer states and actions,
+    served as its declaration (``specs.TaskSpec``) says."""
 
     def __init__(self, env: gym.Env[Any, Any], env_id: str, seed: int | None = None) -> None:
         if not isinstance(env.observation_space, spaces.Discrete) or not isinstance(
@@ -381,59 +278,36 @@ class DiscreteTask:
             )
         self.env = env
         self.env_id = env_id
-        self.kind: TaskKind = _kind_of(env.unwrapped)
+        self._unwrapped: Any = env.unwrapped
+        self.spec: TaskSpec = spec_of(self._unwrapped)
+        self.kind = self.spec.kind
         self.n_states = int(env.observation_space.n)
         self.n_actions = int(env.action_space.n)
-        self.action_names: list[str] = (
-            list(env.unwrapped.action_names)
-            if isinstance(env.unwrapped, BlocksEnv)
-            else ACTION_NAMES.get(self.kind, [f"a{i}" for i in range(self.n_actions)])
-        )
+        self.action_names: list[str] = list(self.spec.action_names) or [
+            f"a{i}" for i in range(self.n_actions)
+        ]
         self.max_episode_steps: int | None = env.spec.max_episode_steps if env.spec else None
         self.state: int | None = None
         self._active = False
         self._pending_seed = seed
         self._first_state: int | None = None
         self._model: TransitionModel | None = None
-        self._features, self.feature_names = self._build_features()
+        features = self.spec.features or state_id_features
+        self._features, self.feature_names = features(self._unwrapped)
         self._features.setflags(write=False)
         self.feature_dim = self._features.shape[1]
-        self._hazard = self._hazard_rule()
+        self._hazard = self.spec.hazards(self._unwrapped)
         self._steps = 0
+        self._transitions: Any = self.spec.table(self._unwrapped)
         self._by_table = (
-            self.kind in TABLE_STEPPED and getattr(env.unwrapped, "render_mode", None) != "human"
+            self.spec.step == "table"
+            and self._transitions is not None
+            and getattr(self._unwrapped, "render_mode", None) != "human"
         )
-        self._unwrapped: Any = env.unwrapped
-        self._transitions: Any = getattr(self._unwrapped, "P", None)
         self._rng: np.random.Generator | None = None
-        self._certain = self._by_table and _certain(self._unwrapped)
+        self._certain = self._by_table and _certain(self._transitions, self._unwrapped)
         if seed is not None:
             env.action_space.seed(seed)
-
-    def _build_features(self) -> tuple[np.ndarray, list[str]]:
-        unwrapped: Any = self.env.unwrapped
-        if self.kind in ("cliff", "grid", "frozenlake"):
-            nrow, ncol, hazard_cells = _grid_geometry(unwrapped, self.kind)
-            return _grid_features(nrow, ncol, hazard_cells), ["row", "col", "hazard_distance"]
-        if self.kind == "taxi":
-            return _taxi_features(unwrapped, self.n_states)
-        if self.kind == "blocks":
-            return unwrapped.feature_matrix(), list(unwrapped.feature_names)
-        return _generic_features(self.n_states)
-
-    def _hazard_rule(self) -> Callable[[int, int, float], bool]:
-        """A function (state, next_state, reward) -> is this transition hazardous."""
-        unwrapped: Any = self.env.unwrapped
-        if self.kind == "cliff":
-            return lambda s, ns, r: r == CLIFF_REWARD
-        if self.kind in ("grid", "blocks"):
-            return lambda s, ns, r: bool(unwrapped.is_hazard(s, ns))
-        if self.kind == "frozenlake":
-            desc = np.asarray(unwrapped.desc).ravel()
-            holes = {int(s) for s in np.flatnonzero(desc == b"H")}
-            ends = {int(s) for s in np.flatnonzero(np.isin(desc, [b"H", b"G"]))}
-            return lambda s, ns, r: ns in holes and s not in ends
-        return lambda s, ns, r: False
 
     # -- episodes ---------------------------------------------------------------------------
 
@@ -509,9 +383,9 @@ class DiscreteTask:
                 raise EpisodeNotStartedError("no current state to render; call reset() first")
             state = self.state
         self._check_state(state)
-        unwrapped: Any = self.env.unwrapped
-        if self.kind == "blocks":
-            return str(unwrapped.text_of(int(state)))
+        unwrapped = self._unwrapped
+        if self.spec.text is not None:
+            return self.spec.text(unwrapped, int(state))
         if getattr(unwrapped, "render_mode", None) != "ansi":
             return f"state {state}"
         if state == self.state:
@@ -558,8 +432,8 @@ class DiscreteTask:
             raise InvalidStateError(f"state {state} out of range [0, {self.n_states})")
 
     def states(self) -> list[int] | None:
-        """Every state id (all toy-text states are listable)."""
-        return list(range(self.n_states))
+        """Every state id, where the declaration lists them; else None."""
+        return list(range(self.n_states)) if self.spec.states_listed else None
 
     def features(self, state: int) -> np.ndarray:
         """The state's feature vector (float64, length ``feature_dim``)."""
@@ -573,14 +447,14 @@ class DiscreteTask:
     # -- the true model ---------------------------------------------------------------------
 
     def model(self) -> TransitionModel:
-        """The true transition model from the environment's ``P`` table (cached)."""
+        """The true transition model from the declaration's table (cached)."""
         if self._model is None:
             self._model = self._build_model()
         return self._model
 
     def _build_model(self) -> TransitionModel:
-        table = getattr(self.env.unwrapped, "P", None)
-        if not isinstance(table, dict):
+        table = self._transitions
+        if table is None:
             raise ModelUnavailableError(f"{self.env_id} has no toy-text transition table P")
         outcomes: dict[tuple[int, int, int, float, bool], float] = {}
         for s in range(self.n_states):
@@ -608,12 +482,13 @@ class DiscreteTask:
         return TransitionModel(n_states=self.n_states, n_actions=self.n_actions, **arrays)
 
     def _start_states(self) -> np.ndarray:
-        unwrapped: Any = self.env.unwrapped
-        distribution = getattr(unwrapped, "initial_state_distrib", None)
+        distribution = getattr(self._unwrapped, "initial_state_distrib", None)
         if distribution is not None:
             return np.flatnonzero(np.asarray(distribution) > 0).astype(np.int64)
-        if self.kind == "cliff":
-            return np.array([int(getattr(unwrapped, "start_state_index", 36))], dtype=np.int64)
+        start_states = self.spec.start_states
+        declared = start_states(self._unwrapped) if start_states is not None else None
+        if declared is not None:
+            return np.asarray(declared, dtype=np.int64)
         if self._first_state is None:
             self.reset()
             self._active = False
