@@ -1468,8 +1468,9 @@ def policy_warning(results: list[RobotResult]) -> Block | None:
         everyone = len(missing) == len(results)
         parts.append(
             (
-                "**No AUC: no teacher policy is stored for any robot** (a person taught: "
-                "there is no ground truth to measure against, docs/console.md)."
+                "**No AUC: no teacher policy is stored for any robot** (a person or an "
+                "outside program taught: there is no ground truth to measure against, "
+                "docs/console.md)."
                 if everyone
                 else f"**No AUC for {len(missing)} of {count(len(results), 'robot')}: no "
                 f"teacher policy is stored for them** ({where})."
