@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -13,9 +15,11 @@ from services.trainer.model import (
     InvalidLabelError,
     InvalidOptionError,
     InvalidQueryError,
+    Label,
     UnknownClassifierError,
     accuracy_and_calibration,
     confident_share,
+    learn_and_predict,
 )
 
 N_ACTIONS = 3
@@ -215,3 +219,26 @@ def test_confident_share() -> None:
     assert confident_share(kappa, 0.5) == 0.5
     assert confident_share(kappa, 0.0) == 1.0
     assert confident_share(kappa, 1.0) == 0.0
+
+
+def test_refits_as_the_labels_grow_by_a_share() -> None:
+    features = grid_features()
+    values = np.zeros(len(features))
+    model = FeedbackModel(N_ACTIONS, 2, classifier="bagging", refit_growth=0.1)
+    fits = []
+    for i in range(200):
+        state, action = i % len(features), i % N_ACTIONS
+        label = Label(state, action, 0.0, 1 if action == 1 else -1)
+        before = model.fitted_on
+        learn_and_predict(model, features, [label], values)
+        if model.fitted_on != before:
+            fits.append(model.n_labels)
+    assert fits[:10] == list(range(1, 11))  # every label while 10% of them is under one
+    assert all(b - a >= max(1, 0.1 * a) for a, b in itertools.pairwise(fits))
+    assert 30 < len(fits) < 45  # ~10 + ln(20) / ln(1.1), not 200
+    every = FeedbackModel(N_ACTIONS, 2, classifier="bagging")
+    for i in range(5):
+        learn_and_predict(every, features, [Label(i, 1, 0.0, 1), Label(i, 0, 0.0, -1)], values)
+        assert every.fitted_on == every.n_labels  # the default: at every new label
+    with pytest.raises(InvalidOptionError, match="refit_growth"):
+        FeedbackModel(N_ACTIONS, 2, refit_growth=-0.1)

@@ -130,6 +130,12 @@ class FeedbackModelOptions:
     """Neighbours (distinct labelled inputs of the same action) in knn."""
     logistic_c: float = 1.0
     """Inverse L2 regularisation of the logistic model."""
+    refit_growth: float = 0.0
+    """Refit once the labels have grown by this share since the last fit (and by at least one
+    label); 0: at every new label. A fit costs time in the labels so far, so refitting at every
+    label costs time in their square: with 0.02 a robot with n labels is fitted about
+    50 · ln(n / 50) + 50 times (n = 6,000: ~290 fits, not 6,000), predictions lagging at most 2%
+    of its labels. Counted in labels, so a study repeats exactly."""
     blas_threads: int | None = 1
     """BLAS/OpenMP threads inside fit and predict; None keeps the process's setting. With the
     default threads, a busy core made the SVM 2-4× slower (the matrices here are small)."""
@@ -147,6 +153,10 @@ class FeedbackModelOptions:
             )
         if self.value_weight < 0:
             raise InvalidOptionError(f"option value_weight must be ≥ 0, not {self.value_weight}")
+        if not 0 <= self.refit_growth <= 1:
+            raise InvalidOptionError(
+                f"option refit_growth must lie in [0, 1], not {self.refit_growth}"
+            )
         if self.value_scale is not None and not self.value_scale > 0:
             raise InvalidOptionError(f"option value_scale must be positive, not {self.value_scale}")
         if not self.min_value_scale > 0 or not self.fallback_link_slope > 0:
@@ -593,6 +603,8 @@ class FeedbackModel:
         self._support: DataSupport | None = None
         self._value_shift = 0.0
         self._value_factor = 0.0
+        self._fitted_on = 0
+        """Labels the last fit used."""
 
     # -- labels ------------------------------------------------------------------------------
 
@@ -646,6 +658,11 @@ class FeedbackModel:
         return len(self._label_sign)
 
     @property
+    def fitted_on(self) -> int:
+        """Labels the last fit used."""
+        return self._fitted_on
+
+    @property
     def n_inputs(self) -> int:
         """Distinct labelled inputs (f_s, v_s, a)."""
         return len(self._features)
@@ -674,8 +691,16 @@ class FeedbackModel:
             with _THREADPOOLS.limit(limits=self.options.blas_threads):
                 yield
 
+    def fit_due(self) -> bool:
+        """Whether new labels call for a refit under `refit_growth` (always while no classifier
+        is in use)."""
+        new = self.n_labels - self._fitted_on
+        growth = self.options.refit_growth * self._fitted_on
+        return new > 0 and (not self.is_fitted or new >= max(1.0, growth))
+
     def fit(self) -> bool:
         """Retrain on all labels so far; return whether a classifier is now in use."""
+        self._fitted_on = self.n_labels
         with self._threads():
             return self._fit()
 
@@ -749,16 +774,16 @@ PREDICTION_DECIMALS = 6
 def learn_and_predict(
     model: FeedbackModel, features: FloatArray, labels: list[Label], values: FloatArray
 ) -> tuple[FloatArray, FloatArray, list[str]]:
-    """Add `labels` to `model`, refit if there were any, and predict p and κ over every state
-    (rounded): one robot's refresh, as the trainer service and the in-process engine do it.
-    Returns (p, κ, the reasons of labels that could not be used)."""
+    """Add `labels` to `model`, refit if they make a fit due (`FeedbackModel.fit_due`), and
+    predict p and κ over every state (rounded): one robot's refresh, as the trainer service and
+    the in-process engine do it. Returns (p, κ, the reasons of labels that could not be used)."""
     problems = []
     for label in labels:
         try:
             model.add_label(features[label.state], label.value, label.action, label.sign)
         except InvalidLabelError as exc:
             problems.append(str(exc))
-    if labels:
+    if labels and model.fit_due():
         model.fit()
     p, kappa = model.predict(features, values)
     return np.round(p, PREDICTION_DECIMALS), np.round(kappa, PREDICTION_DECIMALS), problems

@@ -315,13 +315,14 @@ class Trainer:
             values, values_seq = entry.values, entry.values_seq
             known = entry.known_states
         start = time.perf_counter()
+        fitted_on = entry.model.fitted_on
         p, kappa, problems = learn_and_predict(entry.model, entry.features, labels, values)
         for problem in problems:
             log.warning("robot %s: label not used: %s", robot, problem)
-        if labels:
+        fitted = entry.model.fitted_on != fitted_on
+        if fitted:
             self.fits += 1
             entry.report_due = True
-        if labels:
             entry.fit_ms = (time.perf_counter() - start) * 1e3
         message = FeedbackPredictions(
             robot=robot,
@@ -336,7 +337,7 @@ class Trainer:
         self.bus.publish(self.bus.keys.predictions(self.spec.name, robot), message)
         entry.seq += 1
         self.predictions_published += 1
-        if labels:
+        if fitted:
             log.debug(
                 "robot %s: fitted on %d labels (+%d) in %.1f ms",
                 robot,
