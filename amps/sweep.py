@@ -98,7 +98,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RESERVED_PATHS = ("robots", "study.id", "study.seed")
 """Parts of a study the sweep itself sets."""
 STOP_TIMEOUT_S = 30.0
-"""How long an interrupted point gets to stop its services and write partial results."""
+"""How long a point stopped on a SLURM task (its time limit near) gets to stop its services and
+write partial results."""
+STOP_GRACE_S = 5.0
+"""How long a sweep stopped by Ctrl-C (or SIGTERM) gives its running points to stop by
+themselves and write their partial results before it kills them: the more a point ran, the
+longer its partial results take, and the sweep runs it again from its start anyway."""
 LOG_TAIL = 12
 """Lines of a failed point's log shown."""
 
@@ -762,28 +767,57 @@ class SweepRunner:
                     time.sleep(0.2)
             except KeyboardInterrupt:
                 self.interrupted = True
-                bar.console.print("[yellow]interrupted: stopping the running points[/]")
-                self._stop(running)
+                if running:
+                    bar.console.print(
+                        f"[yellow]interrupted: stopping the {count(len(running), 'running point')}"
+                        "[/]",
+                        highlight=False,
+                    )
+                stopped = self._stop(running)
+                bar.stop()
+                for outcome in stopped:
+                    self.console.print(
+                        f"  stopped {outcome.point.title} on {outcome.point.base}: "
+                        f"{outcome.detail}",
+                        highlight=False,
+                        soft_wrap=True,
+                    )
         for point in points:
             self.outcomes.setdefault(point.digest, Outcome(point, "not run"))
         return self.outcomes
 
-    def _stop(self, running: list[_Running]) -> None:
+    def _stop(self, running: list[_Running]) -> list[Outcome]:
         """SIGINT each running point's process group (amps run stops its services and writes
-        partial results), then SIGKILL what has not exited in STOP_TIMEOUT_S."""
+        partial results), SIGKILL those still running after STOP_GRACE_S (at once on a second
+        Ctrl-C); the points' outcomes."""
         for item in running:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(item.process.pid, signal.SIGINT)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for item in running:
-            try:
-                code = item.process.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except (subprocess.TimeoutExpired, KeyboardInterrupt):  # a second Ctrl-C: kill
-                deadline = 0.0
+        left = list(running)
+        deadline = time.monotonic() + STOP_GRACE_S
+        with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C: kill them now
+            for _ in range(int(STOP_GRACE_S / 0.05) + 2):
+                left = [item for item in left if item.process.poll() is None]
+                if not left or time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+        killed = set()
+        for item in left:
+            if item.process.poll() is None:
+                killed.add(item.point.digest)
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(item.process.pid, signal.SIGKILL)
-                code = item.process.wait()
-            self.outcomes[item.point.digest] = self._finish(item, code)
+        stopped = []
+        for item in running:
+            code = item.process.wait()  # at once: it exited, or was killed
+            outcome = self._finish(item, code)
+            if item.point.digest in killed:
+                outcome.detail = f"killed after {STOP_GRACE_S:g} s, its partial results unwritten"
+            elif outcome.status == "interrupted":
+                outcome.detail = f"partial results in {outcome.run_dir}"
+            self.outcomes[item.point.digest] = outcome
+            stopped.append(outcome)
+        return stopped
 
 
 @contextlib.contextmanager
