@@ -1,17 +1,23 @@
 """`amps sweep SWEEP --backend slurm`: a sweep's points as one SLURM job array, through submitit.
 
 The driver (on a login node) writes each unfinished point's folder as the local backend does and
-submits the points as one job array, one task per point (`executor.map_array`). Each task runs
-`amps run` on its point with the chosen engine, exactly as a local sweep does, and marks it done
-(with its job id) or failed, in the sweep folder on the cluster's shared filesystem. The driver
-watches the array with squeue and scontrol (no accounting daemon needed) and the points'
-markers, and at the end writes the same results.csv, sweep_summary.csv and plots.
+submits the points as one job array, a task per point or per `points_per_task` points
+(`executor.map_array`). Each task runs `amps run` on its points, one after the other, with the
+chosen engine, exactly as a local sweep does, and marks each done (with its job id) or failed, in
+the sweep folder on the cluster's shared filesystem. The driver watches the array with squeue
+and scontrol (no accounting daemon needed) and the points' markers, and at the end writes the
+same results.csv, sweep_summary.csv and plots.
 
 The array's job ids are kept in `slurm/jobs.json` and each point's `slurm.json`: a driver that died
 (kill -9, a lost login session) is replaced by running the same command. Finished points are
 kept, tasks still queued or running are watched again, and only the other points are submitted.
-Ctrl-C offers to cancel the array's unfinished tasks (`--on-interrupt`). submitit's pickles and
-each task's own log are in `slurm/logs/`.
+Before sbatch, the driver writes what it is about to submit to `slurm/submitting.json`, with a
+tag that the array carries as its comment: a driver that died between sbatch and the record of
+the array is followed by one that finds the array in squeue by that tag and watches it rather
+than submitting its points twice. A task that SLURM requeues (preemption, `scontrol requeue`)
+runs its points again, but those it had finished. Ctrl-C offers to cancel the array's
+unfinished tasks (`--on-interrupt`). submitit's pickles and each task's own log are in
+`slurm/logs/`.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -45,6 +52,7 @@ from amps.sweep import (
     _tail,
     expected_cost,
     failure_detail,
+    finished_run,
     point_argv,
     point_env,
     run_folders,
@@ -76,6 +84,10 @@ STUCK_REASONS = {
 """squeue's reasons for a wait that will not end by itself, and what to change."""
 RUNNING_STATES = ("RUNNING", "COMPLETING", "CONFIGURING", "STAGE_OUT", "SUSPENDED", "RESIZING")
 """squeue states counted as running; any other state of a listed task counts as queued."""
+KILL_AFTER_SUBMIT = "AMPS_SLURM_KILL_AFTER_SUBMIT"
+"""A test hook: with this set in its environment, the driver kills itself (SIGKILL) right after
+sbatch accepted the array, before it records the array's job ids, as a driver killed at that
+moment would die."""
 
 
 class SlurmError(RuntimeError):
@@ -125,10 +137,36 @@ def own_job_id() -> str:
     return os.environ.get("SLURM_JOB_ID", "")
 
 
+def run_points_task(folders: list[str], out: str, engine: str) -> list[str]:
+    """An array task: `amps run` on each point in `folders`, one after the other, as a local
+    sweep runs it; marks each point done (with the task's job id) or failed. A point that has
+    finished (this task ran before and was requeued) is not run again; a point that fails does
+    not stop the next. SIGTERM (the task cancelled or requeued: SLURM signals every process of
+    the task, the points' too) stops it: no failed mark for the point it stopped, no further
+    point. Returns each point's status."""
+    stopping: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stopping.append(signum))
+    statuses = []
+    try:
+        for folder in folders:
+            point_dir = Path(folder)
+            if stopping:
+                statuses.append("not run")
+            elif finished_run(point_dir, Path(out)) is not None:
+                statuses.append("done")
+            else:
+                statuses.append(_run_point(point_dir, Path(out), engine, stopping))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return statuses
+
+
 def run_point_task(folder: str, out: str, engine: str) -> str:
-    """An array task: `amps run` on the point in `folder`, as a local sweep runs it; marks the
-    point done (with the task's job id) or failed. Returns the point's status."""
-    point_dir, out_dir = Path(folder), Path(out)
+    """An array task of one point (arrays submitted before tasks took several)."""
+    return run_points_task([folder], out, engine)[0]
+
+
+def _run_point(point_dir: Path, out_dir: Path, engine: str, stopping: list[int]) -> str:
     job = own_job_id()
     (point_dir / "failed").unlink(missing_ok=True)
     (point_dir / PROGRESS_NAME).unlink(missing_ok=True)  # an earlier, unfinished run's
@@ -153,6 +191,8 @@ def run_point_task(folder: str, out: str, engine: str) -> str:
     status, run_dir = settle_point(
         point_dir, out_dir, before, code, slurm_job=job, slurm_array=job.split("_")[0]
     )
+    if status == "failed" and stopping:
+        status = "interrupted"  # stopped with its task: it runs again (requeued) or is said
     if status == "failed":
         failed = {"code": code, "slurm_job": job, "run_dir": str(run_dir or "")}
         (point_dir / "failed").write_text(json.dumps(failed), encoding="utf-8")
@@ -213,6 +253,23 @@ def queue_states(arrays: set[str]) -> dict[str, Queued] | None:
     return states
 
 
+def tagged_tasks(name: str, comment: str) -> dict[str, Queued] | None:
+    """The tasks in the queue named `name` whose comment is `comment` (an array's tag), by job
+    id; None if squeue failed."""
+    try:
+        done = _slurm("squeue", "-h", "-r", "-n", name, "-o", "%i|%T|%r|%k")
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if done.returncode != 0:
+        return None
+    found: dict[str, Queued] = {}
+    for line in done.stdout.splitlines():
+        fields = line.strip().split("|", 3)
+        if len(fields) == 4 and fields[0] and fields[3] == comment:
+            found[fields[0]] = Queued(fields[1], name, fields[2])
+    return found
+
+
 def final_state(job: str) -> str | None:
     """A task's state from scontrol once it left the queue (COMPLETED, FAILED, TIMEOUT,
     OUT_OF_MEMORY, CANCELLED, ...), while the controller remembers it; else None."""
@@ -240,18 +297,33 @@ def cancel(jobs: list[str]) -> str:
 
 @dataclass
 class _Task:
-    point: Point
     job: str
-    """`<array>_<index>` (or the job's id when a single point was submitted)."""
+    """`<array>_<index>` (or the job's id when a single task was submitted)."""
+    points: list[Point]
+    """Its points without an outcome yet, in the order it runs them."""
     state: str = "PENDING"
     reason: str = ""
     """Why it waits, while it does (squeue's reason)."""
     gone_since: float | None = None
-    """When the task was first seen out of the queue without its point's marker."""
+    """When the task was first seen out of the queue without its points' markers."""
 
     @property
     def array(self) -> str:
         return self.job.split("_")[0]
+
+
+def task_groups(points: list[Point], per_task: int) -> list[list[Point]]:
+    """The points in as few tasks of at most `per_task` as can hold them, their expected run
+    times spread evenly (each point, the longest first, to the task with the least so far);
+    each task's points the longest first, the task with the longest point first."""
+    points = sorted(points, key=expected_cost, reverse=True)
+    groups: list[list[Point]] = [[] for _ in range(-(-len(points) // per_task))]
+    loads = [0] * len(groups)
+    for point in points:
+        i = min((i for i in range(len(groups)) if len(groups[i]) < per_task), key=loads.__getitem__)
+        groups[i].append(point)
+        loads[i] += expected_cost(point)
+    return groups
 
 
 @dataclass
@@ -270,6 +342,7 @@ class SlurmSweep:
         self.local = SweepRunner(self.sweep, self.out, 1, self.console, self.engine, self.progress)
         self.folder = self.out / "slurm"
         self.jobs_file = self.folder / "jobs.json"
+        self.intent_file = self.folder / "submitting.json"
 
     @property
     def job_name(self) -> str:
@@ -287,13 +360,49 @@ class SlurmSweep:
         return {}
 
     def _save_jobs(self, jobs: dict[str, dict[str, Any]]) -> None:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        partial = self.jobs_file.with_suffix(".json.part")
-        partial.write_text(json.dumps(jobs, indent=1), encoding="utf-8")
-        partial.replace(self.jobs_file)
+        _write_json(self.jobs_file, jobs)
+
+    def _reconcile(self, jobs: dict[str, dict[str, Any]]) -> None:
+        """A submission whose driver died between sbatch and the record of its array (its
+        intent still in `slurm/submitting.json`): find the array in squeue by its tag and
+        record its tasks' points as submitted in it, so that the points of its tasks still
+        queued or running are watched, not submitted again. An array no longer in the queue
+        (never submitted, or all its tasks ended) leaves nothing to watch: its finished points
+        are kept by their markers and the others submitted again."""
+        try:
+            intent = json.loads(self.intent_file.read_text(encoding="utf-8"))
+            tag, tasks = str(intent["tag"]), list(intent["tasks"])
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError, KeyError, TypeError):
+            self.intent_file.unlink(missing_ok=True)  # damaged: nothing to go on
+            return
+        if any(record.get("tag") == tag for record in jobs.values()):
+            self.intent_file.unlink(missing_ok=True)  # recorded; the driver died just after
+            return
+        found = tagged_tasks(self.job_name, _comment(tag))
+        if found is None:
+            raise SlurmError("squeue does not answer: cannot tell whether the last submission ran")
+        if found:
+            array = next(iter(found)).split("_")[0]
+            submitted_at = float(intent.get("submitted_at", time.time()))
+            for index, group in enumerate(tasks):
+                job = f"{array}_{index}" if len(tasks) > 1 else array
+                for digest, folder in group:
+                    record = {"job": job, "array": array, "tag": tag, "submitted_at": submitted_at}
+                    jobs[digest] = {**record, "folder": folder}
+            self._save_jobs(jobs)
+            self.console.print(
+                f"the last submission's driver stopped before it recorded job array {array}: "
+                "found it in the queue by its tag",
+                highlight=False,
+                soft_wrap=True,
+            )
+        self.intent_file.unlink(missing_ok=True)
 
     def run(self) -> dict[str, Outcome]:
         jobs = self._jobs()
+        self._reconcile(jobs)
         unfinished: list[Point] = []
         for point in self.sweep.points:
             run_dir = self.local.finished_run(point)
@@ -305,14 +414,15 @@ class SlurmSweep:
         live = queue_states({job.split("_")[0] for job in known})
         if live is None:
             raise SlurmError("squeue does not answer: cannot tell which points are still queued")
-        watched: list[_Task] = []
+        by_job: dict[str, list[Point]] = {}
         to_submit: list[Point] = []
         for point in unfinished:
             job = jobs.get(point.digest, {}).get("job")
             if job in live and live[job].name == self.job_name:
-                watched.append(_Task(point, job, live[job].state))
+                by_job.setdefault(job, []).append(point)
             else:
                 to_submit.append(point)
+        watched = [_Task(job, points, live[job].state) for job, points in by_job.items()]
         cached = len(self.outcomes)
         if cached:
             self.console.print(
@@ -320,8 +430,9 @@ class SlurmSweep:
             )
         if watched:
             arrays = ", ".join(sorted({t.array for t in watched}))
+            points = sum(len(t.points) for t in watched)
             self.console.print(
-                f"{count(len(watched), 'point')} still queued or running from job array {arrays}: "
+                f"{count(points, 'point')} still queued or running from job array {arrays}: "
                 "watching them, not submitting them again",
                 highlight=False,
                 soft_wrap=True,
@@ -336,16 +447,15 @@ class SlurmSweep:
     def _submit(self, points: list[Point], jobs: dict[str, dict[str, Any]]) -> list[_Task]:
         import submitit
 
-        points = sorted(points, key=expected_cost, reverse=True)  # the longest first
-        folders = []
+        settings = self.options.settings
+        groups = task_groups(points, settings.points_per_task)
         for point in points:
             folder = self.point_dir(point)
             write_point(folder, self.sweep, point)
             for stale in ("failed", "slurm.json", PROGRESS_NAME):
                 (folder / stale).unlink(missing_ok=True)
-            folders.append(str(folder))
-        settings = self.options.settings
         executor = submitit.AutoExecutor(folder=self.folder / "logs", cluster="slurm")
+        tag = uuid.uuid4().hex[:12]
         parameters: dict[str, Any] = {
             "name": self.job_name,
             "timeout_min": settings.time_min,
@@ -354,6 +464,7 @@ class SlurmSweep:
             "slurm_array_parallelism": settings.array_parallelism,
             # SLURM warns a task this long before its limit (submitit's 90 s, less for short ones)
             "slurm_signal_delay_s": min(90, settings.time_min * 15),
+            "slurm_comment": _comment(tag),  # finds the array if its record is lost
         }
         if settings.partition:
             parameters["slurm_partition"] = settings.partition
@@ -362,27 +473,45 @@ class SlurmSweep:
         if settings.setup:
             parameters["slurm_setup"] = list(settings.setup)
         executor.update_parameters(**parameters)
-        n = len(folders)
+        n = len(groups)
+        folders = [[str(self.point_dir(p)) for p in group] for group in groups]
+        submitted_at = time.time()
+        intent = {
+            "tag": tag,
+            "submitted_at": submitted_at,
+            "tasks": [[(p.digest, p.folder) for p in group] for group in groups],
+        }
+        _write_json(self.intent_file, intent)  # before sbatch: what a new driver looks for
         try:
             submitted = executor.map_array(
-                run_point_task, folders, [str(self.out)] * n, [self.engine] * n
+                run_points_task, folders, [str(self.out)] * n, [self.engine] * n
             )
         except Exception as exc:  # submitit raises its own errors with sbatch's message
+            self.intent_file.unlink(missing_ok=True)
             lines = [line for line in str(exc).splitlines() if line.strip()]
             said = lines[-1] if lines else type(exc).__name__
             raise SlurmError(f"sbatch refused the job array: {said}") from None
+        if os.environ.get(KILL_AFTER_SUBMIT):
+            os.kill(os.getpid(), signal.SIGKILL)
         tasks = []
-        now = time.time()
-        for point, job in zip(points, submitted, strict=True):
-            record = {"job": job.job_id, "array": job.job_id.split("_")[0], "submitted_at": now}
-            jobs[point.digest] = {**record, "folder": point.folder}
-            text = json.dumps(record)
-            (self.point_dir(point) / "slurm.json").write_text(text, encoding="utf-8")
-            tasks.append(_Task(point, job.job_id))
+        for group, job in zip(groups, submitted, strict=True):
+            array = job.job_id.split("_")[0]
+            record = {"job": job.job_id, "array": array, "tag": tag, "submitted_at": submitted_at}
+            for point in group:
+                jobs[point.digest] = {**record, "folder": point.folder}
+                text = json.dumps(record)
+                (self.point_dir(point) / "slurm.json").write_text(text, encoding="utf-8")
+            tasks.append(_Task(job.job_id, list(group)))
         self._save_jobs(jobs)
+        self.intent_file.unlink(missing_ok=True)
         where = f" in partition {settings.partition}" if settings.partition else ""
+        shape = (
+            ""
+            if n == len(points)
+            else f" in {count(n, 'task')} of up to {settings.points_per_task} points"
+        )
         self.console.print(
-            f"submitted {count(n, 'point')} as job array {tasks[0].array}{where} "
+            f"submitted {count(len(points), 'point')} as job array {tasks[0].array}{shape}{where} "
             f"({min(n, settings.array_parallelism)} at a time, "
             f"{count(parameters['cpus_per_task'], 'CPU')}, {settings.mem_gb:g} GB and "
             f"{settings.time_min} min each); task logs in "
@@ -413,7 +542,7 @@ class SlurmSweep:
                 completed=tally.completed,
                 points=f"{len(self.outcomes)}/{points}",
                 running=0,
-                queued=f"{len(active)} queued",
+                queued=f"{sum(len(t.points) for t in active)} queued",
                 failed=0,
             )
             try:
@@ -433,25 +562,27 @@ class SlurmSweep:
                         )
                         silent_since = time.monotonic()
                     if self.progress:
-                        tally.read({t.point.digest: self.point_dir(t.point) for t in active})
+                        tally.read({p.digest: self.point_dir(p) for t in active for p in t.points})
                     for task in list(active):
-                        outcome = self._check(task, states)
-                        if outcome is None:
-                            continue
-                        active.remove(task)
-                        self.outcomes[task.point.digest] = outcome
-                        if outcome.status == "done":
-                            tally.finished(task.point)
-                        if outcome.status == "failed":
-                            failed += 1
-                            bar.console.print(
-                                f"[red]point failed:[/] {task.point.title} on "
-                                f"{task.point.base}: {outcome.detail}",
-                                highlight=False,
-                                soft_wrap=True,
-                            )
+                        for outcome in self._check(task, states):
+                            point = outcome.point
+                            self.outcomes[point.digest] = outcome
+                            if outcome.status == "done":
+                                tally.finished(point)
+                            if outcome.status == "failed":
+                                failed += 1
+                                bar.console.print(
+                                    f"[red]point failed:[/] {point.title} on "
+                                    f"{point.base}: {outcome.detail}",
+                                    highlight=False,
+                                    soft_wrap=True,
+                                )
+                        if not task.points:
+                            active.remove(task)
+                    # a running task runs one of its points; its others wait, as queued tasks'
                     running = sum(t.state in RUNNING_STATES for t in active)
                     waiting = [t for t in active if t.state not in RUNNING_STATES]
+                    queued = sum(len(t.points) for t in active) - running
                     reasons = sorted({t.reason for t in waiting} - {"", "None", "(null)"})
                     for reason in set(reasons) & set(STUCK_REASONS) - warned:
                         warned.add(reason)
@@ -466,13 +597,12 @@ class SlurmSweep:
                         completed=tally.completed,
                         points=f"{len(self.outcomes)}/{points}",
                         running=running,
-                        queued=f"{len(waiting)} queued"
-                        + (f" ({', '.join(reasons)})" if reasons else ""),
+                        queued=f"{queued} queued" + (f" ({', '.join(reasons)})" if reasons else ""),
                         failed=failed,
                     )
                     lines.say(
                         f"{self.sweep.meta.id}: {tally.line(len(self.outcomes), points)}, "
-                        f"{running} running, {len(waiting)} queued, {failed} failed"
+                        f"{running} running, {queued} queued, {failed} failed"
                     )
                     if active:
                         time.sleep(self.options.poll_s)
@@ -481,38 +611,50 @@ class SlurmSweep:
                 bar.stop()
                 self._interrupt(active)
 
-    def _check(self, task: _Task, states: dict[str, Queued] | None) -> Outcome | None:
-        """The task's point's outcome once it has one, else None (still queued or running)."""
-        point = task.point
-        folder = self.point_dir(point)
-        run_dir = self.local.finished_run(point)
-        if run_dir is not None:
-            return Outcome(point, "done", run_dir, f"job {task.job}")
-        marker = folder / "failed"
-        if marker.exists():
-            with contextlib.suppress(OSError, ValueError):
-                code = json.loads(marker.read_text(encoding="utf-8")).get("code", "?")
-                detail = failure_detail(folder / "amps-run.log", code)
-                return Outcome(point, "failed", None, f"job {task.job}, {detail}")
-        if states is None:
-            return None  # squeue did not answer: ask again
+    def _check(self, task: _Task, states: dict[str, Queued] | None) -> list[Outcome]:
+        """The outcomes of the task's points that have one now (taken off `task.points`): done
+        or failed by their markers, or, once the task has left the queue, failed with the
+        task's end for those it did not finish."""
+        settled = []
+        for point in list(task.points):
+            outcome = self._marked(point, task.job)
+            if outcome is not None:
+                task.points.remove(point)
+                settled.append(outcome)
+        if not task.points or states is None:  # squeue did not answer: ask again
+            return settled
         if task.job in states:
             task.state, task.reason = states[task.job].state, states[task.job].reason
             task.gone_since = None
-            return None
+            return settled
         now = time.monotonic()
         task.gone_since = task.gone_since or now
         state = final_state(task.job)
         if state in (None, "COMPLETED") and now - task.gone_since < MARKER_GRACE_S:
-            return None  # its marker may not have reached this node yet
+            return settled  # its markers may not have reached this node yet
         log = _task_log(self.folder / "logs", task.job)
-        tail = _tail(log, 12)
-        detail = (
-            f"job {task.job} ended {state or 'out of the queue'} without finishing the point; "
-            f"its log: {log}\n" + "\n".join(f"    {t}" for t in tail)
-        )
-        detail += f"\n    the point's own log: {folder / 'amps-run.log'}"
-        return Outcome(point, "failed", None, detail)
+        tail = "\n".join(f"    {t}" for t in _tail(log, 12))
+        ended = f"job {task.job} ended {state or 'out of the queue'} without finishing the point"
+        for point in task.points:
+            detail = f"{ended}; its log: {log}\n{tail}"
+            detail += f"\n    the point's own log: {self.point_dir(point) / 'amps-run.log'}"
+            settled.append(Outcome(point, "failed", None, detail))
+        task.points.clear()
+        return settled
+
+    def _marked(self, point: Point, job: str) -> Outcome | None:
+        """The point's outcome by its markers (done, or failed in its task), else None."""
+        folder = self.point_dir(point)
+        run_dir = self.local.finished_run(point)
+        if run_dir is not None:
+            return Outcome(point, "done", run_dir, f"job {job}")
+        marker = folder / "failed"
+        if marker.exists():
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                code = json.loads(marker.read_text(encoding="utf-8")).get("code", "?")
+                detail = failure_detail(folder / "amps-run.log", code)
+                return Outcome(point, "failed", None, f"job {job}, {detail}")
+        return None
 
     def _interrupt(self, active: list[_Task]) -> None:
         if not active:
@@ -543,9 +685,10 @@ class SlurmSweep:
                 if left:
                     time.sleep(self.options.poll_s)
             for task in active:
-                self.outcomes[task.point.digest] = Outcome(
-                    task.point, "interrupted", None, f"job {task.job} cancelled"
-                )
+                for point in task.points:
+                    self.outcomes[point.digest] = Outcome(
+                        point, "interrupted", None, f"job {task.job} cancelled"
+                    )
             if left:
                 self.console.print(
                     f"[yellow]{len(left)} cancelled tasks still in the queue after "
@@ -555,9 +698,10 @@ class SlurmSweep:
                 )
             return
         for task in active:
-            self.outcomes[task.point.digest] = Outcome(
-                task.point, "left running", None, f"job {task.job} still {task.state.lower()}"
-            )
+            for point in task.points:
+                self.outcomes[point.digest] = Outcome(
+                    point, "left running", None, f"job {task.job} still {task.state.lower()}"
+                )
         self.console.print(
             f"[yellow]left {count(len(jobs), 'task')} of job array {arrays} on the cluster[/]: "
             "run the same command again to watch them and collect the results, or cancel them with "
@@ -582,6 +726,19 @@ class SlurmSweep:
         except (KeyboardInterrupt, EOFError):
             return "keep"
         return "cancel" if yes else "keep"
+
+
+def _comment(tag: str) -> str:
+    """The comment an array carries: the tag of its submission."""
+    return f"amps-sweep:{tag}"
+
+
+def _write_json(path: Path, value: Any) -> None:
+    """Write `value` to `path` whole or not at all (renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".part")
+    partial.write_text(json.dumps(value, indent=1), encoding="utf-8")
+    partial.replace(path)
 
 
 def _task_log(folder: Path, job: str) -> Path:

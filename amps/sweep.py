@@ -154,19 +154,22 @@ class PointSpec(Strict):
 
 
 class SlurmSettings(Strict):
-    """`[sweep.slurm]`: how `amps sweep --backend slurm` submits the sweep's job array, one task
-    per point (each flag of the same name wins over the file)."""
+    """`[sweep.slurm]`: how `amps sweep --backend slurm` submits the sweep's job array, a task
+    per point or per `points_per_task` points (each flag of the same name wins over the file)."""
 
     partition: str | None = None
     """The partition the array is queued in (default: the cluster's default partition)."""
     time_min: int = Field(60, ge=1)
-    """Time limit of each task (one point), in minutes."""
+    """Time limit of each task (its points, one after the other), in minutes."""
     mem_gb: float = Field(4.0, gt=0)
     """Memory of each task, in GB."""
     cpus_per_task: int | None = Field(None, ge=1)
     """CPUs of each task (default: 1 in process, PROCESSES_POINT_CORES with --engine processes)."""
     array_parallelism: int = Field(64, ge=1)
     """At most this many of the array's tasks run at the same time."""
+    points_per_task: int = Field(1, ge=1)
+    """Points each task runs, one after the other (small points then share a job's start-up;
+    `time_min` is the limit of the task, all its points)."""
     account: str | None = None
     """The account the array is charged to (sbatch --account), on clusters that ask for one."""
     setup: list[str] = Field(default_factory=list)
@@ -596,16 +599,34 @@ def run_folders(folder: Path) -> set[Path]:
     return {run for study in studies for run in study.iterdir()}
 
 
+def finished_run(folder: Path, out: Path) -> Path | None:
+    """The run folder of the finished run of the point in `folder` (of the sweep in `out`): the
+    one its `done` marker names, if it has its summary.csv. A run that was stopped (Ctrl-C, a
+    requeued or cancelled task) has no marker, whatever it wrote: it does not count."""
+    marker = folder / "done"
+    if not marker.exists():
+        return None
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        run_dir = out / json.loads(marker.read_text(encoding="utf-8"))["run_dir"]
+        if (run_dir / "summary.csv").exists():
+            return run_dir
+    return None
+
+
 def settle_point(
     folder: Path, out: Path, before: set[Path], code: int, **marker: Any
 ) -> tuple[str, Path | None]:
     """After a point's `amps run` exited with `code`: mark it done (with `marker`'s items) if it
-    finished; its status (done, interrupted or failed) and its new run folder."""
+    finished; its status (done, interrupted or failed) and its new run folder. The marker is
+    written whole or not at all (renamed into place), so a point stopped as it is written
+    does not look finished."""
     new = sorted(run_folders(folder) - before)
     run_dir = new[-1] if new else None
     if code == 0 and run_dir is not None and (run_dir / "summary.csv").exists():
         done = {"run_dir": str(run_dir.relative_to(out)), "finished_at": time.time(), **marker}
-        (folder / "done").write_text(json.dumps(done), encoding="utf-8")
+        partial = folder / "done.part"
+        partial.write_text(json.dumps(done), encoding="utf-8")
+        partial.replace(folder / "done")
         return "done", run_dir
     return ("interrupted" if code == 130 else "failed"), run_dir
 
@@ -661,14 +682,7 @@ class SweepRunner:
 
     def finished_run(self, point: Point) -> Path | None:
         """The run folder of the point's finished run, if it has one."""
-        marker = self.point_dir(point) / "done"
-        if not marker.exists():
-            return None
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            run_dir = self.out / json.loads(marker.read_text(encoding="utf-8"))["run_dir"]
-            if (run_dir / "summary.csv").exists():
-                return run_dir
-        return None
+        return finished_run(self.point_dir(point), self.out)
 
     def _start(self, point: Point) -> _Running:
         folder = self.point_dir(point)

@@ -14,6 +14,7 @@
 # AMPS_SLURM_TIMEOUT (seconds each wait may take, default 60).
 # Checked with Debian 12's slurm-wlm 22.05 and munge 0.5.15: no accounting daemon (so no sacct),
 # ProctrackType=proctrack/linuxproc and TaskPlugin=task/none (no cgroups needed).
+# AuthInfo's cred_expire=10: a requeued task may start again after 10 s (SLURM's default, 120).
 set -euo pipefail
 
 PACKAGES=(slurmctld slurmd slurm-client munge)
@@ -88,7 +89,7 @@ SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
 CredType=cred/munge
-AuthInfo=socket=$dir/munge/munge.socket
+AuthInfo=socket=$dir/munge/munge.socket,cred_expire=10
 StateSaveLocation=$dir/state
 SlurmdSpoolDir=$dir/spool/%n
 SlurmctldPidFile=$dir/slurmctld.pid
