@@ -218,6 +218,11 @@ def test_a_task_cancelled_mid_way_resubmits_only_its_unfinished_point(
         stdout, _ = driver.communicate(timeout=WAIT_S)
     assert driver.returncode == 1, stdout
     assert "point failed:" in stdout and "CANCELLED" in stdout and "policy_shaping" in stdout
+    # the bar, drawn once as the driver ends: the first point's episodes and those the second
+    # had reached, both points settled
+    [last] = [line for line in stdout.splitlines() if "episodes ·" in line]
+    assert "/3100 episodes" in last and "2/2 points · 0 running · 0 queued · 1 failed" in last
+    assert int(last.split("/3100 episodes")[0].split()[-1]) > 1600, last
     first = markers(out)
     assert list(first) == [point_folder(out, "q_learning").name]
     again = run_sweep(cluster, *args)
