@@ -399,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--time-min",
         type=_positive_int,
         metavar="MIN",
-        help="time limit of each task (one point), in minutes (default 60)",
+        help="time limit of each array task (all its points), in minutes (default 60)",
     )
     slurm.add_argument(
         "--mem-gb",
