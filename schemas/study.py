@@ -161,11 +161,13 @@ class LearnerParams(Strict):
     is taken, without more questions in that state, and an approved one whose Δ stays ≤ 0 is
     not (the robot acts by its rule); label takes an approved action and never a disapproved
     one, whatever came before."""
-    labels_settle: bool = False
+    labels_settle: bool = True
     """With unsure_of = choice: a pair whose teacher labels settle it counts as sure, however
     unsure φ is of it (the posterior that the action is good, given the teacher's net judgement
     there and the consistency C, is at least (1 + c)/2 away from even: with C = c = 0.9, two
-    more labels one way than the other)."""
+    more labels one way than the other), and audits skip it; held bad, only where the teacher
+    approves some action of the state. The default since 2026-12-18
+    (deploy/sweeps/active-settle.toml); false asks wherever φ is unsure, as before."""
     settle_consistency: Literal["estimated", "assumed"] = "estimated"
     """With labels_settle, the consistency the teacher's labels are weighed by: estimated (from
     how often two labels of one pair agree, starting from C) or assumed (C itself)."""

@@ -236,9 +236,9 @@ def test_refits_as_the_labels_grow_by_a_share() -> None:
     assert fits[:10] == list(range(1, 11))  # every label while 10% of them is under one
     assert all(b - a >= max(1, 0.1 * a) for a, b in itertools.pairwise(fits))
     assert 30 < len(fits) < 45  # ~10 + ln(20) / ln(1.1), not 200
-    every = FeedbackModel(N_ACTIONS, 2, classifier="bagging")
+    every = FeedbackModel(N_ACTIONS, 2, classifier="bagging", refit_growth=0.0)
     for i in range(5):
         learn_and_predict(every, features, [Label(i, 1, 0.0, 1), Label(i, 0, 0.0, -1)], values)
-        assert every.fitted_on == every.n_labels  # the default: at every new label
+        assert every.fitted_on == every.n_labels  # 0: at every new label
     with pytest.raises(InvalidOptionError, match="refit_growth"):
         FeedbackModel(N_ACTIONS, 2, refit_growth=-0.1)

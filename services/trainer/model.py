@@ -130,12 +130,12 @@ class FeedbackModelOptions:
     """Neighbours (distinct labelled inputs of the same action) in knn."""
     logistic_c: float = 1.0
     """Inverse L2 regularisation of the logistic model."""
-    refit_growth: float = 0.0
+    refit_growth: float = 0.02
     """Refit once the labels have grown by this share since the last fit (and by at least one
-    label); 0: at every new label. A fit costs time in the labels so far, so refitting at every
-    label costs time in their square: with 0.02 a robot with n labels is fitted about
-    50 · ln(n / 50) + 50 times (n = 6,000: ~290 fits, not 6,000), predictions lagging at most 2%
-    of its labels. Counted in labels, so a study repeats exactly."""
+    label); 0: at every new label (the rule until 2026-12-18). A fit costs time in the labels so
+    far, so refitting at every label costs time in their square: with 0.02 a robot with n labels
+    is fitted about 50 · ln(n / 50) + 50 times (n = 6,000: ~290 fits, not 6,000), predictions
+    lagging at most 2% of its labels. Counted in labels, so a study repeats exactly."""
     blas_threads: int | None = 1
     """BLAS/OpenMP threads inside fit and predict; None keeps the process's setting. With the
     default threads, a busy core made the SVM 2-4× slower (the matrices here are small)."""
@@ -774,17 +774,20 @@ PREDICTION_DECIMALS = 6
 def learn_and_predict(
     model: FeedbackModel, features: FloatArray, labels: list[Label], values: FloatArray
 ) -> tuple[FloatArray, FloatArray, list[str]]:
-    """Add `labels` to `model`, refit if they make a fit due (`FeedbackModel.fit_due`), and
-    predict p and κ over every state (rounded): one robot's refresh, as the trainer service and
-    the in-process engine do it. Returns (p, κ, the reasons of labels that could not be used)."""
+    """Add `labels` to `model` one by one, refitting wherever a fit falls due
+    (`FeedbackModel.fit_due`), so the model after n labels is the same however they arrived in
+    batches; then predict p and κ over every state (rounded): one robot's refresh, as the trainer
+    service and the in-process engine do it. Returns (p, κ, the reasons of labels that could not
+    be used)."""
     problems = []
-    for label in labels:
+    for label in labels:  # one at a time: where fits fall must not depend on how labels batch
         try:
             model.add_label(features[label.state], label.value, label.action, label.sign)
         except InvalidLabelError as exc:
             problems.append(str(exc))
-    if labels and model.fit_due():
-        model.fit()
+            continue
+        if model.fit_due():
+            model.fit()
     p, kappa = model.predict(features, values)
     return np.round(p, PREDICTION_DECIMALS), np.round(kappa, PREDICTION_DECIMALS), problems
 
