@@ -41,7 +41,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from amps.processes import ProcessGroup, ServiceDied
+from amps.processes import Child, ProcessGroup, ServiceDied
 from amps.progress import PipedLines, progress_bar
 from amps.results import (
     EPISODE_FIELDS,
@@ -95,8 +95,8 @@ LEASE_MS = 5000
 """The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
 liveliness token withdrawn, within about five seconds. (At one second, a loaded machine's
 stalls closed live links, and what was queued on them was lost.)"""
-ROUTER_START_S = 1.0
-"""Time the study's router gets to open its endpoints before the services connect."""
+ROUTER_START_S = 30.0
+"""How long the study's router gets to open its endpoint before the services connect."""
 MAX_RESTARTS = 3
 """How often a service killed by a signal is started again (a learner resumes from its
 checkpoint, the recorder appends to its store, the sim and the teacher start afresh)."""
@@ -130,6 +130,25 @@ TEACHER_CONFIG = "teacher-zenoh.json5"
 """The Zenoh configuration an outside teacher joins the study with, in the run folder."""
 TEACHER_NOTICE_S = 60.0
 """While waiting for an outside teacher, say so again this often."""
+
+
+def _wait_listening(endpoint: str, router: Child) -> None:
+    """Wait until `endpoint` (proto/host:port) accepts TCP connections, at most ROUTER_START_S;
+    StudyFailed if the router exits first or the time runs out."""
+    address, _, port = endpoint.split("/", 1)[-1].rpartition(":")
+    deadline = time.monotonic() + ROUTER_START_S
+    while True:
+        if router.returncode() is not None:
+            raise StudyFailed(f"the study's router exited ({router.returncode()}); see its log")
+        try:
+            with socket.create_connection((address.strip("[]"), int(port)), timeout=1.0):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise StudyFailed(
+                    f"the study's router did not open {endpoint} within {ROUTER_START_S:.0f} s"
+                ) from None
+            time.sleep(0.05)
 
 
 class StudyFailed(RuntimeError):
@@ -332,8 +351,8 @@ class Launcher:
         interrupted = False
         try:
             if host is not None and host.router is not None and host.router.command:
-                procs.start("router", host.router.command)
-                time.sleep(ROUTER_START_S)
+                router = procs.start("router", host.router.command)
+                _wait_listening(host.router.endpoint, router)
             if host is not None and host.collects_results:
                 bus = _open_client(
                     ZenohOptions(mode="client", config=host.launcher_config), spec.study.id, procs
