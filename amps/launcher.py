@@ -4,7 +4,8 @@ The launcher opens a Zenoh peer listening on a free loopback port (or where `--l
 and says where; the sim, the oracle and one learner per robot connect to it (multicast scouting
 off). With an outside teacher (`[teacher] kind = "external"`) it starts everything but the
 teacher, writes the teacher's Zenoh configuration into the run folder and waits for the teacher's
-liveliness token before any robot starts. It shows a progress bar, and at the end (or on Ctrl-C,
+liveliness token before any robot starts; with an outside environment (`[sim] kind = "external"`)
+it does the same for the simulator. It shows a progress bar, and at the end (or on Ctrl-C,
 or when a service dies) stops every process it started, by pid, and writes the results into a
 fresh run folder.
 """
@@ -102,6 +103,11 @@ MAX_RESTARTS = 3
 checkpoint, the recorder appends to its store, the sim and the teacher start afresh)."""
 
 
+OUTSIDE_SIM_ACROSS_HOSTS = (
+    'an outside environment ([sim] kind = "external") joins a study on one machine only '
+    "(amps run --listen): not across hosts"
+)
+
 RECORDER_STOP_TIMEOUT_S = 15.0
 """How long the recorder gets to drain and close its store once everything else has stopped."""
 
@@ -129,7 +135,9 @@ CONSOLE = "console"
 TEACHER_CONFIG = "teacher-zenoh.json5"
 """The Zenoh configuration an outside teacher joins the study with, in the run folder."""
 TEACHER_NOTICE_S = 60.0
-"""While waiting for an outside teacher, say so again this often."""
+"""While waiting for an outside teacher (or environment), say so again this often."""
+SIM_CONFIG = "sim-zenoh.json5"
+"""The Zenoh configuration an outside environment joins the study with, in the run folder."""
 
 
 def _wait_listening(endpoint: str, router: Child) -> None:
@@ -288,7 +296,9 @@ class Launcher:
     def local_plan(self, endpoint: str) -> list[tuple[str, str, str, list[str]]]:
         """Everything on this machine: (process name, role, name, Zenoh flags) per service."""
         spec, flags = self.spec, ["--connect", endpoint, "--lease-ms", str(LEASE_MS)]
-        plan = [("recorder", "recorder", "recorder", flags), ("sim", "sim", "sim", flags)]
+        plan = [("recorder", "recorder", "recorder", flags)]
+        if spec.sim.kind == "builtin":
+            plan.append(("sim", "sim", "sim", flags))
         if spec.teacher is not None and spec.teacher.kind == "oracle":
             plan.append(("oracle", "teacher", spec.teacher.name, flags))
         if spec.needs_trainer:
@@ -310,6 +320,9 @@ class Launcher:
         procs = ProcessGroup(run_dir / "logs")
         endpoint = self.listen or free_tcp_endpoint()
         external = spec.teacher is not None and spec.teacher.kind == "external"
+        outside_sim = spec.sim.kind == "external"
+        if outside_sim and host is not None:
+            raise StudyFailed(OUTSIDE_SIM_ACROSS_HOSTS)
         if host is None:
             plan = self.local_plan(endpoint)
             try:
@@ -322,6 +335,8 @@ class Launcher:
             except zenoh.ZError as exc:
                 raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
             self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
+            if outside_sim:
+                self._invite_sim(write_sim_config(run_dir, spec, endpoint))
             if external:
                 self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
             robots = spec.robot_runs()
@@ -377,6 +392,8 @@ class Launcher:
                 needed.add(f"{role}/{name}")
             if bus is not None and host is None:
                 self._wait_for_services(bus, procs, needed)
+                if outside_sim:
+                    self._wait_for_outside(bus, procs, "sim", "sim", "the environment")
                 if external:
                     self._wait_for_teacher(bus, procs)
             for process, role, name, flags in plan:
@@ -463,15 +480,34 @@ class Launcher:
         liveliness token; a service that dies meanwhile fails the study at once."""
         assert self.spec.teacher is not None
         name = self.spec.teacher.name
+        self._wait_for_outside(bus, procs, "teacher", name, f"the teacher {name}")
+
+    def _wait_for_outside(
+        self, bus: Bus, procs: ProcessGroup, role: str, name: str, what: str
+    ) -> None:
+        """Wait, for as long as it takes (Ctrl-C stops the study), for the liveliness token
+        `role/name` of an outside program, `what` it is to people; a service that dies
+        meanwhile fails the study at once."""
         started = time.monotonic()
-        self.console.print(f"waiting for the teacher {name} to join (Ctrl-C to stop)…")
-        while bus.wait_alive({f"teacher/{name}"}, TEACHER_NOTICE_S, between=procs.check):
+        self.console.print(f"waiting for {what} to join (Ctrl-C to stop)…")
+        while bus.wait_alive({f"{role}/{name}"}, TEACHER_NOTICE_S, between=procs.check):
             waited = time.monotonic() - started
             self.console.print(
-                f"[yellow]still waiting for the teacher {name} ({waited:.0f} s): its liveliness "
-                f"token is {bus.keys.alive('teacher', name)}[/]"
+                f"[yellow]still waiting for {what} ({waited:.0f} s): its liveliness "
+                f"token is {bus.keys.alive(role, name)}[/]"
             )
-        self.console.print(f"the teacher {name} joined after {time.monotonic() - started:.0f} s")
+        self.console.print(f"{what} joined after {time.monotonic() - started:.0f} s")
+
+    def _invite_sim(self, config: Path) -> None:
+        """Say where an outside environment's Zenoh configuration is, and how to join."""
+        study = self.spec.study.id
+        self.console.print(
+            f"an outside environment may join study {study} now, with the Zenoh configuration "
+            f"{config} (what it must do: docs/protocol.md, 'An outside environment'); for "
+            f"one: python examples/outside_env.py --config {config} --study {study}",
+            soft_wrap=True,
+            highlight=False,
+        )
 
     def run_inprocess(self) -> RunResult:
         """Run the whole study in this process (amps/inprocess.py): the same cores, no bus."""
@@ -482,6 +518,11 @@ class Launcher:
             raise StudyFailed(
                 "--engine inprocess runs oracle studies only: a person or an outside program "
                 "teaches over the bus (use --engine processes)"
+            )
+        if spec.sim.kind != "builtin":
+            raise StudyFailed(
+                "--engine inprocess runs the built-in simulator only: an outside environment "
+                '([sim] kind = "external") serves the robots over the bus (use --engine processes)'
             )
         run_dir = self.prepare_run_dir()
         store = StoreWriter(run_dir / STORE_NAME, spec.study.id)
@@ -884,6 +925,14 @@ def write_teacher_config(run_dir: Path, spec: StudySpec, endpoint: str) -> Path:
     return write_config(run_dir / TEACHER_CONFIG, conf, spec.study.id, what, by="amps run")
 
 
+def write_sim_config(run_dir: Path, spec: StudySpec, endpoint: str) -> Path:
+    """An outside environment's Zenoh configuration, in the run folder: a client of the
+    study's endpoint (listening nowhere, multicast and gossip scouting off)."""
+    conf = _patient(client_config([endpoint]))
+    what = f"an outside environment (the simulator) joining at {endpoint}"
+    return write_config(run_dir / SIM_CONFIG, conf, spec.study.id, what, by="amps run")
+
+
 def copy_teacher_config(source: Path, run_dir: Path, spec: StudySpec) -> Path:
     """The teacher's own configuration from the study's security bundle (TLS, its user and
     password: owner-only), in the run folder, made to wait for the router as
@@ -959,7 +1008,8 @@ def run_study_file(
         raise StudyFailed("--listen is for --engine processes: in process nothing listens")
     if host is None:
         spec = load_study(path)
-        check_environments(spec, str(path))  # before any robot starts, as `amps check` does
+        if spec.sim.kind == "builtin":  # an outside environment serves what it serves
+            check_environments(spec, str(path))  # before any robot starts, as `amps check` does
         if listen is not None:
             check_can_listen(listen)
         launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress, listen=listen)

@@ -98,6 +98,15 @@ class EnvSpec(Strict):
     """Keyword arguments for the environment's constructor."""
 
 
+class SimSpec(Strict):
+    kind: Literal["builtin", "external"] = "builtin"
+    """Who serves the robots' environments: the built-in simulator (services/sim), or an outside
+    program that answers the simulator's keys over Zenoh by the protocol alone (docs/protocol.md,
+    "An outside environment"; the shape of a bridge to a real robot): `amps run --listen`
+    starts everything but the simulator and waits for it to join. On one machine only (not
+    across hosts) and not with `--engine inprocess`."""
+
+
 class LearnerParams(Strict):
     alpha: float = Field(default=0.5, gt=0.0, le=1.0)
     """Q-learning step size α."""
@@ -392,6 +401,8 @@ class StudySpec(Strict):
     """Id, seed and length of the study."""
     env: EnvSpec = EnvSpec()
     """The environment every robot runs, unless its group overrides it."""
+    sim: SimSpec = SimSpec()
+    """Who serves the environments: the built-in simulator, or an outside program."""
     teacher: TeacherSpec | None = None
     """The teacher; required when a group's condition uses one."""
     learner: LearnerParams = LearnerParams()
@@ -442,6 +453,11 @@ class StudySpec(Strict):
             and self.teacher.name == self.trainer.name
         ):
             raise ValueError("the teacher and the trainer need different names")
+        if self.sim.kind == "external" and self.hosts is not None:
+            raise ValueError(
+                'sim.kind = "external" runs a study on one machine only (amps run --listen): '
+                "leave out [hosts], or serve the environments with the built-in simulator"
+            )
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
