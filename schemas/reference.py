@@ -157,6 +157,75 @@ rules let the user `teacher.NAME` publish under `amps/STUDY/teacher/NAME/` and o
 teachers."""
 
 
+OUTSIDE_ENV = """## An outside environment
+
+A study's environments can be served by any program that speaks this protocol (`[sim] kind =
+"external"` in the study file): the shape of a bridge to a real robot. `examples/outside_env.py`
+is one, in Python with only `zenoh` and the standard library; it serves FrozenLake-v1 4x4
+without slipping, the same states, rewards, features and model as the built-in simulator.
+
+**Joining.** `amps run STUDY.toml --listen tcp/127.0.0.1:7450` starts every service but the
+simulator and writes `sim-zenoh.json5` into the run folder: a Zenoh client configuration that
+connects to that endpoint (multicast and gossip scouting off, listening nowhere). Open the
+session with it; never with Zenoh's default configuration. An outside environment joins a study
+on one machine only (not across hosts), and not `--engine inprocess`. The launcher does not check
+the study's `[env]` against the built-in tasks: the outside program answers what it serves.
+
+**Liveliness.** Declare the queryables below first and the liveliness token
+`amps/STUDY/alive/sim/sim` last: the launcher waits for it, for as long as it takes (after the
+recorder, the trainer and the oracle are up, before the teacher when the teacher is outside too),
+and starts the robots once it is seen. The study is over when the launcher's token
+`launcher/launcher` goes.
+
+**What it must answer.** Queryables on `amps/STUDY/sim/*/OP` (the robot is the key's
+second-to-last segment, and the request's `robot` must be it); each query gets one reply, on the
+query's key, a UTF-8 JSON object: the message below or an `error` whose `code` says why.
+
+- `describe` (`env.describe.request` → `env.description`): must. Makes (or looks up) the
+  robot's environment for its `env_id` and `env_kwargs`; a robot asks again now and then, and
+  asking again changes nothing. An environment it does not serve: `error`, code "bad_request".
+- `reset` (`env.reset.request` → `env.reset.reply`): must. Starts an episode; `seed`, when
+  given, reseeds the environment.
+- `step` (`env.step.request` → `env.step.reply`): must. One action of the current episode:
+  the next state, the reward, `terminated` (a terminal state), `truncated` (the step limit of
+  the description's `max_episode_steps` reached), `hazard`. An action out of range: code
+  "invalid_action"; a step before a reset, or after the episode ended: code "not_started".
+- `model` (`env.model.request` → `env.model`): must when the teacher is the oracle (it plans
+  its teacher policy on the true model, and the normalised returns come from that policy);
+  optional otherwise.
+- `render` (`env.render.request` → `env.render`): optional; the teacher console draws the
+  robot's environment with it.
+
+A request for a robot whose environment it does not hold (before `describe`, or after the
+program restarted): code "unknown_robot". With "unknown_robot" or "not_started" a robot takes
+its environment as lost: it asks `describe` again (for up to 120 s) and ends the episode it was
+in. Every other error stops the robot.
+
+**Per robot.** Each robot has its own environment and its own episodes; requests of different
+robots may come at once, those of one robot come one at a time and wait for their reply (5 s at
+most for reset and step):
+
+```
+robot ROBOT                                    outside environment
+  env.describe.request        ───────────▶   (on sim/ROBOT/describe)
+                              ◀───────────   env.description
+  per episode:
+  env.reset.request           ───────────▶   (on sim/ROBOT/reset)
+                              ◀───────────   env.reset.reply: the first state
+  per action, until terminated or truncated:
+  env.step.request            ───────────▶   (on sim/ROBOT/step)
+                              ◀───────────   env.step.reply
+```
+
+With the oracle as teacher the study's robots wait for every label, so a deterministic outside
+environment gives the same episodes as the built-in simulator serving the same task with the
+same seed (tests/test_external_env.py).
+
+"""
+"""What a program that serves a study's environments must do: the reference's hand-written
+part on environments."""
+
+
 def _type_name(schema: dict[str, Any], defs: dict[str, Any]) -> str:
     if "$ref" in schema:
         return schema["$ref"].rsplit("/", 1)[-1]
@@ -262,7 +331,7 @@ Ids (study, robot, teacher) are 1-64 characters of letters, digits, `_`, `-` and
    with a `feedback.label` naming the query. Each label has its own id, and a learner counts a
    label id once, however often it arrives.
 
-{OUTSIDE_TEACHER}## Messages
+{OUTSIDE_TEACHER}{OUTSIDE_ENV}## Messages
 
 """
     return head + "\n".join(message_section(cls) for cls in ALL_MESSAGES)
