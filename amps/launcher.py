@@ -959,6 +959,8 @@ def check_environments(
     are left for the sim to name when a robot asks for its task, and the rest is checked with
     the environment's defaults. `checked` holds the environments already checked (a sweep's
     points share one set, so each environment is made once)."""
+    if spec.sim.kind == "external":  # an outside environment serves what it serves
+        return
     try:
         from services.sim.envs.tasks import (
             EnvironmentArgumentsError,
@@ -1008,8 +1010,7 @@ def run_study_file(
         raise StudyFailed("--listen is for --engine processes: in process nothing listens")
     if host is None:
         spec = load_study(path)
-        if spec.sim.kind == "builtin":  # an outside environment serves what it serves
-            check_environments(spec, str(path))  # before any robot starts, as `amps check` does
+        check_environments(spec, str(path))  # before any robot starts, as `amps check` does
         if listen is not None:
             check_can_listen(listen)
         launcher = Launcher(spec, path, runs_dir, verbose=verbose, progress=progress, listen=listen)

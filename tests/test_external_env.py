@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from amps.launcher import SIM_CONFIG, Launcher, write_sim_config
+from amps.launcher import SIM_CONFIG, Launcher, check_environments, write_sim_config
 from schemas.study import StudyFileError, parse_study
 from services.bus import free_tcp_endpoint
 from services.sim.envs import make_task
@@ -234,3 +234,49 @@ def test_an_outside_environment_gives_the_built_in_simulators_episodes(
     assert all(r["normalised_return"] for r in rows_a), "the oracle's policy came from env.model"
     assert rows_b == rows_a
     assert not processes_with(study_id), "processes left behind"
+
+
+@pytest.mark.e2e
+def test_ctrl_c_while_waiting_for_the_environment_stops_the_study_cleanly(
+    tmp_path: Path, study_id: str
+) -> None:
+    study = tmp_path / "outside.toml"
+    study.write_text(study_text(study_id, 2, '[sim]\nkind = "external"'), encoding="utf-8")
+    runs = tmp_path / "runs"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_endpoint().rsplit(':', 1)[1]}"
+    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
+    with running_amps(*args) as study_proc:
+        found: list[Path] = []
+
+        def written() -> bool:
+            found[:] = list(runs.glob(f"{study_id}/*/{SIM_CONFIG}"))
+            return bool(found) or study_proc.poll() is not None
+
+        wait_until(written, f"the environment's Zenoh configuration in {runs}")
+        assert found, study_proc.communicate(timeout=WAIT_S)[0]
+        # the launcher waits for the sim once its own services are up: watch their tokens
+        with zenoh.open(zenoh.Config.from_file(str(found[0]))) as session:
+
+            def services_up() -> bool:
+                replies = session.liveliness().get(f"amps/{study_id}/alive/**", timeout=0.5)
+                up = {str(r.ok.key_expr).split("/", 3)[-1] for r in replies if r.ok is not None}
+                return {"recorder/recorder", "teacher/oracle", "trainer/trainer"} <= up
+
+            wait_until(services_up, "the study's services")
+        study_proc.send_signal(signal.SIGINT)
+        out, _ = study_proc.communicate(timeout=WAIT_S)
+    assert study_proc.returncode == 130, out
+    assert "interrupted" in out and "Traceback" not in out
+    run_dir = found[0].parent
+    assert not list((run_dir / "logs").glob("learner-*")), "no robot started"
+    assert not processes_with(study_id), "processes left behind"
+
+
+def test_the_built_in_task_check_is_left_to_the_outside_environment() -> None:
+    """A bridge to a real robot names its own environment: no built-in check refuses it."""
+    raw = raw_study({"kind": "external"})
+    raw["env"] = {"id": "lab/ArmOnTable-v0", "kwargs": {"speed": 0.2}}
+    check_environments(parse_study(raw), "study.toml")
+    raw.pop("sim")
+    with pytest.raises(StudyFileError, match=r"env\.id"):
+        check_environments(parse_study(raw), "study.toml")
