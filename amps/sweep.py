@@ -790,9 +790,11 @@ class SweepRunner:
                 stopped = self._stop(running)
                 bar.stop()
                 for outcome in stopped:
+                    what = outcome.point.title, outcome.point.base
                     self.console.print(
-                        f"  stopped {outcome.point.title} on {outcome.point.base}: "
-                        f"{outcome.detail}",
+                        f"  {what[0]} on {what[1]}: finished before it stopped"
+                        if outcome.status == "done"
+                        else f"  stopped {what[0]} on {what[1]}: {outcome.detail}",
                         highlight=False,
                         soft_wrap=True,
                     )
