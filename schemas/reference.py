@@ -77,7 +77,8 @@ never with Zenoh's default configuration.
 `amps/STUDY/alive/ROLE/NAME`: `sim/sim`, `recorder/recorder`, `trainer/NAME`, `learner/ROBOT`,
 `launcher/launcher`, and the teacher's `teacher/NAME`, NAME being the study's `[teacher] name`.
 
-1. The launcher starts the sim, the recorder and the trainer, and waits for their tokens.
+1. The launcher starts the sim (unless it is outside too, below), the recorder and the
+   trainer, and waits for their tokens.
 2. It then waits, for as long as it takes, for `teacher/NAME`. A teacher declares its
    subscriptions (and queryables) first and its token last: the robots start once the token is
    seen, and their first queries follow at once. (Across hosts, each robot waits up to 120 s for
