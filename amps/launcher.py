@@ -96,6 +96,8 @@ LEASE_MS = 5000
 """The services' Zenoh lease on one machine: a frozen (SIGSTOPped) service is noticed, and its
 liveliness token withdrawn, within about five seconds. (At one second, a loaded machine's
 stalls closed live links, and what was queued on them was lost.)"""
+FREE_PORT_TRIES = 3
+"""Free loopback ports tried in turn: one found free can be taken before the study listens."""
 ROUTER_START_S = 30.0
 """How long the study's router gets to open its endpoint before the services connect."""
 MAX_RESTARTS = 3
@@ -324,16 +326,20 @@ class Launcher:
         if outside_sim and host is not None:
             raise StudyFailed(OUTSIDE_SIM_ACROSS_HOSTS)
         if host is None:
+            for attempt in range(FREE_PORT_TRIES):
+                try:
+                    bus: Bus | None = Bus(
+                        ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
+                        spec.study.id,
+                        "launcher",
+                        "launcher",
+                    )
+                    break
+                except zenoh.ZError as exc:
+                    if self.listen or attempt + 1 == FREE_PORT_TRIES:
+                        raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
+                    endpoint = free_tcp_endpoint()  # taken since it was free: another one
             plan = self.local_plan(endpoint)
-            try:
-                bus: Bus | None = Bus(
-                    ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
-                    spec.study.id,
-                    "launcher",
-                    "launcher",
-                )
-            except zenoh.ZError as exc:
-                raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
             self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
             if outside_sim:
                 self._invite_sim(write_sim_config(run_dir, spec, endpoint))

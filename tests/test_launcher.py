@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -241,3 +242,25 @@ def test_run_not_on_a_terminal_says_progress_in_plain_lines_or_none(
         lines = [f"one: {n}/3 episodes, 0 labels" for n in range(4)]
         assert progress[:4] == lines  # the first at once, then one per episode here
         assert "3/3 episodes" in progress[-1]  # rich's bar, drawn once as it ends
+
+
+def test_a_free_port_taken_before_the_study_listens_is_replaced(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = parse_study(
+        {"study": {"id": "port", "episodes": 2}, "robots": [{"condition": "q_learning"}]}
+    )
+    text = io.StringIO()
+    with socket.socket() as held:  # the port found free, taken by another program since
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        taken = f"tcp/127.0.0.1:{held.getsockname()[1]}"
+        found = iter([taken])
+        real = launcher_module.free_tcp_endpoint
+        monkeypatch.setattr(
+            launcher_module, "free_tcp_endpoint", lambda: next(found, None) or real()
+        )
+        result = Launcher(spec, None, tmp_path, console=Console(file=text, width=200)).run()
+    said = text.getvalue()
+    assert "listens on tcp/127.0.0.1:" in said and taken not in said, said
+    assert (result.run_dir / "episodes.csv").exists()
