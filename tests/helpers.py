@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -111,6 +112,36 @@ def processes_with(marker: str) -> list[int]:
         if marker.encode() in cmdline(int(entry.name)):
             pids.append(int(entry.name))
     return pids
+
+
+def own_study_id(prefix: str) -> Iterator[str]:
+    """A fresh study id for one test (for a fixture to `yield from`); when the test ends, every
+    process still carrying it, and so started by this test, is killed by its pid."""
+    sid = f"{prefix}-{uuid.uuid4().hex[:8]}"
+    yield sid
+    for pid in processes_with(sid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+@contextlib.contextmanager
+def running_example(script: Path, args: list[str], out: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """An example program of examples/ run with `args` in `out`'s folder (nothing of the
+    project on its path: zenoh and the standard library only), its output in `out`; killed by
+    its pid if it still runs when the block ends, also when the test fails."""
+    with out.open("wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, str(script), *args],
+            cwd=out.parent,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
 
 
 @contextlib.contextmanager

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
@@ -28,6 +27,7 @@ from tests.helpers import (
     ROOT,
     amps,
     cmdline,
+    own_study_id,
     processes_with,
     running_amps,
     teaching,
@@ -66,11 +66,7 @@ condition = "policy_shaping"
 
 @pytest.fixture
 def study_id() -> Iterator[str]:
-    sid = f"e2e-{uuid.uuid4().hex[:8]}"
-    yield sid
-    for pid in processes_with(sid):  # only processes this test started, found by its own id
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    yield from own_study_id("e2e")
 
 
 def test_amps_run_tiny_study(tmp_path: Path, study_id: str) -> None:

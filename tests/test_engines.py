@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import os
-import signal
 import subprocess
 import sys
-import uuid
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from services.learner.conditions import REGISTRY
-from tests.helpers import amps, processes_with
+from tests.helpers import amps, own_study_id, processes_with
 
 pytestmark = pytest.mark.e2e
 
@@ -56,11 +53,7 @@ classifier = "knn"
 
 @pytest.fixture
 def study_id() -> Iterator[str]:
-    sid = f"eng-{uuid.uuid4().hex[:8]}"
-    yield sid
-    for pid in processes_with(sid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    yield from own_study_id("eng")
 
 
 def per_robot(path: Path) -> dict[str, list[dict[str, str]]]:

@@ -9,11 +9,8 @@ import contextlib
 import csv
 import importlib.util
 import json
-import os
 import signal
 import subprocess
-import sys
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -27,7 +24,16 @@ from schemas.study import StudyFileError, parse_study
 from services.bus import free_tcp_endpoint
 from services.sim.envs import make_task
 from services.sim.messages import description_of, model_of
-from tests.helpers import ROOT, WAIT_S, amps, processes_with, running_amps, wait_until
+from tests.helpers import (
+    ROOT,
+    WAIT_S,
+    amps,
+    own_study_id,
+    processes_with,
+    running_amps,
+    running_example,
+    wait_until,
+)
 
 EXAMPLE = ROOT / "examples" / "outside_env.py"
 CONDITIONS = ("q_learning", "policy_shaping", "active_amps")
@@ -64,11 +70,7 @@ def raw_study(sim: dict[str, Any] | None = None, **more: Any) -> dict[str, Any]:
 
 @pytest.fixture
 def study_id() -> Iterator[str]:
-    sid = f"xenv-{uuid.uuid4().hex[:8]}"
-    yield sid
-    for pid in processes_with(sid):  # only processes this test started, found by its own id
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    yield from own_study_id("xenv")
 
 
 def example() -> ModuleType:
@@ -178,19 +180,9 @@ def _episodes(run_dir: Path) -> list[dict[str, str]]:
 def outside_env(config: Path, study_id: str, folder: Path) -> Iterator[subprocess.Popen[bytes]]:
     """The example environment, joining with `config` (its output in `folder`/env.out); killed
     by its pid if it still runs when the block ends, also when the test fails."""
-    with (folder / "env.out").open("wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, str(EXAMPLE), "--config", str(config), "--study", study_id],
-            cwd=folder,  # nothing of the project on its path: zenoh and the stdlib only
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-        try:
-            yield proc
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    args = ["--config", str(config), "--study", study_id]
+    with running_example(EXAMPLE, args, folder / "env.out") as proc:
+        yield proc
 
 
 @pytest.mark.e2e

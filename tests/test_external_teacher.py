@@ -9,12 +9,8 @@ import argparse
 import contextlib
 import csv
 import json
-import os
-import signal
 import socket
 import subprocess
-import sys
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,7 +22,16 @@ from amps.launcher import TEACHER_CONFIG, Launcher, write_teacher_config
 from schemas.study import parse_study
 from services.bus import free_tcp_endpoint
 from services.recorder.store import STORE_NAME, Store
-from tests.helpers import ROOT, WAIT_S, amps, processes_with, running_amps, wait_until
+from tests.helpers import (
+    ROOT,
+    WAIT_S,
+    amps,
+    own_study_id,
+    processes_with,
+    running_amps,
+    running_example,
+    wait_until,
+)
 
 EXAMPLE = ROOT / "examples" / "outside_teacher.py"
 
@@ -54,11 +59,7 @@ condition = "active_amps"
 
 @pytest.fixture
 def study_id() -> Iterator[str]:
-    sid = f"ext-{uuid.uuid4().hex[:8]}"
-    yield sid
-    for pid in processes_with(sid):  # only processes this test started, found by its own id
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    yield from own_study_id("ext")
 
 
 def test_external_is_a_teacher_kind_in_wall_clock_time_with_no_teacher_process() -> None:
@@ -151,19 +152,8 @@ def outside_teacher(config: Path, study_id: str, folder: Path) -> Iterator[subpr
     labels it sent in `folder`/sent.jsonl); killed by its pid if it still runs when the block
     ends, also when the test fails."""
     flags = ["--study", study_id, "--name", "outside", "--log", str(folder / "sent.jsonl")]
-    with (folder / "teacher.out").open("wb") as out:
-        teacher = subprocess.Popen(
-            [sys.executable, str(EXAMPLE), "--config", str(config), *flags],
-            cwd=folder,  # nothing of the project on its path: zenoh and the stdlib only
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-        try:
-            yield teacher
-        finally:
-            if teacher.poll() is None:
-                teacher.kill()
-                teacher.wait()
+    with running_example(EXAMPLE, ["--config", str(config), *flags], folder / "teacher.out") as p:
+        yield p
 
 
 def check_sent_labels_recorded(run_dir: Path, folder: Path, episodes: int) -> None:

@@ -3,13 +3,9 @@ study: summary.csv (amps run) and `amps report` (the store) give the same number
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import json
-import os
-import signal
-import uuid
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,7 +39,7 @@ from amps.measures import (
 from amps.results import SUMMARY_FIELDS, condition_table, summary_row
 from schemas.messages import EpisodeSummary, FeedbackLabel, TeacherPolicy
 from services.recorder.store import STORE_NAME, Store
-from tests.helpers import amps, processes_with
+from tests.helpers import amps, own_study_id
 
 # A line of 4 states, 2 actions (0 left, 1 right); the teacher approves "right" in states 0-1,
 # both in 2; 3 is the goal. R_teacher = 10, R_random = -10.
@@ -296,11 +292,7 @@ count = 2
 
 @pytest.fixture
 def study_id() -> Iterator[str]:
-    sid = f"measures-{uuid.uuid4().hex[:8]}"
-    yield sid
-    for pid in processes_with(sid):  # only processes this test started, found by its own id
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    yield from own_study_id("measures")
 
 
 def whole_in_store(run_dir: Path) -> dict[str, bool]:
