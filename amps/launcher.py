@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import zenoh
+from pydantic import BaseModel
 from rich.box import HEAVY_HEAD
 from rich.console import Console
 from rich.markup import escape
@@ -132,6 +133,8 @@ def _stop_recorder_last(procs: ProcessGroup, bus: Bus | None = None) -> None:
             procs.stop("router")
 
 
+SPECS_DIR = "specs"
+"""The run folder's folder of the services' spec files, one per process (as logs/ has)."""
 CONSOLE = "console"
 """The teacher console's process name."""
 TEACHER_CONFIG = "teacher-zenoh.json5"
@@ -255,45 +258,40 @@ class Launcher:
         loopback port."""
         self.collector = Collector()
 
-    def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
-        """The command line of one service of the study, less its Zenoh flags."""
-        spec, study = self.spec, self.spec.study.id
+    def service_spec(self, role: str, name: str, run_dir: Path) -> BaseModel:
+        """A service's part of the study, as it runs with it (`--spec FILE`)."""
+        spec = self.spec
         if role == "recorder":
-            return _python(
-                "services.recorder", "--study", study, "--store", str(run_dir / STORE_NAME)
-            )
+            return spec.recorder_run(run_dir / STORE_NAME)
         if role == "sim":
-            return _python("services.sim", "--study", study)
+            return spec.sim_run()
         if role == "teacher":
-            assert spec.teacher is not None
-            teacher = spec.teacher.model_dump_json()
-            seed = str(spec.study.seed)
-            return _python("services.oracle", "--study", study, "--spec", teacher, "--seed", seed)
+            return spec.teacher_run()
         if role == "trainer":
-            trainer = spec.trainer
-            return _python(
-                "services.trainer",
-                "--study",
-                study,
-                "--name",
-                trainer.name,
-                "--classifier",
-                trainer.classifier,
-                "--options",
-                json.dumps(trainer.options),
-                "--threshold",
-                str(spec.learner.confidence_threshold),
-                *(["--teacher", spec.teacher.name] if spec.teacher else []),
-            )
+            return spec.trainer_run()
         if role == "robot":
-            robot = next(r for r in spec.robot_runs() if r.robot == name)
-            spec_dir = run_dir / "robots"
-            spec_dir.mkdir(exist_ok=True)
-            path = spec_dir / f"{name}.json"
-            path.write_text(robot.model_dump_json(indent=2), encoding="utf-8")
-            flags = ["--spec", str(path), "--checkpoints", str(run_dir / "checkpoints")]
-            return _python("services.learner", *flags, *(["-v"] if self.verbose else []))
+            return next(r for r in spec.robot_runs() if r.robot == name)
         raise ValueError(f"no service of role {role!r}")
+
+    def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
+        """The command line of one service of the study, less its Zenoh flags: its part of the
+        study written as JSON into the run folder's specs/ (`--spec FILE`)."""
+        module = {
+            "recorder": "services.recorder",
+            "sim": "services.sim",
+            "teacher": "services.oracle",
+            "trainer": "services.trainer",
+            "robot": "services.learner",
+        }
+        process = f"learner-{name}" if role == "robot" else {"teacher": "oracle"}.get(role, role)
+        path = run_dir / SPECS_DIR / f"{process}.json"
+        path.parent.mkdir(exist_ok=True)
+        text = self.service_spec(role, name, run_dir).model_dump_json(indent=2)
+        path.write_text(text + "\n", encoding="utf-8")
+        argv = _python(module[role], "--spec", str(path))
+        if role == "robot":
+            argv += ["--checkpoints", str(run_dir / "checkpoints")]
+        return argv + (["-v"] if self.verbose and role == "robot" else [])
 
     def local_plan(self, endpoint: str) -> list[tuple[str, str, str, list[str]]]:
         """Everything on this machine: (process name, role, name, Zenoh flags) per service."""

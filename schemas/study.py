@@ -8,9 +8,10 @@ condition run by `count` robots (one seed each). `StudySpec.robot_runs()` expand
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Callable
 from ipaddress import ip_address
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
@@ -352,6 +353,138 @@ class RobotRun(Strict):
     decision, so that a seeded run repeats exactly (oracle studies; see robot.py)."""
 
 
+# -- what each service runs with --------------------------------------------------------------
+# `amps run` writes a service's part of the study into the run folder as JSON (one of these, or
+# RobotRun for a learner) and starts the service with `--spec FILE`; the service validates the
+# file with the same model.
+
+
+def field_default(model: type[BaseModel], name: str) -> Any:
+    """The default of `model`'s field `name`: what a command line offers as its own default,
+    so that the default is stated once, in the model."""
+    return model.model_fields[name].get_default(call_default_factory=True)
+
+
+class SimRun(Strict):
+    """Everything the simulator service needs."""
+
+    study: str
+    """The study id."""
+    name: str = "sim"
+    """The simulator's name on the bus."""
+
+    @field_validator("study")
+    @classmethod
+    def _valid_study(cls, value: str) -> str:
+        return check_id(value, "study id")
+
+
+class TeacherRun(Strict):
+    """Everything the oracle service needs."""
+
+    study: str
+    """The study id."""
+    teacher: TeacherSpec = TeacherSpec()
+    """The teacher."""
+    seed: int = field_default(StudyMeta, "seed")
+    """The seed of the labels' randomness: the study's."""
+
+    @field_validator("study")
+    @classmethod
+    def _valid_study(cls, value: str) -> str:
+        return check_id(value, "study id")
+
+
+class TrainerRun(Strict):
+    """Everything the trainer service needs: the trainer, and what it takes from the rest of
+    the study."""
+
+    study: str
+    """The study id."""
+    trainer: TrainerSpec = TrainerSpec()
+    """The trainer."""
+    threshold: float = Field(
+        default=field_default(LearnerParams, "confidence_threshold"), ge=0.0, le=1.0
+    )
+    """The confidence threshold c at which the reports' confident share is measured: the
+    learner's (`learner.confidence_threshold`)."""
+    teacher: str | None = None
+    """The oracle whose policy is the ground truth of the reports (None: no ground truth)."""
+
+    @field_validator("study")
+    @classmethod
+    def _valid_study(cls, value: str) -> str:
+        return check_id(value, "study id")
+
+    @field_validator("teacher")
+    @classmethod
+    def _valid_teacher(cls, value: str | None) -> str | None:
+        return None if value is None else check_id(value, "teacher name")
+
+
+class RecorderRun(Strict):
+    """Everything the recorder service needs."""
+
+    study: str
+    """The study id."""
+    store: Path
+    """The store file (``store.sqlite`` in the run folder); appended to if it exists."""
+    fetch_policies: bool = True
+    """Ask the oracle for its teacher policy for each robot that finishes."""
+
+    @field_validator("study")
+    @classmethod
+    def _valid_study(cls, value: str) -> str:
+        return check_id(value, "study id")
+
+
+RunModel = TypeVar("RunModel", bound=BaseModel)
+
+
+def validation_error_line(exc: ValidationError, source: str) -> str:
+    """`format_validation_error` in one line: the problems joined by '; '."""
+    problems = format_validation_error(exc, source).splitlines()[1:]
+    return f"{source}: " + "; ".join(p.strip() for p in problems)
+
+
+def read_run_file(path: Path, model: type[RunModel]) -> RunModel:
+    """A service's spec file, validated with `model`; StudyFileError in one line naming the
+    file and every bad field."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StudyFileError(f"{path}: cannot read it: {exc}") from None
+    try:
+        return model.model_validate_json(text)
+    except ValidationError as exc:
+        raise StudyFileError(validation_error_line(exc, str(path))) from None
+    except ValueError as exc:  # an invalid id
+        raise StudyFileError(f"{path}: {exc}") from None
+
+
+def run_spec(
+    model: type[RunModel],
+    path: Path | None,
+    given: dict[str, Any],
+    fields: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+) -> RunModel:
+    """A service's run: from its spec file `path`, or without one from the settings flags its
+    command line `given` (flag's dest → value; `fields` turns them into the model's fields),
+    the model's defaults for the rest. StudyFileError in one line when the file or the flags
+    do not validate, or when both are given (a setting is stated in one place)."""
+    if path is not None:
+        if given:
+            flags = ", ".join(f"--{dest.replace('_', '-')}" for dest in given)
+            raise StudyFileError(f"{flags}: the --spec file {path} holds every setting; give one")
+        return read_run_file(path, model)
+    try:
+        return model.model_validate(fields(given) if fields else given)
+    except ValidationError as exc:
+        raise StudyFileError(validation_error_line(exc, "the flags (or --spec FILE)")) from None
+    except ValueError as exc:  # an invalid id
+        raise StudyFileError(f"the flags: {exc}") from None
+
+
 ROUTER_PORT = 7447
 """The study router's default port."""
 ServiceRole = Literal["sim", "teacher", "trainer", "recorder"]
@@ -473,6 +606,27 @@ class StudySpec(Strict):
     @property
     def needs_trainer(self) -> bool:
         return any(uses_model(g.condition) for g in self.robots)
+
+    def sim_run(self) -> SimRun:
+        """What the simulator service runs with."""
+        return SimRun(study=self.study.id)
+
+    def teacher_run(self) -> TeacherRun:
+        """What the oracle service runs with (the study has a teacher)."""
+        assert self.teacher is not None
+        return TeacherRun(study=self.study.id, teacher=self.teacher, seed=self.study.seed)
+
+    def trainer_run(self) -> TrainerRun:
+        """What the trainer service runs with: its threshold is the learner's."""
+        teacher = self.teacher.name if self.teacher is not None else None
+        threshold = self.learner.confidence_threshold
+        return TrainerRun(
+            study=self.study.id, trainer=self.trainer, threshold=threshold, teacher=teacher
+        )
+
+    def recorder_run(self, store: Path) -> RecorderRun:
+        """What the recorder service runs with, recording into `store`."""
+        return RecorderRun(study=self.study.id, store=store)
 
     def robot_runs(self) -> list[RobotRun]:
         runs: list[RobotRun] = []

@@ -6,10 +6,18 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
-from pydantic import ValidationError
-
-from schemas.study import RobotRun, format_validation_error
+from schemas.study import (
+    EnvSpec,
+    RobotRun,
+    StudyFileError,
+    StudyMeta,
+    TeacherSpec,
+    TrainerSpec,
+    field_default,
+    run_spec,
+)
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.learner.checkpoint import CheckpointError
@@ -17,6 +25,9 @@ from services.learner.conditions import REGISTRY
 from services.learner.service import PEERS_WAIT_S, report_failure, run, wait_for_services
 
 log = logging.getLogger("services.learner")
+
+DEFAULT_CONDITION = "q_learning"
+"""The condition of a robot started by hand without one (a study names each group's)."""
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -28,23 +39,32 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument(
         "--spec",
         type=Path,
-        help="the robot's RobotRun as a JSON file (what `amps run` writes for each robot)",
+        metavar="FILE",
+        help="the robot's RobotRun as a JSON file (what `amps run` writes for each robot), "
+        "instead of the settings below",
     )
-    parser.add_argument("--study", help="study id (with no --spec)")
-    parser.add_argument("--robot", help="robot id (with no --spec)")
-    parser.add_argument(
+    settings = parser.add_argument_group("settings (without --spec)")
+    settings.add_argument("--study", help="study id")
+    settings.add_argument("--robot", help="robot id")
+    settings.add_argument(
         "--condition",
         choices=sorted(REGISTRY),
-        default="q_learning",
-        help="learning condition (with no --spec; default: q_learning; `amps conditions` "
-        "describes them)",
+        default=DEFAULT_CONDITION,
+        help=f"learning condition (default: {DEFAULT_CONDITION}; `amps conditions` describes them)",
     )
-    parser.add_argument(
-        "--env", default="amps/CautiousGrid-v0", help="Gymnasium environment id (with no --spec)"
+    env = field_default(EnvSpec, "id")
+    settings.add_argument("--env", default=env, help=f"Gymnasium environment id (default: {env})")
+    episodes, seed = field_default(StudyMeta, "episodes"), field_default(StudyMeta, "seed")
+    settings.add_argument(
+        "--episodes", type=int, default=episodes, help=f"episodes (default: {episodes})"
     )
-    parser.add_argument("--episodes", type=int, default=200, help="episodes (with no --spec)")
-    parser.add_argument("--seed", type=int, default=0, help="seed (with no --spec)")
-    parser.add_argument("--teacher", default="oracle", help="teacher name (with no --spec)")
+    settings.add_argument("--seed", type=int, default=seed, help=f"seed (default: {seed})")
+    teacher = field_default(TeacherSpec, "name")
+    settings.add_argument(
+        "--teacher",
+        default=teacher,
+        help=f"the teacher's name, when the condition uses one (default: {teacher})",
+    )
     parser.add_argument(
         "--checkpoints",
         type=Path,
@@ -65,38 +85,42 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return parser
 
 
-def load_spec(args: argparse.Namespace) -> RobotRun:
-    if args.spec is not None:
-        try:
-            return RobotRun.model_validate_json(args.spec.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise SystemExit(f"cannot read {args.spec}: {exc}") from None
-        except ValidationError as exc:
-            raise SystemExit(format_validation_error(exc, str(args.spec))) from None
-    if not args.study or not args.robot:
-        raise SystemExit("give --spec FILE, or --study and --robot")
-    raw = {
-        "study": args.study,
-        "robot": args.robot,
-        "condition": args.condition,
-        "env": {"id": args.env},
+SETTINGS = ("study", "robot", "condition", "env", "episodes", "seed", "teacher")
+"""The flags a spec file stands for (None: not given)."""
+
+
+def _fields(given: dict[str, Any]) -> dict[str, Any]:
+    """A RobotRun's fields from the settings flags, the study's defaults for the rest."""
+    condition = REGISTRY[given.get("condition", DEFAULT_CONDITION)]
+    return {
+        "condition": DEFAULT_CONDITION,
         "learner": {},
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "teacher": args.teacher if REGISTRY[args.condition].uses_teacher else None,
-        "trainer": "trainer" if REGISTRY[args.condition].uses_model else None,
+        "episodes": field_default(StudyMeta, "episodes"),
+        "seed": field_default(StudyMeta, "seed"),
+        **{k: v for k, v in given.items() if k not in ("env", "teacher")},
+        "env": {"id": given["env"]} if "env" in given else {},
+        "teacher": given.get("teacher", field_default(TeacherSpec, "name"))
+        if condition.uses_teacher
+        else None,
+        "trainer": field_default(TrainerSpec, "name") if condition.uses_model else None,
     }
+
+
+def load_spec(parser: argparse.ArgumentParser, args: argparse.Namespace) -> RobotRun:
+    """The robot's RobotRun, from --spec FILE or the settings flags; a bad one ends the
+    program with a one-line error (exit 2)."""
+    given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
     try:
-        return RobotRun.model_validate(raw)
-    except ValidationError as exc:
-        raise SystemExit(format_validation_error(exc, "command line")) from None
+        return run_spec(RobotRun, args.spec, given, _fields)
+    except StudyFileError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(SETTINGS)))
     setup_logging(args.verbose)
-    spec = load_spec(args)
+    spec = load_spec(parser, args)
     stop_on_signals()
     with Bus(ZenohOptions.from_args(args), spec.study, "learner", spec.robot) as bus:
         try:

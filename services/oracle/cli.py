@@ -4,15 +4,26 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
+from typing import Any
 
-from pydantic import ValidationError
-
-from schemas.study import TeacherSpec, format_validation_error
+from schemas.study import (
+    StudyFileError,
+    TeacherRun,
+    TeacherSpec,
+    field_default,
+    run_spec,
+)
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.oracle.service import run
 
 log = logging.getLogger("services.oracle")
+
+TEACHER_SETTINGS = ("name", "policy", "consistency", "likelihood", "delay_actions", "delay_s")
+"""The flags that set a field of the teacher (TeacherSpec) of the same name."""
+SETTINGS = ("study", "seed", *TEACHER_SETTINGS)
+"""The flags a spec file stands for (None: not given)."""
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -21,55 +32,73 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "A headless teacher: labels the robots' actions from a teacher policy computed by value "
         "iteration on the true model (optimal or cautious)."
     )
-    parser.add_argument("--study", required=True, help="study id")
-    parser.add_argument("--name", default="oracle", help="the teacher's name (default: oracle)")
     parser.add_argument(
-        "--policy", choices=["optimal", "cautious"], default="cautious", help="teacher policy"
+        "--spec",
+        metavar="FILE",
+        help="the oracle's TeacherRun as a JSON file (what `amps run` writes), instead of the "
+        "settings below; JSON text of a teacher spec alone (what deploy/systemd's unit passes) "
+        "is taken with --study and --seed",
     )
-    parser.add_argument(
-        "--consistency", type=float, default=1.0, help="C_T, probability a label is right"
+    settings = parser.add_argument_group("settings (without --spec)")
+    settings.add_argument("--study", help="study id")
+
+    def setting(flag: str, field: str, help_text: str, **kwargs: Any) -> None:
+        default = field_default(TeacherSpec, field)
+        settings.add_argument(
+            flag, default=default, help=f"{help_text} (default: {default})", **kwargs
+        )
+
+    setting("--name", "name", "the teacher's name")
+    setting("--policy", "policy", "teacher policy", choices=["optimal", "cautious"])
+    setting("--consistency", "consistency", "C_T, probability a label is right", type=float)
+    setting("--likelihood", "likelihood", "L_T, probability of answering at all", type=float)
+    setting("--delay-actions", "delay_actions", "response delay in the robot's actions", type=int)
+    setting("--delay-s", "delay_s", "wall-clock pause before each answer", type=float)
+    seed = field_default(TeacherRun, "seed")
+    settings.add_argument(
+        "--seed", type=int, default=seed, help=f"seed of the labels' randomness (default: {seed})"
     )
-    parser.add_argument(
-        "--likelihood", type=float, default=1.0, help="L_T, probability of answering at all"
-    )
-    parser.add_argument(
-        "--delay-actions", type=int, default=0, help="response delay in the robot's actions"
-    )
-    parser.add_argument(
-        "--delay-s", type=float, default=0.0, help="wall-clock pause before each answer"
-    )
-    parser.add_argument(
-        "--spec", type=str, help="the whole teacher spec as JSON (overrides the flags above)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the labels' randomness")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
     return parser
 
 
+def _fields(given: dict[str, Any]) -> dict[str, Any]:
+    teacher = {k: v for k, v in given.items() if k in TEACHER_SETTINGS}
+    return {**{k: v for k, v in given.items() if k not in TEACHER_SETTINGS}, "teacher": teacher}
+
+
+def load_spec(args: argparse.Namespace) -> TeacherRun:
+    """The oracle's TeacherRun, from --spec FILE or the settings flags; StudyFileError in one
+    line when it does not validate."""
+    given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
+    spec: str | None = args.spec
+    if spec is not None and spec.lstrip().startswith("{"):  # a TeacherSpec as JSON text
+        try:
+            teacher = TeacherSpec.model_validate_json(spec)
+        except ValueError as exc:
+            raise StudyFileError(f"--spec: {' '.join(str(exc).split())}") from None
+        extra = sorted(set(given) & set(TEACHER_SETTINGS))
+        if extra:
+            raise StudyFileError(f"--{extra[0].replace('_', '-')}: --spec holds the teacher")
+        return run_spec(TeacherRun, None, {**given, "teacher": teacher.model_dump()})
+    return run_spec(TeacherRun, None if spec is None else Path(spec), given, _fields)
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(SETTINGS)))
     setup_logging(args.verbose)
     try:
-        if args.spec:
-            spec = TeacherSpec.model_validate_json(args.spec)
-        else:
-            spec = TeacherSpec(
-                name=args.name,
-                policy=args.policy,
-                consistency=args.consistency,
-                likelihood=args.likelihood,
-                delay_actions=args.delay_actions,
-                delay_s=args.delay_s,
-            )
-    except ValidationError as exc:
-        raise SystemExit(format_validation_error(exc, "teacher options")) from None
+        spec = load_spec(args)
+    except StudyFileError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    teacher = spec.teacher
     stop_on_signals()
-    with Bus(ZenohOptions.from_args(args), args.study, "teacher", spec.name) as bus:
-        log.info("oracle %s (%s) teaching study %s", spec.name, spec.policy, args.study)
+    with Bus(ZenohOptions.from_args(args), spec.study, "teacher", teacher.name) as bus:
+        log.info("oracle %s (%s) teaching study %s", teacher.name, teacher.policy, spec.study)
         try:
-            run(bus, spec, seed=args.seed)
+            run(bus, teacher, seed=spec.seed)
         except KeyboardInterrupt:
             log.info("oracle stopping")
     return 0

@@ -9,12 +9,16 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+from schemas.study import RecorderRun, StudyFileError, field_default, run_spec
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging
 from services.recorder.service import BATCH, DRAIN_S, FLUSH_S, RecorderConfig, run
 from services.recorder.store import STORE_NAME, StoreError
 
 log = logging.getLogger("services.recorder")
+
+DEFAULT_STORE = Path(STORE_NAME)
+"""The store of a recorder started by hand without --store: in the current folder."""
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -23,12 +27,27 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "Record every message of a study into an SQLite store (WAL), for reports and replay. "
         "A store that exists is appended to."
     )
-    parser.add_argument("--study", required=True, help="study id")
     parser.add_argument(
+        "--spec",
+        type=Path,
+        metavar="FILE",
+        help="the recorder's RecorderRun as a JSON file (what `amps run` writes), instead of "
+        "the settings below",
+    )
+    settings = parser.add_argument_group("settings (without --spec)")
+    settings.add_argument("--study", help="study id")
+    settings.add_argument(
         "--store",
         type=Path,
-        default=Path(STORE_NAME),
-        help=f"the store file (default: ./{STORE_NAME})",
+        default=DEFAULT_STORE,
+        help=f"the store file (default: ./{DEFAULT_STORE})",
+    )
+    settings.add_argument(
+        "--no-policies",
+        dest="fetch_policies",
+        action="store_false",
+        default=field_default(RecorderRun, "fetch_policies"),
+        help="do not ask the oracle for its teacher policy when a robot finishes",
     )
     parser.add_argument(
         "--flush-ms",
@@ -45,28 +64,32 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         default=DRAIN_S,
         help=f"on stop, how long to keep listening for messages in flight (default: {DRAIN_S})",
     )
-    parser.add_argument(
-        "--no-policies",
-        action="store_true",
-        help="do not ask the oracle for its teacher policy when a robot finishes",
-    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
     return parser
 
 
+SETTINGS = ("study", "store", "fetch_policies")
+"""The flags a spec file stands for (None: not given)."""
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(SETTINGS)))
     setup_logging(args.verbose)
     if args.flush_ms <= 0 or args.batch < 1 or args.drain_s < 0:
         parser.error("--flush-ms must be > 0, --batch >= 1 and --drain-s >= 0")
+    given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
+    try:
+        spec = run_spec(RecorderRun, args.spec, given, lambda g: {"store": DEFAULT_STORE, **g})
+    except StudyFileError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     config = RecorderConfig(
-        store=args.store,
+        store=spec.store,
         flush_s=args.flush_ms / 1e3,
         batch=args.batch,
         drain_s=args.drain_s,
-        fetch_policies=not args.no_policies,
+        fetch_policies=spec.fetch_policies,
     )
     stop = threading.Event()
 
@@ -77,7 +100,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        with Bus(ZenohOptions.from_args(args), args.study, "recorder", "recorder") as bus:
+        with Bus(ZenohOptions.from_args(args), spec.study, "recorder", "recorder") as bus:
             run(bus, config, stop)
     except StoreError as exc:
         log.error("%s", exc)

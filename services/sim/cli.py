@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
+from pathlib import Path
 
+from schemas.study import SimRun, StudyFileError, field_default, run_spec
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.sim.envs import list_environments
@@ -27,21 +29,39 @@ def description() -> str:
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="python -m services.sim")
     parser.description = description()
-    parser.add_argument("--study", required=True, help="study id")
-    parser.add_argument("--name", default="sim", help="this simulator's name (default: sim)")
+    parser.add_argument(
+        "--spec",
+        type=Path,
+        metavar="FILE",
+        help="the simulator's SimRun as a JSON file (what `amps run` writes), instead of the "
+        "settings below",
+    )
+    settings = parser.add_argument_group("settings (without --spec)")
+    settings.add_argument("--study", help="study id")
+    name = field_default(SimRun, "name")
+    settings.add_argument("--name", default=name, help=f"this simulator's name (default: {name})")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
     return parser
 
 
+SETTINGS = ("study", "name")
+"""The flags a spec file stands for (None: not given)."""
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(SETTINGS)))
     setup_logging(args.verbose)
+    given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
+    try:
+        spec = run_spec(SimRun, args.spec, given)
+    except StudyFileError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     stop_on_signals()
-    with Bus(ZenohOptions.from_args(args), args.study, "sim", args.name) as bus:
+    with Bus(ZenohOptions.from_args(args), spec.study, "sim", spec.name) as bus:
         sim = serve(bus)
-        log.info("simulator %s serving study %s", args.name, args.study)
+        log.info("simulator %s serving study %s", spec.name, spec.study)
         try:
             threading.Event().wait()
         except KeyboardInterrupt:

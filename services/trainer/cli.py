@@ -6,19 +6,30 @@ import argparse
 import gc
 import json
 import logging
-from typing import Any
+from pathlib import Path
+from typing import Any, get_args
 
 import zenoh
-from pydantic import ValidationError
 
-from schemas.keys import InvalidIdError, check_id
-from schemas.study import LearnerParams, TrainerSpec, format_validation_error
+from schemas.study import (
+    ClassifierName,
+    StudyFileError,
+    TrainerRun,
+    TrainerSpec,
+    field_default,
+    run_spec,
+)
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
-from services.trainer.model import CLASSIFIER_NAMES, DEFAULT_CLASSIFIER
 from services.trainer.service import check_options, run
 
 log = logging.getLogger("services.trainer")
+
+
+TRAINER_SETTINGS = ("name", "classifier", "options")
+"""The flags that set a field of the trainer (TrainerSpec) of the same name."""
+SETTINGS = ("study", "threshold", "teacher", *TRAINER_SETTINGS)
+"""The flags a spec file stands for (None: not given)."""
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -27,28 +38,39 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "The feedback-model trainer: learns each robot's model of its teacher's labels and "
         "publishes P(positive) and a confidence for every (state, action)."
     )
-    parser.add_argument("--study", required=True, help="study id")
-    parser.add_argument("--name", default="trainer", help="the trainer's name (default: trainer)")
     parser.add_argument(
-        "--classifier",
-        choices=CLASSIFIER_NAMES,
-        default=DEFAULT_CLASSIFIER,
-        help=f"the feedback model's classifier (default: {DEFAULT_CLASSIFIER})",
+        "--spec",
+        type=Path,
+        metavar="FILE",
+        help="the trainer's TrainerRun as a JSON file (what `amps run` writes), instead of the "
+        "settings below",
     )
-    parser.add_argument(
+    settings = parser.add_argument_group("settings (without --spec)")
+    settings.add_argument("--study", help="study id")
+    name = field_default(TrainerSpec, "name")
+    settings.add_argument("--name", default=name, help=f"the trainer's name (default: {name})")
+    classifier = field_default(TrainerSpec, "classifier")
+    settings.add_argument(
+        "--classifier",
+        choices=get_args(ClassifierName),
+        default=classifier,
+        help=f"the feedback model's classifier (default: {classifier})",
+    )
+    settings.add_argument(
         "--options",
         default="{}",
         metavar="JSON",
         help="classifier options as a JSON object, e.g. '{\"knn_k\": 7}' (docs/feedback-model.md)",
     )
-    parser.add_argument(
+    threshold = field_default(TrainerRun, "threshold")
+    settings.add_argument(
         "--threshold",
         type=float,
-        default=LearnerParams().confidence_threshold,
+        default=threshold,
         help="confidence threshold c at which the reports' confident share is measured "
-        f"(default: the learner's, {LearnerParams().confidence_threshold})",
+        f"(default: the learner's, {threshold})",
     )
-    parser.add_argument(
+    settings.add_argument(
         "--teacher",
         metavar="NAME",
         help="the oracle whose policy is the ground truth of the reports (default: none)",
@@ -68,48 +90,58 @@ def parse_options(text: str) -> dict[str, Any]:
     return options
 
 
-def open_bus(args: argparse.Namespace, name: str) -> Bus:
+def _fields(given: dict[str, Any]) -> dict[str, Any]:
+    trainer = {k: v for k, v in given.items() if k in TRAINER_SETTINGS}
+    if "options" in trainer:
+        trainer["options"] = parse_options(trainer["options"])
+    return {**{k: v for k, v in given.items() if k not in TRAINER_SETTINGS}, "trainer": trainer}
+
+
+def open_bus(args: argparse.Namespace, study: str, name: str) -> Bus:
     try:
-        return Bus(ZenohOptions.from_args(args), args.study, "trainer", name)
+        return Bus(ZenohOptions.from_args(args), study, "trainer", name)
     except (OSError, zenoh.ZError) as exc:
         raise SystemExit(f"cannot open the Zenoh session: {exc}") from None
 
 
+def load_spec(parser: argparse.ArgumentParser, args: argparse.Namespace) -> TrainerRun:
+    """The trainer's TrainerRun, from --spec FILE or the settings flags, its classifier's
+    options checked. A bad spec file ends the program with a one-line error (exit 2); bad
+    options given as flags end it with what is wrong with them."""
+    given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
+    try:
+        spec = run_spec(TrainerRun, args.spec, given, _fields)
+    except StudyFileError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    try:
+        check_options(spec.trainer)
+    except ValueError as exc:
+        if args.spec is not None:
+            parser.exit(2, f"{parser.prog}: error: {args.spec}: trainer.options: {exc}\n")
+        raise SystemExit(f"trainer options: {exc}") from None
+    return spec
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = build_parser(argparse.ArgumentParser(prog=prog) if prog else None)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(SETTINGS)))
     setup_logging(args.verbose)
-    if not 0.0 <= args.threshold <= 1.0:
-        parser.error(f"--threshold must lie in [0, 1], not {args.threshold}")
-    try:
-        check_id(args.study, "study id")
-        if args.teacher is not None:
-            check_id(args.teacher, "teacher name")
-    except InvalidIdError as exc:
-        parser.error(str(exc))
-    try:
-        spec = TrainerSpec(
-            name=args.name, classifier=args.classifier, options=parse_options(args.options)
-        )
-        check_options(spec)
-    except ValidationError as exc:
-        raise SystemExit(format_validation_error(exc, "trainer options")) from None
-    except ValueError as exc:
-        raise SystemExit(f"trainer options: {exc}") from None
+    job = load_spec(parser, args)
+    spec = job.trainer
     stop_on_signals()
     try:
-        with open_bus(args, spec.name) as bus:
+        with open_bus(args, job.study, spec.name) as bus:
             log.info(
                 "trainer %s (%s) for study %s%s",
                 spec.name,
                 spec.classifier,
-                args.study,
-                f", ground truth from {args.teacher}" if args.teacher else "",
+                job.study,
+                f", ground truth from {job.teacher}" if job.teacher else "",
             )
             # Long-lived objects (imports, session) out of the collector's sight: a full
             # collection over them took 50-250 ms, a pause in the middle of a fit.
             gc.freeze()
-            run(bus, spec, threshold=args.threshold, teacher=args.teacher)
+            run(bus, spec, threshold=job.threshold, teacher=job.teacher)
     except KeyboardInterrupt:
         log.info("trainer stopped")
     return 0
