@@ -419,14 +419,18 @@ class BaggingTreesClassifier:
         share = weight / weight.sum()
         by_label = self._options.bootstrap == "labels"
         self._trees = []
-        with sklearn.config_context(skip_parameter_validation=True):
+        # A tree draws one number from its RandomState; one object reseeded per tree gives the
+        # same draw as a new RandomState(seed) without building one (a tenth of a fit's time).
+        tree_rng = np.random.RandomState(0)
+        with sklearn.config_context(skip_parameter_validation=True, assume_finite=True):
             for _ in range(self._options.n_estimators):
                 if by_label:
                     w = rng.multinomial(n_labels, share).astype(np.float64)
                 else:
                     w = weight * np.bincount(rng.integers(0, n, n), minlength=n)
                 keep = w > 0
-                tree = DecisionTreeRegressor(random_state=int(rng.integers(2**31)))
+                tree_rng.seed(int(rng.integers(2**31)))
+                tree = DecisionTreeRegressor(random_state=tree_rng)
                 tree.fit(x[keep], positive[keep], sample_weight=w[keep], check_input=False)
                 self._trees.append(tree)
 
@@ -436,7 +440,8 @@ class BaggingTreesClassifier:
         mean_proba = np.zeros(pairs.shape[0])
         votes = np.zeros(pairs.shape[0])
         for tree in self._trees:
-            proba = tree.predict(pairs, check_input=False)
+            # a regression tree's prediction is its leaf's value (tree_ is its public structure)
+            proba = tree.tree_.value[tree.tree_.apply(pairs), 0, 0]
             mean_proba += proba
             votes += np.sign(proba - 0.5) * 0.5 + 0.5
         n_trees = len(self._trees)
