@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import re
 import sys
@@ -15,6 +16,7 @@ from rich.markup import escape
 
 from amps.progress import PIPED_PROGRESS_S, stderr_console, stdout_console
 from amps.text import count
+from schemas.roles import PROGRAMS
 from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
 
@@ -520,33 +522,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_replay_arguments(p)
     p.set_defaults(handler=lambda a, _r: replay_main(a))
 
-    services = {
-        "sim": "serve environments (the simulator service)",
-        "learner": "run one robot (the learner service)",
-        "oracle": "answer as a scripted teacher (the oracle service)",
-        "trainer": "train the feedback model (the trainer service)",
-        "recorder": "record every message of a study (the recorder service)",
-        "console": "teach the robots from a terminal (the teacher console)",
-    }
-    for name, text in services.items():
-        p = sub.add_parser(name, help=text, add_help=False)
-        p.set_defaults(service=name)
+    for program in PROGRAMS:  # each runs its service's own command line (main below)
+        p = sub.add_parser(program.command, help=program.help, add_help=False)
+        p.set_defaults(service=program.command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    modules = {
-        "sim": "sim",
-        "learner": "learner",
-        "oracle": "oracle",
-        "trainer": "trainer",
-        "recorder": "recorder",
-        "console": "teacher_console",
-    }
+    modules = {program.command: program.module for program in PROGRAMS}
     if argv and argv[0] in modules:
-        cli = __import__(f"services.{modules[argv[0]]}.cli", fromlist=["main"])
+        cli = importlib.import_module(f"{modules[argv[0]]}.cli")
         result: int = cli.main(argv[1:], prog=f"amps {argv[0]}")
         return result
     args = parser.parse_args(argv)

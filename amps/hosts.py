@@ -38,6 +38,7 @@ from pydantic import ValidationError
 
 from amps import security
 from amps.security import Principal
+from schemas import roles
 from schemas.keys import check_id
 from schemas.study import (
     HostSpec,
@@ -49,16 +50,6 @@ from schemas.study import (
 )
 
 log = logging.getLogger(__name__)
-
-
-MODULES: dict[security.Role, str] = {
-    "robot": "services.learner",
-    "sim": "services.sim",
-    "teacher": "services.oracle",
-    "trainer": "services.trainer",
-    "recorder": "services.recorder",
-}
-"""The program of each role (the launcher adds the role's own arguments)."""
 
 
 class HostsError(ValueError):
@@ -312,8 +303,7 @@ class ServicePlan:
     @property
     def process_name(self) -> str:
         """The name `amps run` gives its process (and its log file)."""
-        p = self.principal
-        return {"robot": f"learner-{p.name}", "teacher": "oracle"}.get(p.role, p.role)
+        return roles.process_name(self.principal.role, self.principal.name)
 
     @property
     def zenoh_flags(self) -> list[str]:
@@ -378,10 +368,9 @@ def plan_host(
     zenoh_dir = folder / "zenoh"
     router_host, connect = router_endpoint(hosts, tls=secure)
     mine = [p for p in security.study_principals(spec, placement.by_user) if p.host == host]
-    order = {"sim": 0, "teacher": 1, "trainer": 2, "recorder": 3, "robot": 4}
-    services = [
-        ServicePlan(p, MODULES[p.role], zenoh_dir / config_name(p))
-        for p in sorted(mine, key=lambda p: order.get(p.role, 5))
+    services = [  # in the registry's order, as study_principals lists them
+        ServicePlan(p, roles.module(p.role), zenoh_dir / config_name(p))
+        for p in mine
         if p.role != "launcher"
     ]
     launcher = next((p for p in mine if p.role == "launcher"), None)
@@ -403,7 +392,7 @@ def plan_host(
         services,
         zenoh_dir / config_name(launcher) if launcher else None,
         [
-            f"{security.BUS_ROLE[p.role]}/{p.name}"
+            f"{roles.bus_role(p.role)}/{p.name}"
             for p in security.study_principals(spec, placement.by_user)
             if p.role != "robot" and p.host is not None
         ],

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from ipaddress import ip_address
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 import zenoh
 from pydantic import BaseModel
@@ -58,9 +58,9 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
-from amps.security import client_config, copy_config, write_config
+from amps.security import client_config, copy_config, study_principals, write_config
 from amps.text import count, fitting_tables
-from schemas import DecodeError, decode
+from schemas import DecodeError, decode, roles
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
@@ -71,6 +71,7 @@ from schemas.messages import (
     TeacherPolicy,
     TeacherPolicyRequest,
 )
+from schemas.roles import Role
 from schemas.study import StudyFileError, StudySpec, load_study
 
 if TYPE_CHECKING:
@@ -118,14 +119,14 @@ RECORDER_STOP_TIMEOUT_S = 15.0
 def _stop_recorder_last(procs: ProcessGroup, bus: Bus | None = None) -> None:
     """Stop every service, then the recorder (it drains on SIGTERM: it keeps the last
     messages), then close the launcher's `bus`, and the study's router last of all."""
-    recorder = procs.children.pop("recorder", None)
+    recorder = procs.children.pop(RECORDER, None)
     router = procs.children.pop("router", None)
     try:
         procs.stop_all()
     finally:
         if recorder is not None:
-            procs.children["recorder"] = recorder
-            procs.stop("recorder", timeout=RECORDER_STOP_TIMEOUT_S)
+            procs.children[RECORDER] = recorder
+            procs.stop(RECORDER, timeout=RECORDER_STOP_TIMEOUT_S)
         if bus is not None:
             bus.close()
         if router is not None:
@@ -135,8 +136,12 @@ def _stop_recorder_last(procs: ProcessGroup, bus: Bus | None = None) -> None:
 
 SPECS_DIR = "specs"
 """The run folder's folder of the services' spec files, one per process (as logs/ has)."""
-CONSOLE = "console"
+CONSOLE = roles.CONSOLE.command
 """The teacher console's process name."""
+RECORDER = roles.process_name("recorder", roles.fixed_name("recorder"))
+"""The recorder's process name (it is stopped last)."""
+LAUNCHER = (roles.bus_role("launcher"), roles.fixed_name("launcher"))
+"""The launcher's own session: its role and name on the bus."""
 TEACHER_CONFIG = "teacher-zenoh.json5"
 """The Zenoh configuration an outside teacher joins the study with, in the run folder."""
 TEACHER_NOTICE_S = 60.0
@@ -162,6 +167,18 @@ def _wait_listening(endpoint: str, router: Child) -> None:
                     f"the study's router did not open {endpoint} within {ROUTER_START_S:.0f} s"
                 ) from None
             time.sleep(0.05)
+
+
+class PlannedService(NamedTuple):
+    """One service of the study that this machine starts."""
+
+    process: str
+    """Its process's name (and its log file's)."""
+    role: Role
+    name: str
+    """Its name on the bus."""
+    flags: list[str]
+    """Its Zenoh flags."""
 
 
 class StudyFailed(RuntimeError):
@@ -226,7 +243,7 @@ def _open_client(options: ZenohOptions, study: str, procs: ProcessGroup) -> Bus:
     while True:
         procs.check()
         try:
-            return Bus(options, study, "launcher", "launcher")
+            return Bus(options, study, *LAUNCHER)
         except zenoh.ZError as exc:
             if time.monotonic() > deadline:
                 raise StudyFailed(f"cannot reach the study's router: {exc}") from None
@@ -273,38 +290,34 @@ class Launcher:
             return next(r for r in spec.robot_runs() if r.robot == name)
         raise ValueError(f"no service of role {role!r}")
 
-    def service_argv(self, role: str, name: str, run_dir: Path) -> list[str]:
+    def service_argv(self, role_name: str, name: str, run_dir: Path) -> list[str]:
         """The command line of one service of the study, less its Zenoh flags: its part of the
         study written as JSON into the run folder's specs/ (`--spec FILE`)."""
-        module = {
-            "recorder": "services.recorder",
-            "sim": "services.sim",
-            "teacher": "services.oracle",
-            "trainer": "services.trainer",
-            "robot": "services.learner",
-        }
-        process = f"learner-{name}" if role == "robot" else {"teacher": "oracle"}.get(role, role)
-        path = run_dir / SPECS_DIR / f"{process}.json"
+        role = roles.as_role(role_name)
+        path = run_dir / SPECS_DIR / f"{roles.process_name(role, name)}.json"
         path.parent.mkdir(exist_ok=True)
         text = self.service_spec(role, name, run_dir).model_dump_json(indent=2)
         path.write_text(text + "\n", encoding="utf-8")
-        argv = _python(module[role], "--spec", str(path))
+        argv = _python(roles.module(role), "--spec", str(path))
         if role == "robot":
             argv += ["--checkpoints", str(run_dir / "checkpoints")]
         return argv + (["-v"] if self.verbose and role == "robot" else [])
 
-    def local_plan(self, endpoint: str) -> list[tuple[str, str, str, list[str]]]:
-        """Everything on this machine: (process name, role, name, Zenoh flags) per service."""
+    def local_plan(self, endpoint: str) -> list[PlannedService]:
+        """Everything on this machine, the recorder first (it records the others from their
+        start): every session of the study (`study_principals`) but the launcher's own and
+        those of an outside environment or teacher (or a person: the console)."""
         spec, flags = self.spec, ["--connect", endpoint, "--lease-ms", str(LEASE_MS)]
-        plan = [("recorder", "recorder", "recorder", flags)]
-        if spec.sim.kind == "builtin":
-            plan.append(("sim", "sim", "sim", flags))
-        if spec.teacher is not None and spec.teacher.kind == "oracle":
-            plan.append(("oracle", "teacher", spec.teacher.name, flags))
-        if spec.needs_trainer:
-            plan.append(("trainer", "trainer", spec.trainer.name, flags))
-        plan += [(f"learner-{r.robot}", "robot", r.robot, flags) for r in spec.robot_runs()]
-        return plan
+        outside: set[Role] = {"launcher"}
+        if spec.sim.kind != "builtin":
+            outside.add("sim")
+        if spec.teacher is not None and spec.teacher.kind != "oracle":
+            outside.add("teacher")
+        here = [p for p in study_principals(spec) if p.role not in outside]
+        here.sort(key=lambda p: p.role != "recorder")
+        return [
+            PlannedService(roles.process_name(p.role, p.name), p.role, p.name, flags) for p in here
+        ]
 
     def prepare_run_dir(self) -> Path:
         run_dir = new_run_dir(self.runs_dir, self.spec.study.id)
@@ -329,8 +342,7 @@ class Launcher:
                     bus: Bus | None = Bus(
                         ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
                         spec.study.id,
-                        "launcher",
-                        "launcher",
+                        *LAUNCHER,
                     )
                     break
                 except zenoh.ZError as exc:
@@ -347,7 +359,7 @@ class Launcher:
         else:
             waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
             plan = [
-                (
+                PlannedService(
                     s.process_name,
                     s.principal.role,
                     s.principal.name,
@@ -393,11 +405,12 @@ class Launcher:
                 if role == "robot" or (role == "teacher" and external):
                     continue
                 procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
-                needed.add(f"{role}/{name}")
+                needed.add(f"{roles.bus_role(role)}/{name}")
             if bus is not None and host is None:
                 self._wait_for_services(bus, procs, needed)
                 if outside_sim:
-                    self._wait_for_outside(bus, procs, "sim", "sim", "the environment")
+                    sim = roles.fixed_name("sim")
+                    self._wait_for_outside(bus, procs, "sim", sim, "the environment")
                 if external:
                     self._wait_for_teacher(bus, procs)
             for process, role, name, flags in plan:
@@ -487,18 +500,19 @@ class Launcher:
         self._wait_for_outside(bus, procs, "teacher", name, f"the teacher {name}")
 
     def _wait_for_outside(
-        self, bus: Bus, procs: ProcessGroup, role: str, name: str, what: str
+        self, bus: Bus, procs: ProcessGroup, role: Role, name: str, what: str
     ) -> None:
         """Wait, for as long as it takes (Ctrl-C stops the study), for the liveliness token
         `role/name` of an outside program, `what` it is to people; a service that dies
         meanwhile fails the study at once."""
         started = time.monotonic()
         self.console.print(f"waiting for {what} to join (Ctrl-C to stop)…")
-        while bus.wait_alive({f"{role}/{name}"}, TEACHER_NOTICE_S, between=procs.check):
+        token = f"{roles.bus_role(role)}/{name}"
+        while bus.wait_alive({token}, TEACHER_NOTICE_S, between=procs.check):
             waited = time.monotonic() - started
             self.console.print(
                 f"[yellow]still waiting for {what} ({waited:.0f} s): its liveliness "
-                f"token is {bus.keys.alive(role, name)}[/]"
+                f"token is {bus.keys.alive(roles.bus_role(role), name)}[/]"
             )
         self.console.print(f"{what} joined after {time.monotonic() - started:.0f} s")
 
@@ -606,7 +620,8 @@ class Launcher:
                 return False
             if self.collector.episodes_done() >= total:
                 return True
-            if not self.collector.episodes_done() or bus.alive("learner", timeout=0.2):
+            robots = roles.bus_role("robot")
+            if not self.collector.episodes_done() or bus.alive(robots, timeout=0.2):
                 gone_since.clear()
                 return False
             gone_since[:] = gone_since or [time.monotonic()]
@@ -629,7 +644,7 @@ class Launcher:
         says the study is over). Returns False when the teacher quit the console before."""
         assert self.spec.teacher is not None
         argv = _python(
-            "services.teacher_console",
+            roles.CONSOLE.module,
             "--study",
             self.spec.study.id,
             "--name",
@@ -672,7 +687,8 @@ class Launcher:
         done: Callable[[], bool] | None = None,
         collecting: bool = True,
     ) -> None:
-        learners = learners if learners is not None else {f"learner-{r}" for r in robots}
+        if learners is None:
+            learners = {roles.process_name("robot", r) for r in robots}
         columns = (
             TextColumn("[bold]{task.description}"),
             BarColumn(),

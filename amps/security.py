@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from ipaddress import ip_address
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
@@ -44,20 +44,12 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from cryptography.x509.verification import PolicyBuilder, Store, VerificationError
 
 from schemas.keys import Keys
+from schemas.roles import ROLES as REGISTRY
+from schemas.roles import Role, bus_role
 from schemas.study import StudySpec
 
-Role = Literal["robot", "sim", "teacher", "trainer", "recorder", "launcher"]
-ROLES: tuple[Role, ...] = ("robot", "sim", "teacher", "trainer", "recorder", "launcher")
-
-BUS_ROLE: dict[Role, str] = {
-    "robot": "learner",
-    "sim": "sim",
-    "teacher": "teacher",
-    "trainer": "trainer",
-    "recorder": "recorder",
-    "launcher": "launcher",
-}
-"""The role each principal declares its liveliness token under (`Keys.alive(role, name)`)."""
+ROLES: tuple[Role, ...] = tuple(REGISTRY)
+"""Every role (schemas/roles.py)."""
 
 ROUTER_USER = "router"
 """The router's own user name (it needs one to sign in to other routers, should a lab chain
@@ -112,15 +104,21 @@ def study_principals(spec: StudySpec, placement: dict[str, str] | None = None) -
     without it no principal is bound to a host.
     """
     where = placement or {}
-    found = [Principal("sim", "sim")]
-    if spec.teacher is not None:
-        found.append(Principal("teacher", spec.teacher.name))
-    if spec.needs_trainer:
-        found.append(Principal("trainer", spec.trainer.name))
-    found.append(Principal("recorder", "recorder"))
-    found.append(Principal("launcher", "launcher"))
-    found.extend(Principal("robot", run.robot) for run in spec.robot_runs())
+    found = [Principal(role, name) for role in ROLES for name in instances(spec, role)]
     return [Principal(p.role, p.name, where.get(p.user)) for p in found]
+
+
+def instances(spec: StudySpec, role: Role) -> list[str]:
+    """The names of the study's sessions of `role`: the role's own name, the teacher's and
+    the trainer's as the study names them (when it has one), each robot's id."""
+    fixed = REGISTRY[role].name
+    if fixed is not None:
+        return [fixed]
+    if role == "teacher":
+        return [] if spec.teacher is None else [spec.teacher.name]
+    if role == "trainer":
+        return [spec.trainer.name] if spec.needs_trainer else []
+    return [run.robot for run in spec.robot_runs()]
 
 
 # -- access control -----------------------------------------------------------------------------
@@ -142,7 +140,7 @@ def role_ingress(keys: Keys, principal: Principal) -> list[tuple[list[str], list
     name = principal.name
     common: list[tuple[list[str], list[str]]] = [
         (["declare_subscriber"], [keys.everything]),
-        (["liveliness_token"], [keys.alive(BUS_ROLE[principal.role], name)]),
+        (["liveliness_token"], [keys.alive(bus_role(principal.role), name)]),
         (["liveliness_query", "declare_liveliness_subscriber"], [f"{root}/alive/**"]),
         (["put"], [keys.errors(name)]),
     ]

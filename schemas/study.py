@@ -24,6 +24,7 @@ from pydantic import (
 )
 
 from schemas.keys import check_id
+from schemas.roles import fixed_name
 
 
 def _known_condition(name: str) -> str:
@@ -370,7 +371,7 @@ class SimRun(Strict):
 
     study: str
     """The study id."""
-    name: str = "sim"
+    name: str = fixed_name("sim")
     """The simulator's name on the bus."""
 
     @field_validator("study")

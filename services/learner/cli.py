@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from schemas.roles import bus_role
 from schemas.study import (
     EnvSpec,
     RobotRun,
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     setup_logging(args.verbose)
     spec = load_spec(parser, args)
     stop_on_signals()
-    with Bus(ZenohOptions.from_args(args), spec.study, "learner", spec.robot) as bus:
+    with Bus(ZenohOptions.from_args(args), spec.study, bus_role("robot"), spec.robot) as bus:
         try:
             wait_for_services(bus, set(args.wait_for))
             run(bus, spec, args.checkpoints)

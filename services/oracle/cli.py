@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from schemas.roles import bus_role
 from schemas.study import (
     StudyFileError,
     TeacherRun,
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     teacher = spec.teacher
     stop_on_signals()
-    with Bus(ZenohOptions.from_args(args), spec.study, "teacher", teacher.name) as bus:
+    with Bus(ZenohOptions.from_args(args), spec.study, bus_role("teacher"), teacher.name) as bus:
         log.info("oracle %s (%s) teaching study %s", teacher.name, teacher.policy, spec.study)
         try:
             run(bus, teacher, seed=spec.seed)

@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+from schemas.roles import bus_role, fixed_name
 from schemas.study import RecorderRun, StudyFileError, field_default, run_spec
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging
@@ -100,7 +101,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        with Bus(ZenohOptions.from_args(args), spec.study, "recorder", "recorder") as bus:
+        with Bus(
+            ZenohOptions.from_args(args), spec.study, bus_role("recorder"), fixed_name("recorder")
+        ) as bus:
             run(bus, config, stop)
     except StoreError as exc:
         log.error("%s", exc)

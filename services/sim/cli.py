@@ -7,6 +7,7 @@ import logging
 import threading
 from pathlib import Path
 
+from schemas.roles import bus_role
 from schemas.study import SimRun, StudyFileError, field_default, run_spec
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     except StudyFileError as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     stop_on_signals()
-    with Bus(ZenohOptions.from_args(args), spec.study, "sim", spec.name) as bus:
+    with Bus(ZenohOptions.from_args(args), spec.study, bus_role("sim"), spec.name) as bus:
         sim = serve(bus)
         log.info("simulator %s serving study %s", spec.name, spec.study)
         try:

@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from schemas.keys import check_id
+from schemas.roles import bus_role
 from services.bus import Bus, ZenohOptions, add_zenoh_arguments
 from services.teacher_console.settings import ConsoleSettings
 from services.teacher_console.state import QUEUE_POLICIES
@@ -80,7 +81,7 @@ def run_console(
     from services.teacher_console.app import TeacherConsole
     from services.teacher_console.bridge import Bridge, Publisher, Sink
 
-    with Bus(options, settings.study, "teacher", settings.teacher) as bus:
+    with Bus(options, settings.study, bus_role("teacher"), settings.teacher) as bus:
         bridges: list[Bridge] = []
 
         def link(sink: Sink) -> Publisher:

@@ -11,6 +11,7 @@ from typing import Any, get_args
 
 import zenoh
 
+from schemas.roles import bus_role
 from schemas.study import (
     ClassifierName,
     StudyFileError,
@@ -99,7 +100,7 @@ def _fields(given: dict[str, Any]) -> dict[str, Any]:
 
 def open_bus(args: argparse.Namespace, study: str, name: str) -> Bus:
     try:
-        return Bus(ZenohOptions.from_args(args), study, "trainer", name)
+        return Bus(ZenohOptions.from_args(args), study, bus_role("trainer"), name)
     except (OSError, zenoh.ZError) as exc:
         raise SystemExit(f"cannot open the Zenoh session: {exc}") from None
 
