@@ -60,6 +60,12 @@ class TaskSpec:
     """The environments it declares: ``env.unwrapped`` an instance of this class."""
     ids: tuple[str, ...] = ()
     """The registered ids ``amps envs`` lists for it."""
+    aliases: tuple[str, ...] = ()
+    """Other ids of its first id's environment (another Gymnasium version's): each is taken in
+    place of the others where the installed Gymnasium lacks it."""
+    needs_mujoco: tuple[str, ...] = ()
+    """Those of its ids whose environment needs MuJoCo (``amps envs`` lists them only where
+    it is installed)."""
     action_names: Sequence[str] = ()
     """The actions' names; none given: ``a0``, ``a1``, ..."""
     features: Callable[[Any], Features] | None = None
@@ -189,6 +195,7 @@ CLIFF_WALKING = TaskSpec(
     kind="cliff",
     env_type=CliffWalkingEnv,
     ids=("CliffWalking-v1",),
+    aliases=("CliffWalking-v0",),
     action_names=("up", "right", "down", "left"),
     features=_cliff_features,
     hazards=_cliff_hazards,
@@ -208,6 +215,7 @@ TAXI = TaskSpec(
     kind="taxi",
     env_type=TaxiEnv,
     ids=("Taxi-v3",),
+    aliases=("Taxi-v4",),
     action_names=("south", "north", "east", "west", "pickup", "dropoff"),
     features=_taxi_features,
 )
@@ -224,6 +232,7 @@ BLOCKS = TaskSpec(
     kind="blocks",
     env_type=BlocksEnv,
     ids=(BLOCKS_SYMBOLIC_ID, BLOCKS_ID),
+    needs_mujoco=(BLOCKS_ID,),
     action_names=BLOCKS_ACTION_NAMES,
     features=_blocks_features,
     hazards=hazards_by_is_hazard,

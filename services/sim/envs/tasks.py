@@ -20,18 +20,19 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import load_env_creator
 
-from services.sim.envs.registration import BLOCKS_ID, register_envs
+from services.sim.envs.registration import register_envs
 from services.sim.envs.specs import TASKS, TaskSpec, spec_of, state_id_features
 
 SUPPORTED_IDS: tuple[str, ...] = tuple(env_id for spec in TASKS for env_id in spec.ids)
-NEEDS_MUJOCO: frozenset[str] = frozenset({BLOCKS_ID})
-# Ids accepted in place of one another when the installed Gymnasium lacks the one asked for.
+NEEDS_MUJOCO: frozenset[str] = frozenset(i for spec in TASKS for i in spec.needs_mujoco)
+"""The ids whose environment needs MuJoCo (each task declares its own: TaskSpec.needs_mujoco)."""
 ID_ALIASES: dict[str, tuple[str, ...]] = {
-    "CliffWalking-v0": ("CliffWalking-v1",),
-    "CliffWalking-v1": ("CliffWalking-v0",),
-    "Taxi-v3": ("Taxi-v4",),
-    "Taxi-v4": ("Taxi-v3",),
+    i: tuple(other for other in group if other != i)
+    for group in ((spec.ids[0], *spec.aliases) for spec in TASKS if spec.aliases)
+    for i in group
 }
+"""Ids accepted in place of one another when the installed Gymnasium lacks the one asked for
+(each task declares its own: TaskSpec.aliases)."""
 
 
 class TaskError(Exception):
