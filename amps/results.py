@@ -138,6 +138,9 @@ class Collector:
     _refused: set[tuple[str, str]] = field(default_factory=set)
     """(robot, label id) of the labels a robot refused: left out also when they arrive after
     the robot said so (a label reaches the robot and this collector by different links)."""
+    _closed: set[tuple[str, str]] = field(default_factory=set)
+    """(robot, query id) of the queries a robot, done, took no answer to: an answer to one that
+    comes later is left out."""
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _given: int = 0
     """How many of `labels` carry a label (not a skip): kept as they change, since progress asks
@@ -161,6 +164,8 @@ class Collector:
         """Each label once (by id), and one answer per query, as a robot takes them."""
         with self._lock:
             if (msg.robot, msg.label_id) in self._refused:
+                return
+            if msg.query_id is not None and (msg.robot, msg.query_id) in self._closed:
                 return
             if msg.query_id is not None:
                 if msg.query_id in self._answered:
@@ -199,13 +204,20 @@ class Collector:
 
     def receipt(self, request: ReceiptRequest, _key: str) -> Receipt:
         """Which of the robot's episode summaries have arrived here, and which of the answers
-        it took have not; the labels it refused are dropped from its results."""
+        it took have not; the labels it refused, and answers to the queries it took none to,
+        are dropped from its results."""
         with self._lock:
             for label_id in request.labels_refused:
                 label = self.labels.get(label_id)
                 self._refused.add((request.robot, label_id))
                 if label is not None and label.robot == request.robot:
                     self._drop(label_id)
+            for query_id in request.queries_unanswered:
+                self._closed.add((request.robot, query_id))
+                held = self._answered.get(query_id)
+                label = self.labels.get(held) if held is not None else None
+                if label is not None and label.robot == request.robot:
+                    self._drop(label.label_id)
             episodes = sorted(self.episodes.get(request.robot, ()))
             missing = [i for i in request.labels_taken if i not in self.labels]
         return Receipt(

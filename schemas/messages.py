@@ -428,6 +428,10 @@ class ReceiptRequest(Message):
     labels_refused: list[str] = Field(default_factory=list)
     """The ids of labels for this robot that it refused (a second answer to a query, a state or
     action it does not have): not part of its results."""
+    queries_unanswered: list[str] = Field(default_factory=list)
+    """Once the robot is done: the ids of its queries it took no answer to (it gave up waiting,
+    or refused the answer). An answer to one of them that reaches a collector later, after the
+    robot's last receipt, is not part of its results either."""
 
 
 class Receipt(Message):

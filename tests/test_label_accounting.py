@@ -17,7 +17,12 @@ from amps.results import Collector
 from schemas.messages import FeedbackLabel, ReceiptRequest, TakenLabels
 from services.learner.robot import LabelInbox
 from services.learner.service import BusEvents
-from services.recorder.store import Store, record_of, taken_labels_record
+from services.recorder.store import (
+    Store,
+    record_of,
+    taken_labels_record,
+    unanswered_queries_record,
+)
 from tests.conftest import BusFactory
 from tests.helpers import wait_served, wait_subscribed, wait_until
 from tests.test_recorder import recording, stored
@@ -122,3 +127,42 @@ def test_an_answer_that_never_reached_the_robot_is_in_no_count(
     with Store.open_readonly(path) as store:
         assert sorted(view_ids(store)) == ["a-again", "b"]
         assert store.count("feedback.label") == 3  # every answer is kept in the store
+
+
+def test_an_answer_after_the_robots_last_receipt_to_a_query_it_gave_up_on_counts_nowhere(
+    tmp_path: Path,
+) -> None:
+    """The robot gave up waiting for q1's answer, and was done before it came: its last receipt
+    request names q1 unanswered, so the answer, reaching the collectors after it, is in neither
+    labels.csv nor the store's `labels` view."""
+    events = BusEvents.__new__(BusEvents)  # only its bookkeeping: no bus
+    events.taken, events.refused = {}, set()
+    events.queries_sent = {"q1", "q2", "q3"}
+    events.took(answer("a2", "q2"))
+    events.took(answer("a3", "q3"))
+    events.refuse(answer("a3", "q3"))  # taken in after the last episode: refused
+    assert events.unanswered() == ["q1", "q3"]
+
+    collector = Collector()
+    held = answer("a3", "q3")
+    collector.on_label(held, LABEL_KEY)  # reached the launcher before the receipt
+    request = ReceiptRequest(robot="r0", labels_taken=["a2"], queries_unanswered=["q1", "q3"])
+    collector.receipt(request, "")
+    collector.on_label(answer("a2", "q2"), LABEL_KEY)
+    collector.on_label(answer("late", "q1"), LABEL_KEY)  # after the last receipt
+    assert list(collector.labels) == ["a2"]
+    other = answer("b1", "q1").model_copy(update={"robot": "r1"})  # not r0's to close
+    collector.receipt(ReceiptRequest(robot="r1"), "")
+    collector.on_label(other, LABEL_KEY)
+    assert sorted(collector.labels) == ["a2", "b1"]  # r0's closed queries close none of r1's
+
+    with Store.create_or_append(tmp_path / "s.sqlite", study="t") as store:
+        key = "amps/t/collector/recorder/receipt/r0"
+        labels = [answer("a2", "q2"), answer("late", "q1"), answer("free", None)]
+        store.append(record_of(LABEL_KEY, m, m.model_dump_json(), 1.0) for m in labels)
+        assert view_ids(store) == ["a2", "late", "free"]
+        store.append([taken_labels_record("r0", ["a2"], key, 2.0)])
+        store.append([unanswered_queries_record("r0", ["q1", "q3"], key, 2.0)])
+        assert view_ids(store) == ["a2", "free"]
+        store.append([unanswered_queries_record("r1", ["q2"], key, 3.0)])  # another robot's
+        assert view_ids(store) == ["a2", "free"]

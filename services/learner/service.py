@@ -183,6 +183,8 @@ class BusTeacher:
         self.unanswered = unanswered
         """Called before a query the teacher has not answered is sent again."""
         self._last_query: str | None = None
+        self.queries_sent: set[str] = set()
+        """The ids of the queries sent since the process started."""
 
     def connect(self, on_label: Callable[[FeedbackLabel, str], None]) -> None:
         k, name = self.bus.keys, self.spec.robot
@@ -209,6 +211,7 @@ class BusTeacher:
         if query.query_id == self._last_query and self.unanswered is not None:
             self.unanswered()
         self._last_query = query.query_id
+        self.queries_sent.add(query.query_id)
         self.bus.publish(self.bus.keys.query(self.spec.robot), query)
 
     def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
@@ -348,6 +351,8 @@ class BusEvents:
         """The ids of labels refused (left out of every collector's results)."""
         self.collectors: set[str] = set()
         """The collectors of results met so far (waited for when the robot is done)."""
+        self.queries_sent: set[str] = set()
+        """Once the robot is done: the ids of the queries it sent (see `unanswered`)."""
 
     def step_event(
         self, episode: int, step: int, clock: int, state: int, action: int, out: Transition
@@ -380,12 +385,20 @@ class BusEvents:
     def refuse(self, label: FeedbackLabel) -> None:
         self.refused.add(label.label_id)
 
+    def unanswered(self) -> list[str]:
+        """Of `queries_sent`, those with no answer taken in and kept."""
+        answered = {label.query_id for i, label in self.taken.items() if i not in self.refused}
+        return sorted(self.queries_sent - answered)
+
     def receipts(self) -> dict[str, Receipt]:
         """The receipt of every collector that answers now, by collector."""
         key = self.bus.keys.receipt("*", self.robot)
         taken = [i for i in self.taken if i not in self.refused]
         request = ReceiptRequest(
-            robot=self.robot, labels_taken=taken, labels_refused=sorted(self.refused)
+            robot=self.robot,
+            labels_taken=taken,
+            labels_refused=sorted(self.refused),
+            queries_unanswered=self.unanswered(),
         )
         replies = self.bus.request_all(key, request, Receipt, RECEIPT_TIMEOUT_S)
         return {r.collector: r for r in replies if r.robot == self.robot}
@@ -585,6 +598,8 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
             robot=robot, phase="done", episodes_done=spec.episodes, episodes_total=spec.episodes
         ),
     )
+    if learner.bus_teacher is not None:  # done: later answers to these count nowhere
+        learner.bus_events.queries_sent = learner.bus_teacher.queries_sent
     learner.bus_events.confirm_delivery(each_round=learner.refuse_late_labels)
     log.info(
         "robot %s: done (%d steps, %d duplicate labels ignored)",

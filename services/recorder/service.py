@@ -41,6 +41,7 @@ from services.recorder.store import (
     record_of,
     refused_labels_record,
     taken_labels_record,
+    unanswered_queries_record,
 )
 
 log = logging.getLogger(__name__)
@@ -113,6 +114,8 @@ class Recorder:
         """Answers each robot refused, as stored (receipt requests repeat them)."""
         self._taken_stored: dict[str, set[str]] = {}
         """Answers each robot took in, as stored (receipt requests repeat them)."""
+        self._unanswered_stored: dict[str, set[str]] = {}
+        """Queries each robot, done, took no answer to, as stored (receipt requests repeat them)."""
         self._stored_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
@@ -147,6 +150,11 @@ class Recorder:
                 for ids, noted, row in (
                     (request.labels_refused, self._refusals_stored, refused_labels_record),
                     (request.labels_taken, self._taken_stored, taken_labels_record),
+                    (
+                        request.queries_unanswered,
+                        self._unanswered_stored,
+                        unanswered_queries_record,
+                    ),
                 ):
                     seen = noted.setdefault(request.robot, set())
                     new = [i for i in ids if i not in seen]

@@ -52,6 +52,9 @@ requests: left out of the `labels` view, as out of labels.csv."""
 LABELS_TAKEN = "labels.taken"
 """The answers a robot took in, from its receipt requests: of the answers to one query, the
 `labels` view keeps the one the robot took (another, that never reached it, is not its)."""
+QUERIES_UNANSWERED = "queries.unanswered"
+"""The queries a robot, done, took no answer to, from its last receipt requests: an answer to
+one of them (one that came after the robot's last receipt) is left out of the `labels` view."""
 
 
 class StoreError(RuntimeError):
@@ -150,8 +153,11 @@ FROM messages m WHERE type = 'feedback.label'
 AND msg_id NOT IN (SELECT value FROM messages r, json_each(r.payload, '$.labels')
                    WHERE r.type = 'labels.refused' AND r.robot = m.robot)
 AND (msg_id IN (SELECT label_id FROM taken)
-     OR NOT EXISTS (SELECT 1 FROM taken WHERE taken.robot = m.robot
-                    AND taken.query_id = json_extract(m.payload, '$.query_id')));
+     OR (NOT EXISTS (SELECT 1 FROM taken WHERE taken.robot = m.robot
+                     AND taken.query_id = json_extract(m.payload, '$.query_id'))
+         AND COALESCE(json_extract(payload, '$.query_id'), '') NOT IN (
+             SELECT value FROM messages u, json_each(u.payload, '$.queries')
+             WHERE u.type = 'queries.unanswered' AND u.robot = m.robot)));
 
 CREATE VIEW IF NOT EXISTS queries AS
 SELECT seq, received_at, sent_at, robot, msg_id AS query_id,
@@ -247,6 +253,12 @@ def refused_labels_record(robot: str, label_ids: list[str], key: str, at: float)
     """The row for answers a robot refused (its receipt request named them)."""
     payload = json.dumps({"type": LABELS_REFUSED, "robot": robot, "labels": label_ids})
     return Record(at, key, LABELS_REFUSED, robot, None, None, payload)
+
+
+def unanswered_queries_record(robot: str, query_ids: list[str], key: str, at: float) -> Record:
+    """The row for queries a robot, done, took no answer to (its receipt request named them)."""
+    payload = json.dumps({"type": QUERIES_UNANSWERED, "robot": robot, "queries": query_ids})
+    return Record(at, key, QUERIES_UNANSWERED, robot, None, None, payload)
 
 
 def taken_labels_record(robot: str, label_ids: list[str], key: str, at: float) -> Record:
