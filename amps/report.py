@@ -1598,26 +1598,73 @@ def teacher_blocks(teachers: list[dict[str, Any]], figures: Figures) -> list[Blo
 
 def build_report(source: Path, out: Path | None = None) -> Report:
     """Read the store(s) under `source` and write the report into `out` (default: `source`,
-    or its folder when `source` is a store file)."""
+    or its folder when `source` is a store file): its numbers computed first, then its
+    figures drawn with the markup that shows them, then report.md, .html and .json written."""
     sweep = read_sweep(source)
     runs, left_out = load_runs(source, sweep)
     out = out or (source if source.is_dir() else source.parent)
     figures = Figures(out)
+    numbers = compute(runs, sweep)
     with _pyplot().rc_context(PAPER_RC):
-        return _build(source, out, figures, runs, left_out, sweep)
+        title, blocks = intro_blocks(source, runs, left_out, sweep, numbers.results)
+        blocks += results_blocks(numbers, figures, sweep)
+        blocks += timeline_blocks(runs, figures)
+        blocks += teacher_blocks(numbers.teachers, figures)
+        blocks += model_blocks(runs, figures)
+        blocks += paper_figures_blocks(figures)
+    return write_report(out, title, blocks, numbers, sweep, left_out, figures)
 
 
-def _build(
+@dataclass
+class Numbers:
+    """What a report says, computed from its runs before anything is drawn or written."""
+
+    results: list[RobotResult]
+    conditions: list[dict[str, Any]]
+    teachers: list[dict[str, Any]]
+    asked: str | None
+    """The reference condition the sweep names, if any."""
+    reference: str | None
+    """The condition the others are tested against."""
+    why: str
+    """Why it is the reference, in words."""
+    tested: list[Comparison]
+    untested: list[str]
+
+
+def compute(runs: list[RunData], sweep: SweepInfo | None) -> Numbers:
+    """Every robot's measures, each condition's, the teachers' time, and the tests of each
+    condition against the reference."""
+    results = robot_results(runs)
+    asked = sweep.reference if sweep is not None else None
+    reference = reference_name(results, asked)
+    if reference is not None and reference == asked:
+        why = "the sweep's reference"
+    elif reference == "amps":
+        why = "AMPS, the reference when it ran"
+    else:
+        why = "the first condition; no AMPS robot ran"
+    tested, untested = comparisons(results, reference)
+    return Numbers(
+        results,
+        condition_rows(results),
+        [row for run in runs for row in teacher_time(run)],
+        asked,
+        reference,
+        why,
+        tested,
+        untested,
+    )
+
+
+def intro_blocks(
     source: Path,
-    out: Path,
-    figures: Figures,
     runs: list[RunData],
     left_out: list[Path],
     sweep: SweepInfo | None,
-) -> Report:
-    results = robot_results(runs)
-    conditions = condition_rows(results)
-    teachers = [row for run in runs for row in teacher_time(run)]
+    results: list[RobotResult],
+) -> tuple[str, list[Block]]:
+    """The report's title, and what it is made from, with every warning about its data."""
     if sweep is not None:
         title = f"Sweep report: {sweep.id}"
         description = sweep.description
@@ -1660,6 +1707,13 @@ def _build(
                 + ".",
             )
         )
+    return title, blocks + data_warnings(runs, results)
+
+
+def data_warnings(runs: list[RunData], results: list[RobotResult]) -> list[Block]:
+    """What is missing from the numbers: refused messages, dropped step events, a restarted
+    recorder, teacher policies that differ."""
+    blocks: list[Block] = []
     refused = [(run.label, row) for run in runs for row in run.refused]
     if refused:
         n = sum(int(row["n"]) for _, row in refused)
@@ -1692,47 +1746,47 @@ def _build(
     warning = policy_warning(results)
     if warning is not None:
         blocks.append(warning)
+    return blocks
 
-    asked = sweep.reference if sweep is not None else None
-    reference = reference_name(results, asked)
-    if reference is not None and reference == asked:
-        why = "the sweep's reference"
-    elif reference == "amps":
-        why = "AMPS, the reference when it ran"
-    else:
-        why = "the first condition; no AMPS robot ran"
-    tested, untested = comparisons(results, reference)
-    if results:
-        blocks += headline_blocks(conditions)
-        blocks += test_blocks(results, reference, why, tested, untested)
-        blocks += more_blocks(conditions)
 
-        plot_learning_curves(results, figures.path("learning_curves"), FIGURE_FORMATS)
-        blocks += [
-            ("h2", "Learning curves"),
-            figures.added("learning_curves", "learning curves"),
-            ("p", LEARNING_CURVES_CAPTION),
-        ]
+def results_blocks(numbers: Numbers, figures: Figures, sweep: SweepInfo | None) -> list[Block]:
+    """The conditions' numbers and tests, the learning curves and effort against performance
+    (drawn here), and a sweep's own figures."""
+    results = numbers.results
+    if not results:
+        return [("p", "No episode was recorded: no learning curves.")]
+    blocks = headline_blocks(numbers.conditions)
+    blocks += test_blocks(results, numbers.reference, numbers.why, numbers.tested, numbers.untested)
+    blocks += more_blocks(numbers.conditions)
 
-        front = pareto_front([(float(r.labels), r.performance) for r in results])
-        plot_effort(results, front, figures.path("effort_performance"), FIGURE_FORMATS)
-        measure = "AUC" if results[0].normalised else "mean raw return"
-        blocks += [
-            ("h2", "Teacher effort against robot performance"),
-            figures.added("effort_performance", "effort against performance"),
-            (
-                "p",
-                f"On the Pareto front (no robot needed fewer labels for a higher {measure}): "
-                + ", ".join(f"{results[i].robot} ({results[i].group})" for i in front)
-                + ".",
-            ),
-        ]
-        if sweep is not None:
-            blocks += sweep_blocks(sweep, figures)
-    else:
-        blocks.append(("p", "No episode was recorded: no learning curves."))
+    plot_learning_curves(results, figures.path("learning_curves"), FIGURE_FORMATS)
+    blocks += [
+        ("h2", "Learning curves"),
+        figures.added("learning_curves", "learning curves"),
+        ("p", LEARNING_CURVES_CAPTION),
+    ]
 
-    blocks.append(("h2", "Timelines"))
+    front = pareto_front([(float(r.labels), r.performance) for r in results])
+    plot_effort(results, front, figures.path("effort_performance"), FIGURE_FORMATS)
+    measure = "AUC" if results[0].normalised else "mean raw return"
+    blocks += [
+        ("h2", "Teacher effort against robot performance"),
+        figures.added("effort_performance", "effort against performance"),
+        (
+            "p",
+            f"On the Pareto front (no robot needed fewer labels for a higher {measure}): "
+            + ", ".join(f"{results[i].robot} ({results[i].group})" for i in front)
+            + ".",
+        ),
+    ]
+    if sweep is not None:
+        blocks += sweep_blocks(sweep, figures)
+    return blocks
+
+
+def timeline_blocks(runs: list[RunData], figures: Figures) -> list[Block]:
+    """Each run's timeline of labels and requests (drawn here), the first runs only."""
+    blocks: list[Block] = [("h2", "Timelines")]
     eventful = [run for run in runs if run.labels or run.requests]
     for run in eventful[:MAX_TIMELINE_RUNS]:
         name = "timeline" if len(runs) == 1 else f"timeline-{_slug(run.label)}"
@@ -1759,47 +1813,53 @@ def _build(
             "an oracle answers at once.",
         )
     )
+    return blocks
 
-    blocks += teacher_blocks(teachers, figures)
 
-    blocks.append(("h2", "The feedback model"))
+def model_blocks(runs: list[RunData], figures: Figures) -> list[Block]:
+    """The feedback model's accuracy and calibration against the oracle (drawn here)."""
+    blocks: list[Block] = [("h2", "The feedback model")]
     pairs = calibration(runs)
     has_reports = any(rep["accuracy"] is not None for run in runs for rep in run.reports)
-    if has_reports or pairs:
-        plot_model(runs, pairs, figures.path("model"), FIGURE_FORMATS)
-        blocks.append(figures.added("model", "feedback model"))
-        model_rows = model_table(runs, pairs)
-        blocks.append(
-            (
-                "table",
-                (
-                    ["condition", "robots", "accuracy", "Brier", "ECE", "confident share"],
-                    [
-                        [
-                            r["condition"],
-                            str(r["robots"]),
-                            _fmt(r["accuracy"], 3),
-                            _fmt(r["brier"], 3),
-                            _fmt(r["ece"], 3),
-                            _fmt(r["confident_share"], 3),
-                        ]
-                        for r in model_rows
-                    ],
-                ),
-            )
-        )
-        blocks.append(
-            (
-                "p",
-                "From each robot's last model report (trainer.report), against "
-                "the oracle's ground truth; calibration from the last predictions.",
-            )
-        )
-    else:
+    if not (has_reports or pairs):
         blocks.append(("p", "No feedback model report was recorded (no trainer, or no oracle)."))
+        return blocks
+    plot_model(runs, pairs, figures.path("model"), FIGURE_FORMATS)
+    blocks.append(figures.added("model", "feedback model"))
+    model_rows = model_table(runs, pairs)
+    blocks.append(
+        (
+            "table",
+            (
+                ["condition", "robots", "accuracy", "Brier", "ECE", "confident share"],
+                [
+                    [
+                        r["condition"],
+                        str(r["robots"]),
+                        _fmt(r["accuracy"], 3),
+                        _fmt(r["brier"], 3),
+                        _fmt(r["ece"], 3),
+                        _fmt(r["confident_share"], 3),
+                    ]
+                    for r in model_rows
+                ],
+            ),
+        )
+    )
+    blocks.append(
+        (
+            "p",
+            "From each robot's last model report (trainer.report), against "
+            "the oracle's ground truth; calibration from the last predictions.",
+        )
+    )
+    return blocks
 
+
+def paper_figures_blocks(figures: Figures) -> list[Block]:
+    """Where the figures are, for a paper."""
     pngs = [f for f in figures.files if f.suffix == ".png"]
-    blocks += [
+    return [
         ("h2", "Figures for a paper"),
         (
             "p",
@@ -1810,24 +1870,35 @@ def _build(
         ),
     ]
 
+
+def write_report(
+    out: Path,
+    title: str,
+    blocks: list[Block],
+    numbers: Numbers,
+    sweep: SweepInfo | None,
+    left_out: list[Path],
+    figures: Figures,
+) -> Report:
+    """Write report.md, report.html and report.json into `out`."""
     md = out / "report.md"
     md.write_text(to_markdown(blocks), encoding="utf-8")
     page = out / "report.html"
     page.write_text(to_html(blocks, title, out), encoding="utf-8")
-    numbers = out / "report.json"
-    numbers.write_text(
+    path = out / "report.json"
+    path.write_text(
         json.dumps(
             {
                 "title": title,
                 "sweep": None
                 if sweep is None
-                else {"id": sweep.id, "description": sweep.description, "reference": asked},
-                "conditions": conditions,
-                "reference": reference,
-                "comparisons": [c.numbers() for c in tested],
-                "untested": untested,
-                "robots": [robot_numbers(r) for r in results],
-                "teachers": teachers,
+                else {"id": sweep.id, "description": sweep.description, "reference": numbers.asked},
+                "conditions": numbers.conditions,
+                "reference": numbers.reference,
+                "comparisons": [c.numbers() for c in numbers.tested],
+                "untested": numbers.untested,
+                "robots": [robot_numbers(r) for r in numbers.results],
+                "teachers": numbers.teachers,
                 "left_out": [str(p) for p in left_out],
             },
             indent=2,
@@ -1836,13 +1907,13 @@ def _build(
     )
     return Report(
         out,
-        [md, page, numbers, *figures.files],
-        conditions,
-        results,
-        teachers,
+        [md, page, path, *figures.files],
+        numbers.conditions,
+        numbers.results,
+        numbers.teachers,
         title,
-        tested,
-        reference,
+        numbers.tested,
+        numbers.reference,
     )
 
 
