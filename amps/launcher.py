@@ -72,7 +72,7 @@ from schemas.messages import (
     TeacherPolicyRequest,
 )
 from schemas.roles import Role
-from schemas.study import StudyFileError, StudySpec, load_study
+from schemas.study import RobotRun, StudyFileError, StudySpec, load_study
 
 if TYPE_CHECKING:
     from amps.hosts import HostPlan
@@ -179,6 +179,25 @@ class PlannedService(NamedTuple):
     """Its name on the bus."""
     flags: list[str]
     """Its Zenoh flags."""
+
+
+@dataclass
+class Share:
+    """What this machine runs of a study, and how it follows the rest."""
+
+    plan: list[PlannedService]
+    """The services it starts."""
+    robots: list[RobotRun]
+    """The robots whose episodes it follows: all of them where the results are collected."""
+    bus: Bus | None
+    """The launcher's own session; None on a host that does not collect the results."""
+    console_flags: list[str] | None
+    """The Zenoh flags of a person's console, where the teacher is on this machine."""
+    collects_results: bool
+    """Whether this machine collects and writes the results."""
+    one_machine: bool
+    """The whole study runs here: the robots start once the launcher has seen every service
+    up (across hosts they wait for them themselves), and the study is over when they end."""
 
 
 class StudyFailed(RuntimeError):
@@ -328,134 +347,175 @@ class Launcher:
 
     def run(self, host: HostPlan | None = None) -> RunResult:
         """Run the whole study here, or with `host`, this host's share of a study across hosts."""
-        spec = self.spec
         run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
-        endpoint = self.listen or free_tcp_endpoint()
-        external = spec.teacher is not None and spec.teacher.kind == "external"
-        outside_sim = spec.sim.kind == "external"
-        if outside_sim and host is not None:
+        if self.spec.sim.kind == "external" and host is not None:
             raise StudyFailed(OUTSIDE_SIM_ACROSS_HOSTS)
-        if host is None:
-            for attempt in range(FREE_PORT_TRIES):
-                try:
-                    bus: Bus | None = Bus(
-                        ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS),
-                        spec.study.id,
-                        *LAUNCHER,
-                    )
-                    break
-                except zenoh.ZError as exc:
-                    if self.listen or attempt + 1 == FREE_PORT_TRIES:
-                        raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
-                    endpoint = free_tcp_endpoint()  # taken since it was free: another one
-            plan = self.local_plan(endpoint)
-            self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
-            if outside_sim:
-                self._invite_sim(write_sim_config(run_dir, spec, endpoint))
-            if external:
-                self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
-            robots = spec.robot_runs()
-        else:
-            waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
-            plan = [
-                PlannedService(
-                    s.process_name,
-                    s.principal.role,
-                    s.principal.name,
-                    [*s.zenoh_flags, *(waits if s.principal.role == "robot" else [])],
-                )
-                for s in host.services
-            ]
-            bus = None
-            local = set(host.robots)
-            robots = [r for r in spec.robot_runs() if host.collects_results or r.robot in local]
-            where = "listens" if host.router is not None else "is"
-            self.console.print(
-                f"study {spec.study.id}: the study's router {where} at {host.router_endpoint}",
-                soft_wrap=True,
-            )
-            if external:
-                placed = [s for s in host.services if s.principal.role == "teacher"]
-                for service in placed:  # the teacher's own configuration, with its password
-                    self._invite_teacher(copy_teacher_config(service.config, run_dir, spec))
+        share = self._local_share(run_dir) if host is None else self._host_share(host, run_dir)
         interrupted = False
         try:
-            if host is not None and host.router is not None and host.router.command:
-                router = procs.start("router", host.router.command)
-                _wait_listening(host.router.endpoint, router)
-            if host is not None and host.collects_results:
-                bus = _open_client(
-                    ZenohOptions(mode="client", config=host.launcher_config), spec.study.id, procs
-                )
-            if bus is not None:
-                keys = bus.keys
-                bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
-                bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
-                bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
-                bus.subscribe(keys.taken_labels("*"), TakenLabels, self.collector.on_taken)
-                bus.serve(keys.receipt(bus.name, "*"), ReceiptRequest, self.collector.receipt)
-            person = spec.teacher is not None and spec.teacher.kind == "human"
-            console_flags = ["--connect", endpoint] if host is None else None
-            needed = set()
-            for process, role, name, flags in plan:
-                if role == "teacher" and person:  # a person: the console, in this terminal
-                    console_flags = flags
-                    continue
-                if role == "robot" or (role == "teacher" and external):
-                    continue
-                procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
-                needed.add(f"{roles.bus_role(role)}/{name}")
-            if bus is not None and host is None:
-                self._wait_for_services(bus, procs, needed)
-                if outside_sim:
-                    sim = roles.fixed_name("sim")
-                    self._wait_for_outside(bus, procs, "sim", sim, "the environment")
-                if external:
-                    self._wait_for_teacher(bus, procs)
-            for process, role, name, flags in plan:
-                if role == "robot":
-                    procs.start(process, [*self.service_argv(role, name, run_dir), *flags])
-            names = [r.robot for r in robots]
-            total = sum(r.episodes for r in robots)
-            learners = {p for p, role, _, _ in plan if role == "robot"}
-            if person and console_flags is not None:
-                # across hosts, the study's end is known where the results are collected
-                done = None if host is None else self._study_over(total, bus)
-                if not self._teach(procs, names, total, console_flags, run_dir, learners, done):
-                    self.console.print("[yellow]the teacher quit the console before the end[/]")
-                    raise KeyboardInterrupt
-            elif not learners:
-                self._serve_until_stopped(procs, self._study_over(total, bus))
-                if bus is not None:
-                    self._fetch_policies(bus, names)
-            else:
-                # without the results here, there is no progress to show but this host's own
-                quiet = Console(file=io.StringIO()) if bus is None else None
-                self._watch(
-                    procs,
-                    names,
-                    total,
-                    console=quiet,
-                    learners=learners,
-                    collecting=bus is not None,
-                )
-                if bus is not None and not external:  # (one that serves a policy: the store)
-                    self._fetch_policies(bus, names)
+            if host is not None:
+                share.bus = self._join_router(host, procs)
+            if share.bus is not None:
+                self._collect_from(share.bus)
+            self._start_services(procs, share, run_dir)
+            for service in share.plan:
+                if service.role == "robot":
+                    argv = self.service_argv(service.role, service.name, run_dir)
+                    procs.start(service.process, [*argv, *service.flags])
+            self._follow(procs, share, run_dir)
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
         except ServiceDied as exc:
-            _stop_recorder_last(procs, bus)
+            _stop_recorder_last(procs, share.bus)
             self._write(run_dir, partial=True)
             raise StudyFailed(str(exc)) from None
         finally:
-            _stop_recorder_last(procs, bus)
-        if host is not None and not host.collects_results:
+            _stop_recorder_last(procs, share.bus)
+        if not share.collects_results:
             return RunResult(run_dir, [], [], interrupted, collected=False)
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
         return RunResult(run_dir, summary, table, interrupted)
+
+    def _local_share(self, run_dir: Path) -> Share:
+        """The whole study on this machine: the launcher's session listens (on `--listen`, or
+        on a free loopback port, another one if it is taken meanwhile), and every service
+        connects to it; an outside environment or teacher is told where to join."""
+        spec = self.spec
+        endpoint = self.listen or free_tcp_endpoint()
+        for attempt in range(FREE_PORT_TRIES):
+            try:
+                options = ZenohOptions(listen=[endpoint], lease_ms=LEASE_MS)
+                bus = Bus(options, spec.study.id, *LAUNCHER)
+                break
+            except zenoh.ZError as exc:
+                if self.listen or attempt + 1 == FREE_PORT_TRIES:
+                    raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
+                endpoint = free_tcp_endpoint()  # taken since it was free: another one
+        self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
+        if spec.sim.kind == "external":
+            self._invite_sim(write_sim_config(run_dir, spec, endpoint))
+        if spec.teacher is not None and spec.teacher.kind == "external":
+            self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
+        return Share(
+            self.local_plan(endpoint),
+            spec.robot_runs(),
+            bus,
+            console_flags=["--connect", endpoint],
+            collects_results=True,
+            one_machine=True,
+        )
+
+    def _host_share(self, host: HostPlan, run_dir: Path) -> Share:
+        """This host's share of a study across hosts: the services placed here, each a client
+        of the study's router (its robots waiting for the study's other services); the
+        results are followed on the router's host (its session opens once the router is up)."""
+        spec = self.spec
+        waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
+        plan = [
+            PlannedService(
+                s.process_name,
+                s.principal.role,
+                s.principal.name,
+                [*s.zenoh_flags, *(waits if s.principal.role == "robot" else [])],
+            )
+            for s in host.services
+        ]
+        local = set(host.robots)
+        robots = [r for r in spec.robot_runs() if host.collects_results or r.robot in local]
+        where = "listens" if host.router is not None else "is"
+        self.console.print(
+            f"study {spec.study.id}: the study's router {where} at {host.router_endpoint}",
+            soft_wrap=True,
+        )
+        teacher_flags = next((s.flags for s in plan if s.role == "teacher"), None)
+        if spec.teacher is not None and spec.teacher.kind == "external":
+            for service in host.services:  # the teacher's own configuration, with its password
+                if service.principal.role == "teacher":
+                    self._invite_teacher(copy_teacher_config(service.config, run_dir, spec))
+        return Share(
+            plan,
+            robots,
+            None,
+            console_flags=teacher_flags,
+            collects_results=host.collects_results,
+            one_machine=False,
+        )
+
+    def _join_router(self, host: HostPlan, procs: ProcessGroup) -> Bus | None:
+        """Start the study's router if it runs here (and wait until it listens); on the host
+        that collects the results, the launcher's session through it."""
+        if host.router is not None and host.router.command:
+            router = procs.start("router", host.router.command)
+            _wait_listening(host.router.endpoint, router)
+        if not host.collects_results:
+            return None
+        options = ZenohOptions(mode="client", config=host.launcher_config)
+        return _open_client(options, self.spec.study.id, procs)
+
+    def _collect_from(self, bus: Bus) -> None:
+        """Take every robot's episodes, labels and status, and answer their receipts."""
+        keys = bus.keys
+        bus.subscribe(keys.episode("*"), EpisodeSummary, self.collector.on_episode)
+        bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.collector.on_label)
+        bus.subscribe(keys.robot_status("*"), RobotStatus, self.collector.on_status)
+        bus.subscribe(keys.taken_labels("*"), TakenLabels, self.collector.on_taken)
+        bus.serve(keys.receipt(bus.name, "*"), ReceiptRequest, self.collector.receipt)
+
+    def _start_services(self, procs: ProcessGroup, share: Share, run_dir: Path) -> None:
+        """Start every service of the plan but the robots and a teacher that is not a process
+        of ours (a person's console starts later, an outside teacher joins by itself); on one
+        machine, wait for them to be up, and for an outside environment or teacher to join."""
+        teacher = self.spec.teacher
+        own_teacher = teacher is None or teacher.kind == "oracle"
+        needed = set()
+        for service in share.plan:
+            if service.role == "robot" or (service.role == "teacher" and not own_teacher):
+                continue
+            argv = self.service_argv(service.role, service.name, run_dir)
+            procs.start(service.process, [*argv, *service.flags])
+            needed.add(f"{roles.bus_role(service.role)}/{service.name}")
+        if share.bus is None or not share.one_machine:
+            return
+        self._wait_for_services(share.bus, procs, needed)
+        if self.spec.sim.kind == "external":
+            sim = roles.fixed_name("sim")
+            self._wait_for_outside(share.bus, procs, "sim", sim, "the environment")
+        if teacher is not None and teacher.kind == "external":
+            self._wait_for_teacher(share.bus, procs)
+
+    def _follow(self, procs: ProcessGroup, share: Share, run_dir: Path) -> None:
+        """Follow the study to its end: with a person teaching here, behind the console on this
+        terminal; on a host with services but no robots, until the study is over; otherwise
+        with progress (of the whole study where the results are collected, else of this
+        host's own robots). Then ask the oracle for its teacher policies."""
+        teacher, bus = self.spec.teacher, share.bus
+        names = [r.robot for r in share.robots]
+        total = sum(r.episodes for r in share.robots)
+        learners = {s.process for s in share.plan if s.role == "robot"}
+        if teacher is not None and teacher.kind == "human" and share.console_flags is not None:
+            # across hosts, the study's end is known where the results are collected
+            done = None if share.one_machine else self._study_over(total, bus)
+            flags = share.console_flags
+            if not self._teach(procs, names, total, flags, run_dir, learners, done):
+                self.console.print("[yellow]the teacher quit the console before the end[/]")
+                raise KeyboardInterrupt
+        elif not learners:
+            self._serve_until_stopped(procs, self._study_over(total, bus))
+            if bus is not None:
+                self._fetch_policies(bus, names)
+        else:
+            # without the results here, there is no progress to show but this host's own
+            quiet = Console(file=io.StringIO()) if bus is None else None
+            collecting = bus is not None
+            self._watch(
+                procs, names, total, console=quiet, learners=learners, collecting=collecting
+            )
+            external = teacher is not None and teacher.kind == "external"
+            if bus is not None and not external:  # (one that serves a policy: the store)
+                self._fetch_policies(bus, names)
 
     def _wait_for_services(self, bus: Bus, procs: ProcessGroup, needed: set[str]) -> None:
         """Wait for every service in `needed` to be up while its process lives: one that dies
