@@ -9,7 +9,7 @@ import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 from rich.console import Console
 from rich.markup import escape
@@ -21,6 +21,8 @@ from schemas.study import StudyFileError, load_study
 from services.bus.service import stop_on_signals
 
 Handler = Callable[[argparse.Namespace, list[str]], int]
+if TYPE_CHECKING:
+    Commands: TypeAlias = argparse._SubParsersAction[argparse.ArgumentParser]
 ENGINES = ("processes", "inprocess")
 """How a study runs: its services as separate processes over Zenoh, or its cores in one."""
 
@@ -298,6 +300,7 @@ class CommandsFormatter(argparse.HelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `amps` command: each group of its commands added by its own function below."""
     parser = argparse.ArgumentParser(
         prog="amps",
         formatter_class=CommandsFormatter,
@@ -305,7 +308,18 @@ def build_parser() -> argparse.ArgumentParser:
         "teacher. Run a study, or start one of its services.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_run(sub)
+    _add_sweep(sub)
+    _add_sweep_readers(sub)
+    _add_reference_commands(sub)
+    _add_deployment_commands(sub)
+    _add_record_commands(sub)
+    _add_service_commands(sub)
+    return parser
 
+
+def _add_run(sub: Commands) -> None:
+    """`amps run`: a study on this machine, or one host's share of it."""
     p = sub.add_parser("run", help="run a study file, then write and print its results")
     p.description = (
         "Run a study file: its services (the simulator, the teacher, a learner per robot, "
@@ -351,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     _no_progress_flag(p, "episodes")
     p.set_defaults(handler=_run)
 
+
+def _add_sweep(sub: Commands) -> None:
+    """`amps sweep`: a grid of studies, here or on a SLURM cluster."""
     p = sub.add_parser("sweep", help="run a grid of studies in parallel, then tabulate them")
     p.description = (
         "Run a sweep file: one study per condition × parameter combination × seed block, each "
@@ -436,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_sweep)
 
+
+def _add_sweep_readers(sub: Commands) -> None:
+    """`amps fronts` and `amps recommend`: read sweeps' results."""
     p = sub.add_parser("fronts", help="draw the AUC-against-labels fronts of one or more sweeps")
     p.description = (
         "Draw each base study's AUC against labels, one dot per sweep point (mean ± std over "
@@ -453,6 +473,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_recommend_arguments(p)
     p.set_defaults(handler=lambda a, _r: recommend_main(a))
 
+
+def _add_reference_commands(sub: Commands) -> None:
+    """What a study can hold: `amps check`, `envs`, `conditions`, `protocol`."""
     p = sub.add_parser("check", help="check a study file as `amps run` does, and list its robots")
     p.description = (
         "Check a study file with the checks `amps run` makes before it starts anything (every "
@@ -488,6 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="write it to this file instead of stdout")
     p.set_defaults(handler=_protocol)
 
+
+def _add_deployment_commands(sub: Commands) -> None:
+    """Across machines: `amps router`, `probe`, `security init`."""
     from amps.hosts import add_security_arguments, security_main
     from amps.router import add_probe_arguments, add_router_arguments, probe_main, router_main
 
@@ -510,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_security_arguments(p)
     p.set_defaults(handler=lambda a, _r: security_main(a))
 
+
+def _add_record_commands(sub: Commands) -> None:
+    """A recorded study: `amps report`, `replay`."""
     from amps.report import add_report_arguments, report_main
 
     p = sub.add_parser("report", help="write a run's or a sweep's report: HTML, Markdown, figures")
@@ -522,10 +551,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_replay_arguments(p)
     p.set_defaults(handler=lambda a, _r: replay_main(a))
 
+
+def _add_service_commands(sub: Commands) -> None:
+    """Each service's own command line, as `amps COMMAND` (main hands it the rest)."""
     for program in PROGRAMS:  # each runs its service's own command line (main below)
         p = sub.add_parser(program.command, help=program.help, add_help=False)
         p.set_defaults(service=program.command)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
