@@ -367,7 +367,8 @@ def plan_host(
     placement = place(spec, hosts)
     zenoh_dir = folder / "zenoh"
     router_host, connect = router_endpoint(hosts, tls=secure)
-    mine = [p for p in security.study_principals(spec, placement.by_user) if p.host == host]
+    principals = security.study_principals(spec, placement.by_user)
+    mine = [p for p in principals if p.host == host]
     services = [  # in the registry's order, as study_principals lists them
         ServicePlan(p, roles.module(p.role), zenoh_dir / config_name(p))
         for p in mine
@@ -376,46 +377,48 @@ def plan_host(
     launcher = next((p for p in mine if p.role == "launcher"), None)
     router = None
     if host == router_host:
-        spec_h = hosts[host]
-        config = zenoh_dir / ROUTER_CONFIG
-        command: list[str] | None = {
-            "amps": [sys.executable, "-m", "amps.router", "--config", str(config)],
-            "zenohd": ["zenohd", "--config", str(config)],
-            "external": None,
-        }[spec_h.router_command]
-        router = RouterPlan(config, command, connect)
-    plan = HostPlan(
-        host,
-        secure,
-        connect,
-        router,
-        services,
-        zenoh_dir / config_name(launcher) if launcher else None,
-        [
-            f"{roles.bus_role(p.role)}/{p.name}"
-            for p in security.study_principals(spec, placement.by_user)
-            if p.role != "robot" and p.host is not None
-        ],
-    )
+        router = _router_plan(hosts[host], zenoh_dir / ROUTER_CONFIG, connect)
+    wait_for = [  # every placed service's liveliness token, wherever it runs
+        f"{roles.bus_role(p.role)}/{p.name}"
+        for p in principals
+        if p.role != "robot" and p.host is not None
+    ]
+    launcher_config = zenoh_dir / config_name(launcher) if launcher else None
+    plan = HostPlan(host, secure, connect, router, services, launcher_config, wait_for)
+    _check_configs(plan)
+    return plan
+
+
+def _router_plan(spec: HostSpec, config: Path, endpoint: str) -> RouterPlan:
+    """The study's router on its host, started as its `router_command` says."""
+    command: list[str] | None = {
+        "amps": [sys.executable, "-m", "amps.router", "--config", str(config)],
+        "zenohd": ["zenohd", "--config", str(config)],
+        "external": None,
+    }[spec.router_command]
+    return RouterPlan(config, command, endpoint)
+
+
+def _check_configs(plan: HostPlan) -> None:
+    """HostsError naming every configuration file the plan needs and the folder lacks."""
     missing = [
         str(path)
         for path in [
             *(s.config for s in plan.services),
             *([plan.launcher_config] if plan.launcher_config else []),
-            *([router.config] if router else []),
+            *([plan.router.config] if plan.router else []),
         ]
         if not path.is_file()
     ]
     if missing:
         raise HostsError(
-            f"host {host}: configuration files missing: {', '.join(missing)}"
+            f"host {plan.host}: configuration files missing: {', '.join(missing)}"
             + (
-                f" (create them with `amps security init STUDY` and copy hosts/{host}/ here)"
-                if secure
+                f" (create them with `amps security init STUDY` and copy hosts/{plan.host}/ here)"
+                if plan.secure
                 else ""
             )
         )
-    return plan
 
 
 # -- secure by default --------------------------------------------------------------------------
