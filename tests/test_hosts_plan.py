@@ -1,0 +1,41 @@
+"""One host's plan: the router where it runs, and every configuration file it needs named when
+the host's folder lacks it."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from amps.hosts import HostsError, plan_host, write_insecure_configs
+from schemas.study import HostSpec, parse_study
+
+HOSTS = {
+    "lab": HostSpec(address="127.0.0.1", router=True, services=["teacher", "recorder"]),
+    "bench": HostSpec(address="127.0.0.2", router_command="zenohd", services=["sim"], robots=["*"]),
+}
+SPEC = parse_study({"study": {"id": "h"}, "robots": [{"condition": "policy_shaping"}]})
+
+
+def test_the_router_runs_on_its_host_as_its_command_says(tmp_path: Path) -> None:
+    write_insecure_configs(SPEC, HOSTS, tmp_path)
+    lab = plan_host(SPEC, HOSTS, "lab", tmp_path / "hosts" / "lab", secure=False)
+    assert lab.router is not None and lab.router.command is not None
+    assert lab.router.command[:3] == [sys.executable, "-m", "amps.router"]
+    assert lab.router.endpoint == "tcp/127.0.0.1:7447" and lab.collects_results
+    bench = plan_host(SPEC, HOSTS, "bench", tmp_path / "hosts" / "bench", secure=False)
+    assert bench.router is None and not bench.collects_results
+    assert bench.robots == ["policy-shaping-0"]
+
+
+@pytest.mark.parametrize("secure", [False, True])
+def test_missing_configuration_files_are_named(tmp_path: Path, secure: bool) -> None:
+    with pytest.raises(HostsError) as caught:
+        plan_host(SPEC, HOSTS, "lab", tmp_path, secure=secure)
+    text = str(caught.value)
+    assert text.startswith("host lab: configuration files missing: ")
+    names = ("teacher.oracle.json5", "recorder.recorder.json5", "launcher.launcher.json5")
+    for name in (*names, "router.json5"):
+        assert str(tmp_path / "zenoh" / name) in text
+    assert ("amps security init" in text) == secure
