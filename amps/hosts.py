@@ -257,14 +257,22 @@ def init_security(
 
 def _write_specs(spec: StudySpec, principals: list[Principal], host: str, folder: Path) -> None:
     """What services started outside `amps run` (systemd units) need: each robot's RobotRun as
-    ``robots/<id>.json`` and the teacher's spec as ``teacher.json``."""
-    here = {p.user for p in principals if p.host == host}
-    for run in spec.robot_runs():
-        if f"robot.{run.robot}" in here:
-            path = folder / "robots" / f"{run.robot}.json"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(run.model_dump_json(indent=2), encoding="utf-8")
-    if spec.teacher is not None and f"teacher.{spec.teacher.name}" in here:
+    ``robots/<id>.json``, the teacher's spec as ``teacher.json``, and the sim's, the oracle's
+    and the trainer's part of the study as ``specs/<process>.json`` (their `--spec FILE`, as
+    `amps run` writes it into the run folder; the recorder's names its store, which is the
+    host's to choose)."""
+    here = [p for p in principals if p.host == host]
+    for p in here:
+        if p.role == "robot":
+            path = folder / "robots" / f"{p.name}.json"
+        elif p.role in ("sim", "teacher", "trainer"):
+            path = folder / "specs" / f"{roles.process_name(p.role, p.name)}.json"
+        else:
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        run = spec.service_run(p.role, p.name)
+        path.write_text(run.model_dump_json(indent=2), encoding="utf-8")
+    if spec.teacher is not None and any(p.role == "teacher" for p in here):
         (folder / "teacher.json").write_text(spec.teacher.model_dump_json(), encoding="utf-8")
 
 

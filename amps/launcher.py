@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 import zenoh
-from pydantic import BaseModel
 from rich.box import HEAVY_HEAD
 from rich.console import Console
 from rich.markup import escape
@@ -294,28 +293,13 @@ class Launcher:
         loopback port."""
         self.collector = Collector()
 
-    def service_spec(self, role: str, name: str, run_dir: Path) -> BaseModel:
-        """A service's part of the study, as it runs with it (`--spec FILE`)."""
-        spec = self.spec
-        if role == "recorder":
-            return spec.recorder_run(run_dir / STORE_NAME)
-        if role == "sim":
-            return spec.sim_run()
-        if role == "teacher":
-            return spec.teacher_run()
-        if role == "trainer":
-            return spec.trainer_run()
-        if role == "robot":
-            return next(r for r in spec.robot_runs() if r.robot == name)
-        raise ValueError(f"no service of role {role!r}")
-
     def service_argv(self, role_name: str, name: str, run_dir: Path) -> list[str]:
         """The command line of one service of the study, less its Zenoh flags: its part of the
         study written as JSON into the run folder's specs/ (`--spec FILE`)."""
         role = roles.as_role(role_name)
         path = run_dir / SPECS_DIR / f"{roles.process_name(role, name)}.json"
         path.parent.mkdir(exist_ok=True)
-        text = self.service_spec(role, name, run_dir).model_dump_json(indent=2)
+        text = self.spec.service_run(role, name, run_dir / STORE_NAME).model_dump_json(indent=2)
         path.write_text(text + "\n", encoding="utf-8")
         argv = _python(roles.module(role), "--spec", str(path))
         if role == "robot":

@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from schemas.keys import check_id
-from schemas.roles import fixed_name
+from schemas.roles import Role, fixed_name
 
 
 def _known_condition(name: str) -> str:
@@ -628,6 +628,23 @@ class StudySpec(Strict):
     def recorder_run(self, store: Path) -> RecorderRun:
         """What the recorder service runs with, recording into `store`."""
         return RecorderRun(study=self.study.id, store=store)
+
+    def service_run(self, role: Role, name: str, store: Path | None = None) -> BaseModel:
+        """The part of the study the service of `role` named `name` runs with (its spec
+        file), the recorder recording into `store`."""
+        if role == "sim":
+            return self.sim_run()
+        if role == "teacher":
+            return self.teacher_run()
+        if role == "trainer":
+            return self.trainer_run()
+        if role == "recorder" and store is not None:
+            return self.recorder_run(store)
+        if role == "robot":
+            return next(r for r in self.robot_runs() if r.robot == name)
+        raise ValueError(
+            f"no spec of the {role} here" + (" (give its store)" if role == "recorder" else "")
+        )
 
     def robot_runs(self) -> list[RobotRun]:
         runs: list[RobotRun] = []

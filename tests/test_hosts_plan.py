@@ -39,3 +39,20 @@ def test_missing_configuration_files_are_named(tmp_path: Path, secure: bool) -> 
     for name in (*names, "router.json5"):
         assert str(tmp_path / "zenoh" / name) in text
     assert ("amps security init" in text) == secure
+
+
+def test_the_bundle_holds_each_placed_services_spec_file(tmp_path: Path) -> None:
+    from amps.hosts import init_security
+    from schemas.study import RobotRun, SimRun, TeacherRun
+
+    spec = SPEC.model_copy(update={"hosts": HOSTS})
+    bundle = init_security(spec, HOSTS, tmp_path)
+    lab, bench = bundle.hosts["lab"], bundle.hosts["bench"]
+    teacher = TeacherRun.model_validate_json((lab / "specs" / "oracle.json").read_text())
+    assert teacher == spec.teacher_run()
+    assert SimRun.model_validate_json((bench / "specs" / "sim.json").read_text()) == SimRun(
+        study="h"
+    )
+    robot = RobotRun.model_validate_json((bench / "robots" / "policy-shaping-0.json").read_text())
+    assert robot == spec.robot_runs()[0]
+    assert not (lab / "specs" / "recorder.json").exists()  # its store is the host's to choose
