@@ -86,6 +86,13 @@ def test_hand_run_defaults_are_the_models() -> None:
     assert learner.episodes == run.study.episodes and learner.seed == run.study.seed
     assert run.teacher is not None
     assert learner.env == run.env.id and learner.teacher == run.teacher.name
+    oracle = import_module("services.oracle.cli").build_parser().parse_args([])
+    teacher = run.teacher.model_dump()
+    for dest in ("name", "policy", "consistency", "likelihood", "delay_actions", "delay_s"):
+        assert getattr(oracle, dest) == teacher[dest], dest
+    assert oracle.seed == run.study.seed
+    options = import_module("services.trainer.cli").build_parser().parse_args([]).options
+    assert json.loads(options) == TrainerRun(study="x").trainer.options
 
 
 @pytest.mark.parametrize("service", sorted(MODELS))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from schemas.roles import bus_role
 from schemas.study import (
@@ -50,7 +50,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         )
 
     setting("--name", "name", "the teacher's name")
-    setting("--policy", "policy", "teacher policy", choices=["optimal", "cautious"])
+    policies = get_args(TeacherSpec.model_fields["policy"].annotation)
+    setting("--policy", "policy", "teacher policy", choices=policies)
     setting("--consistency", "consistency", "C_T, probability a label is right", type=float)
     setting("--likelihood", "likelihood", "L_T, probability of answering at all", type=float)
     setting("--delay-actions", "delay_actions", "response delay in the robot's actions", type=int)

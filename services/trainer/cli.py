@@ -59,7 +59,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     )
     settings.add_argument(
         "--options",
-        default="{}",
+        default=json.dumps(field_default(TrainerSpec, "options")),
         metavar="JSON",
         help="classifier options as a JSON object, e.g. '{\"knn_k\": 7}' (docs/feedback-model.md)",
     )
