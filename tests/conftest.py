@@ -1,23 +1,33 @@
-"""Shared fixtures: loopback Zenoh sessions (multicast off) that are always closed."""
+"""Shared fixtures: Zenoh sessions on a test's own endpoint (multicast off), always closed."""
 
 from __future__ import annotations
 
 import contextlib
 import os
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
-from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, ZenohOptions
 from services.sim.service import Simulator, serve
+from tests.endpoints import held_port, unix_endpoint
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture
-def endpoint() -> str:
-    """A free loopback TCP endpoint."""
-    return free_tcp_endpoint()
+def endpoint(tmp_path: Path) -> Iterator[str]:
+    """A Zenoh endpoint of this test's own: a unix socket in its folder."""
+    with unix_endpoint(tmp_path) as found:
+        yield found
+
+
+@pytest.fixture
+def tcp_port() -> Iterator[int]:
+    """A loopback TCP port for this test's listener, that no other program is given meanwhile."""
+    with held_port() as port:
+        yield port
 
 
 BusFactory = Callable[..., Bus]

@@ -433,10 +433,9 @@ class TwoHosts:
     the results) and "robots" (two policy-shaping robots), with its security made by `amps
     security init`."""
 
-    def __init__(self, tmp_path: Path, study_id: str, episodes: int, extra: str = "") -> None:
-        from services.bus import free_tcp_endpoint
-
-        port = free_tcp_endpoint().rsplit(":", 1)[1]
+    def __init__(
+        self, tmp_path: Path, study_id: str, port: int, episodes: int, extra: str = ""
+    ) -> None:
         self.tmp_path, self.study_id = tmp_path, study_id
         self.path = tmp_path / "study.toml"
         self.path.write_text(
@@ -478,12 +477,14 @@ robots = ["policy-shaping-*"]
         return run_dir
 
 
-def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id: str) -> None:
+def test_a_study_across_two_hosts_on_loopback_with_tls(
+    tmp_path: Path, study_id: str, tcp_port: int
+) -> None:
     """`amps security init`, then `amps run --host` on both hosts at once: TLS, passwords and
     access control through the study's router. The robots wait for the teacher, the sim, the
     recorder and the results collector, so nothing is lost however the hosts start; the
     router's host collects and writes the results, the robots' host says where they are."""
-    study = TwoHosts(tmp_path, study_id, episodes=8)
+    study = TwoHosts(tmp_path, study_id, tcp_port, episodes=8)
     with study.host("robots") as robots, study.host("lab") as lab:
         robots_out, _ = robots.communicate(timeout=120)
         lab_out, _ = lab.communicate(timeout=60)
@@ -495,14 +496,20 @@ def test_a_study_across_two_hosts_on_loopback_with_tls(tmp_path: Path, study_id:
     assert not list((tmp_path / "runs-robots").glob("*/*/episodes.csv"))
 
 
-def test_the_router_killed_mid_study_is_restarted(tmp_path: Path, study_id: str) -> None:
+def test_the_router_killed_mid_study_is_restarted(
+    tmp_path: Path, study_id: str, tcp_port: int
+) -> None:
     """kill -9 the study's router (TLS, access control) mid-study: `amps run --host` starts it
     again, every client reconnects, the study completes, and every label is counted once by
     the learners, in the results and in the store."""
     from services.recorder.store import STORE_NAME, Store, StoreError
 
     study = TwoHosts(
-        tmp_path, study_id, episodes=100, extra="delay_s = 0.002\n[learner]\nlabel_timeout_s = 2.0"
+        tmp_path,
+        study_id,
+        tcp_port,
+        episodes=100,
+        extra="delay_s = 0.002\n[learner]\nlabel_timeout_s = 2.0",
     )
     sec, host = study.security, study.host
 
@@ -635,19 +642,18 @@ def test_the_console_killed_mid_study_is_restarted(tmp_path: Path, study_id: str
     check_labels_once(run_dir, robots=2, episodes=4)
 
 
-def test_a_person_teaches_robots_on_another_host(tmp_path: Path, study_id: str) -> None:
+def test_a_person_teaches_robots_on_another_host(
+    tmp_path: Path, study_id: str, tcp_port: int
+) -> None:
     """The teacher's host (with the router, the sim and the recorder) opens the console in its
     terminal; the robots run on another host; TLS, passwords and access control on. The
     console shows the robots' states (the teacher may ask the sim for renders) and its labels
     reach them; the console closes when every robot is done."""
-    from services.bus import free_tcp_endpoint
-
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
     hosts = f"""
 [hosts.lab]
 address = "127.0.0.1"
 router = true
-router_port = {port}
+router_port = {tcp_port}
 services = ["teacher", "sim", "recorder"]
 [hosts.robots]
 address = "127.0.0.1"

@@ -11,7 +11,7 @@ import importlib.util
 import json
 import signal
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -21,16 +21,15 @@ import zenoh
 
 from amps.launcher import SIM_CONFIG, Launcher, check_environments, write_sim_config
 from schemas.study import StudyFileError, parse_study
-from services.bus import free_tcp_endpoint
 from services.sim.envs import make_task
 from services.sim.messages import description_of, model_of
+from tests.endpoints import amps_listening
 from tests.helpers import (
     ROOT,
     WAIT_S,
     amps,
     own_study_id,
     processes_with,
-    running_amps,
     running_example,
     wait_until,
 )
@@ -185,6 +184,11 @@ def outside_env(config: Path, study_id: str, folder: Path) -> Iterator[subproces
         yield proc
 
 
+def sim_config(runs: Path, study_id: str) -> Callable[[], list[Path]]:
+    """The environment's Zenoh configurations `amps run` has written into `runs` so far."""
+    return lambda: list(runs.glob(f"{study_id}/*/{SIM_CONFIG}"))
+
+
 @pytest.mark.e2e
 def test_an_outside_environment_gives_the_built_in_simulators_episodes(
     tmp_path: Path, study_id: str
@@ -198,20 +202,13 @@ def test_an_outside_environment_gives_the_built_in_simulators_episodes(
     first = amps("run", str(builtin), "--runs", str(runs_a), "--no-progress", timeout=300)
     assert first.returncode == 0, first.stdout + first.stderr
 
-    endpoint = f"tcp/127.0.0.1:{free_tcp_endpoint().rsplit(':', 1)[1]}"
-    args = ["run", str(outside), "--listen", endpoint, "--runs", str(runs_b), "--no-progress"]
-    with running_amps(*args) as study_proc:
-        found: list[Path] = []
-
-        def written() -> bool:
-            found[:] = list(runs_b.glob(f"{study_id}/*/{SIM_CONFIG}"))
-            return bool(found) or study_proc.poll() is not None
-
-        wait_until(written, f"the environment's Zenoh configuration in {runs_b}")
-        assert found, study_proc.communicate(timeout=WAIT_S)[0]
-        [run_b] = [p.parent for p in found]
+    args = ["run", str(outside), "--runs", str(runs_b), "--no-progress", "--listen"]
+    with contextlib.ExitStack() as hold:
+        found = sim_config(runs_b, study_id)
+        study_proc, _ = amps_listening(hold, lambda endpoint: [*args, endpoint], found)
+        [run_b] = [p.parent for p in found()]
         assert not list((run_b / "logs").glob("sim*")), "no simulator started"
-        with outside_env(found[0], study_id, tmp_path) as env:
+        with outside_env(run_b / SIM_CONFIG, study_id, tmp_path) as env:
             out, _ = study_proc.communicate(timeout=300)
             assert study_proc.returncode == 0, out
             # the study over, the launcher's token goes and the environment ends by itself
@@ -235,19 +232,13 @@ def test_ctrl_c_while_waiting_for_the_environment_stops_the_study_cleanly(
     study = tmp_path / "outside.toml"
     study.write_text(study_text(study_id, 2, '[sim]\nkind = "external"'), encoding="utf-8")
     runs = tmp_path / "runs"
-    endpoint = f"tcp/127.0.0.1:{free_tcp_endpoint().rsplit(':', 1)[1]}"
-    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
-    with running_amps(*args) as study_proc:
-        found: list[Path] = []
-
-        def written() -> bool:
-            found[:] = list(runs.glob(f"{study_id}/*/{SIM_CONFIG}"))
-            return bool(found) or study_proc.poll() is not None
-
-        wait_until(written, f"the environment's Zenoh configuration in {runs}")
-        assert found, study_proc.communicate(timeout=WAIT_S)[0]
+    args = ["run", str(study), "--runs", str(runs), "--no-progress", "--listen"]
+    with contextlib.ExitStack() as hold:
+        found = sim_config(runs, study_id)
+        study_proc, _ = amps_listening(hold, lambda endpoint: [*args, endpoint], found)
+        [config] = found()
         # the launcher waits for the sim once its own services are up: watch their tokens
-        with zenoh.open(zenoh.Config.from_file(str(found[0]))) as session:
+        with zenoh.open(zenoh.Config.from_file(str(config))) as session:
 
             def services_up() -> bool:
                 replies = session.liveliness().get(f"amps/{study_id}/alive/**", timeout=0.5)
@@ -259,7 +250,7 @@ def test_ctrl_c_while_waiting_for_the_environment_stops_the_study_cleanly(
         out, _ = study_proc.communicate(timeout=WAIT_S)
     assert study_proc.returncode == 130, out
     assert "interrupted" in out and "Traceback" not in out
-    run_dir = found[0].parent
+    run_dir = config.parent
     assert not list((run_dir / "logs").glob("learner-*")), "no robot started"
     assert not processes_with(study_id), "processes left behind"
 

@@ -11,7 +11,7 @@ import csv
 import json
 import socket
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -20,8 +20,8 @@ import zenoh
 from amps.cli import listen_endpoint
 from amps.launcher import TEACHER_CONFIG, Launcher, write_teacher_config
 from schemas.study import parse_study
-from services.bus import free_tcp_endpoint
 from services.recorder.store import STORE_NAME, Store
+from tests.endpoints import amps_listening
 from tests.helpers import (
     ROOT,
     WAIT_S,
@@ -133,12 +133,17 @@ def _csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def teacher_configs(runs: Path, study_id: str) -> Callable[[], list[Path]]:
+    """The teacher's Zenoh configurations `amps run` has written into `runs` so far."""
+    return lambda: list(runs.glob(f"{study_id}/*/{TEACHER_CONFIG}"))
+
+
 def wait_config(runs: Path, study_id: str, proc: subprocess.Popen[str]) -> Path:
     """The teacher's Zenoh configuration `amps run` writes into its run folder, waited for."""
     found: list[Path] = []
 
     def written() -> bool:
-        found[:] = list(runs.glob(f"{study_id}/*/{TEACHER_CONFIG}"))
+        found[:] = teacher_configs(runs, study_id)()
         return bool(found) or proc.poll() is not None
 
     wait_until(written, f"the teacher's Zenoh configuration in {runs}")
@@ -190,13 +195,13 @@ def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_o
     tmp_path: Path, study_id: str
 ) -> None:
     episodes = 3
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
     study = external_study(tmp_path / "study.toml", study_id, episodes)
     runs = tmp_path / "runs"
-    args = ["run", str(study), "--listen", endpoint, "--runs", str(runs), "--no-progress"]
-    with running_amps(*args) as study_proc:
-        config = wait_config(runs, study_id, study_proc)
+    args = ["run", str(study), "--runs", str(runs), "--no-progress", "--listen"]
+    with contextlib.ExitStack() as hold:
+        configs = teacher_configs(runs, study_id)
+        study_proc, endpoint = amps_listening(hold, lambda at: [*args, at], configs)
+        [config] = configs()
         with outside_teacher(config, study_id, tmp_path) as teacher:
             out, _ = study_proc.communicate(timeout=240)
             assert study_proc.returncode == 0, out
@@ -204,25 +209,23 @@ def test_an_outside_teacher_teaches_a_study_and_each_label_it_sent_is_recorded_o
             assert teacher.wait(timeout=WAIT_S) == 0, (tmp_path / "teacher.out").read_text()
     assert f"listens on {endpoint}" in out
     assert "the teacher outside joined" in out
-    [run_dir] = list((runs / study_id).iterdir())
-    check_sent_labels_recorded(run_dir, tmp_path, episodes)
+    check_sent_labels_recorded(config.parent, tmp_path, episodes)
     assert not processes_with(study_id), "processes left behind"
 
 
 @pytest.mark.e2e
 def test_an_outside_teacher_joins_a_study_across_hosts_with_its_tls_credentials(
-    tmp_path: Path, study_id: str
+    tmp_path: Path, study_id: str, tcp_port: int
 ) -> None:
     """Two hosts on loopback, TLS, passwords and access control on: the host the study places
     the teacher on starts no teacher and writes the teacher's own configuration (its
     certificate, user and password) into its run folder; the example joins with it."""
     episodes = 3
-    port = free_tcp_endpoint().rsplit(":", 1)[1]
     hosts = f"""
 [hosts.lab]
 address = "127.0.0.1"
 router = true
-router_port = {port}
+router_port = {tcp_port}
 services = ["teacher", "sim", "recorder", "trainer"]
 [hosts.robots]
 address = "127.0.0.1"

@@ -44,9 +44,10 @@ from schemas.messages import (
     StepEvent,
 )
 from schemas.study import StudySpec, parse_study
-from services.bus import Bus, RequestTimeout, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, RequestTimeout, ZenohOptions
 from services.sim.service import serve
-from tests.helpers import WAIT_S, wait_for, wait_sim, wait_subscribed
+from tests.endpoints import on_tcp_port
+from tests.helpers import WAIT_S, wait_for, wait_sim, wait_subscribed, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -234,22 +235,46 @@ class Deployment:
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     tmp = tmp_path_factory.mktemp("security")
-    port = int(free_tcp_endpoint().rsplit(":", 1)[1])
     spec = _spec()
-    bundle = init_security(spec, _hosts(port), tmp / "bundle")
     stop = threading.Event()
-    config = router_config(bundle.hosts["lab"] / "zenoh" / "router.json5")
-    router = threading.Thread(target=run_router, args=(config, stop), daemon=True)
-    router.start()
-    try:
-        # up once a client gets in (a client waits for its router: bounded, 30 s)
-        zenoh.open(
-            zenoh_config_of(bundle.hosts["lab"] / "zenoh" / "launcher.launcher.json5")
-        ).close()
-        yield Deployment(spec, bundle.hosts, f"tls/127.0.0.1:{port}")
-    finally:
-        stop.set()
-        router.join(timeout=10)
+
+    def start(port: int) -> Deployment:
+        bundle = init_security(spec, _hosts(port), tmp / f"bundle-{port}")
+        config = router_config(bundle.hosts["lab"] / "zenoh" / "router.json5")
+        failed: list[zenoh.ZError] = []
+
+        def serve_router() -> None:
+            try:
+                run_router(config, stop)
+            except zenoh.ZError as exc:  # its port, say
+                failed.append(exc)
+
+        router = threading.Thread(target=serve_router, daemon=True)
+        router.start()
+
+        def stop_router() -> None:
+            stop.set()
+            router.join(timeout=10)
+
+        hold.callback(stop_router)
+        launcher = bundle.hosts["lab"] / "zenoh" / "launcher.launcher.json5"
+
+        def up() -> bool:  # once a client gets in, or the router has failed
+            if not router.is_alive():
+                return True
+            with contextlib.suppress(zenoh.ZError):
+                _open(launcher).close()
+                return True
+            return False
+
+        wait_until(up, "the study's router", timeout=WAIT_S)
+        if failed:
+            raise failed[0]
+        assert router.is_alive(), "the router stopped by itself"
+        return Deployment(spec, bundle.hosts, f"tls/127.0.0.1:{port}")
+
+    with contextlib.ExitStack() as hold:
+        yield on_tcp_port(hold, start)
 
 
 def _open(path: Path) -> zenoh.Session:
