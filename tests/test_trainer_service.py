@@ -28,6 +28,7 @@ from services.bus import Bus
 from services.trainer.model import DEFAULT_CLASSIFIER
 from services.trainer.service import Trainer, run
 from tests.conftest import BusFactory
+from tests.helpers import WAIT_S
 
 pytestmark = pytest.mark.zenoh
 
@@ -39,7 +40,6 @@ APPROVED = 1
 LABELLED = (0, 1, SIDE, SIDE + 1)
 """States labelled in the tests: the top-left corner; state N_STATES - 1 is far from them."""
 FAR = N_STATES - 1
-WAIT_S = 10.0
 
 M = TypeVar("M", bound=Message)
 

@@ -68,10 +68,11 @@ from sklearn.svm import SVC
 from sklearn.tree import DecisionTreeRegressor
 from threadpoolctl import ThreadpoolController
 
-ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
+from schemas.study import ClassifierName, TrainerSpec, field_default
+
 CLASSIFIER_NAMES: tuple[ClassifierName, ...] = get_args(ClassifierName)
-DEFAULT_CLASSIFIER: ClassifierName = "bagging"
-"""The same as `schemas.study.TrainerSpec`'s default (a test checks it)."""
+DEFAULT_CLASSIFIER: ClassifierName = field_default(TrainerSpec, "classifier")
+"""The study files' default (`schemas.study.TrainerSpec`), stated there once."""
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
