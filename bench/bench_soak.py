@@ -94,7 +94,7 @@ from schemas.messages import (
     FeedbackQuery,
 )
 from schemas.study import RobotRun, StudySpec
-from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions
 from services.bus.service import stop_on_signals
 from services.learner.checkpoint import CheckpointStore
 from services.recorder.store import STORE_NAME
@@ -133,6 +133,8 @@ class Configs:
 
     router: Path
     endpoints: dict[Transport, str]
+    held: list[socket.socket]
+    """The router's ports, held for it until the soak ends (`held_port`)."""
     clients: dict[tuple[str, Transport], Path] = field(default_factory=dict)
     """(user, transport) → a client configuration over that transport."""
 
@@ -140,12 +142,14 @@ class Configs:
         return self.clients[(user, transport)]
 
 
-def free_port(taken: set[int]) -> int:
-    while True:
-        port = int(free_tcp_endpoint(ADDRESS).rsplit(":", 1)[1])
-        if port not in taken:
-            taken.add(port)
-            return port
+def held_port(held: list[socket.socket]) -> int:
+    """A port no other program is given while its socket is in `held`: bound with SO_REUSEADDR
+    and not listening, so that the router, which binds with SO_REUSEADDR too, listens on it."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((ADDRESS, 0))
+    held.append(sock)
+    return int(sock.getsockname()[1])
 
 
 def write_configs(folder: Path, spec: StudySpec) -> Configs:
@@ -160,9 +164,9 @@ def write_configs(folder: Path, spec: StudySpec) -> Configs:
     credentials = security.new_credentials(principals)
     dictionary = folder / "credentials.txt"
     security.write_credentials(dictionary, credentials)
-    taken: set[int] = set()
+    held: list[socket.socket] = []
     endpoints: dict[Transport, str] = {
-        t: security.endpoint(ADDRESS, free_port(taken), tls=t == "tls") for t in TRANSPORTS
+        t: security.endpoint(ADDRESS, held_port(held), tls=t == "tls") for t in TRANSPORTS
     }
     conf = security.router_config(
         [endpoints["tls"], endpoints["tcp"]],
@@ -175,7 +179,7 @@ def write_configs(folder: Path, spec: StudySpec) -> Configs:
     )
     conf["transport"]["link"]["protocols"] = ["tls", "tcp"]
     router = security.write_config(folder / "zenoh" / "router.json5", conf, STUDY, "the router")
-    configs = Configs(router, endpoints)
+    configs = Configs(router, endpoints, held)
     for p in principals:
         for t in TRANSPORTS:
             client = security.client_config(
@@ -624,6 +628,8 @@ def run_soak(
             with contextlib.suppress(Exception):
                 bus.close()
         procs.stop_all(timeout=10.0)
+        for sock in configs.held:
+            sock.close()
         soak.wall_s = time.monotonic() - t0
     if soak.checkpoint_dir is not None:
         for run in runs:
