@@ -611,6 +611,10 @@ class FeedbackModel:
         self._value_factor = 0.0
         self._fitted_on = 0
         """Labels the last fit used."""
+        self._last_prediction: tuple[int, FloatArray, FloatArray, FloatArray, FloatArray] | None
+        self._last_prediction = None
+        """(labels fitted on, features, values, p, κ) of the last prediction: asked again for
+        the same states and values with no fit since, the model gives the same answer."""
 
     # -- labels ------------------------------------------------------------------------------
 
@@ -754,12 +758,22 @@ class FeedbackModel:
         shape = (f.shape[0], self.n_actions)
         if self._classifier is None:
             return np.full(shape, 0.5), np.zeros(shape)
+        last = self._last_prediction
+        if (
+            last is not None
+            and last[0] == self._fitted_on
+            and np.array_equal(last[1], f)
+            and np.array_equal(last[2], v)
+        ):
+            return last[3].copy(), last[4].copy()
         z = self._encode_states(f, v)
         with self._threads():
             p, kappa = self._classifier.predict(z)
             if self._support is not None:
                 kappa = kappa * self._support(z)
-        return p, np.clip(kappa, 0.0, 1.0)
+        kappa = np.clip(kappa, 0.0, 1.0)
+        self._last_prediction = (self._fitted_on, f.copy(), v.copy(), p.copy(), kappa.copy())
+        return p, kappa
 
 
 @dataclass(frozen=True)
