@@ -296,9 +296,10 @@ class TeacherSpec(Strict):
 class TrainerSpec(Strict):
     name: str = "trainer"
     """The trainer's name on the bus."""
-    classifier: ClassifierName = "bagging"
-    """The feedback model's classifier (bagged trees: the one every sweep measured by default;
-    docs/feedback-model.md compares them)."""
+    classifier: ClassifierName = "knn"
+    """The feedback model's classifier: k nearest neighbours (since 2026-12-24; bagged trees
+    before, which the sweeps measured until then pin). docs/feedback-model.md compares them,
+    deploy/sweeps/active-classifiers.toml measures the two in learning."""
     options: dict[str, Any] = Field(default_factory=dict)
     """Classifier options (see docs/feedback-model.md)."""
 
