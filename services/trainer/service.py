@@ -40,7 +40,7 @@ from schemas.messages import (
     TeacherPolicyRequest,
     ValueSnapshot,
 )
-from schemas.study import TrainerSpec
+from schemas.study import TrainerRun, TrainerSpec, field_default
 from services.bus import Bus, RemoteError, RequestTimeout
 from services.trainer.model import (
     FeedbackModel,
@@ -448,7 +448,7 @@ class Trainer:
 def run(
     bus: Bus,
     spec: TrainerSpec,
-    threshold: float = 0.8,
+    threshold: float = field_default(TrainerRun, "threshold"),
     teacher: str | None = None,
     stop: threading.Event | None = None,
 ) -> Trainer:
