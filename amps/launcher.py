@@ -18,6 +18,7 @@ import errno
 import io
 import json
 import logging
+import queue
 import shutil
 import socket
 import sqlite3
@@ -249,6 +250,39 @@ def new_run_dir(base: Path, study_id: str) -> Path:
         run_dir = base / study_id / f"{stamp}-{n}"
     run_dir.mkdir(parents=True)
     return run_dir
+
+
+class TokenWatch:
+    """Notices when a liveliness token goes, and when it comes back: an outside party (a
+    teacher the study did not start) leaving mid-study, which the robots otherwise only see as
+    answers that do not come."""
+
+    def __init__(self, bus: Bus, token: str, what: str) -> None:
+        self._what = what
+        self._changes: queue.SimpleQueue[bool] = queue.SimpleQueue()
+        self._subscriber = bus.session.liveliness().declare_subscriber(token, self._on_change)
+
+    def _on_change(self, sample: zenoh.Sample) -> None:
+        self._changes.put(sample.kind == zenoh.SampleKind.PUT)
+
+    def notices(self) -> list[str]:
+        """What changed since the last call, one line each."""
+        said = []
+        while not self._changes.empty():
+            if self._changes.get():
+                said.append(f"{self._what} is back")
+            else:
+                said.append(
+                    f"{self._what} left the study: the robots go on without its answers "
+                    "until it joins again"
+                )
+        return said
+
+    def __enter__(self) -> TokenWatch:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._subscriber.undeclare()
 
 
 def _python(module: str, *args: str) -> list[str]:
@@ -494,10 +528,24 @@ class Launcher:
             # without the results here, there is no progress to show but this host's own
             quiet = Console(file=io.StringIO()) if bus is None else None
             collecting = bus is not None
-            self._watch(
-                procs, names, total, console=quiet, learners=learners, collecting=collecting
-            )
             external = teacher is not None and teacher.kind == "external"
+            with contextlib.ExitStack() as watching:
+                notices = None
+                if external and bus is not None:
+                    assert teacher is not None
+                    token = bus.keys.alive(roles.bus_role("teacher"), teacher.name)
+                    notices = watching.enter_context(
+                        TokenWatch(bus, token, f"the outside teacher {teacher.name}")
+                    ).notices
+                self._watch(
+                    procs,
+                    names,
+                    total,
+                    console=quiet,
+                    learners=learners,
+                    collecting=collecting,
+                    notices=notices,
+                )
             if bus is not None and not external:  # (one that serves a policy: the store)
                 self._fetch_policies(bus, names)
 
@@ -730,6 +778,7 @@ class Launcher:
         teacher_console: str | None = None,
         done: Callable[[], bool] | None = None,
         collecting: bool = True,
+        notices: Callable[[], list[str]] | None = None,
     ) -> None:
         if learners is None:
             learners = {roles.process_name("robot", r) for r in robots}
@@ -759,6 +808,8 @@ class Launcher:
                     )
                 if teacher_console and procs.children[teacher_console].returncode() == 0:
                     raise TeacherQuit
+                for notice in notices() if notices is not None else ():
+                    bar.console.print(f"[yellow]{notice}[/]")
                 procs.check(allowed_to_finish=learners)
                 episodes = self.collector.episodes_done()
                 behind = self._slowest(runs)

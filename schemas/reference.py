@@ -85,7 +85,8 @@ never with Zenoh's default configuration.
    the tokens of the services the study places on hosts, the teacher's among them.)
 3. The robots run. A teacher that goes away mid-study stops no one: each query then waits the
    robot's `label_timeout_s` (5 s by default) and goes unanswered, each attention request its
-   `wait_s`.
+   `wait_s`; the launcher says when the teacher's token goes ("left the study") and when it
+   is back. A teacher that joins again under the same name carries on.
 4. The study is over when the launcher's token `launcher/launcher` goes.
 
 **Feedback queries** (every condition that uses a teacher). A robot publishes a

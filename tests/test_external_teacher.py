@@ -11,6 +11,7 @@ import csv
 import json
 import socket
 import subprocess
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -255,4 +256,38 @@ robots = ["*"]
     [run_dir] = list((lab_runs / study_id).iterdir())
     assert not list((run_dir / "logs").glob("oracle*")), "no teacher started on its host"
     check_sent_labels_recorded(run_dir, tmp_path, episodes)
+    assert not processes_with(study_id), "processes left behind"
+
+
+@pytest.mark.e2e
+def test_the_study_says_when_its_outside_teacher_leaves_and_when_it_is_back(
+    tmp_path: Path, study_id: str
+) -> None:
+    study = external_study(tmp_path / "study.toml", study_id, episodes=6)
+    runs = tmp_path / "runs"
+    args = ["run", str(study), "--runs", str(runs), "--no-progress", "--listen"]
+    said: list[str] = []
+    with contextlib.ExitStack() as hold:
+        configs = teacher_configs(runs, study_id)
+        study_proc, _ = amps_listening(hold, lambda at: [*args, at], configs)
+        assert study_proc.stdout is not None
+        reader = threading.Thread(target=lambda: said.extend(study_proc.stdout or ()))
+        reader.start()
+        [config] = configs()
+        first, second = tmp_path / "first", tmp_path / "second"
+        first.mkdir(), second.mkdir()
+        with outside_teacher(config, study_id, first) as teacher:
+            sent = first / "sent.jsonl"
+            wait_until(lambda: sent.exists() and sent.read_text().count("\n") >= 5, "labels")
+            teacher.kill()
+            teacher.wait(timeout=WAIT_S)
+        wait_until(lambda: any("left the study" in line for line in said), "the notice")
+        with outside_teacher(config, study_id, second) as teacher:
+            assert study_proc.wait(timeout=240) == 0, "".join(said)
+            assert teacher.wait(timeout=WAIT_S) == 0, (second / "teacher.out").read_text()
+        reader.join(timeout=WAIT_S)
+    out = "".join(said)
+    assert "the outside teacher outside left the study" in out
+    assert "the outside teacher outside is back" in out
+    assert out.index("left the study") < out.index("is back")
     assert not processes_with(study_id), "processes left behind"
