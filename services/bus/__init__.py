@@ -7,6 +7,7 @@ from services.bus.bus import Bus, RemoteError, RequestTimeout
 from services.bus.config import (
     DEFAULT_ENDPOINT,
     ZenohOptions,
+    add_spec_arguments,
     add_zenoh_arguments,
     free_tcp_endpoint,
     zenoh_config,
@@ -18,6 +19,7 @@ __all__ = [
     "RemoteError",
     "RequestTimeout",
     "ZenohOptions",
+    "add_spec_arguments",
     "add_zenoh_arguments",
     "free_tcp_endpoint",
     "zenoh_config",

@@ -49,6 +49,18 @@ class ZenohOptions:
         )
 
 
+def add_spec_arguments(parser: argparse.ArgumentParser, what: str) -> argparse._ArgumentGroup:
+    """A service's ``--spec FILE``: its part of the study (`what`, e.g. "the simulator's
+    SimRun") as `amps run` writes it; returns the group for the settings flags it stands for."""
+    parser.add_argument(
+        "--spec",
+        type=Path,
+        metavar="FILE",
+        help=f"{what} as a JSON file (what `amps run` writes), instead of the settings below",
+    )
+    return parser.add_argument_group("settings (without --spec)")
+
+
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     """Add --mode, --connect, --listen and --config, the flags of every service."""
     group = parser.add_argument_group("Zenoh")

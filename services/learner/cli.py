@@ -19,7 +19,14 @@ from schemas.study import (
     field_default,
     run_spec,
 )
-from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, add_zenoh_arguments
+from services.bus import (
+    Bus,
+    RemoteError,
+    RequestTimeout,
+    ZenohOptions,
+    add_spec_arguments,
+    add_zenoh_arguments,
+)
 from services.bus.service import setup_logging, stop_on_signals
 from services.learner.checkpoint import CheckpointError
 from services.learner.conditions import REGISTRY
@@ -37,14 +44,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "Run one robot: Q-learning with Boltzmann exploration and policy shaping, "
         "against the simulator and teacher on the bus."
     )
-    parser.add_argument(
-        "--spec",
-        type=Path,
-        metavar="FILE",
-        help="the robot's RobotRun as a JSON file (what `amps run` writes for each robot), "
-        "instead of the settings below",
-    )
-    settings = parser.add_argument_group("settings (without --spec)")
+    settings = add_spec_arguments(parser, "the robot's RobotRun")
     settings.add_argument("--study", help="study id")
     settings.add_argument("--robot", help="robot id")
     settings.add_argument(

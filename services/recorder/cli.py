@@ -11,7 +11,7 @@ from types import FrameType
 
 from schemas.roles import bus_role, fixed_name
 from schemas.study import RecorderRun, StudyFileError, field_default, run_spec
-from services.bus import Bus, ZenohOptions, add_zenoh_arguments
+from services.bus import Bus, ZenohOptions, add_spec_arguments, add_zenoh_arguments
 from services.bus.service import setup_logging
 from services.recorder.service import BATCH, DRAIN_S, FLUSH_S, RecorderConfig, run
 from services.recorder.store import STORE_NAME, StoreError
@@ -28,14 +28,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "Record every message of a study into an SQLite store (WAL), for reports and replay. "
         "A store that exists is appended to."
     )
-    parser.add_argument(
-        "--spec",
-        type=Path,
-        metavar="FILE",
-        help="the recorder's RecorderRun as a JSON file (what `amps run` writes), instead of "
-        "the settings below",
-    )
-    settings = parser.add_argument_group("settings (without --spec)")
+    settings = add_spec_arguments(parser, "the recorder's RecorderRun")
     settings.add_argument("--study", help="study id")
     settings.add_argument(
         "--store",

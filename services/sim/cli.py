@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-from pathlib import Path
 
 from schemas.roles import bus_role
 from schemas.study import SimRun, StudyFileError, field_default, run_spec
-from services.bus import Bus, ZenohOptions, add_zenoh_arguments
+from services.bus import Bus, ZenohOptions, add_spec_arguments, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.sim.envs import list_environments
 from services.sim.service import serve
@@ -30,14 +29,7 @@ def description() -> str:
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="python -m services.sim")
     parser.description = description()
-    parser.add_argument(
-        "--spec",
-        type=Path,
-        metavar="FILE",
-        help="the simulator's SimRun as a JSON file (what `amps run` writes), instead of the "
-        "settings below",
-    )
-    settings = parser.add_argument_group("settings (without --spec)")
+    settings = add_spec_arguments(parser, "the simulator's SimRun")
     settings.add_argument("--study", help="study id")
     name = field_default(SimRun, "name")
     settings.add_argument("--name", default=name, help=f"this simulator's name (default: {name})")

@@ -6,7 +6,6 @@ import argparse
 import gc
 import json
 import logging
-from pathlib import Path
 from typing import Any, get_args
 
 import zenoh
@@ -20,7 +19,7 @@ from schemas.study import (
     field_default,
     run_spec,
 )
-from services.bus import Bus, ZenohOptions, add_zenoh_arguments
+from services.bus import Bus, ZenohOptions, add_spec_arguments, add_zenoh_arguments
 from services.bus.service import setup_logging, stop_on_signals
 from services.trainer.service import check_options, run
 
@@ -39,14 +38,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "The feedback-model trainer: learns each robot's model of its teacher's labels and "
         "publishes P(positive) and a confidence for every (state, action)."
     )
-    parser.add_argument(
-        "--spec",
-        type=Path,
-        metavar="FILE",
-        help="the trainer's TrainerRun as a JSON file (what `amps run` writes), instead of the "
-        "settings below",
-    )
-    settings = parser.add_argument_group("settings (without --spec)")
+    settings = add_spec_arguments(parser, "the trainer's TrainerRun")
     settings.add_argument("--study", help="study id")
     name = field_default(TrainerSpec, "name")
     settings.add_argument("--name", default=name, help=f"the trainer's name (default: {name})")
