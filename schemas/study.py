@@ -386,7 +386,7 @@ class TeacherRun(Strict):
 
     study: str
     """The study id."""
-    teacher: TeacherSpec = TeacherSpec()
+    teacher: TeacherSpec = Field(default_factory=TeacherSpec)
     """The teacher."""
     seed: int = field_default(StudyMeta, "seed")
     """The seed of the labels' randomness: the study's."""

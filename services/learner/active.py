@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.learner.core import (
+    LEARNER_DEFAULTS,
     FloatArray,
     PolicyShapingAgent,
     feedback_log_weights,
@@ -59,11 +60,11 @@ Schedule = Literal["constant", "increasing", "adaptive"]
 class TimeThreshold:
     """t, the least number of actions between two attention requests, and its schedule."""
 
-    schedule: Schedule = "increasing"
-    start: int = 1
-    growth: float = 1.5
-    cap: int = 200
-    agreement: float = 1.0
+    schedule: Schedule = LEARNER_DEFAULTS.t_schedule
+    start: int = LEARNER_DEFAULTS.t_start
+    growth: float = LEARNER_DEFAULTS.t_growth
+    cap: int = LEARNER_DEFAULTS.t_cap
+    agreement: float = LEARNER_DEFAULTS.t_agreement
     t: int = field(init=False)
 
     def __post_init__(self) -> None:

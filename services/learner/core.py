@@ -29,6 +29,11 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from schemas.study import LearnerParams
+
+LEARNER_DEFAULTS = LearnerParams()
+"""The study files' learner settings by default: this core's defaults, stated once there."""
+
 ShapingForm = Literal["per_action", "single_optimal"]
 FloatArray = NDArray[np.float64]
 
@@ -172,11 +177,11 @@ class PolicyShapingAgent:
 
     n_states: int
     n_actions: int
-    alpha: float = 0.5
-    gamma: float = 0.95
-    tau: float = 0.5
-    consistency: float = 0.9
-    form: ShapingForm = "per_action"
+    alpha: float = LEARNER_DEFAULTS.alpha
+    gamma: float = LEARNER_DEFAULTS.gamma
+    tau: float = LEARNER_DEFAULTS.tau
+    consistency: float = LEARNER_DEFAULTS.consistency
+    form: ShapingForm = LEARNER_DEFAULTS.shaping_form
     q_init: float = 0.0
     seed: int | None = None
     q: FloatArray = field(init=False)
