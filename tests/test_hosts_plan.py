@@ -56,3 +56,31 @@ def test_the_bundle_holds_each_placed_services_spec_file(tmp_path: Path) -> None
     robot = RobotRun.model_validate_json((bench / "robots" / "policy-shaping-0.json").read_text())
     assert robot == spec.robot_runs()[0]
     assert not (lab / "specs" / "recorder.json").exists()  # its store is the host's to choose
+
+
+def test_every_systemd_unit_reads_a_spec_file_the_bundle_writes(tmp_path: Path) -> None:
+    """deploy/systemd's units start each service from its part of the study: each file a unit
+    names under $AMPS_CONF is one `amps security init` writes into the host's folder."""
+    import re
+
+    from amps.hosts import init_security
+
+    hosts = {
+        "lab": HostSpec(
+            address="127.0.0.1", router=True, services=["sim", "teacher", "trainer", "recorder"]
+        ),
+        "bench": HostSpec(address="127.0.0.2", robots=["*"]),
+    }
+    spec = parse_study(
+        {"study": {"id": "h"}, "robots": [{"condition": "active_amps"}], "hosts": hosts}
+    )
+    bundle = init_security(spec, hosts, tmp_path)
+    units = sorted((Path(__file__).parents[1] / "deploy" / "systemd").glob("*.service"))
+    named = {
+        unit.name: re.findall(r'--spec "\$AMPS_CONF/([^"]+)"', unit.read_text()) for unit in units
+    }
+    for unit in ("amps-sim.service", "amps-oracle.service", "amps-trainer.service"):
+        [path] = named[unit]
+        assert (bundle.hosts["lab"] / path).is_file(), (unit, path)
+    [robot] = named["amps-learner@.service"]
+    assert (bundle.hosts["bench"] / robot.replace("%i", "active-amps-0")).is_file()
