@@ -424,7 +424,8 @@ class ReceiptRequest(Message):
     """The robot."""
     labels_taken: list[str] = Field(default_factory=list)
     """The ids of the teacher's answers this robot took in (one per query) since its process
-    started."""
+    started, less those every collector already said it holds (a robot asks every 100
+    episodes, and forgets what all of them have)."""
     labels_refused: list[str] = Field(default_factory=list)
     """The ids of labels for this robot that it refused (a second answer to a query, a state or
     action it does not have): not part of its results."""

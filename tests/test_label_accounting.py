@@ -136,7 +136,7 @@ def test_an_answer_after_the_robots_last_receipt_to_a_query_it_gave_up_on_counts
     request names q1 unanswered, so the answer, reaching the collectors after it, is in neither
     labels.csv nor the store's `labels` view."""
     events = BusEvents.__new__(BusEvents)  # only its bookkeeping: no bus
-    events.taken, events.refused = {}, set()
+    events.taken, events.refused, events.confirmed = {}, set(), {}
     events.queries_sent = {"q1", "q2", "q3"}
     events.took(answer("a2", "q2"))
     events.took(answer("a3", "q3"))
@@ -166,3 +166,51 @@ def test_an_answer_after_the_robots_last_receipt_to_a_query_it_gave_up_on_counts
         assert view_ids(store) == ["a2", "free"]
         store.append([unanswered_queries_record("r1", ["q2"], key, 3.0)])  # another robot's
         assert view_ids(store) == ["a2", "free"]
+
+
+@pytest.mark.zenoh
+def test_a_robot_forgets_what_every_collector_holds_and_still_delivers_the_rest(
+    make_bus: BusFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every CONFIRM_EVERY summaries the robot asks the collectors what they hold and keeps
+    only the rest (and the ids of the answers it forgot); at its end every collector has all."""
+    import services.learner.service as learner_service
+    from schemas.messages import EpisodeSummary
+
+    monkeypatch.setattr(learner_service, "CONFIRM_EVERY", 4)
+    robot, launcher = make_bus("learner", "r0"), make_bus("launcher", "launcher")
+    collector = Collector()
+    keys = launcher.keys
+    launcher.subscribe(keys.episode("*"), EpisodeSummary, collector.on_episode)
+    launcher.subscribe(keys.label("*", "*"), FeedbackLabel, collector.on_label)
+    launcher.serve(keys.receipt("launcher", "*"), ReceiptRequest, collector.receipt)
+    wait_served(robot, keys.receipt("launcher", "r0"))
+    wait_subscribed(robot, keys.episode("r0"))
+    events = BusEvents(robot, "r0")
+    events.note_collectors()
+    assert events.collectors == {"launcher"}
+
+    def summary(episode: int) -> EpisodeSummary:
+        return EpisodeSummary(
+            robot="r0", condition="policy_shaping", episode=episode, episodes_total=10,
+            return_=0.0, steps=1, total_steps=episode + 1, hazards=0, terminated=True,
+            queries=0, labels_positive=0, labels_negative=0, greedy_policy=[0], wall_time_s=0.0,
+        )  # fmt: skip
+
+    taken = [answer(f"a{i}", f"q{i}") for i in range(3)]
+    for label in taken:
+        collector.on_label(label, LABEL_KEY)  # as the teacher's answers reach the launcher
+        events.took(label)
+    events.queries_sent = {"q0", "q1", "q2", "q3"}
+    for episode in range(3):
+        events.episode(summary(episode))
+    wait_until(lambda: collector.episodes_done() == 3, "three summaries at the launcher")
+    events.episode(summary(3))  # the fourth: the robot asks, and forgets what is held
+    assert len(events.sent) <= 1 and events.taken == {}
+    assert events.confirmed == {"a0": "q0", "a1": "q1", "a2": "q2"}
+    assert events.unanswered() == ["q3"]
+    for episode in range(4, 6):
+        events.episode(summary(episode))
+    assert events.confirm_delivery(wait_s=30)
+    assert sorted(collector.episodes["r0"]) == list(range(6))
+    assert sorted(collector.labels) == ["a0", "a1", "a2"]

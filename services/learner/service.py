@@ -84,6 +84,9 @@ TAKEN_LABELS_CHUNK = 500
 """Most labels in one TakenLabels message."""
 RECEIPT_TIMEOUT_S = 5.0
 """How long one round of receipts waits for the collectors' answers."""
+CONFIRM_EVERY = 100
+"""Episode summaries sent after which a robot asks the collectors what they hold and forgets
+what all of them have (else it keeps every summary and label of a long study, for receipts)."""
 MISMATCH_GRACE_S = 10.0
 """Repeatable mode: predictions of the last snapshot built on another count of labels for this
 long mean the trainer lost or gained labels (it restarted): the robot stops waiting."""
@@ -347,6 +350,8 @@ class BusEvents:
         lacks one)."""
         self.taken: dict[str, FeedbackLabel] = {}
         """The teacher's answers taken in, by id (sent again to a collector that lacks one)."""
+        self.confirmed: dict[str, str | None] = {}
+        """Answers every collector holds, forgotten but for their ids: label id -> query id."""
         self.refused: set[str] = set()
         """The ids of labels refused (left out of every collector's results)."""
         self.collectors: set[str] = set()
@@ -378,6 +383,22 @@ class BusEvents:
         payload = encode(summary)
         self.sent[summary.episode] = payload
         self.bus.publish_encoded(self.episode_key, payload, EpisodeSummary)
+        if len(self.sent) >= CONFIRM_EVERY and self.collectors:
+            self.forget_confirmed()
+
+    def forget_confirmed(self) -> None:
+        """Ask every collector met so far what it holds, and forget the summaries and answers
+        all of them have (an answer's id stays, for `unanswered`). If one does not answer,
+        nothing is forgotten: the end's receipts send it what it lacks."""
+        receipts = [r for name, r in self.receipts().items() if name in self.collectors]
+        if len(receipts) < len(self.collectors):
+            return
+        held = set.intersection(*(set(r.episodes) for r in receipts))
+        missing = set().union(*(r.labels_missing for r in receipts))
+        for episode in held & set(self.sent):
+            del self.sent[episode]
+        for label_id in [i for i in self.taken if i not in missing and i not in self.refused]:
+            self.confirmed[label_id] = self.taken.pop(label_id).query_id
 
     def took(self, label: FeedbackLabel) -> None:
         self.taken[label.label_id] = label
@@ -388,6 +409,7 @@ class BusEvents:
     def unanswered(self) -> list[str]:
         """Of `queries_sent`, those with no answer taken in and kept."""
         answered = {label.query_id for i, label in self.taken.items() if i not in self.refused}
+        answered |= {query for i, query in self.confirmed.items() if i not in self.refused}
         return sorted(self.queries_sent - answered)
 
     def receipts(self) -> dict[str, Receipt]:
