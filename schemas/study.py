@@ -67,6 +67,12 @@ def scheduled_conditions() -> list[str]:
 
 
 ClassifierName = Literal["svm", "gp", "bagging", "knn", "logistic"]
+ShapingForm = Literal["per_action", "single_optimal"]
+"""How labels shape the policy (see `LearnerParams.shaping_form`)."""
+TSchedule = Literal["constant", "increasing", "adaptive"]
+"""How t, the spacing of attention requests, moves (see `LearnerParams.t_schedule`)."""
+TeacherPolicyKind = Literal["optimal", "cautious"]
+"""The oracle's teacher policy (see `TeacherSpec.policy`)."""
 
 
 class Strict(BaseModel):
@@ -120,7 +126,7 @@ class LearnerParams(Strict):
     """Initial Q-values."""
     consistency: float = Field(default=0.9, gt=0.0, lt=1.0)
     """C, the assumed consistency of the teacher's feedback, strictly between 0 and 1."""
-    shaping_form: Literal["per_action", "single_optimal"] = "per_action"
+    shaping_form: ShapingForm = "per_action"
     """per_action: Pr_c(a) = C^Δ/(C^Δ+(1-C)^Δ) per action (the paper's form). single_optimal:
     Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
     label_timeout_s: float = Field(default=5.0, gt=0.0)
@@ -128,7 +134,7 @@ class LearnerParams(Strict):
     confidence_threshold: float = Field(default=0.9, ge=0.0, le=1.0)
     """c: the robot asks where the model's confidence κ(s, a) < c, and lets the model label for
     the teacher where κ ≥ c."""
-    t_schedule: Literal["constant", "increasing", "adaptive"] = "adaptive"
+    t_schedule: TSchedule = "adaptive"
     """How the time threshold t (minimum actions between requests) moves after each request:
     constant; increasing (× t_growth, up to t_cap); adaptive (the default: × t_growth when the
     feedback model had predicted every teacher label of the request, ÷ t_growth down to t_start
@@ -254,7 +260,7 @@ class TeacherSpec(Strict):
     clock's."""
     name: str = "oracle"
     """The teacher's name on the bus."""
-    policy: Literal["optimal", "cautious"] = "cautious"
+    policy: TeacherPolicyKind = "cautious"
     """The teacher's own policy: optimal by value iteration, or cautious (avoids risky states)."""
     consistency: float = Field(default=1.0, ge=0.0, le=1.0)
     """C_T: probability that a label is correct."""

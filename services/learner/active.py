@@ -36,11 +36,11 @@ import math
 from collections import defaultdict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from schemas.study import TSchedule
 from services.learner.core import (
     LEARNER_DEFAULTS,
     FloatArray,
@@ -53,7 +53,7 @@ from services.learner.core import (
     softmax,
 )
 
-Schedule = Literal["constant", "increasing", "adaptive"]
+Schedule = TSchedule
 
 
 @dataclass

@@ -24,17 +24,16 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.study import LearnerParams
+from schemas.study import LearnerParams, ShapingForm
 
 LEARNER_DEFAULTS = LearnerParams()
 """The study files' learner settings by default: this core's defaults, stated once there."""
 
-ShapingForm = Literal["per_action", "single_optimal"]
 FloatArray = NDArray[np.float64]
 
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-TeacherKind = Literal["optimal", "cautious"]
+from schemas.study import TeacherPolicyKind
+
+TeacherKind = TeacherPolicyKind
 
 
 class InvalidModelError(ValueError):
