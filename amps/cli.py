@@ -569,7 +569,11 @@ def main(argv: list[str] | None = None) -> int:
         return result
     args = parser.parse_args(argv)
     handler: Handler = args.handler
-    return handler(args, [])
+    try:
+        return handler(args, [])
+    except KeyboardInterrupt:  # a command stopped before it could say what it had done
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -369,9 +369,10 @@ class Launcher:
         procs = ProcessGroup(run_dir / "logs")
         if self.spec.sim.kind == "external" and host is not None:
             raise StudyFailed(OUTSIDE_SIM_ACROSS_HOSTS)
-        share = self._local_share(run_dir) if host is None else self._host_share(host, run_dir)
+        share: Share | None = None
         interrupted = False
-        try:
+        try:  # Ctrl-C from the first moment on: the study stopped, what it had kept
+            share = self._local_share(run_dir) if host is None else self._host_share(host, run_dir)
             if host is not None:
                 share.bus = self._join_router(host, procs)
             if share.bus is not None:
@@ -386,11 +387,13 @@ class Launcher:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
         except ServiceDied as exc:
-            _stop_recorder_last(procs, share.bus)
+            _stop_recorder_last(procs, share.bus if share else None)
             self._write(run_dir, partial=True)
             raise StudyFailed(str(exc)) from None
         finally:
-            _stop_recorder_last(procs, share.bus)
+            _stop_recorder_last(procs, share.bus if share else None)
+        if share is None:  # stopped before any service started: nothing to write
+            return RunResult(run_dir, [], [], interrupted)
         if not share.collects_results:
             return RunResult(run_dir, [], [], interrupted, collected=False)
         self.console.print("writing the results…")
@@ -933,6 +936,9 @@ def print_table(console: Console, result: RunResult) -> None:
             f"the router's host (this host's logs: {result.run_dir / 'logs'})",
             soft_wrap=True,
         )
+        return
+    if not result.table:
+        console.print("no results: no robot finished an episode")
         return
     headers = ["condition", "final ret.", "AUC", "to path", "agr.", "acting path"]
     headers += ["acting agr.", "labels", "hazards"]
