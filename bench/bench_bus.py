@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from bench import percentile
 from bench._server import ECHO_KEY, NULL_STEP_KEY
 from schemas.messages import (
     EnvDescribeRequest,
@@ -36,8 +37,9 @@ from services.bus import Bus, ZenohOptions, free_tcp_endpoint
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
-    arr = np.array(samples) * 1e6
-    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+    """p50 and p99 in µs of samples in seconds."""
+    us = [s * 1e6 for s in samples]
+    return percentile(us, 50), percentile(us, 99)
 
 
 def main() -> None:

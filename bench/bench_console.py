@@ -18,6 +18,7 @@ import threading
 import time
 from typing import Any
 
+from bench import percentile
 from schemas.messages import AttentionRequest, EpisodeSummary, FeedbackLabel, FeedbackQuery
 from services.bus import Bus, ZenohOptions, free_tcp_endpoint
 from services.teacher_console.app import BusEvent, TeacherConsole
@@ -26,11 +27,6 @@ from services.teacher_console.settings import ConsoleSettings
 
 STUDY = "bench"
 TEACHER = "tutor"
-
-
-def percentile(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
 
 
 def make_app(bus: Bus) -> tuple[TeacherConsole, list[Bridge]]:

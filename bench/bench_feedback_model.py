@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from bench import percentile
 from services.trainer.model import (
     CLASSIFIER_NAMES,
     DEFAULT_CLASSIFIER,
@@ -94,8 +95,8 @@ def bench(name: ClassifierName, n_labels: int, repetitions: int) -> dict[str, fl
     return {
         "fit_p50": float(np.median(fit_ms)),
         "predict_p50": float(np.median(predict_ms)),
-        "total_p50": float(np.percentile(total_ms, 50)),
-        "total_p99": float(np.percentile(total_ms, 99)),
+        "total_p50": percentile(total_ms, 50),
+        "total_p99": percentile(total_ms, 99),
         "repetitions": float(repetitions),
         "inputs": float(model.n_inputs),
         "accuracy": report["accuracy"],

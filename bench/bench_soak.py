@@ -82,6 +82,7 @@ from amps import security
 from amps.launcher import Launcher
 from amps.processes import Child, ProcessGroup, ServiceDied
 from amps.security import Principal
+from bench import percentile
 from schemas.messages import (
     EnvDescribeRequest,
     EnvDescription,
@@ -485,12 +486,9 @@ def wait_listening(port: int, child: Child, timeout: float) -> None:
 
 
 def wait_alive(bus: Bus, procs: ProcessGroup, needed: set[str], timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while missing := needed - bus.alive(timeout=0.5):
-        procs.check()
-        if time.monotonic() > deadline:
-            raise SystemExit(f"not up after {timeout:.0f} s: {', '.join(sorted(missing))}")
-        time.sleep(0.1)
+    """The bus's own wait for liveliness tokens, checking the processes between looks."""
+    if missing := bus.wait_alive(needed, timeout, between=procs.check):
+        raise SystemExit(f"not up after {timeout:.0f} s: {', '.join(sorted(missing))}")
 
 
 def terminate(procs: ProcessGroup, names: list[str], timeout: float) -> None:
@@ -709,14 +707,6 @@ def watch(soak: Soak, procs: ProcessGroup, learners: set[str], console: Console)
 
 def _mib(kib: int | None) -> str:
     return "—" if kib is None else f"{kib / 1024:,.1f}"
-
-
-def percentile(sorted_values: list[float], p: float) -> float:
-    """Nearest-rank percentile of an ascending list."""
-    if not sorted_values:
-        return float("nan")
-    rank = max(1, math.ceil(p / 100 * len(sorted_values)))
-    return sorted_values[rank - 1]
 
 
 def memory_table(soak: Soak) -> Table:

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from bench import percentile
 from bench.bench_feedback_model import N_ACTIONS, SIDE, TARGET_MS, GridWorld
 from schemas.messages import (
     FeatureTable,
@@ -152,8 +153,8 @@ def bench(classifier: ClassifierName, n_labels: int, repetitions: int) -> dict[s
         trainer_bus.close()
         learner_bus.close()
     return {
-        "p50": float(np.percentile(times_ms, 50)),
-        "p99": float(np.percentile(times_ms, 99)),
+        "p50": percentile(times_ms, 50),
+        "p99": percentile(times_ms, 99),
         "fit_p50": float(np.median(fit_ms)),
     }
 
