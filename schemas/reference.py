@@ -321,10 +321,10 @@ control can be written per role:
 | `amps/STUDY/alive/ROLE/NAME` | liveliness token of every running service |
 | `amps/STUDY/errors/SERVICE` | rejected payloads |
 
-**Names and ids.** Every name that becomes a key segment — the study id, robot ids, the teacher's,
-trainer's and every service's name — matches `[A-Za-z0-9][A-Za-z0-9_.-]{0,63}`: 1–64 letters,
-digits, `_`, `-` or `.`, starting with a letter or digit (no `/`, `*`, `$`, `#` or `?`); a message
-whose `robot` or `teacher` field does not name the key it came on is refused. Message ids
+**Names and ids.** Every name that becomes a key segment — the study id, robot ids, the
+teacher's, trainer's and every service's name — is 1 to 64 letters, digits, `_`, `-` or `.`,
+starting with a letter or digit (`[A-Za-z0-9][A-Za-z0-9_.-]*`; no `/`, `*`, `$`, `#` or `?`);
+a message whose `robot` or `teacher` field does not name the key it came on is refused. Message ids
 (`query_id`, `label_id`, `request_id`, `summary_id`, `answer_id`) are opaque strings the sender
 chooses, unique within the study: receivers compare them and never parse them (the project's
 services use 32 hex digits of 128 random bits; any unique string will do). A reply names the id of
