@@ -415,19 +415,23 @@ class Launcher:
                 if self.listen or attempt + 1 == FREE_PORT_TRIES:
                     raise StudyFailed(f"cannot listen on {endpoint}: {exc}") from None
                 endpoint = free_tcp_endpoint()  # taken since it was free: another one
-        self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
-        if spec.sim.kind == "external":
-            self._invite_sim(write_sim_config(run_dir, spec, endpoint))
-        if spec.teacher is not None and spec.teacher.kind == "external":
-            self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
-        return Share(
-            self.local_plan(endpoint),
-            spec.robot_runs(),
-            bus,
-            console_flags=["--connect", endpoint],
-            collects_results=True,
-            one_machine=True,
-        )
+        try:  # stopped before the share is made (Ctrl-C), the session is closed here
+            self.console.print(f"study {spec.study.id} listens on {endpoint}", soft_wrap=True)
+            if spec.sim.kind == "external":
+                self._invite_sim(write_sim_config(run_dir, spec, endpoint))
+            if spec.teacher is not None and spec.teacher.kind == "external":
+                self._invite_teacher(write_teacher_config(run_dir, spec, endpoint))
+            return Share(
+                self.local_plan(endpoint),
+                spec.robot_runs(),
+                bus,
+                console_flags=["--connect", endpoint],
+                collects_results=True,
+                one_machine=True,
+            )
+        except BaseException:
+            bus.close()
+            raise
 
     def _host_share(self, host: HostPlan, run_dir: Path) -> Share:
         """This host's share of a study across hosts: the services placed here, each a client

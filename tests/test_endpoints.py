@@ -105,11 +105,15 @@ def test_amps_run_listen_moves_off_a_taken_port(
     with first_port_taken(monkeypatch) as taken, contextlib.ExitStack() as hold:
         proc, endpoint = amps_listening(hold, lambda at: [*args, at], waiting_for_the_teacher)
         assert endpoint != f"tcp/127.0.0.1:{taken}"
+        # Ctrl-C once the study's services run (the sim and the recorder: it waits for the
+        # teacher); one in the launcher's first moments is the next session's to test
+        wait_until(lambda: len(processes_with(study_id)) >= 2, "the study's services")
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=WAIT_S)
     assert proc.returncode == 130, out
     assert f"listens on {endpoint}" in out
-    assert not processes_with(study_id), "processes left behind"
+    # a service started as the signal came may still be on its way out
+    wait_until(lambda: not processes_with(study_id), "no process of the study left")
 
 
 def test_a_listener_that_never_binds_fails_after_the_tries() -> None:
