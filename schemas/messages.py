@@ -94,6 +94,10 @@ class EnvDescription(Message):
     """States an episode can start in."""
     max_episode_steps: int | None = None
     """Steps after which an episode is truncated, if the environment has a limit."""
+    decision_states: list[StateId] | None = None
+    """The states a robot can act in: reachable from a start state and not terminal, sorted;
+    null where the environment's model does not list them (protocol 1.5). A robot may ask its
+    teacher about any of them, also one it has never been in."""
 
 
 class EnvResetRequest(Message):
@@ -352,7 +356,7 @@ class FeedbackQuery(Message):
     """The robot's learning condition (an oracle's attention schedule may apply to some)."""
     recalled: bool = False
     """The robot is not in this state now: it asks about a step it took earlier (what led to a
-    failure) and will not take the action again (protocol 1.4)."""
+    failure; protocol 1.4) or about another state (1.5), and does not take the action."""
 
 
 FeedbackValue = Literal[1, -1]

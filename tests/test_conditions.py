@@ -197,6 +197,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         {"ask_after_failure": False},
         {"request_follows": "label"},
         {"labels_settle": True},
+        {"ask_elsewhere": "spare"},
     ],
     ids=[
         "here",
@@ -216,6 +217,7 @@ def test_everywhere_model_labels_stand_in_at_every_state_and_give_way_to_the_tea
         "no-ask-after-failure",
         "request-follows-label",
         "labels-settle",
+        "ask-elsewhere",
     ],
 )
 def test_where_and_how_often_active_amps_asks_repeats_exactly(settings: dict[str, str]) -> None:
@@ -500,3 +502,46 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
     assert active.failure_pairs(hazard=True) == [(4, 1)]  # the teacher has not approved it
     robot.taught[4, 1] = 1
     assert active.failure_pairs(hazard=True) == []  # a good move that slipped
+
+
+def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None:
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare"))
+    active = condition_class("active_amps")(robot)
+    states = robot.env.decision_states
+    assert states is not None and 0 < len(states) < robot.env.n_states  # walls, pits, goal out
+    here, elsewhere, other = states[0], states[1], states[2]
+    greedy = robot.agent.greedy_policy()
+    for s in states:
+        robot.taught[s, greedy[s]] = 1
+        robot.agent.delta[s, greedy[s]] = 1.0
+    assert active.elsewhere_question(here) is None  # every greedy action approved
+    robot.taught[elsewhere] = 0
+    robot.agent.delta[elsewhere] = 0.0
+    robot.belief.kappa[elsewhere] = 0.95  # approved nothing there: asked however sure
+    robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
+    assert active.elsewhere_question(here) == (elsewhere, 2)  # the model's likeliest
+    assert active.elsewhere_question(elsewhere) is None  # not where the robot is
+    robot.taught[elsewhere, 2] = -1  # disapproved: the next likeliest
+    assert active.elsewhere_question(here) == (elsewhere, 0)
+    robot.taught[elsewhere, 2] = 1
+    robot.agent.delta[elsewhere, 2] = 1.0
+    assert active.elsewhere_question(here) is None  # the greedy action is the approved one
+    robot.agent.q[elsewhere, 3] = 10.0  # the greedy action is another: asked where unsure
+    robot.belief.kappa[elsewhere, 3] = 0.95
+    assert active.elsewhere_question(here) is None
+    robot.belief.kappa[elsewhere, 3] = 0.2
+    assert active.elsewhere_question(here) == (elsewhere, 3)
+    robot.taught[other] = 0  # a state with nothing approved comes first
+    assert active.elsewhere_question(here)[0] == other
+
+
+def test_spare_questions_fill_a_request_without_moving_the_robot() -> None:
+    spec = study("active_amps", episodes=6, ask_elsewhere="spare", ask_after_failure=False)
+    sent: list[object] = []
+    Engine(spec, lambda _key, msg: sent.append(msg)).run_robot(spec.robot_runs()[0], lambda _: None)
+    queries = [m for m in sent if isinstance(m, FeedbackQuery) and m.request_id]
+    assert max(Counter(q.request_id for q in queries).values()) <= 3
+    remote = [q for q in queries if q.recalled]
+    assert remote, "no spare question was asked"
+    decision_states = bare_robot(spec).env.decision_states
+    assert decision_states is not None and {q.state for q in remote} <= set(decision_states)

@@ -127,6 +127,7 @@ class Condition:
         for at, action in recall[: robot.params.n_states]:
             put(at, action, recalled=True)
         asked = 0  # the request's n questions about where the robot is follow
+        asked_here = 0
         while asked < robot.params.n_states:
             # The robot asks about the action it is about to take (or the one its model is
             # least sure of); an action the teacher disapproves of is not carried out: the
@@ -150,6 +151,7 @@ class Condition:
                 continue
             judged_before = robot.judged.item(state, action)
             label = put(state, action)
+            asked_here += 1
             # request_follows = net: where the teacher's earlier labels outweigh this one (it is
             # counted, and Δ's sign disagrees with it), the robot acts on the net judgement
             overruled = (
@@ -171,11 +173,52 @@ class Condition:
             state = out.state
             if out.terminated or out.truncated:
                 break
+        if robot.params.ask_elsewhere == "spare" and self.uses_model:
+            for _ in range(robot.params.n_states - asked_here):
+                pair = self.elsewhere_question(state)
+                if pair is None:
+                    break
+                put(*pair, recalled=True)
         robot.release(request_id, "done")
         share_right = right / answered if answered else 1.0
         robot.threshold.after_request(share_right)
         self.after_block(share_right)
         return out
+
+    def elsewhere_question(self, here: int) -> tuple[int, int] | None:
+        """The pair a spare question asks about (`ask_elsewhere`), in a decision state other
+        than `here` whose greedy action has no approval of the teacher's. First the states where
+        the teacher approves nothing (open: what to do there is unknown, and the model's guess
+        enters the policy only where the robot goes), about the model's likeliest approved
+        action of those not judged; then, where the model is unsure of it (κ < c), the greedy
+        action of a state where the teacher approves another. Least sure first; None when
+        nothing is left to ask."""
+        robot = self.robot
+        states = robot.env.decision_states
+        if not states:
+            return None
+        c = robot.params.confidence_threshold
+        greedy = robot.agent.greedy_policy()
+        taught, p = robot.taught, robot.belief.p
+        best: tuple[bool, float, int, int] | None = None
+        for s in states:
+            g = int(greedy[s])
+            if s == here or taught.item(s, g) > 0:
+                continue
+            known = bool(taught[s].max() > 0)
+            if known:
+                a = g
+            else:
+                unjudged = [b for b in range(robot.env.n_actions) if taught.item(s, b) == 0]
+                if not unjudged:
+                    continue
+                a = max(unjudged, key=lambda b: (p.item(s, b), -b))
+            if taught.item(s, a) != 0:
+                continue
+            sure = robot.confidence(s, a)
+            if (sure < c or not known) and (best is None or (known, sure) < best[:2]):
+                best = (known, sure, s, a)
+        return None if best is None else (best[2], best[3])
 
     def next_to_ask(self, state: int, disapproved: set[int]) -> int:
         """After a disapproval in `state`, the action asked about next (`ask_next`): the one

@@ -20,7 +20,15 @@ def description_of(task: DiscreteTask, robot: str, env_id: str) -> EnvDescriptio
         states_listable=states is not None,
         start_states=[int(s) for s in task.model().start_states],
         max_episode_steps=task.max_episode_steps,
+        decision_states=decision_states(task) if states is not None else None,
     )
+
+
+def decision_states(task: DiscreteTask) -> list[int]:
+    """Reachable states a robot acts in: terminal ones left out, unless an episode starts there."""
+    model = task.model()
+    ends = set(task.terminal_states().tolist()) - set(model.start_states.tolist())
+    return [int(s) for s in task.reachable_states() if int(s) not in ends]
 
 
 def model_of(task: DiscreteTask, robot: str) -> EnvModel:
