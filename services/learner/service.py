@@ -178,16 +178,20 @@ class BusTeacher:
     """The robot's teacher on the bus: queries out, grants and status in."""
 
     def __init__(
-        self, bus: Bus, spec: RobotRun, unanswered: Callable[[], None] | None = None
+        self,
+        bus: Bus,
+        spec: RobotRun,
+        unanswered: Callable[[], None] | None = None,
+        asked: Callable[[str], None] | None = None,
     ) -> None:
         self.bus, self.spec = bus, spec
         self.grants: queue.Queue[AttentionGrant | AttentionRelease] = queue.Queue()
         self.teacher_present = True
         self.unanswered = unanswered
         """Called before a query the teacher has not answered is sent again."""
+        self.asked = asked
+        """Called with the id of each query when it is first sent (`BusEvents.asked`)."""
         self._last_query: str | None = None
-        self.queries_sent: set[str] = set()
-        """The ids of the queries sent since the process started."""
 
     def connect(self, on_label: Callable[[FeedbackLabel, str], None]) -> None:
         k, name = self.bus.keys, self.spec.robot
@@ -211,10 +215,12 @@ class BusTeacher:
         return self.teacher_present
 
     def send_query(self, query: FeedbackQuery) -> None:
-        if query.query_id == self._last_query and self.unanswered is not None:
-            self.unanswered()
+        if query.query_id == self._last_query:
+            if self.unanswered is not None:
+                self.unanswered()
+        elif self.asked is not None:
+            self.asked(query.query_id)
         self._last_query = query.query_id
-        self.queries_sent.add(query.query_id)
         self.bus.publish(self.bus.keys.query(self.spec.robot), query)
 
     def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
@@ -349,15 +355,23 @@ class BusEvents:
         """The episode summaries sent, encoded, by episode (sent again to a collector that
         lacks one)."""
         self.taken: dict[str, FeedbackLabel] = {}
-        """The teacher's answers taken in, by id (sent again to a collector that lacks one)."""
+        """The teacher's answers taken in and not yet held by every collector, by id (sent
+        again to a collector that lacks one)."""
         self.confirmed: dict[str, str | None] = {}
-        """Answers every collector holds, forgotten but for their ids: label id -> query id."""
+        """The answers the last round of receipts found every collector holding, and so
+        forgot but for their ids (label id -> query id); each round replaces them."""
         self.refused: set[str] = set()
-        """The ids of labels refused (left out of every collector's results)."""
+        """The ids of labels refused (left out of every collector's results), until every
+        collector has been told."""
         self.collectors: set[str] = set()
         """The collectors of results met so far (waited for when the robot is done)."""
         self.queries_sent: set[str] = set()
-        """Once the robot is done: the ids of the queries it sent (see `unanswered`)."""
+        """The ids of the queries sent (`asked`) whose answer, if it has one, not every
+        collector holds yet: those answered and confirmed are forgotten, so that this holds
+        the queries in flight and those never answered, not every query of a long run."""
+        self.done = False
+        """Set once the robot is done (`confirm_delivery`): from then on its receipt requests
+        name its unanswered queries (before, their answers may still come)."""
 
     def step_event(
         self, episode: int, step: int, clock: int, state: int, action: int, out: Transition
@@ -388,23 +402,40 @@ class BusEvents:
 
     def forget_confirmed(self) -> None:
         """Ask every collector met so far what it holds, and forget the summaries and answers
-        all of them have (an answer's id stays, for `unanswered`). If one does not answer,
-        nothing is forgotten: the end's receipts send it what it lacks."""
-        receipts = [r for name, r in self.receipts().items() if name in self.collectors]
+        all of them have, the queries those answer, and the refusals the round told them of:
+        what a robot keeps stays bounded over a long run (in flight, or never answered). If
+        one does not answer, nothing is forgotten: the end's receipts send it what it lacks."""
+        refused = sorted(self.refused)  # what this round's requests tell the collectors
+        receipts = [r for name, r in self.receipts(refused).items() if name in self.collectors]
         if len(receipts) < len(self.collectors):
             return
         held = set.intersection(*(set(r.episodes) for r in receipts))
         missing = set().union(*(r.labels_missing for r in receipts))
         for episode in held & set(self.sent):
             del self.sent[episode]
+        self.confirmed = {}
         for label_id in [i for i in self.taken if i not in missing and i not in self.refused]:
-            self.confirmed[label_id] = self.taken.pop(label_id).query_id
+            query = self.taken.pop(label_id).query_id
+            self.confirmed[label_id] = query
+            if query is not None:
+                self.queries_sent.discard(query)
+        # Every collector has these refusals (a label refused once is never taken in: one
+        # that comes again is refused, and sent, again).
+        self.refused.difference_update(refused)
+
+    def asked(self, query_id: str) -> None:
+        """A query was sent (the first time): it is open until its answer is confirmed."""
+        self.queries_sent.add(query_id)
 
     def took(self, label: FeedbackLabel) -> None:
         self.taken[label.label_id] = label
 
-    def refuse(self, label: FeedbackLabel) -> None:
+    def refuse(self, label: FeedbackLabel, taken: bool = False) -> None:
+        """Leave `label` out of the results; `taken`: an answer taken in before (it came too
+        late to be applied), whose query is open again even if its answer was confirmed."""
         self.refused.add(label.label_id)
+        if taken and label.query_id is not None:
+            self.queries_sent.add(label.query_id)
 
     def unanswered(self) -> list[str]:
         """Of `queries_sent`, those with no answer taken in and kept."""
@@ -412,15 +443,16 @@ class BusEvents:
         answered |= {query for i, query in self.confirmed.items() if i not in self.refused}
         return sorted(self.queries_sent - answered)
 
-    def receipts(self) -> dict[str, Receipt]:
-        """The receipt of every collector that answers now, by collector."""
+    def receipts(self, refused: list[str] | None = None) -> dict[str, Receipt]:
+        """The receipt of every collector that answers now, by collector (`refused`: the
+        refusals to name, by default all)."""
         key = self.bus.keys.receipt("*", self.robot)
         taken = [i for i in self.taken if i not in self.refused]
         request = ReceiptRequest(
             robot=self.robot,
             labels_taken=taken,
-            labels_refused=sorted(self.refused),
-            queries_unanswered=self.unanswered(),
+            labels_refused=sorted(self.refused) if refused is None else refused,
+            queries_unanswered=self.unanswered() if self.done else [],
         )
         replies = self.bus.request_all(key, request, Receipt, RECEIPT_TIMEOUT_S)
         return {r.collector: r for r in replies if r.robot == self.robot}
@@ -438,6 +470,7 @@ class BusEvents:
         for a receipt and send again what it lacks (`each_round` first: the robot refuses
         answers that came too late). False, with a warning, if `wait_s` passed without
         progress."""
+        self.done = True
         pending = set(self.collectors)
         lacking_before = -1
         deadline = time.monotonic() + wait_s
@@ -498,7 +531,9 @@ class Robot(RobotCore):
         self.bus_events = BusEvents(bus, spec.robot)
         condition = condition_class(spec.condition)
         self.bus_teacher = (
-            BusTeacher(bus, spec, unanswered=partial(keep_env, bus, spec))
+            BusTeacher(
+                bus, spec, unanswered=partial(keep_env, bus, spec), asked=self.bus_events.asked
+            )
             if condition.uses_teacher
             else None
         )
@@ -526,7 +561,7 @@ class Robot(RobotCore):
         """Answers that arrive after the last episode, or were not due by its end, are applied
         nowhere: refused, so that no collector counts them."""
         for label in self.inbox.take_rest():
-            self.bus_events.refuse(label)
+            self.bus_events.refuse(label, taken=True)
             key = self.bus.keys.label(label.teacher, label.robot)
             self.bus.reject(key, "an answer after the robot's last episode", label.label_id)
 
@@ -620,8 +655,6 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
             robot=robot, phase="done", episodes_done=spec.episodes, episodes_total=spec.episodes
         ),
     )
-    if learner.bus_teacher is not None:  # done: later answers to these count nowhere
-        learner.bus_events.queries_sent = learner.bus_teacher.queries_sent
     learner.bus_events.confirm_delivery(each_round=learner.refuse_late_labels)
     log.info(
         "robot %s: done (%d steps, %d duplicate labels ignored)",
