@@ -33,7 +33,7 @@ from schemas.messages import (
     EnvStepReply,
     EnvStepRequest,
 )
-from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, ZenohOptions, held_tcp_endpoint
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
@@ -46,8 +46,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=3000, help="round trips of each kind")
     args = parser.parse_args()
-    endpoint = free_tcp_endpoint()
-    bus = Bus(ZenohOptions(listen=[endpoint]), "bench", "learner", "r0")
+    with held_tcp_endpoint() as endpoint:  # held until this session listens on it
+        bus = Bus(ZenohOptions(listen=[endpoint]), "bench", "learner", "r0")
     server = subprocess.Popen(
         [sys.executable, "-m", "bench._server", endpoint], stdout=subprocess.PIPE, text=True
     )

@@ -20,7 +20,7 @@ from typing import Any
 
 from bench import percentile
 from schemas.messages import AttentionRequest, EpisodeSummary, FeedbackLabel, FeedbackQuery
-from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, ZenohOptions, held_tcp_endpoint
 from services.teacher_console.app import BusEvent, TeacherConsole
 from services.teacher_console.bridge import Bridge, Publisher, Sink
 from services.teacher_console.settings import ConsoleSettings
@@ -50,8 +50,8 @@ async def wait_until(pilot: Any, done: Any, timeout: float = 10.0) -> None:
 
 
 def latency(presses: int) -> list[float]:
-    endpoint = free_tcp_endpoint()
-    robot = Bus(ZenohOptions(listen=[endpoint]), STUDY, "learner", "r0")
+    with held_tcp_endpoint() as endpoint:  # held until this session listens on it
+        robot = Bus(ZenohOptions(listen=[endpoint]), STUDY, "learner", "r0")
     teacher = Bus(ZenohOptions(connect=[endpoint]), STUDY, "teacher", TEACHER)
     arrived: dict[str, float] = {}
     got = threading.Event()

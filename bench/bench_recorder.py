@@ -26,7 +26,7 @@ from amps.processes import ProcessGroup
 from schemas import encode
 from schemas.messages import FeedbackLabel, StepEvent
 from schemas.study import StudySpec
-from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, ZenohOptions, held_tcp_endpoint
 from services.recorder.service import BATCH
 from services.recorder.store import Store, record_of
 
@@ -112,9 +112,11 @@ def count(path: Path, kind: str) -> int:
 
 
 def bench_flood(folder: Path, n: int) -> None:
-    endpoint = free_tcp_endpoint()
     path = folder / "flood.sqlite"
-    with Bus(ZenohOptions(listen=[endpoint]), "b", "bench", "publisher") as bus:
+    with (
+        held_tcp_endpoint() as endpoint,
+        Bus(ZenohOptions(listen=[endpoint]), "b", "bench", "publisher") as bus,
+    ):
         proc = recorder(path, endpoint, folder / "flood.log")
         wait_alive(bus, "recorder/recorder")
         for name, make in (("labels (BLOCK)", label), ("step events (DROP)", step)):
@@ -145,7 +147,6 @@ def bench_flood(folder: Path, n: int) -> None:
 
 
 def bench_study(folder: Path, robots: int, episodes: int) -> None:
-    endpoint = free_tcp_endpoint()
     spec = StudySpec.model_validate(
         {
             "study": {"id": "b", "episodes": episodes},
@@ -155,8 +156,11 @@ def bench_study(folder: Path, robots: int, episodes: int) -> None:
     )
     path = folder / "study.sqlite"
     procs = ProcessGroup(folder / "logs")
-    flags = ["--connect", endpoint]
-    with Bus(ZenohOptions(listen=[endpoint]), "b", "launcher", "bench") as bus:
+    with (
+        held_tcp_endpoint() as endpoint,
+        Bus(ZenohOptions(listen=[endpoint]), "b", "launcher", "bench") as bus,
+    ):
+        flags = ["--connect", endpoint]
         try:
             procs.start(
                 "recorder",
@@ -211,9 +215,11 @@ def bench_study(folder: Path, robots: int, episodes: int) -> None:
 
 
 def bench_kill(folder: Path, rate: float, seconds: float) -> None:
-    endpoint = free_tcp_endpoint()
     path = folder / "kill.sqlite"
-    with Bus(ZenohOptions(listen=[endpoint]), "b", "bench", "publisher") as bus:
+    with (
+        held_tcp_endpoint() as endpoint,
+        Bus(ZenohOptions(listen=[endpoint]), "b", "bench", "publisher") as bus,
+    ):
         proc = recorder(path, endpoint, folder / "kill.log")
         wait_alive(bus, "recorder/recorder")
         key = bus.keys.label("oracle", "r0")

@@ -95,7 +95,7 @@ from schemas.messages import (
     FeedbackQuery,
 )
 from schemas.study import RobotRun, StudySpec
-from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions
+from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, hold_port
 from services.bus.service import stop_on_signals
 from services.learner.checkpoint import CheckpointStore
 from services.recorder.store import STORE_NAME
@@ -144,11 +144,9 @@ class Configs:
 
 
 def held_port(held: list[socket.socket]) -> int:
-    """A port no other program is given while its socket is in `held`: bound with SO_REUSEADDR
-    and not listening, so that the router, which binds with SO_REUSEADDR too, listens on it."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((ADDRESS, 0))
+    """A port no other program is given while its socket is in `held` (`hold_port`: the
+    router, which binds with SO_REUSEADDR too, listens on it)."""
+    sock = hold_port(ADDRESS)
     held.append(sock)
     return int(sock.getsockname()[1])
 

@@ -27,7 +27,7 @@ from schemas.messages import (
     ValueSnapshot,
 )
 from schemas.study import TrainerSpec
-from services.bus import Bus, ZenohOptions, free_tcp_endpoint
+from services.bus import Bus, ZenohOptions, held_tcp_endpoint
 from services.trainer.model import CLASSIFIER_NAMES, DEFAULT_CLASSIFIER, ClassifierName
 from services.trainer.service import run
 
@@ -110,8 +110,8 @@ class FakeLearner:
 
 
 def bench(classifier: ClassifierName, n_labels: int, repetitions: int) -> dict[str, float]:
-    endpoint = free_tcp_endpoint()
-    learner_bus = Bus(ZenohOptions(listen=[endpoint]), "bench", "learner", ROBOT)
+    with held_tcp_endpoint() as endpoint:  # held until this session listens on it
+        learner_bus = Bus(ZenohOptions(listen=[endpoint]), "bench", "learner", ROBOT)
     trainer_bus = Bus(ZenohOptions(connect=[endpoint]), "bench", "trainer", "trainer")
     stop = threading.Event()
     spec = TrainerSpec(classifier=classifier)

@@ -2,7 +2,8 @@
 before the test listens on it.
 
 Tests that need no TCP meet on a unix socket in a folder of their own (`unix_endpoint`). Tests
-that need TCP (TLS, hosts) take a port held for them (`held_port`): bound with SO_REUSEADDR and
+that need TCP (TLS, hosts) take a port held for them (`held_port`, from `services.bus.config`,
+which the benchmarks use too): bound with SO_REUSEADDR and
 not listening, so that no other program is given it (neither a bind to port 0 nor an outgoing
 connection), while a Zenoh listener, which binds with SO_REUSEADDR too, may listen on it (a
 study's router restarted mid-test too). Should a listener still fail to bind, `on_tcp_port`
@@ -12,7 +13,6 @@ tries it again on another port; `amps_listening` does so for `amps run --listen`
 from __future__ import annotations
 
 import contextlib
-import socket
 import subprocess
 import tempfile
 from collections.abc import Callable, Iterator
@@ -21,6 +21,7 @@ from typing import TypeVar
 
 import zenoh
 
+from services.bus.config import held_port
 from tests.helpers import WAIT_S, running_amps, wait_until
 
 ADDRESS = "127.0.0.1"
@@ -58,15 +59,6 @@ def unix_endpoint(folder: Path) -> Iterator[str]:
         if len(str(folder / "zenoh.sock")) > UNIX_PATH_MAX:
             folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="amps-")))
         yield f"unixsock-stream/{folder / 'zenoh.sock'}"
-
-
-@contextlib.contextmanager
-def held_port(host: str = ADDRESS) -> Iterator[int]:
-    """A TCP port of `host` that no other program is given while the block runs."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((host, 0))
-        yield int(sock.getsockname()[1])
 
 
 def on_tcp_port(hold: contextlib.ExitStack, attempt: Callable[[int], T], host: str = ADDRESS) -> T:

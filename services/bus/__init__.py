@@ -10,6 +10,9 @@ from services.bus.config import (
     add_spec_arguments,
     add_zenoh_arguments,
     free_tcp_endpoint,
+    held_port,
+    held_tcp_endpoint,
+    hold_port,
     zenoh_config,
 )
 
@@ -22,5 +25,8 @@ __all__ = [
     "add_spec_arguments",
     "add_zenoh_arguments",
     "free_tcp_endpoint",
+    "held_port",
+    "held_tcp_endpoint",
+    "hold_port",
     "zenoh_config",
 ]

@@ -8,9 +8,11 @@ control, a router's endpoints), but cannot turn multicast scouting back on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import socket
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -156,8 +158,40 @@ def _default_listen(mode: Mode) -> list[str]:
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """A Zenoh TCP endpoint on a port of `host` that is free right now."""
+    """A Zenoh TCP endpoint on a port of `host` that is free right now (another program may
+    take it before it is listened on: where the caller can, `held_tcp_endpoint`)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((host, 0))
         port = sock.getsockname()[1]
     return f"tcp/{host}:{port}"
+
+
+def hold_port(host: str = "127.0.0.1") -> socket.socket:
+    """A socket holding a TCP port of `host` (an IPv4 address) until it is closed: bound with
+    SO_REUSEADDR and not listening, so that no other program is given the port (neither a
+    bind to port 0 nor an outgoing connection), while a listener that binds with SO_REUSEADDR
+    too (Zenoh's, a router's) may listen on it."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+@contextlib.contextmanager
+def held_port(host: str = "127.0.0.1") -> Iterator[int]:
+    """A TCP port of `host` that no other program is given while the block runs
+    (`hold_port`)."""
+    with hold_port(host) as sock:
+        yield int(sock.getsockname()[1])
+
+
+@contextlib.contextmanager
+def held_tcp_endpoint(host: str = "127.0.0.1") -> Iterator[str]:
+    """A Zenoh TCP endpoint on a port of `host` held while the block runs: open the session
+    that listens on it inside the block (once it listens, the port is its own)."""
+    with held_port(host) as port:
+        yield f"tcp/{host}:{port}"
