@@ -240,14 +240,17 @@ class LearnerParams(Strict):
     actions have passed without a request it asks about its action however sure (an audit,
     spaced further while the model proves right: audit_cap), so that a model made confidently
     wrong by a stray label is found out."""
-    ask_elsewhere: Literal["never", "spare"] = "never"
+    ask_elsewhere: Literal["never", "spare"] = "spare"
     """What the questions of an attention request that its own steps left unused ask about (a
-    step whose action the model is sure of is taken without one; an episode may end): never
-    leaves them unused; spare asks about states the robot is not in (the environment's
+    step whose action the model is sure of is taken without one; an episode may end): spare
+    (the default since 2026-12-24) asks about states the robot is not in (the environment's
     decision states) whose greedy action the teacher has not approved, one question each,
     without acting: first where the teacher approves nothing, about the action the model
     thinks it most likely approves among those it has not judged; then, where the model is
-    unsure (κ < c), the greedy action of a state where the teacher approves another."""
+    unsure (κ < c), the greedy action of a state where the teacher approves another. never
+    leaves them unused (deploy/sweeps/active-elsewhere.toml: spare had a higher AUC on 8 of 10
+    tasks, the same on the others, and a higher final agreement on all, with 0-38% more
+    labels)."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
     and then only where the model is unsure of the step's action (κ < c), taking the others

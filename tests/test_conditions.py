@@ -235,7 +235,12 @@ def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> No
     # Asking at every step (with unsure_of = choice an alternative the model is sure of is taken
     # unasked, and the next question may come a step later).
     spec = study(
-        "active_amps", episodes=6, ask_about="until_approved", n_states=3, unsure_of="state"
+        "active_amps",
+        episodes=6,
+        ask_about="until_approved",
+        n_states=3,
+        unsure_of="state",
+        ask_elsewhere="never",  # no spare questions elsewhere between a request's own
     )
     sent: list[object] = []
     Engine(spec, lambda _key, msg: sent.append(msg)).run_robot(spec.robot_runs()[0], lambda _: None)
@@ -258,7 +263,9 @@ def test_until_approved_asks_again_in_the_same_state_after_a_disapproval() -> No
 def test_in_a_request_the_robot_acts_on_the_teachers_net_judgement(
     monkeypatch: pytest.MonkeyPatch, follows: str
 ) -> None:
-    robot = bare_robot(study("active_amps", n_states=2, request_follows=follows))
+    robot = bare_robot(
+        study("active_amps", n_states=2, request_follows=follows, ask_elsewhere="never")
+    )
     active = condition_class("active_amps")(robot)
     answers: list[int] = []
     taken: list[tuple[int, int]] = []
@@ -365,7 +372,7 @@ def test_after_a_hazard_the_next_request_asks_about_the_pair_that_led_into_it(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     fall = Transition(state=0, reward=-1.0, terminated=True, truncated=False, hazard=True)
-    robot = bare_robot(study("active_amps", n_states=2))
+    robot = bare_robot(study("active_amps", n_states=2, ask_elsewhere="never"))
     active = condition_class("active_amps")(robot)
     decided = iter([fall, fall, fall])
     monkeypatch.setattr(active, "_decide", lambda *_: next(decided))

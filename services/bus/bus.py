@@ -215,12 +215,11 @@ class Bus:
             # `with`: the query is finished when the reply is sent, even if something (a logged
             # traceback, say) still holds it; the asker waits for that end.
             with query:
-                key_expr = query.key_expr
-                where = str(key_expr)
+                where = str(query.key_expr)
                 data = query.payload.to_bytes() if query.payload is not None else b""
                 reply = encode(_answer(data, where))
                 try:
-                    query.reply(key_expr, reply)
+                    query.reply(reply_key(key, where), reply)
                 except zenoh.ZError:
                     log.warning("could not reply on %s", where, exc_info=True)
 
@@ -309,6 +308,25 @@ class Bus:
                 parts = str(reply.ok.key_expr).split("/")
                 found.add(f"{parts[-2]}/{parts[-1]}")
         return found
+
+
+def reply_key(served: str, asked: str) -> str:
+    """The key a queryable on `served` replies on to a query on `asked`: where the asker named a
+    chunk with a wildcard that the queryable names (a robot asking every collector,
+    `collector/*/receipt/ROBOT`, of the recorder's `collector/recorder/receipt/*`), the
+    queryable's own chunk. Replying on the query's wildcard key instead is refused by a router
+    with access control, which lets a service reply only on its own keys (`amps.security`), so
+    no collector's receipt ever reached a robot through one. Keys of other shapes (`**`, other
+    lengths) are replied on as asked."""
+    if "*" not in asked:  # the common case (a sim step): a key of the asker's own
+        return asked
+    ours, theirs = served.split("/"), asked.split("/")
+    if len(ours) != len(theirs) or "**" in ours or "**" in theirs:
+        return asked
+    return "/".join(
+        mine if "*" in their and "*" not in mine else their
+        for mine, their in zip(ours, theirs, strict=True)
+    )
 
 
 def _first_reply(replies: Any, key: str, reply_cls: type[R]) -> R:
