@@ -249,7 +249,7 @@ class LearnerParams(Strict):
     thinks it most likely approves among those it has not judged; then, where the model is
     unsure (κ < c), the greedy action of a state where the teacher approves another. never
     leaves them unused (deploy/sweeps/active-elsewhere.toml: spare had a higher AUC on 8 of 10
-    tasks, the same on the others, and a higher final agreement on all, with 0-38% more
+    tasks, within a std on the others, and a higher final agreement on all, with -2% to +38%
     labels)."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
