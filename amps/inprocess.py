@@ -6,7 +6,9 @@ condition's rule (`services/learner/robot.py`, `conditions.py`), the oracle's de
 (`services/oracle/desk.py`) and the feedback model (`services/trainer/model.py`), with the same
 random streams, connected by direct calls instead of Zenoh. The robots run one after another;
 each robot's teacher and model are its own (the oracle's time is each robot's clock), so the
-order does not change a number.
+order does not change a number. With `[trainer] scope = "teacher"` the robots of one task share
+their teacher's model (services/trainer/shared.py): they run as a team, one thread each, one at a
+time, a robot handing over to the others where its predictions wait for theirs.
 
 A study run here gives the same episodes.csv and labels.csv as the same study run as separate
 processes over Zenoh in repeatable mode (every column but wall-clock times and ids; a test
@@ -17,6 +19,7 @@ many to be worth their cost here) and all but each robot's last predictions.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -69,10 +72,75 @@ class LocalEnv:
         raise RuntimeError(f"the in-process environment failed: {why}") from why
 
 
+class LocalTeam:
+    """Robots that share their teacher's model (scope teacher): the pool, and the turn that only
+    one of them holds at once. A robot runs until its predictions wait for the others (or it is
+    done), then hands the turn to the first robot, in the roster's order, that can go on: what
+    happens, and in which order it is recorded, is the same every time."""
+
+    def __init__(self, robots: list[str]) -> None:
+        from services.trainer.shared import TeacherPool
+
+        self.robots = robots
+        self.pool = TeacherPool(tuple(robots), synchronised=True)
+        self.turn = threading.Condition(threading.Lock())
+        self.current: str | None = robots[0] if robots else None
+        """The robot whose thread runs."""
+        self.waiting: dict[str, int] = {}
+        """Robots whose predictions wait, with the snapshot they wait at."""
+        self.over: set[str] = set()
+        """Robots that have finished (or failed)."""
+        self.finished: dict[str, Robot] = {}
+        self.failure: BaseException | None = None
+
+    def hand_over(self) -> None:
+        """Give the turn to the first robot that can go on (the turn's lock held); were none
+        able to (it cannot be: the one furthest behind can), to the first not done, which
+        then fails rather than have them all wait for ever."""
+        left = [robot for robot in self.robots if robot not in self.over]
+        self.current = next(
+            (
+                robot
+                for robot in left
+                if robot not in self.waiting or self.pool.ready(robot, self.waiting[robot])
+            ),
+            left[0] if left else None,
+        )
+        self.turn.notify_all()
+
+    def take_turn(self, robot: str) -> None:
+        """Wait until the turn is `robot`'s (the turn's lock held)."""
+        while self.current != robot:
+            self.turn.wait()
+
+    def wait_ready(self, robot: str, snapshot: int) -> None:
+        """Hand the turn over until `robot`'s predictions after `snapshot` can be made."""
+        if self.pool.ready(robot, snapshot):
+            return
+        self.waiting[robot] = snapshot
+        self.hand_over()
+        self.take_turn(robot)
+        del self.waiting[robot]
+        if not self.pool.ready(robot, snapshot):
+            raise RuntimeError(f"robot {robot}: the robots of its team wait for each other")
+
+    def finish(self, robot: str) -> None:
+        self.pool.finish(robot)
+        self.over.add(robot)
+        self.hand_over()
+
+
 class LocalModel:
     """The robot's feedback model, as the trainer service keeps it."""
 
-    def __init__(self, robot: str, features: list[list[float]], n_actions: int, spec: TrainerSpec):
+    def __init__(
+        self,
+        robot: str,
+        features: list[list[float]],
+        n_actions: int,
+        spec: TrainerSpec,
+        team: LocalTeam | None = None,
+    ):
         from services.trainer.model import FeedbackModel  # scikit-learn: only where a robot uses it
 
         self.robot, self.spec = robot, spec
@@ -86,13 +154,23 @@ class LocalModel:
         self.seq = 0
         self.basis: tuple[int, int] | None = None
         self.last: FeedbackPredictions | None = None
+        self.team = team
+        self.own = 0
+        """Its own labels received (scope teacher)."""
+        if team is not None:
+            team.pool.join(robot)
 
     def on_label(self, label: FeedbackLabel) -> None:
         from services.trainer.model import Label
 
         if label.label is not None:
             value = float(self.values[label.state])
-            self.new_labels.append(Label(label.state, label.action, value, label.label))
+            learnt = Label(label.state, label.action, value, label.label)
+            if self.team is None:
+                self.new_labels.append(learnt)
+            else:
+                self.team.pool.add(self.robot, learnt)
+                self.own += 1
 
     def send_features(self, table: FeatureTable) -> None:
         pass
@@ -100,22 +178,31 @@ class LocalModel:
     def send_values(self, snapshot: ValueSnapshot) -> None:
         self.values = np.asarray(snapshot.values, dtype=np.float64)
         self.values_seq = snapshot.seq
+        if self.team is not None:
+            self.team.pool.at_snapshot(self.robot, snapshot.seq)
 
     def predictions(self, labels: int, values_seq: int, wait: bool) -> FeedbackPredictions | None:
-        basis = (self.model.n_labels + len(self.new_labels), self.values_seq)
+        own = self.model.n_labels + len(self.new_labels) if self.team is None else self.own
+        basis = (own, self.values_seq)
         if basis == self.basis:
             return None
         self.basis = basis
         from services.trainer.model import learn_and_predict
 
-        p, kappa, _ = learn_and_predict(self.model, self.features, self.new_labels, self.values)
+        if self.team is None:
+            new = self.new_labels
+        else:  # the turn is this robot's: hand it over until its team has caught up
+            snapshot = max(self.values_seq, 0)
+            self.team.wait_ready(self.robot, snapshot)
+            new = self.team.pool.take(self.robot, snapshot)
+        p, kappa, _ = learn_and_predict(self.model, self.features, new, self.values)
         self.new_labels = []
         self.last = FeedbackPredictions(
             robot=self.robot,
             trainer=self.spec.name,
             seq=self.seq,
             values_seq=self.values_seq,
-            labels_used=self.model.n_labels,
+            labels_used=self.model.n_labels if self.team is None else own,
             classifier=self.spec.classifier,
             p=p.tolist(),
             kappa=kappa.tolist(),
@@ -185,8 +272,56 @@ class Engine:
         self.spec, self.record = spec, record
         self.keys = Keys(spec.study.id)
         self.policies: dict[str, TeacherPolicy] = {}
+        self.teams: dict[str, LocalTeam] = {}
+        """With scope teacher: each robot's team (the robots that share its model)."""
+        self.runs = {run.robot: run for run in spec.robot_runs()}
+        if spec.trainer.scope == "teacher":
+            for robots in spec.trainer_teams():
+                team = LocalTeam(robots)
+                self.teams.update(dict.fromkeys(robots, team))
 
     def run_robot(self, run: RobotRun, on_episode: Callable[[EpisodeSummary], None]) -> Robot:
+        """Run one robot to its end. A robot of a team (scope teacher) that runs as the study
+        has it runs with its team: the first of them asked for runs them all (every one's
+        episodes go to `on_episode`), and the others' runs are then done already. A run the
+        caller changed (fewer episodes, say) runs alone, its model its own."""
+        team = self.teams.get(run.robot)
+        if team is None or run != self.runs[run.robot]:
+            return self._run(run, on_episode, None)
+        if run.robot not in team.finished:
+            self._run_team(team, on_episode)
+        return team.finished[run.robot]
+
+    def _run_team(self, team: LocalTeam, on_episode: Callable[[EpisodeSummary], None]) -> None:
+        """The team's robots, one thread each, taking turns (`LocalTeam`): one runs at a time,
+        and the order of what they do is theirs, not the scheduler's."""
+        runs = self.runs
+
+        def one(robot: str) -> None:
+            with team.turn:
+                team.take_turn(robot)
+                try:
+                    if team.failure is None:
+                        team.finished[robot] = self._run(runs[robot], on_episode, team)
+                except BaseException as exc:  # handed to the caller's thread
+                    team.failure = team.failure or exc
+                finally:
+                    team.finish(robot)
+
+        threads = [
+            threading.Thread(target=one, args=(robot,), name=f"robot-{robot}", daemon=True)
+            for robot in team.robots
+        ]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        if team.failure is not None:
+            raise team.failure
+
+    def _run(
+        self, run: RobotRun, on_episode: Callable[[EpisodeSummary], None], team: LocalTeam | None
+    ) -> Robot:
         spec, keys = self.spec, self.keys
         status = keys.robot_status(run.robot)
         self.record(
@@ -211,7 +346,7 @@ class Engine:
                     policy.policy, spec.teacher, spec.study.seed, run.robot
                 )
             if run.trainer is not None and env.features is not None:
-                model = LocalModel(run.robot, env.features, env.n_actions, spec.trainer)
+                model = LocalModel(run.robot, env.features, env.n_actions, spec.trainer, team)
             if run.teacher is not None and spec.teacher is not None and oracle is not None:
                 teacher_port = LocalTeacher(spec.teacher, oracle, inbox, model, keys, self.record)
 

@@ -319,6 +319,17 @@ class TrainerSpec(Strict):
     deploy/sweeps/active-classifiers.toml measures the two in learning."""
     options: dict[str, Any] = Field(default_factory=dict)
     """Classifier options (see docs/feedback-model.md)."""
+    scope: Literal["robot", "teacher"] = "robot"
+    """Whose labels a robot's feedback model learns from. robot: its own (one model per robot).
+    teacher: every label the study's teacher gives any of its robots that use a model on the
+    same task (the same [env] spec): one model per teacher and task, each robot's predictions
+    made with its own features and values, and a robot that comes late starts from what the
+    teacher has taught. What another robot taught enters a robot's model at its value snapshots
+    (every `values_every` actions): after its k-th, the labels every other robot had received
+    before its own k-th; in an oracle study (repeatable) the robots wait for each other there,
+    so a seed gives the same episodes on any machine and in either engine
+    (services/trainer/shared.py; docs/feedback-model.md, "One model per teacher"). Its
+    predictions' `labels_used` counts the robot's own labels."""
 
     @field_validator("name")
     @classmethod
@@ -429,6 +440,14 @@ class TrainerRun(Strict):
     learner's (`learner.confidence_threshold`)."""
     teacher: str | None = None
     """The oracle whose policy is the ground truth of the reports (None: no ground truth)."""
+    teams: list[list[str]] = Field(default_factory=list)
+    """With `trainer.scope = "teacher"`: the robots that share one model, a list per task (the
+    study's robots that use a model, by environment). A robot in none (one started by hand)
+    shares with the robots whose feature table is its own: a team's guest, which takes all it
+    was taught and holds nobody back (services/trainer/shared.py)."""
+    synchronised: bool = False
+    """With teams: each robot's model takes the other robots' labels by their snapshots, and
+    waits for them (the study is repeatable: an oracle teaches)."""
 
     @field_validator("study")
     @classmethod
@@ -639,9 +658,24 @@ class StudySpec(Strict):
         """What the trainer service runs with: its threshold is the learner's."""
         teacher = self.teacher.name if self.teacher is not None else None
         threshold = self.learner.confidence_threshold
+        shared = self.trainer.scope == "teacher"
         return TrainerRun(
-            study=self.study.id, trainer=self.trainer, threshold=threshold, teacher=teacher
+            study=self.study.id,
+            trainer=self.trainer,
+            threshold=threshold,
+            teacher=teacher,
+            teams=self.trainer_teams() if shared else [],
+            synchronised=shared and self.repeatable,
         )
+
+    def trainer_teams(self) -> list[list[str]]:
+        """The robots that share one feedback model with `trainer.scope = "teacher"`: those
+        that use a model and have the teacher, one list per environment spec."""
+        teams: dict[str, list[str]] = {}
+        for run in self.robot_runs():
+            if run.trainer is not None and run.teacher is not None:
+                teams.setdefault(run.env.model_dump_json(), []).append(run.robot)
+        return list(teams.values())
 
     def recorder_run(self, store: Path) -> RecorderRun:
         """What the recorder service runs with, recording into `store`."""

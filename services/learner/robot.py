@@ -693,6 +693,10 @@ class Robot:
         """Run the episodes from `first` to the end; returns the trained agent."""
         for episode in range(first, self.spec.episodes):
             self.run_episode(episode)
+        if self.repeatable:
+            # the model has every label before the robot is done: a model shared with other
+            # robots (trainer scope teacher) gives them this robot's labels once it is done
+            self.refresh_belief()
         if self.store is not None:
             self.store.close()
         return self.agent

@@ -26,7 +26,7 @@ from services.trainer.service import check_options, run
 log = logging.getLogger("services.trainer")
 
 
-TRAINER_SETTINGS = ("name", "classifier", "options")
+TRAINER_SETTINGS = ("name", "classifier", "options", "scope")
 """The flags that set a field of the trainer (TrainerSpec) of the same name."""
 SETTINGS = ("study", "threshold", "teacher", *TRAINER_SETTINGS)
 """The flags a spec file stands for (None: not given)."""
@@ -54,6 +54,15 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         default=json.dumps(field_default(TrainerSpec, "options")),
         metavar="JSON",
         help="classifier options as a JSON object, e.g. '{\"knn_k\": 7}' (docs/feedback-model.md)",
+    )
+    scope = field_default(TrainerSpec, "scope")
+    settings.add_argument(
+        "--scope",
+        choices=("robot", "teacher"),
+        default=scope,
+        help="whose labels a robot's model learns from: its own, or those its teacher gives "
+        "every robot of the study on the same task, pooled as they come (by hand there is no "
+        f"roster to synchronise on; default: {scope})",
     )
     threshold = field_default(TrainerRun, "threshold")
     settings.add_argument(
@@ -134,7 +143,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             # Long-lived objects (imports, session) out of the collector's sight: a full
             # collection over them took 50-250 ms, a pause in the middle of a fit.
             gc.freeze()
-            run(bus, spec, threshold=job.threshold, teacher=job.teacher)
+            run(
+                bus,
+                spec,
+                threshold=job.threshold,
+                teacher=job.teacher,
+                teams=job.teams,
+                synchronised=job.synchronised,
+            )
     except KeyboardInterrupt:
         log.info("trainer stopped")
     return 0

@@ -11,11 +11,17 @@ decimals.
 
 With a teacher named (an oracle), the worker asks it once per robot for its policy and, after each
 fit, publishes a `ModelReport`: φ's accuracy and calibration against the teacher's approval.
+
+With `scope = "teacher"` the robots of a team (one task, one teacher) share their labels: each
+robot's model is its view of the team's `TeacherPool` (services/trainer/shared.py says by which
+rule), and, synchronised, a robot's predictions after its k-th snapshot wait until every other
+robot of its team has sent its k-th snapshot or is done (its status says so).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import threading
 import time
@@ -36,6 +42,7 @@ from schemas.messages import (
     LabelsReply,
     LabelsRequest,
     ModelReport,
+    RobotStatus,
     TeacherPolicy,
     TeacherPolicyRequest,
     ValueSnapshot,
@@ -49,6 +56,7 @@ from services.trainer.model import (
     confident_share,
     learn_and_predict,
 )
+from services.trainer.shared import TeacherPool, teams_of
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +115,10 @@ class RobotModel:
     policy_wait_s: float = POLICY_RETRY_S[0]
     report_due: bool = False
     """A report is to be published after the next prediction (worker)."""
+    pool: TeacherPool | None = None
+    """With scope teacher: the labels of the robot's team, of which its model is a view."""
+    blocked: bool = False
+    """Its predictions wait for the other robots of its team to reach its snapshot (lock)."""
 
     @property
     def n_states(self) -> int:
@@ -120,7 +132,15 @@ class RobotModel:
 class Trainer:
     """The trainer's state: one `RobotModel` per robot, the dirty set and the worker."""
 
-    def __init__(self, bus: Bus, spec: TrainerSpec, threshold: float, teacher: str | None) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        spec: TrainerSpec,
+        threshold: float,
+        teacher: str | None,
+        teams: list[list[str]] | None = None,
+        synchronised: bool = False,
+    ) -> None:
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], not {threshold}")
         check_options(spec)
@@ -129,6 +149,13 @@ class Trainer:
         self.threshold = threshold
         self.teacher = teacher
         self.robots: dict[str, RobotModel] = {}
+        self.team_of = teams_of(teams or [])
+        """With scope teacher: robot → its team in the study's roster."""
+        self.pools = [TeacherPool(tuple(team), synchronised) for team in teams or []]
+        """With scope teacher: the roster's team pools."""
+        self.tables: dict[str, TeacherPool] = {}
+        """With scope teacher: the pool of the robots with each feature table (a robot in no
+        team joins the one of its table: a roster's as a guest, or one of its own)."""
         self.waiting: deque[tuple[FeedbackLabel, str]] = deque()
         """Labels (with their key) for robots that have no feature table yet."""
         self.dropped_waiting = 0
@@ -181,6 +208,9 @@ class Trainer:
                 values=np.zeros(features.shape[0]),
                 seq=seq,
             )
+            if self.spec.scope == "teacher":
+                entry.pool = self._pool_of(robot, features, table.n_actions)
+                entry.pool.join(robot)
             self.robots[robot] = entry
             self._dirty.add(robot)
             waiting = [item for item in self.waiting if item[0].robot == robot]
@@ -219,6 +249,9 @@ class Trainer:
                 entry.values_seq = snapshot.seq
                 entry.known_states = sorted(set(snapshot.known_states))
                 self._dirty.add(robot)
+                if entry.pool is not None:
+                    entry.pool.at_snapshot(robot, snapshot.seq)
+                    self._unblock(entry.pool)
                 self._changed.notify()
         if reason:
             self.bus.reject(key, reason)
@@ -258,11 +291,58 @@ class Trainer:
                 if label.label is None:
                     return
                 value = float(entry.values[label.state])
-                entry.new_labels.append(Label(label.state, label.action, value, label.label))
+                learnt = Label(label.state, label.action, value, label.label)
+                if entry.pool is None:
+                    entry.new_labels.append(learnt)
+                else:
+                    entry.pool.add(robot, learnt)
+                    pool = entry.pool  # the views that take it at once
+                    self._dirty.update(
+                        r for r in pool.robots if r in self.robots and not pool.synchronised_view(r)
+                    )
                 self._dirty.add(robot)
                 self._changed.notify()
         if reason:
             self.bus.reject(key, reason)
+
+    def on_status(self, status: RobotStatus, key: str) -> None:
+        """A robot that is done (or failed) holds back no other robot of its team."""
+        if status.phase not in ("done", "failed"):
+            return
+        try:
+            robot = self._robot_of(key, -2, status.robot)
+        except InvalidInputError as exc:
+            self.bus.reject(key, str(exc))
+            return
+        with self._changed:
+            entry = self.robots.get(robot)
+            pool = entry.pool if entry is not None else self._roster_pool(robot)
+            if pool is not None:
+                pool.finish(robot)
+                self._unblock(pool)
+                self._changed.notify()
+
+    def _roster_pool(self, robot: str) -> TeacherPool | None:
+        team = self.team_of.get(robot)
+        return None if team is None else self.pools[team]
+
+    def _pool_of(self, robot: str, features: FloatArray, n_actions: int) -> TeacherPool:
+        """The robot's team pool (lock): its roster's, else that of the robots with the same
+        feature table (a roster's, which it joins as a guest, or a new one)."""
+        digest = hashlib.sha256(features.tobytes()).hexdigest()[:16]
+        table = f"{features.shape[0]}x{features.shape[1]}x{n_actions}-{digest}"
+        pool = self._roster_pool(robot)
+        if pool is not None:
+            self.tables.setdefault(table, pool)
+            return pool
+        return self.tables.setdefault(table, TeacherPool())
+
+    def _unblock(self, pool: TeacherPool) -> None:
+        """Mark the team's robots whose predictions wait dirty, to see if they can go (lock)."""
+        for other in pool.robots:
+            entry = self.robots.get(other)
+            if entry is not None and entry.blocked:
+                self._dirty.add(other)
 
     @staticmethod
     def _robot_of(key: str, index: int, robot: str) -> str:
@@ -271,6 +351,18 @@ class Trainer:
         if named != robot:
             raise InvalidInputError(f"message for robot {robot!r} sent on {key}")
         return robot
+
+    def subscribe(self) -> list[zenoh.Subscriber[None]]:
+        """Listen to what the trainer learns from; the subscribers, to undeclare."""
+        keys, bus = self.bus.keys, self.bus
+        subscribers = [
+            bus.subscribe(keys.features("*"), FeatureTable, self.on_features),
+            bus.subscribe(keys.values("*"), ValueSnapshot, self.on_values),
+            bus.subscribe(keys.label("*", "*"), FeedbackLabel, self.on_label),
+        ]
+        if self.spec.scope == "teacher":
+            subscribers.append(bus.subscribe(keys.robot_status("*"), RobotStatus, self.on_status))
+        return subscribers
 
     # -- worker -------------------------------------------------------------------------------
 
@@ -311,9 +403,18 @@ class Trainer:
         """Refit on new labels (if any), predict over all states, publish (worker only)."""
         with self._changed:
             entry = self.robots[robot]
-            labels, entry.new_labels = entry.new_labels, []
             values, values_seq = entry.values, entry.values_seq
             known = entry.known_states
+            own = 0
+            if entry.pool is None:
+                labels, entry.new_labels = entry.new_labels, []
+            else:
+                snapshot = max(values_seq, 0)
+                entry.blocked = not entry.pool.ready(robot, snapshot)
+                if entry.blocked:
+                    return
+                labels = entry.pool.take(robot, snapshot)
+                own = entry.pool.own(robot)
         start = time.perf_counter()
         fitted_on = entry.model.fitted_on
         p, kappa, problems = learn_and_predict(entry.model, entry.features, labels, values)
@@ -329,7 +430,7 @@ class Trainer:
             trainer=self.spec.name,
             seq=entry.seq,
             values_seq=values_seq,
-            labels_used=entry.model.n_labels,
+            labels_used=entry.model.n_labels if entry.pool is None else own,
             classifier=self.spec.classifier,
             p=p.tolist(),
             kappa=kappa.tolist(),
@@ -451,16 +552,14 @@ def run(
     threshold: float = field_default(TrainerRun, "threshold"),
     teacher: str | None = None,
     stop: threading.Event | None = None,
+    teams: list[list[str]] | None = None,
+    synchronised: bool = False,
 ) -> Trainer:
     """Train and publish the feedback models of the study's robots until `stop` is set (or
-    forever); the worker is joined on the way out, also on KeyboardInterrupt."""
-    trainer = Trainer(bus, spec, threshold, teacher)
-    keys = bus.keys
-    subscribers = [
-        bus.subscribe(keys.features("*"), FeatureTable, trainer.on_features),
-        bus.subscribe(keys.values("*"), ValueSnapshot, trainer.on_values),
-        bus.subscribe(keys.label("*", "*"), FeedbackLabel, trainer.on_label),
-    ]
+    forever); the worker is joined on the way out, also on KeyboardInterrupt. With scope
+    teacher, `teams` and `synchronised` are the TrainerRun's."""
+    trainer = Trainer(bus, spec, threshold, teacher, teams, synchronised)
+    subscribers = trainer.subscribe()
     trainer.start()
     stop = stop or threading.Event()
     try:

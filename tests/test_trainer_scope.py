@@ -1,0 +1,359 @@
+"""`[trainer] scope = "teacher"`: one feedback model learns from the labels a teacher gives all
+its robots on a task, by a rule that does not depend on timing (services/trainer/shared.py):
+the pool's rule, the trainer service sharing labels, a robot that comes late, the waits of a
+synchronised team, scope "robot" unchanged, and a study that repeats, in one process and over
+processes, on a quiet machine and a loaded one."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amps.inprocess import Engine
+from schemas.messages import EpisodeSummary, FeedbackLabel, FeedbackPredictions, RobotStatus
+from schemas.study import StudySpec, TrainerSpec, parse_study
+from services.trainer.model import Label
+from services.trainer.service import Trainer
+from services.trainer.shared import TeacherPool
+from tests.conftest import BusFactory
+from tests.helpers import WAIT_S, amps, own_study_id, processes_with
+from tests.test_engines import busy_cores, per_robot
+from tests.test_trainer_service import (
+    APPROVED,
+    LABELLED,
+    N_ACTIONS,
+    FakeLearner,
+    as_arrays,
+    label,
+    rule_labels,
+    values_seq_is,
+)
+
+SHARED = TrainerSpec(scope="teacher")
+
+
+def lab(state: int) -> Label:
+    return Label(state, 0, 0.0, 1)
+
+
+# -- the pool's rule ---------------------------------------------------------------------------
+
+
+def test_the_pool_takes_others_labels_at_snapshots_only() -> None:
+    pool = TeacherPool(("a", "b"), synchronised=True)
+    pool.join("a")
+    pool.join("b")
+    pool.add("b", lab(1))  # b's interval 0
+    pool.add("a", lab(2))
+    assert pool.ready("a", 0)
+    assert pool.take("a", 0) == [lab(2)], "before a's first snapshot: its own labels only"
+    pool.at_snapshot("a", 1)
+    assert not pool.ready("a", 1), "a waits for b's first snapshot"
+    pool.at_snapshot("b", 1)
+    pool.add("b", lab(3))  # b's interval 1: not a's until a's second snapshot
+    assert pool.ready("a", 1)
+    assert pool.take("a", 1) == [lab(1)]
+    assert pool.own("a") == 1
+    pool.at_snapshot("a", 2)
+    assert not pool.ready("a", 2)
+    pool.finish("b")  # a robot that is done holds nobody back
+    assert pool.ready("a", 2) and pool.ready("a", 50)
+    assert pool.take("a", 2) == [lab(3)]
+    # b's view takes a's labels in the same way, whatever happened since
+    assert pool.take("b", 1) == [lab(2), lab(1), lab(3)]
+
+
+def test_an_unsynchronised_pool_takes_everything_at_once() -> None:
+    pool = TeacherPool()
+    pool.add("a", lab(1))
+    pool.at_snapshot("a", 4)
+    pool.add("a", lab(2))
+    pool.join("late")
+    assert pool.ready("late", 0)
+    assert pool.take("late", 0) == [lab(1), lab(2)]
+    assert pool.own("late") == 0
+
+
+def test_a_guest_of_a_synchronised_pool_takes_all_and_holds_nobody_back() -> None:
+    pool = TeacherPool(("a", "b"), synchronised=True)
+    pool.add("a", lab(1))
+    pool.at_snapshot("a", 3)
+    pool.add("a", lab(2))
+    pool.join("guest")
+    pool.add("guest", lab(3))
+    assert pool.ready("guest", 0)
+    assert pool.take("guest", 0) == [lab(1), lab(2), lab(3)], "everything, at once"
+    pool.at_snapshot("b", 3)
+    assert pool.ready("a", 3), "the members do not wait for a guest"
+    assert pool.take("a", 3) == [lab(1), lab(2)], "nor take its labels: a has its own only"
+
+
+# -- the trainer service -----------------------------------------------------------------------
+
+
+@contextmanager
+def running_trainer(
+    make_bus: BusFactory,
+    spec: TrainerSpec = SHARED,
+    teams: list[list[str]] | None = None,
+    synchronised: bool = False,
+) -> Iterator[Trainer]:
+    """The trainer on its own session, its worker running; stopped on the way out."""
+    bus = make_bus("trainer", "trainer")
+    trainer = Trainer(bus, spec, 0.8, None, teams, synchronised)
+    subscribers = trainer.subscribe()
+    trainer.start()
+    try:
+        yield trainer
+    finally:
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        trainer.stop()
+        bus.close()
+
+
+def wait_until(check: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not check():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {WAIT_S} s: {what}")
+        time.sleep(0.02)
+
+
+def learnt(message: FeedbackPredictions) -> bool:
+    """Whether p follows the rule at the labelled states (approved: action 1 only)."""
+    p, _ = as_arrays(message)
+    rows = list(LABELLED)
+    return bool(
+        np.all(p[rows, APPROVED] > 0.5) and np.all(np.delete(p[rows], APPROVED, axis=1) < 0.5)
+    )
+
+
+@pytest.mark.zenoh
+def test_one_model_learns_from_two_robots_labels(make_bus: BusFactory) -> None:
+    r0, r1 = (
+        FakeLearner(make_bus("learner", "r0"), "r0"),
+        FakeLearner(make_bus("learner", "r1"), "r1"),
+    )
+    with running_trainer(make_bus):
+        r0.send_features()
+        r1.send_features()
+        good = [label(s, APPROVED, "r0") for s in LABELLED]
+        bad = [label(s, a, "r1") for s in LABELLED for a in range(N_ACTIONS) if a != APPROVED]
+        r0.send_labels(good)
+        r1.send_labels(bad)
+        # neither robot has labels of both kinds: only a model of both robots' labels learns
+        first = r0.predictions.wait_for(lambda m: m.labels_used == len(good) and learnt(m))
+        second = r1.predictions.wait_for(lambda m: m.labels_used == len(bad) and learnt(m))
+        assert np.array_equal(as_arrays(first)[0], as_arrays(second)[0])
+
+
+@pytest.mark.zenoh
+def test_a_late_robot_starts_from_what_was_taught(make_bus: BusFactory) -> None:
+    early = FakeLearner(make_bus("learner", "r0"), "r0")
+    with running_trainer(make_bus):
+        early.send_features()
+        early.send_labels(rule_labels("r0"))
+        early.predictions.wait_for(lambda m: m.labels_used == len(rule_labels()) and learnt(m))
+        late = FakeLearner(make_bus("learner", "late"), "late")
+        first = late.send_features()
+        if not learnt(first):  # answered before the model was made: the next answer has it
+            first = late.predictions.wait_for(learnt)
+        assert first.labels_used == 0, "none of its own"
+        _, kappa = as_arrays(first)
+        assert kappa[list(LABELLED), APPROVED].min() > 0.5
+
+
+@pytest.mark.zenoh
+def test_scope_robot_keeps_each_robots_labels_its_own(make_bus: BusFactory) -> None:
+    r0, r1 = (
+        FakeLearner(make_bus("learner", "r0"), "r0"),
+        FakeLearner(make_bus("learner", "r1"), "r1"),
+    )
+    with running_trainer(make_bus, TrainerSpec()):
+        r0.send_features()
+        r1.send_features()
+        r0.send_labels(rule_labels("r0"))
+        r0.predictions.wait_for(lambda m: m.labels_used == len(rule_labels()) and learnt(m))
+        r1.send_values(1)
+        alone = r1.predictions.wait_for(values_seq_is(1))
+        p, kappa = as_arrays(alone)
+        assert np.all(p == 0.5) and np.all(kappa == 0.0), "r0's labels are not r1's"
+
+
+@pytest.mark.zenoh
+def test_a_synchronised_team_waits_for_each_other(make_bus: BusFactory) -> None:
+    r0, r1 = (
+        FakeLearner(make_bus("learner", "r0"), "r0"),
+        FakeLearner(make_bus("learner", "r1"), "r1"),
+    )
+    with running_trainer(make_bus, teams=[["r0", "r1"]], synchronised=True) as trainer:
+        r0.send_features()
+        r1.send_features()
+        r1.send_labels(rule_labels("r1"))  # r1's labels before its first snapshot
+        r1.predictions.wait_for(lambda m: m.labels_used == len(rule_labels()) and learnt(m))
+        r0.send_values(1)
+        wait_until(lambda: trainer.robots["r0"].blocked, "r0 waits for r1's first snapshot")
+        assert not any(m.values_seq == 1 for m in r0.predictions.messages)
+        r1.send_values(1)
+        after = r0.predictions.wait_for(values_seq_is(1))
+        assert after.labels_used == 0 and learnt(after), "r1's labels, none of r0's own"
+        r0.send_values(2)
+        wait_until(lambda: trainer.robots["r0"].blocked, "r0 waits for r1's second snapshot")
+        status = RobotStatus(robot="r1", phase="done", episodes_done=1, episodes_total=1)
+        r1.bus.publish(r1.keys.robot_status("r1"), status)
+        r0.predictions.wait_for(values_seq_is(2))  # r1 is done: it holds r0 back no more
+        # A robot in no team, with the team's feature table, joins late as a guest: it starts
+        # from all the team was taught, and the team's robots do not wait for it.
+        guest = FakeLearner(make_bus("learner", "guest"), "guest")
+        first = guest.send_features()
+        if not learnt(first):
+            first = guest.predictions.wait_for(learnt)
+        assert first.labels_used == 0
+        assert trainer.robots["guest"].pool is trainer.robots["r0"].pool
+        r0.send_values(3)
+        r0.predictions.wait_for(values_seq_is(3))
+
+
+# -- studies -----------------------------------------------------------------------------------
+
+
+def study(study_id: str, scope: str = "teacher", episodes: int = 15) -> str:
+    return f"""
+[study]
+id = "{study_id}"
+episodes = {episodes}
+
+[env]
+id = "amps/CautiousGrid-v0"
+
+[teacher]
+policy = "cautious"
+consistency = 0.9
+
+[learner]
+values_every = 10
+
+[trainer]
+scope = "{scope}"
+
+[[robots]]
+condition = "active_amps"
+count = 3
+
+[[robots]]
+condition = "amps"
+"""
+
+
+def run_inprocess(spec: StudySpec) -> tuple[dict[str, list[EpisodeSummary]], list[FeedbackLabel]]:
+    """The study in one process: each robot's episodes, and every label given."""
+    episodes: dict[str, list[EpisodeSummary]] = {}
+    labels: list[FeedbackLabel] = []
+
+    def record(_key: str, message: object) -> None:
+        if isinstance(message, FeedbackLabel):
+            labels.append(message)
+
+    engine = Engine(spec, record)
+    for run in spec.robot_runs():
+        engine.run_robot(run, lambda s: episodes.setdefault(s.robot, []).append(s))
+    return episodes, labels
+
+
+def per_robot_labels(labels: list[FeedbackLabel]) -> dict[str, list[tuple[int, int, int | None]]]:
+    rows: dict[str, list[tuple[int, int, int | None]]] = {}
+    for lb in labels:
+        rows.setdefault(lb.robot, []).append((lb.state, lb.action, lb.label))
+    return rows
+
+
+def outcome(episodes: dict[str, list[EpisodeSummary]]) -> dict[str, list[dict[str, object]]]:
+    return {
+        robot: [s.model_dump(exclude={"wall_time_s", "sent_at", "summary_id"}) for s in rows]
+        for robot, rows in sorted(episodes.items())
+    }
+
+
+def test_a_shared_model_study_repeats_and_differs_from_scope_robot() -> None:
+    spec = parse_study_text(study("scope-a"))
+    assert spec.trainer_run().teams == [[f"active-amps-{i}" for i in range(3)]]
+    assert spec.trainer_run().synchronised
+    first, labels = run_inprocess(spec)
+    again, labels_again = run_inprocess(spec)
+    assert outcome(first) == outcome(again)
+    assert per_robot_labels(labels) == per_robot_labels(labels_again)
+    # the robots of a team take turns in a fixed order: even the record's order repeats
+    assert [lb.robot for lb in labels] == [lb.robot for lb in labels_again]
+    alone, _ = run_inprocess(parse_study_text(study("scope-a", scope="robot")))
+    assert set(alone) == set(first)
+    assert outcome(alone)["amps-0"] == outcome(first)["amps-0"], "AMPS uses no model"
+    assert outcome(alone) != outcome(first), "the shared model changes what robots do"
+
+
+def test_scope_robot_is_the_default_and_has_no_teams() -> None:
+    spec = parse_study_text(study("scope-b", scope="robot"))
+    default = parse_study_text(study("scope-b").replace('scope = "teacher"', ""))
+    assert default.trainer.scope == "robot"
+    assert spec.trainer_run() == default.trainer_run()
+    assert spec.trainer_run().teams == [] and not spec.trainer_run().synchronised
+    assert outcome(run_inprocess(spec)[0]) == outcome(run_inprocess(default)[0])
+
+
+def parse_study_text(text: str) -> StudySpec:
+    import tomllib
+
+    return parse_study(tomllib.loads(text), "test study")
+
+
+@pytest.fixture
+def study_id() -> Iterator[str]:
+    yield from own_study_id("scope")
+
+
+@pytest.mark.e2e
+def test_both_engines_give_the_same_shared_model_study(tmp_path: Path, study_id: str) -> None:
+    path = tmp_path / "study.toml"
+    path.write_text(study(study_id), encoding="utf-8")
+
+    def run(name: str, *flags: str) -> Path:
+        runs = tmp_path / name
+        result = amps("run", str(path), "--runs", str(runs), "--no-progress", *flags, timeout=600)
+        assert result.returncode == 0, result.stdout + result.stderr
+        [run_dir] = [p for p in runs.glob("*/*") if p.is_dir()]
+        return run_dir
+
+    inprocess = run("inprocess", "--engine", "inprocess")
+    processes = run("processes")
+    with busy_cores():
+        loaded = run("loaded")
+    assert not processes_with(study_id), "the launcher left processes behind"
+    expected = per_robot(inprocess / "episodes.csv")
+    labels = per_robot(inprocess / "labels.csv")
+    assert len(expected) == 4 and all(len(rows) == 15 for rows in expected.values())
+    assert sum(len(rows) for robot, rows in labels.items() if "active" in robot) > 50
+    for other in (processes, loaded):
+        assert per_robot(other / "episodes.csv") == expected, other
+        assert per_robot(other / "labels.csv") == labels, other
+
+
+def test_a_team_robot_that_fails_stops_the_run() -> None:
+    """A robot of a team that raises does not leave the others waiting: the run ends with it."""
+    spec = parse_study_text(study("scope-c", episodes=3))
+    engine = Engine(spec, lambda _key, _msg: None)
+    runs = spec.robot_runs()
+    original = engine._run
+
+    def failing(run, on_episode, team):  # type: ignore[no-untyped-def]
+        if run.robot == "active-amps-1":
+            raise RuntimeError("boom")
+        return original(run, on_episode, team)
+
+    engine._run = failing  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="boom"):
+        engine.run_robot(runs[0], lambda _s: None)
