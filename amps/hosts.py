@@ -257,8 +257,8 @@ def init_security(
 
 def _write_specs(spec: StudySpec, principals: list[Principal], host: str, folder: Path) -> None:
     """What services started outside `amps run` (systemd units) need: each robot's RobotRun as
-    ``robots/<id>.json``, the teacher's spec as ``teacher.json``, and the sim's, the oracle's
-    and the trainer's part of the study as ``specs/<process>.json`` (their `--spec FILE`, as
+    ``robots/<id>.json``, and the sim's, the oracle's and the trainer's part of the study as
+    ``specs/<process>.json`` (their `--spec FILE`, as
     `amps run` writes it into the run folder; the recorder's names its store, which is the
     host's to choose)."""
     here = [p for p in principals if p.host == host]
@@ -272,8 +272,6 @@ def _write_specs(spec: StudySpec, principals: list[Principal], host: str, folder
         path.parent.mkdir(parents=True, exist_ok=True)
         run = spec.service_run(p.role, p.name)
         path.write_text(run.model_dump_json(indent=2), encoding="utf-8")
-    if spec.teacher is not None and any(p.role == "teacher" for p in here):
-        (folder / "teacher.json").write_text(spec.teacher.model_dump_json(), encoding="utf-8")
 
 
 def write_insecure_configs(spec: StudySpec, hosts: dict[str, HostSpec], out: Path) -> Path:

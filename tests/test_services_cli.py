@@ -154,15 +154,3 @@ def test_a_service_process_refuses_a_missing_spec_file_without_a_traceback(
         assert done.returncode == 2, done.stderr
         assert "Traceback" not in done.stderr
         assert f"{missing}: cannot read it" in done.stderr
-
-
-def test_the_oracle_still_takes_a_teacher_spec_as_json_text_with_its_study() -> None:
-    """The form deploy/systemd/amps-oracle.service passes: --spec "$(cat teacher.json)"."""
-    from services.oracle.cli import build_parser, load_spec
-
-    text = json.dumps({"name": "tutor", "consistency": 0.7})
-    args = build_parser().parse_args(["--study", "s", "--spec", text, "--seed", "3"])
-    for dest in ("name", "policy", "consistency", "likelihood", "delay_actions", "delay_s"):
-        setattr(args, dest, None)  # as main parses: not given
-    run = load_spec(args)
-    assert run.study == "s" and run.seed == 3 and run.teacher.consistency == 0.7

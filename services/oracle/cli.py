@@ -36,9 +36,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument(
         "--spec",
         metavar="FILE",
-        help="the oracle's TeacherRun as a JSON file (what `amps run` writes), instead of the "
-        "settings below; JSON text of a teacher spec alone (what deploy/systemd's unit passes) "
-        "is taken with --study and --seed",
+        help="the oracle's TeacherRun as a JSON file (what `amps run` and `amps security init` "
+        "write), instead of the settings below",
     )
     settings = parser.add_argument_group("settings (without --spec)")
     settings.add_argument("--study", help="study id")
@@ -75,15 +74,6 @@ def load_spec(args: argparse.Namespace) -> TeacherRun:
     line when it does not validate."""
     given = {k: v for k in SETTINGS if (v := getattr(args, k)) is not None}
     spec: str | None = args.spec
-    if spec is not None and spec.lstrip().startswith("{"):  # a TeacherSpec as JSON text
-        try:
-            teacher = TeacherSpec.model_validate_json(spec)
-        except ValueError as exc:
-            raise StudyFileError(f"--spec: {' '.join(str(exc).split())}") from None
-        extra = sorted(set(given) & set(TEACHER_SETTINGS))
-        if extra:
-            raise StudyFileError(f"--{extra[0].replace('_', '-')}: --spec holds the teacher")
-        return run_spec(TeacherRun, None, {**given, "teacher": teacher.model_dump()})
     return run_spec(TeacherRun, None if spec is None else Path(spec), given, _fields)
 
 
