@@ -338,7 +338,8 @@ class HostPlan:
     router: RouterPlan | None
     """The router, if it runs on this host."""
     services: list[ServicePlan] = field(default_factory=list)
-    """The services placed on this host (sim, teacher, trainer, recorder first, then robots)."""
+    """The services placed on this host, in the registry's order (recorder, sim, teacher,
+    trainer, then robots)."""
     launcher_config: Path | None = None
     """On the router's host: the configuration the launcher's own session (which collects the
     results) opens with."""

@@ -341,9 +341,9 @@ class Launcher:
         return argv + (["-v"] if self.verbose and role == "robot" else [])
 
     def local_plan(self, endpoint: str) -> list[PlannedService]:
-        """Everything on this machine, the recorder first (it records the others from their
-        start): every session of the study (`study_principals`) but the launcher's own and
-        those of an outside environment or teacher (or a person: the console)."""
+        """Everything on this machine, in the registry's order (the recorder first): every
+        session of the study (`study_principals`) but the launcher's own and those of an
+        outside environment or teacher (or a person: the console)."""
         spec, flags = self.spec, ["--connect", endpoint, "--lease-ms", str(LEASE_MS)]
         outside: set[Role] = {"launcher"}
         if spec.sim.kind != "builtin":
@@ -351,7 +351,6 @@ class Launcher:
         if spec.teacher is not None and spec.teacher.kind != "oracle":
             outside.add("teacher")
         here = [p for p in study_principals(spec) if p.role not in outside]
-        here.sort(key=lambda p: p.role != "recorder")
         return [
             PlannedService(roles.process_name(p.role, p.name), p.role, p.name, flags) for p in here
         ]

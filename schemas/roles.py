@@ -47,6 +47,16 @@ ROLES: dict[Role, RoleInfo] = {
     info.role: info
     for info in (
         RoleInfo(
+            "recorder",
+            "recorder",
+            Program(
+                "recorder",
+                "services.recorder",
+                "record every message of a study (the recorder service)",
+            ),
+            name="recorder",
+        ),
+        RoleInfo(
             "sim",
             "sim",
             Program("sim", "services.sim", "serve environments (the simulator service)"),
@@ -66,16 +76,6 @@ ROLES: dict[Role, RoleInfo] = {
                 "trainer", "services.trainer", "train the feedback model (the trainer service)"
             ),
         ),
-        RoleInfo(
-            "recorder",
-            "recorder",
-            Program(
-                "recorder",
-                "services.recorder",
-                "record every message of a study (the recorder service)",
-            ),
-            name="recorder",
-        ),
         RoleInfo("launcher", "launcher", None, name="launcher"),
         RoleInfo(
             "robot",
@@ -85,7 +85,8 @@ ROLES: dict[Role, RoleInfo] = {
         ),
     )
 }
-"""Every role, in the order a host starts its services (the launcher's session is its own)."""
+"""Every role, in the order a host starts its services: the recorder first, so that it records
+the others from their start (the launcher's session is its own)."""
 
 CONSOLE = Program(
     "console", "services.teacher_console", "teach the robots from a terminal (the teacher console)"

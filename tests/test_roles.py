@@ -90,10 +90,10 @@ def test_the_amps_service_commands_are_the_registrys_programs() -> None:
     for program in roles.PROGRAMS:
         assert program.command in commands
     assert [p.command for p in roles.PROGRAMS] == [
+        "recorder",
         "sim",
         "oracle",
         "trainer",
-        "recorder",
         "learner",
         "console",
     ]

@@ -167,7 +167,7 @@ def test_shipped_multihost_study_plans_per_host(tmp_path: Path) -> None:
     write_insecure_configs(spec, hosts, tmp_path)
     plans = {h: plan_host(spec, hosts, h, tmp_path / "hosts" / h, secure=False) for h in hosts}
     assert plans["lab"].router is not None and plans["lab"].collects_results
-    assert [s.process_name for s in plans["lab"].services] == ["oracle", "recorder"]
+    assert [s.process_name for s in plans["lab"].services] == ["recorder", "oracle"]
     assert [s.process_name for s in plans["robot-a"].services] == [
         "sim",
         "learner-policy-shaping-0",
