@@ -3,6 +3,12 @@
 Safe means: multicast scouting is always off, and the session listens only where it is told,
 by default on an ephemeral port of 127.0.0.1. A configuration file may add to that (TLS, access
 control, a router's endpoints), but cannot turn multicast scouting back on.
+
+Zenoh's shared memory is off too. On by default, it copies every message over 3 KB (a receipt,
+a feature table, predictions) into a 16 MiB pool of the sender's, which each process that
+receives from it maps: in the 32-robot soak the router and the recorder each came to map one
+pool per robot, over 500 MiB of RSS apiece (docs/deploy.md, section 9), for messages a socket
+carries in microseconds.
 """
 
 from __future__ import annotations
@@ -127,6 +133,7 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         conf = zenoh.Config()
     _set(conf, "mode", options.mode)
     _set(conf, "scouting/multicast/enabled", False)
+    _set(conf, "transport/shared_memory/enabled", False)
     if options.connect:
         _set(conf, "connect/endpoints", options.connect)
     elif options.config is None:
