@@ -346,7 +346,10 @@ class HostPlan:
     wait_for: list[str] = field(default_factory=list)
     """The study's services (``role/name`` of their liveliness tokens, wherever they run) this
     host's robots wait for before their first episode: the sim, the teacher, the trainer, the
-    recorder and the results collector."""
+    recorder and the results collector (each at most a couple of minutes)."""
+    joins: list[str] = field(default_factory=list)
+    """Outside programs (``role/name``: an outside teacher) this host's robots wait for,
+    however long they take to join."""
 
     @property
     def collects_results(self) -> bool:
@@ -385,13 +388,16 @@ def plan_host(
     router = None
     if host == router_host:
         router = _router_plan(hosts[host], zenoh_dir / ROUTER_CONFIG, connect)
-    wait_for = [  # every placed service's liveliness token, wherever it runs
-        f"{roles.bus_role(p.role)}/{p.name}"
+    outside = spec.teacher is not None and spec.teacher.kind == "external"
+    tokens = {  # every placed service's liveliness token, wherever it runs
+        p: f"{roles.bus_role(p.role)}/{p.name}"
         for p in principals
         if p.role != "robot" and p.host is not None
-    ]
+    }
+    joins = [token for p, token in tokens.items() if outside and p.role == "teacher"]
+    wait_for = [token for token in tokens.values() if token not in joins]
     launcher_config = zenoh_dir / config_name(launcher) if launcher else None
-    plan = HostPlan(host, secure, connect, router, services, launcher_config, wait_for)
+    plan = HostPlan(host, secure, connect, router, services, launcher_config, wait_for, joins)
     _check_configs(plan)
     return plan
 

@@ -438,6 +438,7 @@ class Launcher:
         results are followed on the router's host (its session opens once the router is up)."""
         spec = self.spec
         waits = [flag for service in host.wait_for for flag in ("--wait-for", service)]
+        waits += [flag for program in host.joins for flag in ("--wait-for-join", program)]
         plan = [
             PlannedService(
                 s.process_name,

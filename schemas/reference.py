@@ -82,7 +82,8 @@ never with Zenoh's default configuration.
 2. It then waits, for as long as it takes, for `teacher/NAME`. A teacher declares its
    subscriptions (and queryables) first and its token last: the robots start once the token is
    seen, and their first queries follow at once. (Across hosts, each robot waits up to 120 s for
-   the tokens of the services the study places on hosts, the teacher's among them.)
+   the tokens of the services the study places on hosts, and for the outside teacher's as long
+   as it takes.)
 3. The robots run. A teacher that goes away mid-study stops no one: each query then waits the
    robot's `label_timeout_s` (5 s by default) and goes unanswered, each attention request its
    `wait_s`; the launcher says when the teacher's token goes ("left the study") and when it

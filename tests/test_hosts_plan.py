@@ -84,3 +84,39 @@ def test_every_systemd_unit_reads_a_spec_file_the_bundle_writes(tmp_path: Path) 
         assert (bundle.hosts["lab"] / path).is_file(), (unit, path)
     [robot] = named["amps-learner@.service"]
     assert (bundle.hosts["bench"] / robot.replace("%i", "active-amps-0")).is_file()
+
+
+def test_robots_across_hosts_wait_for_an_outside_teacher_however_long(tmp_path: Path) -> None:
+    spec = parse_study(
+        {
+            "study": {"id": "h"},
+            "teacher": {"kind": "external", "name": "tablet"},
+            "robots": [{"condition": "policy_shaping"}],
+        }
+    )
+    write_insecure_configs(spec, HOSTS, tmp_path)
+    bench = plan_host(spec, HOSTS, "bench", tmp_path / "hosts" / "bench", secure=False)
+    assert bench.joins == ["teacher/tablet"]
+    assert "teacher/tablet" not in bench.wait_for and "sim/sim" in bench.wait_for
+    own = plan_host(SPEC, HOSTS, "bench", tmp_path / "hosts" / "bench", secure=False)
+    assert own.joins == [] and "teacher/oracle" in own.wait_for
+
+
+def test_a_robot_waits_for_an_outside_program_until_it_joins() -> None:
+    from services.learner.service import wait_for_joins
+
+    class Bus:
+        name = "r0"
+
+        def __init__(self) -> None:
+            self.rounds: list[set[str]] = []
+
+        def wait_alive(self, needed: set[str], timeout: float) -> set[str]:
+            self.rounds.append(set(needed))
+            return set() if len(self.rounds) == 3 else set(needed)
+
+    bus = Bus()
+    wait_for_joins(bus, {"teacher/tablet"}, notice_s=0.0)  # type: ignore[arg-type]
+    assert bus.rounds == [{"teacher/tablet"}] * 3
+    wait_for_joins(bus, set())  # type: ignore[arg-type]
+    assert len(bus.rounds) == 3

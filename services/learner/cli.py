@@ -30,7 +30,13 @@ from services.bus import (
 from services.bus.service import setup_logging, stop_on_signals
 from services.learner.checkpoint import CheckpointError
 from services.learner.conditions import REGISTRY
-from services.learner.service import PEERS_WAIT_S, report_failure, run, wait_for_services
+from services.learner.service import (
+    PEERS_WAIT_S,
+    report_failure,
+    run,
+    wait_for_joins,
+    wait_for_services,
+)
 
 log = logging.getLogger("services.learner")
 
@@ -81,6 +87,14 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         f"repeatable; given up after {PEERS_WAIT_S:.0f} s): what `amps run --host` passes on a "
         "robot host, so that no episode runs before the teacher and the results are listening",
     )
+    parser.add_argument(
+        "--wait-for-join",
+        metavar="ROLE/NAME",
+        action="append",
+        default=[],
+        help="start only once this outside program (a teacher or an environment the study does "
+        "not start) has joined, however long it takes (repeatable; by its liveliness token)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
     return parser
@@ -126,6 +140,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     with Bus(ZenohOptions.from_args(args), spec.study, bus_role("robot"), spec.robot) as bus:
         try:
             wait_for_services(bus, set(args.wait_for))
+            wait_for_joins(bus, set(args.wait_for_join))
             run(bus, spec, args.checkpoints)
         except (RequestTimeout, RemoteError, CheckpointError) as exc:
             log.error("robot %s stopped: %s", spec.robot, exc)

@@ -105,6 +105,23 @@ def wait_for_services(bus: Bus, needed: set[str], timeout: float = PEERS_WAIT_S)
         )
 
 
+JOIN_NOTICE_S = 30.0
+"""While a robot waits for an outside program to join, it says so this often."""
+
+
+def wait_for_joins(bus: Bus, joins: set[str], notice_s: float = JOIN_NOTICE_S) -> None:
+    """Return once every outside program in `joins` (`role/name` of its liveliness token) has
+    joined, however long that takes (the launcher's stop ends the wait), saying every
+    `notice_s` seconds which it still waits for."""
+    started = time.monotonic()
+    missing = set(joins)
+    while missing:
+        log.info("robot %s waits for %s to join", bus.name, ", ".join(sorted(missing)))
+        missing = bus.wait_alive(missing, notice_s)
+    if joins:
+        log.info("robot %s: joined after %.0f s", bus.name, time.monotonic() - started)
+
+
 def describe_request(run: RobotRun) -> EnvDescribeRequest:
     return EnvDescribeRequest(
         robot=run.robot, env_id=run.env.id, env_kwargs=run.env.kwargs, seed=run.seed
