@@ -49,3 +49,51 @@ def test_an_empty_result_is_said_in_a_line() -> None:
     out = io.StringIO()
     print_table(Console(file=out, width=120), RunResult(Path("r"), [], [], interrupted=True))
     assert out.getvalue().strip() == "no results: no robot finished an episode"
+
+
+@pytest.mark.parametrize(
+    "stage", ["_collect_from", "_start_services", "_wait_for_services", "_follow"]
+)
+def test_ctrl_c_at_each_stage_of_a_studys_start_stops_everything_it_started(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stage: str
+) -> None:
+    """Ctrl-C before the services start, once they are started, while the launcher waits for
+    them, and once the robots run: an interrupted run, every process it started ended, its
+    session closed (a session left open could hang the process)."""
+    from amps.processes import Child, ProcessGroup
+    from services.bus import Bus
+
+    spec = parse_study(
+        {"study": {"id": "w", "episodes": 3}, "robots": [{"condition": "q_learning"}]}
+    )
+    launcher = Launcher(spec, None, tmp_path, console=Console(file=io.StringIO()))
+    started: list[Child] = []
+    sessions: list[Bus] = []
+    start, bus_init, original = ProcessGroup.start, Bus.__init__, getattr(Launcher, stage)
+
+    def start_and_note(self: ProcessGroup, *args: object, **kwargs: object) -> Child:
+        child = start(self, *args, **kwargs)  # type: ignore[arg-type]
+        started.append(child)
+        return child
+
+    def note_session(self: Bus, *args: object, **kwargs: object) -> None:
+        bus_init(self, *args, **kwargs)  # type: ignore[arg-type]
+        sessions.append(self)
+
+    def interrupted(self: Launcher, *args: object, **kwargs: object) -> None:
+        if stage in ("_start_services", "_follow"):  # the processes up, then Ctrl-C
+            if stage == "_follow":
+                procs = args[0]
+                assert isinstance(procs, ProcessGroup) and procs.children
+            else:
+                original(self, *args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ProcessGroup, "start", start_and_note)
+    monkeypatch.setattr(Bus, "__init__", note_session)
+    monkeypatch.setattr(Launcher, stage, interrupted)
+    result = launcher.run()
+    assert result.interrupted
+    assert (stage == "_collect_from") == (not started)
+    assert all(child.returncode() is not None for child in started), [c.name for c in started]
+    assert sessions and all(bus._closed.is_set() for bus in sessions)
