@@ -92,6 +92,8 @@ class LocalTeam:
         """Robots that have finished (or failed)."""
         self.finished: dict[str, Robot] = {}
         self.failure: BaseException | None = None
+        self.stopping = False
+        """Set on Ctrl-C: each robot stops at its next wait for predictions."""
 
     def hand_over(self) -> None:
         """Give the turn to the first robot that can go on (the turn's lock held); were none
@@ -121,6 +123,8 @@ class LocalTeam:
         self.hand_over()
         self.take_turn(robot)
         del self.waiting[robot]
+        if self.stopping:
+            raise KeyboardInterrupt
         if not self.pool.ready(robot, snapshot):
             raise RuntimeError(f"robot {robot}: the robots of its team wait for each other")
 
@@ -192,6 +196,8 @@ class LocalModel:
         if self.team is None:
             new = self.new_labels
         else:  # the turn is this robot's: hand it over until its team has caught up
+            if self.team.stopping:
+                raise KeyboardInterrupt
             snapshot = max(self.values_seq, 0)
             self.team.wait_ready(self.robot, snapshot)
             new = self.team.pool.take(self.robot, snapshot)
@@ -294,7 +300,8 @@ class Engine:
 
     def _run_team(self, team: LocalTeam, on_episode: Callable[[EpisodeSummary], None]) -> None:
         """The team's robots, one thread each, taking turns (`LocalTeam`): one runs at a time,
-        and the order of what they do is theirs, not the scheduler's."""
+        and the order of what they do is theirs, not the scheduler's. Ctrl-C stops each robot
+        at its next wait for predictions, and then goes on to the caller."""
         runs = self.runs
 
         def one(robot: str) -> None:
@@ -314,8 +321,15 @@ class Engine:
         ]
         for thread in threads:
             thread.start()
-        for thread in threads:
-            thread.join()
+        try:
+            for thread in threads:
+                while thread.is_alive():  # in steps: Ctrl-C reaches this thread in between
+                    thread.join(timeout=0.5)
+        except KeyboardInterrupt:  # the robots stop at their next wait, what they did kept
+            team.stopping = True
+            for thread in threads:
+                thread.join()
+            raise
         if team.failure is not None:
             raise team.failure
 

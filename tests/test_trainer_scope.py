@@ -6,6 +6,7 @@ processes, on a quiet machine and a loaded one."""
 
 from __future__ import annotations
 
+import _thread
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -357,3 +358,18 @@ def test_a_team_robot_that_fails_stops_the_run() -> None:
     engine._run = failing  # type: ignore[method-assign]
     with pytest.raises(RuntimeError, match="boom"):
         engine.run_robot(runs[0], lambda _s: None)
+
+
+def test_ctrl_c_stops_a_team_at_its_next_wait() -> None:
+    spec = parse_study_text(study("scope-d", episodes=300))
+    episodes: list[EpisodeSummary] = []
+
+    def on_episode(summary: EpisodeSummary) -> None:
+        episodes.append(summary)
+        if len(episodes) == 5:
+            _thread.interrupt_main()  # Ctrl-C, in the main thread, which waits for the team
+
+    engine = Engine(spec, lambda _key, _msg: None)
+    with pytest.raises(KeyboardInterrupt):
+        engine.run_robot(spec.robot_runs()[0], on_episode)
+    assert len(episodes) < 50, "the robots stopped at their next wait"
