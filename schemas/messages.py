@@ -645,7 +645,8 @@ class FeedbackPredictions(Message):
     values_seq: int = Field(ge=-1)
     """The value snapshot the predictions were made with (-1: none yet)."""
     labels_used: int = Field(ge=0)
-    """Teacher labels the model was trained on."""
+    """The robot's own teacher labels the model was trained on (with one model per teacher,
+    `trainer.scope = "teacher"`, it learns from its teammates' labels too: not counted here)."""
     classifier: str
     """The classifier's name (svm, gp, bagging, knn, logistic)."""
     p: list[list[float]]
