@@ -132,22 +132,37 @@ def _why_no_cluster() -> str | None:
     return None
 
 
-def _free_port_pair() -> int:
-    """A port p such that p and p + 1 (slurmctld's and slurmd's) are free on this machine."""
+def _hold(port: int) -> socket.socket:
+    """A socket holding `port` on every address (where the daemons listen): bound with
+    SO_REUSEADDR and not listening, so that no other program is given it, while a daemon,
+    which binds with SO_REUSEADDR too, may listen on it."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("", port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def _held_port_pair(hold: contextlib.ExitStack) -> int:
+    """A port p with p and p + 1 (slurmctld's and slurmd's) held until `hold` closes (not
+    found free and let go, for another program to take before the daemons start)."""
     for _ in range(200):
-        with socket.socket() as probe:
-            probe.bind(("", 0))
-            port = int(probe.getsockname()[1])
+        first = _hold(0)
+        port = int(first.getsockname()[1])
         if port >= 65535:
+            first.close()
             continue
-        with contextlib.ExitStack() as stack:
-            try:
-                for p in (port, port + 1):
-                    s = stack.enter_context(socket.socket())
-                    s.bind(("", p))
-            except OSError:
-                continue
-            return port
+        try:
+            second = _hold(port + 1)
+        except OSError:
+            first.close()
+            continue
+        hold.enter_context(first)
+        hold.enter_context(second)
+        return port
     raise RuntimeError("no two free consecutive ports")
 
 
@@ -168,41 +183,44 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]
             pytest.fail(f"the SLURM tests must run in CI: {reason}")
         pytest.skip(reason)
     folder = tmp_path_factory.mktemp("slurm")
-    env = {
-        **os.environ,
-        "AMPS_SLURM_PORT": str(_free_port_pair()),
-        "PATH": os.pathsep.join([os.environ.get("PATH", ""), *SBIN]),
-        "SLURM_CONF": str(folder / "slurm.conf"),
-    }
-    pids: list[int] = []
-    try:
-        up = subprocess.run(
-            [str(SCRIPT), "up", str(folder)],
-            capture_output=True,
-            text=True,
-            timeout=WAIT_S,
-            env=env,
-        )
-        pids = [int(p.read_text()) for name in DAEMONS if (p := folder / name).exists()]
-        if up.returncode != 0:
-            message = f"cannot bring up the test cluster: {up.stderr.strip()}"
-            if os.environ.get("CI"):
-                pytest.fail(message)
-            pytest.skip(message)
-        yield env
-    finally:
-        subprocess.run(
-            [str(SCRIPT), "down", str(folder)],
-            capture_output=True,
-            text=True,
-            timeout=3 * WAIT_S,
-            env=env,
-        )
-        for pid in pids:  # the daemons this fixture started, whatever `down` managed
-            if _alive(pid):
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(pid, signal.SIGKILL)
-        assert not [pid for pid in pids if _alive(pid)], "a test cluster daemon is still running"
+    with contextlib.ExitStack() as ports:  # the daemons' ports, held until they are down
+        env = {
+            **os.environ,
+            "AMPS_SLURM_PORT": str(_held_port_pair(ports)),
+            "PATH": os.pathsep.join([os.environ.get("PATH", ""), *SBIN]),
+            "SLURM_CONF": str(folder / "slurm.conf"),
+        }
+        pids: list[int] = []
+        try:
+            up = subprocess.run(
+                [str(SCRIPT), "up", str(folder)],
+                capture_output=True,
+                text=True,
+                timeout=WAIT_S,
+                env=env,
+            )
+            pids = [int(p.read_text()) for name in DAEMONS if (p := folder / name).exists()]
+            if up.returncode != 0:
+                message = f"cannot bring up the test cluster: {up.stderr.strip()}"
+                if os.environ.get("CI"):
+                    pytest.fail(message)
+                pytest.skip(message)
+            yield env
+        finally:
+            subprocess.run(
+                [str(SCRIPT), "down", str(folder)],
+                capture_output=True,
+                text=True,
+                timeout=3 * WAIT_S,
+                env=env,
+            )
+            for pid in pids:  # the daemons this fixture started, whatever `down` managed
+                if _alive(pid):
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL)
+            assert not [pid for pid in pids if _alive(pid)], (
+                "a test cluster daemon is still running"
+            )
 
 
 def sweep_cmd(*args: str) -> list[str]:
