@@ -41,7 +41,7 @@ from typing import Any
 
 import zenoh
 
-PROTOCOL = "1.4"
+PROTOCOL = "1.5"
 """The protocol version this environment was written from (docs/protocol.md)."""
 ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Study and robot ids (docs/protocol.md, Keys)."""
@@ -89,6 +89,19 @@ def features(state: int) -> list[float]:
     return [row / (NROW - 1), col / (NCOL - 1), nearest / (NROW - 1 + NCOL - 1)]
 
 
+def decision_states() -> list[int]:
+    """The states a robot acts in: reachable from the start, not a hole or the goal."""
+    seen, frontier = {START}, [START]
+    while frontier:
+        state = frontier.pop()
+        for action in range(N_ACTIONS):
+            after = transition(state, action)[0]
+            if state not in ENDS and after not in seen:
+                seen.add(after)
+                frontier.append(after)
+    return sorted(seen - ENDS)
+
+
 def message(kind: str, **fields: Any) -> dict[str, Any]:
     """A message of the protocol: its fields with the three every message has."""
     return {"protocol": PROTOCOL, "sent_at": time.time(), "type": kind, **fields}
@@ -111,6 +124,7 @@ def description(robot: str) -> dict[str, Any]:
         states_listable=True,
         start_states=[START],
         max_episode_steps=MAX_EPISODE_STEPS,
+        decision_states=decision_states(),
     )
 
 

@@ -40,7 +40,7 @@ from typing import Any
 
 import zenoh
 
-PROTOCOL = "1.4"
+PROTOCOL = "1.5"
 """The protocol version this teacher was written from (docs/protocol.md): a receiver takes any
 1.x message."""
 STATUS_EVERY_S = 2.0
