@@ -31,14 +31,18 @@ pytestmark = pytest.mark.zenoh
 
 
 def robot(
-    name: str, condition: str = "policy_shaping", episodes: int = 8, seed: int = 0
+    name: str,
+    condition: str = "policy_shaping",
+    episodes: int = 8,
+    seed: int = 0,
+    label_timeout_s: float = 3.0,
 ) -> RobotRun:
     return RobotRun(
         study="t",
         robot=name,
         condition=condition,  # type: ignore[arg-type]
         env=EnvSpec(id="amps/CautiousGrid-v0"),
-        learner=LearnerParams(label_timeout_s=3.0),
+        learner=LearnerParams(label_timeout_s=label_timeout_s),
         episodes=episodes,
         seed=seed,
         teacher="oracle" if condition == "policy_shaping" else None,
@@ -126,7 +130,10 @@ def test_policy_shaping_with_the_oracle_two_robots(study) -> None:  # type: igno
     make_bus, labels, episodes = study
     stop, thread = start_oracle(make_bus, TeacherSpec(consistency=1.0, likelihood=1.0))
     try:
-        agents = run_robots(make_bus, [robot("ps-0", seed=1), robot("ps-1", seed=2)])
+        # every query answered, also on a loaded machine (a label later than the robot's
+        # timeout leaves its query unanswered: 126 labels for 127 queries, once, under load)
+        runs = [robot(f"ps-{i}", seed=i + 1, label_timeout_s=WAIT_S) for i in range(2)]
+        agents = run_robots(make_bus, runs)
     finally:
         stop.set()
         thread.join(5)
