@@ -20,7 +20,6 @@ from amps.results import Collector
 from schemas import Keys
 from schemas.messages import (
     EpisodeSummary,
-    FeedbackLabel,
     FeedbackQuery,
     ReceiptRequest,
     TakenLabels,
@@ -29,6 +28,7 @@ from services.learner.robot import LabelInbox
 from services.learner.service import BusEvents, BusTeacher
 from tests.conftest import BusFactory
 from tests.helpers import wait_served, wait_subscribed, wait_until
+from tests.test_label_accounting import answer
 
 LABELS = 600
 """Labels the robot takes in the long run (each answers its own query)."""
@@ -39,18 +39,6 @@ BOUND = 4 * CONFIRM_EVERY * PER_EPISODE
 """The most ids a robot may hold at once here, whatever LABELS: a round's answers, their
 queries and the last round's ids, its summaries, and the odd ones below (not one per label)."""
 LABEL_KEY = "amps/t/teacher/oracle/label/r0"
-
-
-def answer(label_id: str, query_id: str | None, value: int = 1) -> FeedbackLabel:
-    return FeedbackLabel(
-        label_id=label_id,
-        query_id=query_id,
-        robot="r0",
-        teacher="oracle",
-        state=0,
-        action=1,
-        label=value,
-    )
 
 
 def summary(episode: int) -> EpisodeSummary:
