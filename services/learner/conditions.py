@@ -207,14 +207,14 @@ class Condition:
                 continue
             known = bool(taught[s].max() > 0)
             if known:
+                if taught.item(s, g) < 0:
+                    continue
                 a = g
             else:
                 unjudged = [b for b in range(robot.env.n_actions) if taught.item(s, b) == 0]
                 if not unjudged:
                     continue
                 a = max(unjudged, key=lambda b: (p.item(s, b), -b))
-            if taught.item(s, a) != 0:
-                continue
             sure = robot.confidence(s, a)
             if (sure < c or not known) and (best is None or (known, sure) < best[:2]):
                 best = (known, sure, s, a)
