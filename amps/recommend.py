@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import textwrap
+import tomllib
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,6 +91,8 @@ class SweepPoint:
     """The swept parameters this point sets (dotted path -> value, as in the CSV)."""
     seeds: tuple[tuple[float, float], ...] = ()
     """(AUC, labels) of each of its robot runs, from results.csv (empty without it)."""
+    run_dirs: tuple[str, ...] = ()
+    """Its robot runs' run folders, relative to the sweep folder (results.csv's run_dir)."""
 
 
 @dataclass
@@ -101,6 +105,10 @@ class SweepData:
     studies: list[str]
     conditions: list[str]
     param_columns: list[str]
+    used_seeds: frozenset[int] = frozenset()
+    """The seeds of every robot run of the sweep (results.csv's seed column)."""
+    has_results: bool = False
+    """Whether the folder has a results.csv."""
 
 
 def _number(row: dict[str, str], column: str, where: str) -> float | None:
@@ -124,18 +132,36 @@ def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
         raise RecommendError(f"cannot read {path}: {exc}") from None
 
 
-def _seed_values(path: Path) -> dict[tuple[str, str], list[tuple[float, float]]]:
-    """(study, point) -> the (AUC, labels) of each robot run in results.csv; {} without one."""
+@dataclass
+class _Runs:
+    """What results.csv says of each (study, point): its runs' values and run folders."""
+
+    values: dict[tuple[str, str], list[tuple[float, float]]] = field(
+        default_factory=lambda: defaultdict(list)
+    )
+    run_dirs: dict[tuple[str, str], list[str]] = field(default_factory=lambda: defaultdict(list))
+    seeds: set[int] = field(default_factory=set)
+
+
+def _read_runs(path: Path) -> _Runs:
+    """(study, point) -> the (AUC, labels) and run folder of each robot run in results.csv, and
+    every seed it names; empty without one."""
+    runs = _Runs()
     if not path.is_file():
-        return {}
+        return runs
     _, rows = _read_csv(path)
-    seeds: dict[tuple[str, str], list[tuple[float, float]]] = defaultdict(list)
     for n, row in enumerate(rows, start=2):
         where = f"{path}, line {n}"
+        key = (row.get("study", ""), row.get("point", ""))
         auc, labels = _number(row, "auc", where), _number(row, "labels", where)
         if auc is not None and labels is not None:
-            seeds[(row.get("study", ""), row.get("point", ""))].append((auc, labels))
-    return seeds
+            runs.values[key].append((auc, labels))
+        if row.get("run_dir"):
+            runs.run_dirs[key].append(row["run_dir"])
+        seed = _number(row, "seed", where)
+        if seed is not None:
+            runs.seeds.add(int(seed))
+    return runs
 
 
 def read_sweep(folder: Path) -> SweepData:
@@ -160,7 +186,7 @@ def read_sweep(folder: Path) -> SweepData:
     params = [
         c for c in header if c not in NOT_PARAMS and not c.endswith(("_mean", "_std", "_ratio"))
     ]
-    seeds = _seed_values(folder / RESULTS)
+    results = _read_runs(folder / RESULTS)
     points: list[SweepPoint] = []
     skipped: list[tuple[str, str]] = []
     for n, row in enumerate(rows, start=2):
@@ -182,7 +208,10 @@ def read_sweep(folder: Path) -> SweepData:
                 runs=None if runs is None else int(runs),
                 env=row.get("env") or "",
                 settings={p: row[p] for p in params if (row.get(p) or "") != ""},
-                seeds=tuple(seeds.get((row["study"], row["point"]), ())),
+                seeds=tuple(results.values.get((row["study"], row["point"]), ())),
+                run_dirs=tuple(
+                    dict.fromkeys(results.run_dirs.get((row["study"], row["point"]), ()))
+                ),
             )
         )
     return SweepData(
@@ -192,6 +221,8 @@ def read_sweep(folder: Path) -> SweepData:
         studies=list(dict.fromkeys(r["study"] for r in rows)),
         conditions=list(dict.fromkeys(r["condition"] for r in rows)),
         param_columns=params,
+        used_seeds=frozenset(results.seeds),
+        has_results=(folder / RESULTS).is_file(),
     )
 
 
@@ -348,6 +379,254 @@ def settings_text(point: SweepPoint) -> str:
 
 
 # ------------------------------------------------------------------------------------------
+# Rerunning a choice on fresh seeds (--rerun).
+# ------------------------------------------------------------------------------------------
+
+DEFAULT_RERUN_SEEDS = 10
+RERUN_FOLDER = "rerun"
+"""The reruns' folder in the sweep folder (default of --rerun-out)."""
+RERUN_CSV = "rerun.csv"
+EXIT_NO_CHOICE = 1
+EXIT_BAD_INPUT = 2
+EXIT_MISSED = 3
+"""--rerun: some rerun's mean AUC or mean labels lies outside one std of the promise."""
+EXIT_RERUN_FAILED = 4
+"""--rerun: some rerun's seeds failed to run, so it has no numbers to judge (or too few)."""
+EXIT_INTERRUPTED = 130
+
+
+def fresh_seeds(used: frozenset[int], n: int, first: int | None = None) -> list[int]:
+    """`n` consecutive seeds from `first`, by default from one past the largest seed the sweep
+    used (so none of them is the sweep's; from 0 for a sweep without seeds)."""
+    start = first if first is not None else (max(used) + 1 if used else 0)
+    return list(range(start, start + n))
+
+
+def seed_range(seeds: list[int]) -> str:
+    """'10 to 19', or '10, 12, 15' when they are not consecutive."""
+    if len(seeds) >= 2 and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]} to {seeds[-1]}"
+    return ", ".join(str(s) for s in seeds)
+
+
+@dataclass(frozen=True)
+class RerunPlan:
+    """A study's choice, to run again on other seeds: the study its point ran (the base study
+    with the sweep's and the point's settings, as the point's study.toml holds it), the point's
+    label and swept settings (point.json), and the seeds."""
+
+    study: str
+    choice: SweepPoint
+    label: str
+    params: dict[str, Any]
+    resolved: dict[str, Any]
+    seeds: list[int]
+    source: Path
+    """The point's folder in the sweep folder."""
+
+    @property
+    def robots(self) -> int:
+        """The robots of the point's study: several (a sweep of `seeds = N`: one study of N
+        robots, seeded study.seed + i) or one (`seeds = [...]`: a study per seed)."""
+        groups = self.resolved.get("robots") or [{}]
+        return sum(int(g.get("count", 1)) for g in groups if isinstance(g, dict))
+
+    @property
+    def shares_model(self) -> bool:
+        """Whether the point's robots share one feedback model (trainer.scope = "teacher"), so
+        that how many learn together is part of the setting."""
+        trainer = self.resolved.get("trainer")
+        return isinstance(trainer, dict) and trainer.get("scope") == "teacher"
+
+
+def plan_rerun(data: SweepData, rec: Recommendation, seeds: list[int]) -> RerunPlan:
+    """The rerun of `rec`'s choice on `seeds`, from the sweep folder's results.csv (which names
+    the point's run folder) and the point's folder (its study.toml and point.json).
+    RecommendError when they are missing or cannot be read."""
+    choice = rec.choice
+    if choice is None:
+        raise RecommendError(f"no recommendation for {rec.study} to rerun")
+    if not data.has_results:
+        raise RecommendError(
+            f"--rerun needs the sweep's {RESULTS} (which names each point's folder); there is "
+            f"none in {data.folder}"
+        )
+    if not choice.run_dirs:
+        raise RecommendError(
+            f"{data.folder / RESULTS} names no run folder of {choice.point} on {rec.study}"
+        )
+    parts = Path(choice.run_dirs[0]).parts
+    if len(parts) < 2 or parts[0] != "points":
+        raise RecommendError(
+            f"{data.folder / RESULTS}: run_dir {choice.run_dirs[0]!r} of {choice.point} on "
+            f"{rec.study} is not in the sweep's points/ folder"
+        )
+    folder = data.folder / parts[0] / parts[1]
+    try:
+        info = json.loads((folder / "point.json").read_text(encoding="utf-8"))
+        resolved = tomllib.loads((folder / "study.toml").read_text(encoding="utf-8"))
+        label, base, params = str(info["label"]), str(info["base"]), dict(info["params"])
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
+        what = exc.strerror if isinstance(exc, OSError) else exc
+        raise RecommendError(
+            f"cannot read the study of {choice.point} on {rec.study} in {folder} (its "
+            f"study.toml and point.json, which --rerun runs again): {what}"
+        ) from None
+    if base != rec.study or not isinstance(resolved.get("study"), dict):
+        raise RecommendError(f"{folder} is not the folder of a point on {rec.study}")
+    return RerunPlan(rec.study, choice, label, params, resolved, seeds, folder)
+
+
+def rerun_id(study: str) -> str:
+    """The rerun sweep's id: the study's, '-rerun' after it (at most 48 characters)."""
+    return f"{study[:42]}-rerun"
+
+
+def write_rerun_sweep(plan: RerunPlan, folder: Path) -> Path:
+    """Write the rerun as a sweep file in `folder` (`amps sweep` runs it as it is): its base
+    study the point's resolved study under the study's id (`<study>.study.toml`), one point of
+    the chosen condition, label and settings, the plan's seeds; its path. The rerun has the
+    point's shape: where the point was one study of several robots (the teacher's labels drawn
+    per study seed and robot, a shared feedback model among them), one study of the plan's
+    seeds as robots, its study.seed the first (the sweep's own first seed gives the sweep's
+    runs again); where it was a study per seed, a study per seed."""
+    import tomli_w
+
+    folder.mkdir(parents=True, exist_ok=True)
+    study = json.loads(json.dumps(plan.resolved))
+    study["study"]["id"] = plan.study
+    one_study = plan.robots > 1
+    if one_study:
+        study["study"]["seed"] = plan.seeds[0]
+    base = folder / f"{plan.study}.study.toml"
+    base.write_text(
+        f"# {plan.study} as the sweep ran {plan.choice.point}: {plan.source}/study.toml "
+        "(written by amps recommend --rerun)\n" + tomli_w.dumps(study),
+        encoding="utf-8",
+    )
+    point: dict[str, Any] = {"condition": plan.choice.condition}
+    if plan.label != plan.choice.condition:
+        point["name"] = plan.label
+    if plan.params:
+        point["set"] = plan.params
+    sweep = {
+        "sweep": {
+            "id": rerun_id(plan.study),
+            "description": f"{plan.choice.point} on {plan.study}, rerun on seeds "
+            f"{seed_range(plan.seeds)}",
+            "study": base.name,
+            "seeds": len(plan.seeds) if one_study else plan.seeds,
+            "points": [point],
+        }
+    }
+    path = folder / f"{plan.study}.sweep.toml"
+    path.write_text(
+        f"# The recommendation for {plan.study}, {plan.choice.point}, on seeds "
+        f"{seed_range(plan.seeds)} (written "
+        f"by amps recommend --rerun)\n#   amps sweep {path} --out {folder / plan.study}\n"
+        + tomli_w.dumps(sweep),
+        encoding="utf-8",
+    )
+    return path
+
+
+@dataclass
+class Rerun:
+    """A choice run again: the mean ± std over the rerun's seeds beside the promise."""
+
+    plan: RerunPlan
+    folder: Path
+    runs: int = 0
+    auc: tuple[float, float] | None = None
+    labels: tuple[float, float] | None = None
+    problem: str = ""
+    """Why some of its seeds have no numbers (failed or stopped), '' when all ran."""
+    interrupted: bool = False
+
+    def within(self, measure: str) -> bool | None:
+        """Whether the rerun's mean of `measure` (auc or labels) lies within one std (the
+        sweep's, over its seeds) of the promised mean; None when either is missing."""
+        p = self.plan.choice
+        mean, std = (p.auc_mean, p.auc_std) if measure == "auc" else (p.labels_mean, p.labels_std)
+        got = self.auc if measure == "auc" else self.labels
+        if got is None or std is None:
+            return None
+        return abs(got[0] - mean) <= std + 1e-9
+
+    @property
+    def lands(self) -> bool:
+        return not self.problem and self.within("auc") is True and self.within("labels") is True
+
+
+def run_rerun(plan: RerunPlan, sweep_file: Path, out: Path, parallel: int, progress: bool) -> Rerun:
+    """Run the rerun's sweep file into `out` with `amps sweep`'s machinery (its finished seeds
+    are kept: the same command resumes), and read its mean ± std. RecommendError when the sweep
+    file does not make a valid study (the point's study.toml no longer validates)."""
+    from amps.progress import stderr_console
+    from amps.sweep import SweepFileError, check_environments, load_sweep, run_sweep
+
+    try:
+        sweep = load_sweep(sweep_file)
+        check_environments(sweep)
+    except SweepFileError as exc:
+        raise RecommendError(f"cannot rerun {plan.choice.point} on {plan.study}: {exc}") from None
+    result = run_sweep(sweep, out, parallel, stderr_console(), progress=progress)
+    rerun = Rerun(plan, out, interrupted=result.interrupted)
+    rows = [e for e in result.table if e["study"] == plan.study]
+    if rows:
+        row = rows[0]
+        rerun.runs = int(row["runs"])
+        for measure in ("auc", "labels"):
+            if row[f"{measure}_mean"] != "":
+                value = (float(row[f"{measure}_mean"]), float(row[f"{measure}_std"]))
+                setattr(rerun, measure, value)
+    unfinished = [o for o in result.outcomes.values() if o.status not in ("done", "cached")]
+    if unfinished:
+        first = next((o for o in unfinished if o.status == "failed"), unfinished[0])
+        detail = first.detail.splitlines()[0] if first.detail else first.status
+        rerun.problem = (
+            f"{len(unfinished)} of its {count(len(plan.seeds), 'seed')} did not finish "
+            f"({first.status}: {detail})"
+        )
+    return rerun
+
+
+def write_reruns_csv(path: Path, reruns: list[Rerun]) -> None:
+    """One row per rerun: the promise and the rerun's mean ± std, and whether each lands."""
+    fields = ["study", "point", "condition", "promised_runs", "rerun_seeds", "rerun_runs"]
+    for measure in ("auc", "labels"):
+        fields += [f"{measure}_promised_mean", f"{measure}_promised_std"]
+        fields += [f"{measure}_rerun_mean", f"{measure}_rerun_std", f"{measure}_within_std"]
+    fields += ["lands", "problem"]
+    with path.open("w", encoding="utf-8", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        for r in reruns:
+            p = r.plan.choice
+            row: dict[str, Any] = {
+                "study": r.plan.study,
+                "point": p.point,
+                "condition": p.condition,
+                "promised_runs": "" if p.runs is None else p.runs,
+                "rerun_seeds": " ".join(str(s) for s in r.plan.seeds),
+                "rerun_runs": r.runs,
+                "lands": r.lands,
+                "problem": r.problem,
+            }
+            for measure, promised, got in (
+                ("auc", (p.auc_mean, p.auc_std), r.auc),
+                ("labels", (p.labels_mean, p.labels_std), r.labels),
+            ):
+                within = r.within(measure)
+                row[f"{measure}_promised_mean"] = promised[0]
+                row[f"{measure}_promised_std"] = "" if promised[1] is None else promised[1]
+                row[f"{measure}_rerun_mean"] = "" if got is None else got[0]
+                row[f"{measure}_rerun_std"] = "" if got is None else got[1]
+                row[f"{measure}_within_std"] = "" if within is None else within
+            writer.writerow(row)
+
+
+# ------------------------------------------------------------------------------------------
 # Printing.
 # ------------------------------------------------------------------------------------------
 
@@ -416,6 +695,64 @@ def print_recommendations(
         console.print()
 
 
+def _within_text(value: bool | None) -> str:
+    return "n/a" if value is None else ("yes" if value else "[red]no[/]")
+
+
+def print_reruns(console: Console, reruns: list[Rerun]) -> None:
+    """Per rerun: the promise (the sweep's mean ± std) beside the rerun's, the difference, and
+    whether each lands within one std of the promise; then one line for all."""
+    for r in reruns:
+        p = r.plan.choice
+        verdict = (
+            f"[red]{escape(r.problem)}[/]"
+            if r.problem
+            else ("lands within one std" if r.lands else "[red]misses: not within one std[/]")
+        )
+        console.print(
+            f"[bold]rerun[/] of {escape(p.point)} on {escape(r.plan.study)}, "
+            f"{count(len(r.plan.seeds), 'seed')} ({seed_range(r.plan.seeds)}): {verdict}",
+            highlight=False,
+            soft_wrap=True,
+        )
+        table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+        promised = "promised" + ("" if p.runs is None else f" ({count(p.runs, 'seed')})")
+        for name, justify in (
+            ("", "left"),
+            (promised, "right"),
+            (f"rerun ({count(r.runs, 'seed')})", "right"),
+            ("difference", "right"),
+            ("within 1 std", "center"),
+        ):
+            table.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+        for measure, name, fmt, mean, std, got in (
+            ("auc", "AUC", ".4f", p.auc_mean, p.auc_std, r.auc),
+            ("labels", "labels per robot", ".1f", p.labels_mean, p.labels_std, r.labels),
+        ):
+            table.add_row(
+                name,
+                _pm(mean, std, fmt),
+                "n/a" if got is None else _pm(got[0], got[1], fmt),
+                "n/a" if got is None else format(got[0] - mean, "+" + fmt),
+                _within_text(r.within(measure)),
+            )
+        console.print(table)
+    landed = [r for r in reruns if r.lands]
+    if len(landed) == len(reruns):
+        console.print(
+            f"every rerun ({len(reruns)}) lands within one std of the AUC and labels promised",
+            highlight=False,
+        )
+    else:
+        missed = [r.plan.study for r in reruns if not r.lands]
+        console.print(
+            f"[red]{len(missed)} of the {len(reruns)} reruns do not land within one std of the "
+            f"promise:[/] {escape(', '.join(missed))}",
+            highlight=False,
+            soft_wrap=True,
+        )
+
+
 # ------------------------------------------------------------------------------------------
 # Drawing.
 # ------------------------------------------------------------------------------------------
@@ -427,9 +764,11 @@ def plot_recommendations(
     budget: Budget,
     path: Path,
     title: str,
+    reruns: list[Rerun] | None = None,
 ) -> None:
     """One panel per study: the candidates at mean labels and mean AUC (bars: std over seeds),
-    the sweep's other points in grey, the front, the budget's line and the choice marked."""
+    the sweep's other points in grey, the front, the budget's line and the choice marked; with
+    `reruns`, each rerun's mean ± std (labels and AUC) as a hollow diamond."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -485,6 +824,20 @@ def plot_recommendations(
                 zorder=5,
                 label="recommended",
             )
+        rerun = next((r for r in reruns or [] if r.plan.study == rec.study), None)
+        if rerun is not None and rerun.auc is not None and rerun.labels is not None:
+            ax.errorbar(
+                [rerun.labels[0]],
+                [rerun.auc[0]],
+                xerr=[rerun.labels[1]],
+                yerr=[rerun.auc[1]],
+                fmt="D",
+                markersize=9,
+                markerfacecolor="none",
+                color="black",
+                zorder=6,
+                label="rerun (mean ± std)",
+            )
         xs = [p.labels_mean for p in shown] or [1.0]
         wide = max(xs) > 20 * max(min(xs), 1.0)
         if wide:
@@ -534,14 +887,37 @@ def _auc_budget(text: str) -> float:
     return value
 
 
+def _count(low: int, high: int | None = None) -> Any:
+    """An argparse type: a whole number from `low` (to `high`)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if value < low or (high is not None and value > high):
+            span = f"from {low}" if high is None else f"from {low} to {high}"
+            raise argparse.ArgumentTypeError(f"must be {span}, not {text}")
+        return value
+
+    return parse
+
+
+RERUN_FLAGS = ("seeds", "first_seed", "parallel", "rerun_out", "no_progress")
+"""The flags that only mean something with --rerun."""
+
+
 def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Recommend a setting for a budget from a finished sweep: per base study, the Pareto "
         "front of mean AUC against mean teacher labels per robot over the points of one "
         "condition (from the folder's sweep_summary.csv), and the point that does best within "
         "--labels N or reaches --auc X with the fewest labels, with its swept settings and its "
-        "spread over seeds (results.csv). Draws the fronts with the choice marked. Exit code 1 "
-        "when some study has no point that meets the budget, 2 on bad input. docs/recommend.md."
+        "spread over seeds (results.csv). Draws the fronts with the choice marked. With "
+        "--rerun, runs each study's choice again on fresh seeds and says whether its mean AUC "
+        "and labels land within one std of the promise. Exit code 1 when some study has no "
+        "point that meets the budget, 2 on bad input, 3 when a rerun does not land, 4 when a "
+        "rerun's seeds failed, 130 when stopped. docs/recommend.md."
     )
     parser.add_argument(
         "folder",
@@ -581,20 +957,100 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help=f"where to draw the fronts (default: {DEFAULT_PNG} in the sweep folder)",
     )
+    rerun = parser.add_argument_group(
+        "rerun on fresh seeds",
+        "run each study's choice again, as the sweep ran it (its point's study: the base study "
+        "with the sweep's and the point's settings), on seeds the sweep did not use, with "
+        "`amps sweep`'s machinery; then the promise beside the rerun, and whether each lands",
+    )
+    rerun.add_argument(
+        "--rerun",
+        action="store_true",
+        help="rerun each recommendation on fresh seeds: does its mean AUC and mean labels per "
+        "robot lie within one std (the sweep's, over its seeds) of the promised means?",
+    )
+    rerun.add_argument(
+        "--seeds",
+        type=_count(1, 256),
+        metavar="K",
+        help=f"seeds of each rerun (default {DEFAULT_RERUN_SEEDS})",
+    )
+    rerun.add_argument(
+        "--first-seed",
+        type=_count(0),
+        metavar="S",
+        help="the reruns' first seed, then S+1, ... (default: one past the largest seed the "
+        "sweep used, so none is the sweep's; seeds the sweep used are run again, with a warning)",
+    )
+    rerun.add_argument(
+        "--parallel",
+        type=_count(1),
+        metavar="N",
+        help="studies of a rerun run at the same time: it is one study of K robots where the "
+        "sweep's point was a study of several robots, else a study per seed (default: the "
+        "number of cores)",
+    )
+    rerun.add_argument(
+        "--rerun-out",
+        type=Path,
+        metavar="DIR",
+        help=f"the reruns' folder (default: {RERUN_FOLDER}/ in the sweep folder): a sweep file "
+        "and an `amps sweep` output folder per study, and rerun.csv; finished seeds are kept, "
+        "so the same command resumes",
+    )
+    rerun.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="show no progress bar (or line every 30 s when not on a terminal) while rerunning",
+    )
+
+
+def _rerun_settings(args: argparse.Namespace, data: SweepData) -> tuple[list[int], Path, int]:
+    """--rerun's seeds, folder and parallelism; RecommendError for a rerun flag without it."""
+    if not args.rerun:
+        given = [f for f in RERUN_FLAGS if getattr(args, f, None) not in (None, False)]
+        if given:
+            raise RecommendError(f"--{given[0].replace('_', '-')} is for --rerun")
+        return [], Path(), 0
+    from amps.sweep import default_parallel
+
+    seeds = fresh_seeds(data.used_seeds, args.seeds or DEFAULT_RERUN_SEEDS, args.first_seed)
+    return seeds, args.rerun_out or data.folder / RERUN_FOLDER, args.parallel or default_parallel()
+
+
+def _exit_code(recommendations: list[Recommendation], reruns: list[Rerun]) -> int:
+    """130 stopped, else 4 a rerun's seeds failed, else 3 a rerun missed, else 1 a study has
+    no choice, else 0."""
+    if any(r.interrupted for r in reruns):
+        return EXIT_INTERRUPTED
+    if any(r.problem for r in reruns):
+        return EXIT_RERUN_FAILED
+    if any(not r.lands for r in reruns):
+        return EXIT_MISSED
+    if any(r.choice is None for r in recommendations):
+        return EXIT_NO_CHOICE
+    return 0
 
 
 def recommend_main(args: argparse.Namespace) -> int:
-    """`amps recommend`: 0 with a choice for every study, 1 when some study has none, 2 on bad
-    input (one line on stderr)."""
+    """`amps recommend`: 0 with a choice for every study (and, with --rerun, every rerun within
+    one std of its promise), 1 when some study has none, 2 on bad input (one line on stderr),
+    3 when a rerun misses, 4 when a rerun's seeds failed, 130 when stopped."""
     out = stdout_console()
     err = Console(stderr=True)
+
+    def error(message: str) -> int:
+        err.print(f"[red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_INPUT
+
     try:
         budget = Budget(labels=args.labels, auc=args.auc)
         data = read_sweep(args.folder)
+        seeds, rerun_dir, parallel = _rerun_settings(args, data)
         recommendations = recommend(data, budget, args.study, args.condition)
+        plans = [plan_rerun(data, r, seeds) for r in recommendations if r.choice and args.rerun]
     except RecommendError as exc:
-        err.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-        return 2
+        return error(str(exc))
     print_recommendations(out, recommendations, budget)
     shown = {r.study for r in recommendations}
     skipped = [f"{study} · {point}" for study, point in data.skipped if study in shown]
@@ -604,16 +1060,60 @@ def recommend_main(args: argparse.Namespace) -> int:
             style="dim",
             highlight=False,
         )
+    reruns: list[Rerun] = []
+    if plans:
+        reused = sorted(set(seeds) & data.used_seeds)
+        out.print(
+            f"rerunning {count(len(plans), 'recommendation')} on "
+            f"{count(len(seeds), 'seed')} ({seed_range(seeds)}), {parallel} at a time, in "
+            f"{escape(str(rerun_dir))}",
+            highlight=False,
+            soft_wrap=True,
+        )
+        if reused:
+            out.print(
+                f"[yellow]warning:[/] the sweep used {count(len(reused), 'of these seed')} "
+                f"({seed_range(reused)}): not fresh; its runs are repeated",
+                highlight=False,
+                soft_wrap=True,
+            )
+        for plan in plans:
+            if plan.shares_model and plan.robots != len(seeds):
+                out.print(
+                    f"[yellow]warning:[/] {escape(plan.choice.point)} on {escape(plan.study)} "
+                    f"shares one feedback model among its {plan.robots} robots "
+                    f'(trainer.scope = "teacher"): a rerun of {len(seeds)} is another setting',
+                    highlight=False,
+                    soft_wrap=True,
+                )
+        try:
+            for plan in plans:
+                sweep_file = write_rerun_sweep(plan, rerun_dir)
+                reruns.append(
+                    run_rerun(
+                        plan, sweep_file, rerun_dir / plan.study, parallel, not args.no_progress
+                    )
+                )
+                if reruns[-1].interrupted:
+                    break
+        except RecommendError as exc:
+            return error(str(exc))
+        except OSError as exc:
+            return error(f"cannot write the rerun in {rerun_dir}: {exc}")
+        out.print()
+        print_reruns(out, reruns)
+        try:
+            write_reruns_csv(rerun_dir / RERUN_CSV, reruns)
+        except OSError as exc:
+            return error(f"cannot write {rerun_dir / RERUN_CSV}: {exc.strerror}")
+        out.print(f"wrote {escape(str(rerun_dir / RERUN_CSV))}", highlight=False)
     png = args.out or data.folder / DEFAULT_PNG
     try:
         plot_recommendations(
-            recommendations, data, budget, png, f"{data.folder.name}: {budget.describe()}"
+            recommendations, data, budget, png, f"{data.folder.name}: {budget.describe()}", reruns
         )
     except OSError as exc:
-        err.print(
-            f"[red]error:[/] cannot write {escape(str(png))}: {exc.strerror}", highlight=False
-        )
-        return 2
+        return error(f"cannot write {png}: {exc.strerror}")
     out.print(f"wrote {escape(str(png))}", highlight=False)
     missed = [r.study for r in recommendations if r.choice is None]
     if missed:
@@ -623,5 +1123,10 @@ def recommend_main(args: argparse.Namespace) -> int:
             highlight=False,
             soft_wrap=True,
         )
-        return 1
-    return 0
+    if any(r.interrupted for r in reruns):
+        out.print(
+            "[yellow]interrupted: the reruns' finished seeds are kept; run the same command "
+            "again to resume[/]",
+            highlight=False,
+        )
+    return _exit_code(recommendations, reruns)
