@@ -584,8 +584,9 @@ def run_rerun(plan: RerunPlan, sweep_file: Path, out: Path, parallel: int, progr
     if unfinished:
         first = next((o for o in unfinished if o.status == "failed"), unfinished[0])
         detail = first.detail.splitlines()[0] if first.detail else first.status
+        seeds = sum(len(o.point.spec.robot_runs()) for o in unfinished)
         rerun.problem = (
-            f"{len(unfinished)} of its {count(len(plan.seeds), 'seed')} did not finish "
+            f"{seeds} of its {count(len(plan.seeds), 'seed')} did not finish "
             f"({first.status}: {detail})"
         )
     return rerun

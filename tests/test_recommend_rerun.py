@@ -273,3 +273,23 @@ set = { "teacher.consistency" = 0.8 }
     (row,) = _csv(out / "rerun" / "rerun.csv")
     assert (row["lands"] == "True") == (fresh.returncode == 0)
     assert (out / "recommend.png").stat().st_size > 1000
+
+
+def test_a_rerun_whose_seeds_fail_says_so_and_has_no_verdict(
+    folder: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import amps.sweep
+    from amps.recommend import run_rerun
+
+    plan = plan_rerun(read_sweep(folder), _recommendation(folder), [5, 6])
+    path = write_rerun_sweep(plan, folder / "rerun")
+
+    def failing(sweep: amps.sweep.Sweep, out: Path, *args: object, **kwargs: object) -> object:
+        (point,) = sweep.points
+        outcome = amps.sweep.Outcome(point, "failed", None, "exit code 1; its log: x.log\n  ...")
+        return amps.sweep.SweepResult(out, {point.digest: outcome}, [], [], False)
+
+    monkeypatch.setattr(amps.sweep, "run_sweep", failing)
+    rerun = run_rerun(plan, path, folder / "rerun" / "grid", 1, False)
+    assert rerun.problem == "2 of its 2 seeds did not finish (failed: exit code 1; its log: x.log)"
+    assert rerun.auc is None and not rerun.lands and not rerun.interrupted
