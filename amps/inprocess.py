@@ -8,7 +8,11 @@ random streams, connected by direct calls instead of Zenoh. The robots run one a
 each robot's teacher and model are its own (the oracle's time is each robot's clock), so the
 order does not change a number. With `[trainer] scope = "teacher"` the robots of one task share
 their teacher's model (services/trainer/shared.py): they run as a team, one thread each, one at a
-time, a robot handing over to the others where its predictions wait for theirs.
+time, a robot handing over to the others where its predictions wait for theirs. With a teacher
+of limited time (`[teacher] answer_actions`) every robot of the teacher is of one team, and a
+robot also hands over where it waits for the teacher: the teacher decides whom it serves next at
+fleet time T only once every other robot has passed T or waits in its queue
+(services/oracle/fleet.py), so that too is the same every time.
 
 A study run here gives the same episodes.csv and labels.csv as the same study run as separate
 processes over Zenoh in repeatable mode (every column but wall-clock times and ids; a test
@@ -44,6 +48,7 @@ from schemas.messages import (
 from schemas.study import RobotRun, StudySpec, TeacherSpec, TrainerSpec
 from services.learner.robot import LabelInbox, Ports, Robot, Transition
 from services.oracle import desk
+from services.oracle.fleet import INFINITE, FleetRecord, Item, SharedTeacher
 from services.oracle.teacher import OracleTeacher
 from services.recorder.store import Store, record_of
 from services.sim.envs import DiscreteTask, make_task
@@ -51,6 +56,7 @@ from services.sim.messages import description_of, model_of
 
 if TYPE_CHECKING:
     from services.trainer.model import Label
+    from services.trainer.shared import TeacherPool
 
 Record = Callable[[str, Message], None]
 
@@ -73,16 +79,38 @@ class LocalEnv:
 
 
 class LocalTeam:
-    """Robots that share their teacher's model (scope teacher): the pool, and the turn that only
-    one of them holds at once. A robot runs until its predictions wait for the others (or it is
-    done), then hands the turn to the first robot, in the roster's order, that can go on: what
-    happens, and in which order it is recorded, is the same every time."""
+    """Robots that run together, one thread each, one at a time: those that share their
+    teacher's model (scope teacher), and, with a teacher of limited time (`answer_actions`),
+    every robot of that teacher. The turn passes only where a robot waits (for its team's
+    labels, or for the teacher) or is done, to the first robot, in the roster's order, that
+    can go on: what happens, and in which order it is recorded, is the same every time."""
 
-    def __init__(self, robots: list[str]) -> None:
+    def __init__(
+        self,
+        robots: list[str],
+        pools: list[list[str]] | None = None,
+        teacher: TeacherSpec | None = None,
+    ) -> None:
         from services.trainer.shared import TeacherPool
 
         self.robots = robots
-        self.pool = TeacherPool(tuple(robots), synchronised=True)
+        self.pools: dict[str, TeacherPool] = {}
+        """Each robot's pool of its teacher's labels (scope teacher)."""
+        for members in [robots] if pools is None else pools:
+            pool = TeacherPool(tuple(members), synchronised=True)
+            self.pools.update(dict.fromkeys(members, pool))
+        self.shared: SharedTeacher | None = None
+        """The teacher's limited time, when it has (answer_actions)."""
+        if teacher is not None and teacher.answer_actions is not None:
+            sharers = {r: len(self.pools[r].members) if r in self.pools else 1 for r in robots}
+            self.shared = SharedTeacher(teacher, sharers=sharers)
+        self.order = {robot: i for i, robot in enumerate(robots)}
+        self.clocks: dict[str, Callable[[], int]] = {}
+        """Each started robot's action clock."""
+        self.waited: dict[str, int] = dict.fromkeys(robots, 0)
+        """Each robot's actions' worth of time waited for the teacher (answer_actions)."""
+        self.queued: dict[str, Item] = {}
+        """Robots waiting in the teacher's queue, with their item."""
         self.turn = threading.Condition(threading.Lock())
         self.current: str | None = robots[0] if robots else None
         """The robot whose thread runs."""
@@ -95,18 +123,78 @@ class LocalTeam:
         self.stopping = False
         """Set on Ctrl-C: each robot stops at its next wait for predictions."""
 
+    @property
+    def pool(self) -> TeacherPool:
+        """The team's one pool (a team of one model)."""
+        return next(iter(self.pools.values()))
+
+    def fleet(self, robot: str) -> int:
+        """`robot`'s fleet clock: its actions plus its waits for the teacher."""
+        clock = self.clocks.get(robot)
+        return (clock() if clock is not None else 0) + self.waited[robot]
+
+    def progress(self, robot: str) -> float:
+        """The earliest fleet time `robot` can next receive a label: its clock, or, waiting in
+        the teacher's queue, the earliest it can be served or expire; done, never."""
+        if robot in self.over:
+            return INFINITE
+        item = self.queued.get(robot)
+        if item is not None and item.outcome == "queued":
+            assert self.shared is not None
+            return self.shared.lower_bound(item, self.serving_clock())
+        return self.fleet(robot)
+
+    def serving_clock(self) -> int | None:
+        shared = self.shared
+        if shared is None or shared.serving is None:
+            return None
+        return self.fleet(shared.serving.robot)
+
+    def ready(self, robot: str, snapshot: int) -> bool:
+        """Whether `robot`'s predictions after `snapshot` can be made: by its pool's rule, or,
+        in fleet time (answer_actions), once every other robot of its pool has got so far."""
+        pool = self.pools[robot]
+        if self.shared is None:
+            return pool.ready(robot, snapshot)
+        return all(self.progress(other) >= snapshot for other in pool.members if other != robot)
+
+    def settle(self) -> None:
+        """The teacher's decisions that can be made now, the robots decided for moved on to
+        the time they were served (or gave up)."""
+        shared = self.shared
+        if shared is None:
+            return
+        while True:
+            others = [
+                self.fleet(r)
+                for r in self.robots
+                if r not in self.over
+                and not (r in self.queued and self.queued[r].outcome == "queued")
+            ]
+            decided = shared.settle(min(others, default=INFINITE), self.serving_clock())
+            if not decided:
+                return
+            for item in decided:
+                assert item.decided is not None
+                done = item.decided
+                if item.kind == "query" and item.outcome == "granted":
+                    done += shared.answer_actions
+                self.waited[item.robot] += done - item.arrival
+
+    def can_go_on(self, robot: str) -> bool:
+        item = self.queued.get(robot)
+        if item is not None:
+            return item.outcome != "queued"
+        return robot not in self.waiting or self.ready(robot, self.waiting[robot])
+
     def hand_over(self) -> None:
         """Give the turn to the first robot that can go on (the turn's lock held); were none
         able to (it cannot be: the one furthest behind can), to the first not done, which
         then fails rather than have them all wait for ever."""
+        self.settle()
         left = [robot for robot in self.robots if robot not in self.over]
         self.current = next(
-            (
-                robot
-                for robot in left
-                if robot not in self.waiting or self.pool.ready(robot, self.waiting[robot])
-            ),
-            left[0] if left else None,
+            (robot for robot in left if self.can_go_on(robot)), left[0] if left else None
         )
         self.turn.notify_all()
 
@@ -117,7 +205,7 @@ class LocalTeam:
 
     def wait_ready(self, robot: str, snapshot: int) -> None:
         """Hand the turn over until `robot`'s predictions after `snapshot` can be made."""
-        if self.pool.ready(robot, snapshot):
+        if self.ready(robot, snapshot):
             return
         self.waiting[robot] = snapshot
         self.hand_over()
@@ -125,11 +213,26 @@ class LocalTeam:
         del self.waiting[robot]
         if self.stopping:
             raise KeyboardInterrupt
-        if not self.pool.ready(robot, snapshot):
+        if not self.ready(robot, snapshot):
             raise RuntimeError(f"robot {robot}: the robots of its team wait for each other")
 
+    def wait_teacher(self, item: Item) -> Item:
+        """Queue `item` and hand the turn over until the teacher has served it or it expired."""
+        assert self.shared is not None
+        self.shared.arrive(item)
+        self.queued[item.robot] = item
+        self.hand_over()
+        self.take_turn(item.robot)
+        del self.queued[item.robot]
+        if self.stopping:
+            raise KeyboardInterrupt
+        if item.outcome == "queued":
+            raise RuntimeError(f"robot {item.robot}: the teacher's queue waits for ever")
+        return item
+
     def finish(self, robot: str) -> None:
-        self.pool.finish(robot)
+        if robot in self.pools:
+            self.pools[robot].finish(robot)
         self.over.add(robot)
         self.hand_over()
 
@@ -158,11 +261,16 @@ class LocalModel:
         self.seq = 0
         self.basis: tuple[int, int] | None = None
         self.last: FeedbackPredictions | None = None
-        self.team = team
+        self.team = team if team is not None and robot in team.pools else None
+        """Its team, when it shares its teacher's model (scope teacher)."""
+        self.fleet = team if team is not None and team.shared is not None else None
+        """Its team, when the teacher's time is limited: the pool's clock is the fleet's."""
+        self.snapshot_at = 0
+        """The fleet time of its last snapshot (with `fleet`)."""
         self.own = 0
         """Its own labels received (scope teacher)."""
-        if team is not None:
-            team.pool.join(robot)
+        if self.team is not None:
+            self.team.pools[robot].join(robot)
 
     def on_label(self, label: FeedbackLabel) -> None:
         from services.trainer.model import Label
@@ -173,7 +281,8 @@ class LocalModel:
             if self.team is None:
                 self.new_labels.append(learnt)
             else:
-                self.team.pool.add(self.robot, learnt)
+                at = None if self.fleet is None else self.fleet.fleet(self.robot)
+                self.team.pools[self.robot].add(self.robot, learnt, at)
                 self.own += 1
 
     def send_features(self, table: FeatureTable) -> None:
@@ -183,7 +292,9 @@ class LocalModel:
         self.values = np.asarray(snapshot.values, dtype=np.float64)
         self.values_seq = snapshot.seq
         if self.team is not None:
-            self.team.pool.at_snapshot(self.robot, snapshot.seq)
+            self.team.pools[self.robot].at_snapshot(self.robot, snapshot.seq)
+        if self.fleet is not None:
+            self.snapshot_at = self.fleet.fleet(self.robot)
 
     def predictions(self, labels: int, values_seq: int, wait: bool) -> FeedbackPredictions | None:
         own = self.model.n_labels + len(self.new_labels) if self.team is None else self.own
@@ -198,9 +309,9 @@ class LocalModel:
         else:  # the turn is this robot's: hand it over until its team has caught up
             if self.team.stopping:
                 raise KeyboardInterrupt
-            snapshot = max(self.values_seq, 0)
+            snapshot = max(self.values_seq, 0) if self.fleet is None else self.snapshot_at
             self.team.wait_ready(self.robot, snapshot)
-            new = self.team.pool.take(self.robot, snapshot)
+            new = self.team.pools[self.robot].take(self.robot, snapshot)
         p, kappa, _ = learn_and_predict(self.model, self.features, new, self.values)
         self.new_labels = []
         self.last = FeedbackPredictions(
@@ -218,7 +329,8 @@ class LocalModel:
 
 
 class LocalTeacher:
-    """The oracle, answering one robot at once."""
+    """The oracle, answering one robot at once; with a teacher of limited time
+    (`answer_actions`), through the team's one queue in the fleet's time (`LocalTeam`)."""
 
     def __init__(
         self,
@@ -228,17 +340,56 @@ class LocalTeacher:
         model: LocalModel | None,
         keys: Keys,
         record: Record,
+        team: LocalTeam | None = None,
     ) -> None:
         self.spec, self.teacher, self.inbox, self.model = spec, teacher, inbox, model
         self.keys, self.record = keys, record
+        self.team = team if team is not None and team.shared is not None else None
+        self.granted: Item | None = None
+        """The request the teacher is in with this robot (limited time)."""
 
     def present(self) -> bool:
         return True
 
     def send_query(self, query: FeedbackQuery) -> None:
         self.record(self.keys.query(query.robot), query)
-        label = desk.answer(self.spec, lambda: self.teacher, query)
-        self.record(self.keys.label(self.spec.name, query.robot), label)
+        team = self.team
+        if team is not None and team.shared is not None:
+            granted = self.granted
+            if granted is not None and query.request_id == granted.item_id:
+                team.shared.answered(granted)
+                team.waited[query.robot] += team.shared.answer_actions
+            elif self.spec.attending(query.total_steps, query.condition):
+                item = team.wait_teacher(
+                    Item(
+                        query.robot,
+                        "query",
+                        team.fleet(query.robot),
+                        0.0,
+                        team.order[query.robot],
+                        query.query_id,
+                    )
+                )
+                if item.outcome == "expired":
+                    self.deliver(self.unanswered(query))
+                    return
+        self.deliver(desk.answer(self.spec, lambda: self.teacher, query))
+
+    def unanswered(self, query: FeedbackQuery) -> FeedbackLabel:
+        """No answer: the query expired in the teacher's queue."""
+        return FeedbackLabel(
+            query_id=query.query_id,
+            robot=query.robot,
+            teacher=self.spec.name,
+            state=query.state,
+            action=query.action,
+            label=None,
+            delay_actions=self.spec.delay_actions,
+            attending=False,
+        )
+
+    def deliver(self, label: FeedbackLabel) -> None:
+        self.record(self.keys.label(self.spec.name, label.robot), label)
         if self.model is not None:
             self.model.on_label(label)
         self.inbox.on_label(label)
@@ -246,6 +397,27 @@ class LocalTeacher:
     def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
         self.record(self.keys.attention_request(request.robot), request)
         decision = desk.decide(self.spec, request)
+        team = self.team
+        if isinstance(decision, AttentionGrant) and team is not None:
+            item = team.wait_teacher(
+                Item(
+                    request.robot,
+                    "request",
+                    team.fleet(request.robot),
+                    request.confidence,
+                    team.order[request.robot],
+                    request.request_id,
+                )
+            )
+            if item.outcome == "granted":
+                self.granted = item
+            else:
+                decision = AttentionRelease(
+                    request_id=request.request_id,
+                    robot=request.robot,
+                    by=self.spec.name,
+                    reason="expired",
+                )
         if isinstance(decision, AttentionGrant):
             self.record(self.keys.grant(self.spec.name, request.robot), decision)
             return True
@@ -254,6 +426,16 @@ class LocalTeacher:
 
     def release(self, release: AttentionRelease) -> None:
         self.record(self.keys.attention_release(release.robot), release)
+        team, granted = self.team, self.granted
+        shared = None if team is None else team.shared
+        if (
+            team is not None
+            and shared is not None
+            and granted is not None
+            and (release.request_id == granted.item_id)
+        ):
+            shared.end(granted, team.fleet(release.robot))
+            self.granted = None
 
 
 class LocalEvents:
@@ -279,12 +461,37 @@ class Engine:
         self.keys = Keys(spec.study.id)
         self.policies: dict[str, TeacherPolicy] = {}
         self.teams: dict[str, LocalTeam] = {}
-        """With scope teacher: each robot's team (the robots that share its model)."""
+        """Each robot's team: with scope teacher, the robots that share its model; with a
+        teacher of limited time, every robot of the teacher (one team)."""
         self.runs = {run.robot: run for run in spec.robot_runs()}
-        if spec.trainer.scope == "teacher":
-            for robots in spec.trainer_teams():
+        pools = spec.trainer_teams() if spec.trainer.scope == "teacher" else []
+        teacher = spec.teacher
+        if teacher is not None and teacher.answer_actions is not None:
+            fleet = [run.robot for run in spec.robot_runs() if run.teacher is not None]
+            if fleet:
+                self.teams.update(dict.fromkeys(fleet, LocalTeam(fleet, pools, teacher)))
+        else:
+            for robots in pools:
                 team = LocalTeam(robots)
                 self.teams.update(dict.fromkeys(robots, team))
+
+    def shared_teachers(self) -> list[tuple[LocalTeam, SharedTeacher]]:
+        """The teachers of limited time of the study, each with its team (once run)."""
+        teams = {id(team): team for team in self.teams.values()}
+        return [(t, t.shared) for t in teams.values() if t.shared is not None]
+
+    def fleet_records(self) -> list[FleetRecord]:
+        """What each teacher of limited time did (for fleet.csv and requests.csv)."""
+        return [
+            FleetRecord(
+                shared.spec.name,
+                list(team.robots),
+                list(shared.log),
+                shared.busy,
+                max((team.fleet(robot) for robot in team.robots), default=0),
+            )
+            for team, shared in self.shared_teachers()
+        ]
 
     def run_robot(self, run: RobotRun, on_episode: Callable[[EpisodeSummary], None]) -> Robot:
         """Run one robot to its end. A robot of a team (scope teacher) that runs as the study
@@ -362,7 +569,9 @@ class Engine:
             if run.trainer is not None and env.features is not None:
                 model = LocalModel(run.robot, env.features, env.n_actions, spec.trainer, team)
             if run.teacher is not None and spec.teacher is not None and oracle is not None:
-                teacher_port = LocalTeacher(spec.teacher, oracle, inbox, model, keys, self.record)
+                teacher_port = LocalTeacher(
+                    spec.teacher, oracle, inbox, model, keys, self.record, team
+                )
 
             def episode(summary: EpisodeSummary) -> None:
                 self.record(keys.episode(run.robot), summary)
@@ -370,6 +579,8 @@ class Engine:
 
             ports = Ports(LocalEnv(task), teacher_port, model, LocalEvents(episode))
             robot = Robot(run, env, ports, inbox)
+            if team is not None:
+                team.clocks[run.robot] = lambda: robot.clock
             self.record(
                 status,
                 RobotStatus(

@@ -57,6 +57,7 @@ from amps.results import (
     plot_normalised_curves,
     summary_rows,
     write_csv,
+    write_fleet,
 )
 from amps.security import client_config, copy_config, study_principals, write_config
 from amps.text import count, fitting_tables
@@ -78,6 +79,7 @@ if TYPE_CHECKING:
     from amps.hosts import HostPlan
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
 from services.bus.config import CLIENT_CONNECT_TIMEOUT_MS, CLIENT_RETRY
+from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES
 from services.recorder.store import STORE_NAME, Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -364,6 +366,8 @@ class Launcher:
 
     def run(self, host: HostPlan | None = None) -> RunResult:
         """Run the whole study here, or with `host`, this host's share of a study across hosts."""
+        if self.spec.teacher is not None and self.spec.teacher.answer_actions is not None:
+            raise StudyFailed(LIMITED_TIME_OVER_PROCESSES)
         run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
         if self.spec.sim.kind == "external" and host is not None:
@@ -690,6 +694,7 @@ class Launcher:
         self.collector.policies.update(engine.policies)
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
+        write_fleet(run_dir, engine.fleet_records(), summary)  # a teacher's limited time
         return RunResult(run_dir, summary, table, interrupted)
 
     def _serve_until_stopped(self, procs: ProcessGroup, over: Callable[[], bool]) -> None:

@@ -473,3 +473,72 @@ def curve_band(curves: Sequence[Sequence[float]]) -> Band:
     window = smoothing_window(length)
     smoothed = np.array([smooth(c, window) for c in raw])
     return Band(np.arange(1, length + 1), smoothed.mean(axis=0), smoothed.std(axis=0), raw)
+
+
+# ------------------------------------------------------------------------------------------
+# A teacher's limited time (docs/measures.md, "A teacher's limited time")
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FleetMeasures:
+    """One teacher of limited time and the robots it served, in the fleet's actions."""
+
+    robots: int
+    requests: int
+    """Attention requests and plain queries queued for the teacher."""
+    granted: int
+    expired: int
+    """Queued items the teacher never served: expired (or still queued at the end)."""
+    wait_mean: float | None
+    """Mean actions from a granted item's request to its grant."""
+    wait_median: float | None
+    wait_max: int | None
+    teacher_actions: int
+    """The teacher's busy time: granted requests from grant to release, plain queries' answers."""
+    fleet_actions: int
+    """The fleet's time: the latest robot's clock at its end (its actions and its waits)."""
+    idle_share: float | None
+    """The share of the fleet's time the teacher was not busy."""
+    labels: int
+    """Answers the teacher gave (labels, the fleet's)."""
+    auc_mean: float | None
+    """The fleet's mean AUC (over its robots)."""
+    auc_per_label: float | None
+    """Fleet mean AUC per teacher label."""
+    auc_per_kaction: float | None
+    """Fleet mean AUC per 1,000 actions of the teacher's busy time."""
+
+
+def measure_fleet(
+    items: Sequence[Any], teacher_actions: int, fleet_actions: int, aucs: Sequence[float | None]
+) -> FleetMeasures:
+    """A teacher's log (items with `outcome`, `arrival`, `decided`, `answers`), its busy time,
+    the fleet's time and its robots' AUCs."""
+    waits = [
+        int(_get(i, "decided")) - int(_get(i, "arrival"))
+        for i in items
+        if _get(i, "outcome") == "granted"
+    ]
+    labels = sum(int(_get(i, "answers", 0)) for i in items)
+    known = [float(a) for a in aucs if a is not None]
+    auc = float(np.mean(known)) if known and len(known) == len(aucs) else None
+    idle = None if fleet_actions <= 0 else max(0.0, 1.0 - teacher_actions / fleet_actions)
+    return FleetMeasures(
+        robots=len(aucs),
+        requests=len(items),
+        granted=len(waits),
+        expired=len(items) - len(waits),
+        wait_mean=float(np.mean(waits)) if waits else None,
+        wait_median=float(np.median(waits)) if waits else None,
+        wait_max=max(waits) if waits else None,
+        teacher_actions=teacher_actions,
+        fleet_actions=fleet_actions,
+        idle_share=idle,
+        labels=labels,
+        auc_mean=auc,
+        auc_per_label=None if auc is None or labels == 0 else auc / labels,
+        auc_per_kaction=(
+            None if auc is None or teacher_actions == 0 else 1000.0 * auc / teacher_actions
+        ),
+    )

@@ -35,6 +35,7 @@ from amps.measures import (
     episodes_to_path,
     mean_std,
     measure_episode,
+    measure_fleet,
     normalised_return,
     on_path,
     smooth,
@@ -52,6 +53,7 @@ from schemas.messages import (
     TakenLabels,
     TeacherPolicy,
 )
+from services.oracle.fleet import FleetRecord
 
 __all__ = [
     "EPISODE_FIELDS",
@@ -480,3 +482,144 @@ def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -
     fig.savefig(path)
     plt.close(fig)
     return True
+
+
+FLEET_FIELDS = [
+    "teacher",
+    "robots",
+    "requests",
+    "granted",
+    "expired",
+    "wait_mean",
+    "wait_median",
+    "wait_max",
+    "teacher_actions",
+    "fleet_actions",
+    "idle_share",
+    "labels",
+    "auc_mean",
+    "auc_per_label",
+    "auc_per_kaction",
+]
+"""fleet.csv: one row per teacher of limited time (docs/measures.md, "A teacher's limited
+time")."""
+REQUEST_FIELDS = ["teacher", "robot", "kind", "arrival", "outcome", "decided", "wait", "answers"]
+"""requests.csv: every request and plain query the teacher queued, in the order made."""
+
+
+def fleet_rows(
+    records: list[FleetRecord], summary: list[dict[str, Any]]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """fleet.csv's and requests.csv's rows, the robots' AUCs from summary.csv's rows."""
+    auc = {row["robot"]: _number(row.get("auc")) for row in summary}
+    fleet: list[dict[str, Any]] = []
+    requests: list[dict[str, Any]] = []
+    for record in records:
+        m = measure_fleet(
+            record.items,
+            record.teacher_actions,
+            record.fleet_actions,
+            [auc.get(robot) for robot in record.robots],
+        )
+        row: dict[str, Any] = {"teacher": record.teacher}
+        for name in FLEET_FIELDS[1:]:
+            value = getattr(m, name)
+            row[name] = "" if value is None else round(value, 6)
+        fleet.append(row)
+        requests += [
+            {
+                "teacher": record.teacher,
+                "robot": i.robot,
+                "kind": i.kind,
+                "arrival": i.arrival,
+                "outcome": i.outcome,
+                "decided": "" if i.decided is None else i.decided,
+                "wait": "" if i.wait is None else i.wait,
+                "answers": i.answers,
+            }
+            for i in record.items
+        ]
+    return fleet, requests
+
+
+def write_fleet(run_dir: Path, records: list[FleetRecord], summary: list[dict[str, Any]]) -> None:
+    """fleet.csv and requests.csv, when a teacher's time was limited (else nothing)."""
+    if not records:
+        return
+    fleet, requests = fleet_rows(records, summary)
+    write_csv(run_dir / "fleet.csv", FLEET_FIELDS, fleet)
+    write_csv(run_dir / "requests.csv", REQUEST_FIELDS, requests)
+
+
+FLEET_SUMMARY_MEASURES = [
+    "fleet_labels",
+    "auc_mean",
+    "auc_min",
+    "wait_mean",
+    "expired_share",
+    "idle_share",
+    "auc_per_label",
+    "auc_per_kaction",
+]
+"""fleet_summary.csv's measures, each as mean and std over a point's fleets (its studies)."""
+
+
+def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
+    """Per sweep point, over its studies (fleets): the fleet's labels (every robot's own,
+    summed), its mean and worst AUC, and, where the teacher's time was limited, fleet.csv's
+    measures (mean wait, share of requests expired, idle share, AUC per label and per 1,000
+    actions of teacher time); each mean and std over the fleets. From results.csv and each
+    run folder's fleet.csv."""
+    with (sweep_dir / "results.csv").open(encoding="utf-8", newline="") as f:
+        robots = list(csv.DictReader(f))
+    runs: dict[tuple[str, str], dict[str, list[dict[str, str]]]] = defaultdict(dict)
+    for row in robots:
+        runs[(row["study"], row["point"])].setdefault(row["run_dir"], []).append(row)
+    table: list[dict[str, Any]] = []
+    for (study, point), fleets in runs.items():
+        values: dict[str, list[float]] = defaultdict(list)
+        for run_dir, rows in fleets.items():
+            aucs = [float(r["auc"]) for r in rows if r.get("auc")]
+            values["fleet_labels"].append(sum(float(r["labels"] or 0) for r in rows))
+            if aucs and len(aucs) == len(rows):
+                values["auc_mean"].append(float(np.mean(aucs)))
+                values["auc_min"].append(min(aucs))
+            path = sweep_dir / run_dir / "fleet.csv"
+            if not path.exists():
+                continue
+            with path.open(encoding="utf-8", newline="") as f:
+                for fleet in csv.DictReader(f):
+                    requests = float(fleet["requests"] or 0)
+                    if requests:
+                        values["expired_share"].append(float(fleet["expired"]) / requests)
+                    for name in ("wait_mean", "idle_share", "auc_per_label", "auc_per_kaction"):
+                        if fleet.get(name):
+                            values[name].append(float(fleet[name]))
+        entry: dict[str, Any] = {"study": study, "point": point, "fleets": len(fleets)}
+        for name in FLEET_SUMMARY_MEASURES:
+            stats = mean_std(values[name]) if values[name] else None
+            entry[f"{name}_mean"] = "" if stats is None else round(stats[0], 6)
+            entry[f"{name}_std"] = "" if stats is None else round(stats[1], 6)
+        table.append(entry)
+    return table
+
+
+def write_fleet_summary(sweep_dir: Path) -> Path:
+    """fleet_summary.csv in the sweep's folder (`python -m amps.results fleet SWEEP_DIR`)."""
+    table = fleet_summary(sweep_dir)
+    fields = ["study", "point", "fleets"]
+    for name in FLEET_SUMMARY_MEASURES:
+        fields += [f"{name}_mean", f"{name}_std"]
+    path = sweep_dir / "fleet_summary.csv"
+    write_csv(path, fields, table)
+    return path
+
+
+if __name__ == "__main__":  # python -m amps.results fleet SWEEP_DIR
+    import sys
+
+    if len(sys.argv) != 3 or sys.argv[1] != "fleet":
+        sys.exit("usage: python -m amps.results fleet SWEEP_DIR")
+    out = write_fleet_summary(Path(sys.argv[2]))
+    with out.open(encoding="utf-8") as f:
+        print(f.read(), end="")

@@ -296,6 +296,37 @@ class TeacherSpec(Strict):
     when to attend. A policy_shaping robot's teacher always attends, and an Active AMPS robot's
     comes when summoned, unless their condition is listed here too."""
 
+    answer_actions: int | None = Field(default=None, ge=0)
+    """A teacher's limited time (oracle, `--engine inprocess`): None (the default) gives each
+    robot the oracle's full attention in its own time, answering at once. A number makes the
+    oracle ONE teacher shared by all its robots: it serves one request (or plain query) at a
+    time, from a queue, each answer taking it this many actions of the fleet's time, during
+    which the robot asked waits; a granted request holds it until the robot releases it. Time
+    is the fleet's action clock (a robot's actions plus what it waited for the teacher), so a
+    seeded study repeats exactly (services/oracle/fleet.py; docs/measures.md, "A teacher's
+    limited time")."""
+    allocation: Literal["arrival", "least_confident", "longest_waiting", "value"] = "arrival"
+    """With `answer_actions`: whom the teacher serves next when it is free. arrival: the
+    request made first; least_confident: the one whose model is least sure (its confidence; a
+    plain query counts as 0); longest_waiting: the one whose robot has gone longest without the
+    teacher (since its last grant, or the start); value: the highest (1 - confidence) x m / (1 +
+    n), m the robots that learn from the label (its model's team), n the teacher's labels its
+    robot has had. Ties: the earlier request, then the robot first in the study."""
+    expire_actions: int = Field(default=30, ge=0)
+    """With `answer_actions`: how long (in the fleet's actions) a request or plain query waits
+    in the teacher's queue before it expires; the robot waits for it, and then goes on learning
+    without the teacher (asking again later, as when the teacher is away)."""
+
+    @model_validator(mode="after")
+    def _time_settings_need_time(self) -> TeacherSpec:
+        if self.answer_actions is None and self.allocation != "arrival":
+            raise ValueError(
+                "teacher.allocation chooses among queued requests: it needs teacher.answer_actions"
+            )
+        if self.answer_actions is not None and self.kind != "oracle":
+            raise ValueError("teacher.answer_actions is the oracle's: a person's time is their own")
+        return self
+
     def attending(self, robot_clock: int, condition: str = "") -> bool:
         """Whether the teacher attends a robot of `condition` at this point of its clock."""
         if self.present_actions is None or self.away_actions == 0:

@@ -33,6 +33,7 @@ from schemas.study import TeacherSpec
 from services.bus import Bus
 from services.oracle import desk
 from services.oracle.desk import RobotPolicy
+from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES
 from services.oracle.teacher import OracleTeacher
 
 log = logging.getLogger(__name__)
@@ -162,6 +163,8 @@ class Oracle:
 
 def run(bus: Bus, spec: TeacherSpec, seed: int = 0, stop: threading.Event | None = None) -> Oracle:
     """Serve as the study's oracle until `stop` is set (or forever)."""
+    if spec.answer_actions is not None:
+        raise ValueError(LIMITED_TIME_OVER_PROCESSES)
     oracle = Oracle(bus, spec, seed)
     bus.subscribe(bus.keys.query("*"), FeedbackQuery, oracle.on_message)
     bus.subscribe(bus.keys.attention_request("*"), AttentionRequest, oracle.on_message)

@@ -67,9 +67,13 @@ class TeacherPool:
         self.given.setdefault(robot, [])
         self.fed[robot] = {}
 
-    def add(self, robot: str, label: Label) -> None:
-        """A label `robot` received, in its current interval."""
-        self.given.setdefault(robot, []).append((self.snapshots.get(robot, 0), label))
+    def add(self, robot: str, label: Label, at: int | None = None) -> None:
+        """A label `robot` received, in its current interval; or, with `at`, at that time of
+        another clock, whose views are then taken at that clock's times (`take`): the fleet's
+        action clock of a teacher with limited time, where robots wait for the teacher
+        (amps/inprocess.py's `LocalTeam` says when a view is ready)."""
+        interval = self.snapshots.get(robot, 0) if at is None else at
+        self.given.setdefault(robot, []).append((interval, label))
 
     def at_snapshot(self, robot: str, seq: int) -> None:
         """`robot` sent its snapshot `seq` (its seq-th)."""

@@ -1,0 +1,193 @@
+"""A teacher's limited time (`[teacher] answer_actions`): one oracle shared by many robots,
+serving one at a time from a queue by an allocation policy, in the fleet's action clock
+(services/oracle/fleet.py, amps/inprocess.py's LocalTeam): the queue's rules, the policies,
+the settings' checks, a study that repeats exactly on a quiet and a loaded machine, a robot
+alone that learns as with today's teacher, the fleet measures and the refusal over processes."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from amps.inprocess import Engine
+from amps.launcher import StudyFailed, run_study_file
+from amps.measures import measure_fleet
+from schemas.study import StudySpec, TeacherSpec, parse_study
+from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES, Item, SharedTeacher
+from tests.test_engines import busy_cores
+
+
+def item(robot: str, arrival: int, confidence: float = 0.5, order: int = 0) -> Item:
+    return Item(robot, "request", arrival, confidence, order, f"{robot}-{arrival}")
+
+
+def teacher(allocation: str = "arrival", expire: int = 100, answer: int = 5) -> SharedTeacher:
+    spec = TeacherSpec(answer_actions=answer, allocation=allocation, expire_actions=expire)  # type: ignore[arg-type]
+    return SharedTeacher(spec)
+
+
+# -- the queue's rules -------------------------------------------------------------------------
+
+
+def test_the_teacher_decides_only_once_no_robot_can_still_ask_before() -> None:
+    t = teacher()
+    t.arrive(item("a", 10))
+    assert t.settle(earliest_other=10, clock_of_serving=None) == [], "b, at 10, may still ask"
+    decided = t.settle(earliest_other=11, clock_of_serving=None)
+    assert [(i.robot, i.outcome, i.decided) for i in decided] == [("a", "granted", 10)]
+    assert t.serving is decided[0]
+
+
+def test_a_busy_teacher_serves_the_next_at_its_release_and_queued_requests_expire() -> None:
+    t = teacher(expire=30)
+    first = item("a", 0)
+    t.arrive(first)
+    t.settle(earliest_other=1, clock_of_serving=None)
+    t.arrive(item("b", 5, order=1))
+    t.arrive(item("c", 50, order=2))
+    assert t.settle(earliest_other=100, clock_of_serving=20) == [], "in a's request until >= 20"
+    expired = t.settle(earliest_other=100, clock_of_serving=40)
+    assert [(i.robot, i.outcome, i.decided, i.wait) for i in expired] == [("b", "expired", 35, 30)]
+    t.end(first, 45)
+    assert t.busy == 45 and t.free_since == 45
+    decided = t.settle(earliest_other=100, clock_of_serving=None)
+    assert [(i.robot, i.decided) for i in decided] == [("c", 50)], "free from 45; c asks at 50"
+
+
+def test_a_plain_query_holds_the_teacher_for_one_answer() -> None:
+    t = teacher(answer=7)
+    t.arrive(Item("a", "query", 3, 0.0, 0, "q"))
+    t.arrive(item("b", 4, order=1))
+    decided = t.settle(earliest_other=50, clock_of_serving=None)
+    assert [(i.robot, i.decided, i.ended) for i in decided] == [("a", 3, 10), ("b", 10, None)]
+    assert t.labels == {"a": 1} and t.busy == 7
+
+
+@pytest.mark.parametrize(
+    ("allocation", "first"),
+    [("arrival", "a"), ("least_confident", "b"), ("longest_waiting", "c"), ("value", "c")],
+)
+def test_each_allocation_policy_picks_its_request(allocation: str, first: str) -> None:
+    t = teacher(allocation)
+    t.last_grant = {"a": 5, "b": 3}  # c never had the teacher
+    t.labels = {"a": 10, "b": 40, "c": 0}
+    t.sharers = {"a": 3, "b": 3, "c": 3}
+    busy = item("z", 0, order=9)
+    t.arrive(busy)
+    t.settle(earliest_other=1, clock_of_serving=None)
+    t.arrive(item("a", 1, confidence=0.5, order=0))  # first to ask
+    t.arrive(item("b", 2, confidence=0.1, order=1))  # least sure, but many labels already
+    t.arrive(item("c", 3, confidence=0.4, order=2))  # never served, no labels
+    t.end(busy, 10)
+    decided = t.settle(earliest_other=20, clock_of_serving=None)
+    assert decided[0].robot == first
+
+
+def test_the_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match=r"needs teacher\.answer_actions"):
+        TeacherSpec(allocation="value")
+    with pytest.raises(ValueError, match="oracle's"):
+        TeacherSpec(kind="human", answer_actions=5)
+    with pytest.raises(ValueError):
+        TeacherSpec(answer_actions=-1)
+    assert TeacherSpec().answer_actions is None, "None keeps today's teacher"
+
+
+# -- studies -----------------------------------------------------------------------------------
+
+
+def study(answer: int | None, robots: int = 3, episodes: int = 12, **teacher: Any) -> StudySpec:
+    spec: dict[str, Any] = {
+        "study": {"id": "teacher-time", "seed": 0, "episodes": episodes},
+        "env": {"id": "amps/CautiousGrid-v0"},
+        "teacher": {"kind": "oracle", "consistency": 0.9, **teacher},
+        "trainer": {"scope": "teacher"},
+        "robots": [{"condition": "active_amps", "count": robots}],
+    }
+    if answer is not None:
+        spec["teacher"]["answer_actions"] = answer
+    return parse_study(spec)
+
+
+def episodes(spec: StudySpec) -> tuple[str, Engine]:
+    """A digest of every robot's episodes (in the order run), and the engine."""
+    rows: list[tuple[Any, ...]] = []
+    engine = Engine(spec, lambda _key, _message: None)
+    for run in spec.robot_runs():
+        engine.run_robot(
+            run,
+            lambda s: rows.append(
+                (s.robot, s.episode, s.return_, s.steps, s.queries, s.labels_positive)
+            ),
+        )
+    rows.sort()
+    return hashlib.sha256(repr(rows).encode()).hexdigest(), engine
+
+
+def test_a_busy_teachers_study_repeats_on_a_quiet_and_a_loaded_machine() -> None:
+    spec = study(10, allocation="least_confident", expire_actions=40)
+    quiet, engine = episodes(spec)
+    [(team, shared)] = engine.shared_teachers()
+    outcomes = {i.outcome for i in shared.log}
+    assert outcomes == {"granted", "expired"}, "the teacher is the bottleneck: some expire"
+    assert all(i.wait is not None and 0 <= i.wait <= 40 for i in shared.log)
+    assert shared.busy <= max(team.fleet(r) for r in team.robots)
+    with busy_cores():
+        loaded, _ = episodes(spec)
+    assert loaded == quiet
+
+
+def test_a_robot_alone_learns_as_with_todays_teacher() -> None:
+    """Alone, the teacher is always free for it: only its clock (the waits) differs."""
+    alone, engine = episodes(study(10, robots=1))
+    today, _ = episodes(study(None, robots=1))
+    assert alone == today
+    [(_, shared)] = engine.shared_teachers()
+    assert {i.outcome for i in shared.log} == {"granted"}
+    assert all(i.wait == 0 for i in shared.log)
+
+
+def test_without_answer_actions_nothing_is_shared() -> None:
+    _, engine = episodes(study(None, robots=2, episodes=3))
+    assert engine.shared_teachers() == [] and engine.fleet_records() == []
+
+
+def test_the_fleet_measures() -> None:
+    log = [
+        {"outcome": "granted", "arrival": 0, "decided": 0, "answers": 3},
+        {"outcome": "granted", "arrival": 10, "decided": 30, "answers": 2},
+        {"outcome": "expired", "arrival": 12, "decided": 62, "answers": 0},
+    ]
+    m = measure_fleet(log, teacher_actions=50, fleet_actions=200, aucs=[0.9, 0.7])
+    assert (m.requests, m.granted, m.expired, m.labels) == (3, 2, 1, 5)
+    assert (m.wait_mean, m.wait_median, m.wait_max) == (10.0, 10.0, 20)
+    assert m.idle_share == pytest.approx(0.75)
+    assert m.auc_mean == pytest.approx(0.8)
+    assert m.auc_per_label == pytest.approx(0.16)
+    assert m.auc_per_kaction == pytest.approx(16.0)
+    assert measure_fleet(log, 50, 200, [0.9, None]).auc_mean is None, "every robot or none"
+
+
+def test_a_run_writes_the_fleet_measures_and_processes_refuse(tmp_path: Path) -> None:
+    path = tmp_path / "busy.toml"
+    path.write_text(
+        "[study]\nid = 'teacher-time-run'\nepisodes = 4\n[env]\nid = 'amps/CautiousGrid-v0'\n"
+        "[teacher]\nanswer_actions = 10\nallocation = 'value'\n[trainer]\nscope = 'teacher'\n"
+        "[[robots]]\ncondition = 'active_amps'\ncount = 2\n",
+        encoding="utf-8",
+    )
+    result = run_study_file(path, tmp_path / "runs", engine="inprocess", progress=False)
+    with (result.run_dir / "fleet.csv").open() as f:
+        [fleet] = list(csv.DictReader(f))
+    with (result.run_dir / "requests.csv").open() as f:
+        requests = list(csv.DictReader(f))
+    assert fleet["robots"] == "2" and int(fleet["requests"]) == len(requests) > 0
+    assert 0.0 <= float(fleet["idle_share"]) <= 1.0
+    assert sum(int(r["answers"]) for r in requests) == int(fleet["labels"])
+    with pytest.raises(StudyFailed, match="--engine inprocess"):
+        run_study_file(path, tmp_path / "runs", engine="processes", progress=False)
+    assert "--engine inprocess" in LIMITED_TIME_OVER_PROCESSES
