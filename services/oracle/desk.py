@@ -5,7 +5,8 @@ Pure: schemas' messages in and out. The oracle service (`service.py`) and the in
 labels either way. Time is each robot's own clock (its actions): whether the teacher attends a
 query or a request depends on that clock and the teacher's schedule, not on the wall clock or on
 other robots. Each robot has the oracle's full attention in its own time (a request is granted
-at once when the teacher attends at that robot's clock).
+at once when the teacher attends at that robot's clock). With `answer_actions` the oracle is
+one teacher whose time the robots share: `fleet.py`, in process only.
 """
 
 from __future__ import annotations
