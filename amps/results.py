@@ -565,18 +565,19 @@ FLEET_SUMMARY_MEASURES = [
 
 
 def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
-    """Per sweep point, over its studies (fleets): the fleet's labels (every robot's own,
+    """Per sweep point, over its fleets (its run folders, one per base study and seeds = the
+    fleet's robots): the fleet's labels (every robot's own,
     summed), its mean and worst AUC, and, where the teacher's time was limited, fleet.csv's
     measures (mean wait, share of requests expired, idle share, AUC per label and per 1,000
     actions of teacher time); each mean and std over the fleets. From results.csv and each
     run folder's fleet.csv."""
     with (sweep_dir / "results.csv").open(encoding="utf-8", newline="") as f:
         robots = list(csv.DictReader(f))
-    runs: dict[tuple[str, str], dict[str, list[dict[str, str]]]] = defaultdict(dict)
-    for row in robots:
-        runs[(row["study"], row["point"])].setdefault(row["run_dir"], []).append(row)
+    runs: dict[str, dict[str, list[dict[str, str]]]] = defaultdict(dict)
+    for row in robots:  # a point's fleets: its run folders, one per base study
+        runs[row["point"]].setdefault(row["run_dir"], []).append(row)
     table: list[dict[str, Any]] = []
-    for (study, point), fleets in runs.items():
+    for point, fleets in runs.items():
         values: dict[str, list[float]] = defaultdict(list)
         for run_dir, rows in fleets.items():
             aucs = [float(r["auc"]) for r in rows if r.get("auc")]
@@ -595,7 +596,7 @@ def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
                     for name in ("wait_mean", "idle_share", "auc_per_label", "auc_per_kaction"):
                         if fleet.get(name):
                             values[name].append(float(fleet[name]))
-        entry: dict[str, Any] = {"study": study, "point": point, "fleets": len(fleets)}
+        entry: dict[str, Any] = {"point": point, "fleets": len(fleets)}
         for name in FLEET_SUMMARY_MEASURES:
             stats = mean_std(values[name]) if values[name] else None
             entry[f"{name}_mean"] = "" if stats is None else round(stats[0], 6)
@@ -607,7 +608,7 @@ def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
 def write_fleet_summary(sweep_dir: Path) -> Path:
     """fleet_summary.csv in the sweep's folder (`python -m amps.results fleet SWEEP_DIR`)."""
     table = fleet_summary(sweep_dir)
-    fields = ["study", "point", "fleets"]
+    fields = ["point", "fleets"]
     for name in FLEET_SUMMARY_MEASURES:
         fields += [f"{name}_mean", f"{name}_std"]
     path = sweep_dir / "fleet_summary.csv"

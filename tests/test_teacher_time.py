@@ -191,3 +191,30 @@ def test_a_run_writes_the_fleet_measures_and_processes_refuse(tmp_path: Path) ->
     with pytest.raises(StudyFailed, match="--engine inprocess"):
         run_study_file(path, tmp_path / "runs", engine="processes", progress=False)
     assert "--engine inprocess" in LIMITED_TIME_OVER_PROCESSES
+
+
+def test_a_sweeps_fleet_summary_is_over_its_fleets(tmp_path: Path) -> None:
+    fields = ["study", "point", "robot", "auc", "labels", "run_dir"]
+    rows = [
+        ["s0", "busy", "r0", "0.9", "10", "points/a/run"],
+        ["s0", "busy", "r1", "0.7", "20", "points/a/run"],
+        ["s1", "busy", "r0", "1.0", "5", "points/b/run"],
+        ["s1", "busy", "r1", "1.0", "5", "points/b/run"],
+        ["s0", "alone", "r0", "1.0", "50", "points/c/run"],
+    ]
+    with (tmp_path / "results.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([fields, *rows])
+    for run, expired in (("a", 1), ("b", 3)):
+        folder = tmp_path / "points" / run / "run"
+        folder.mkdir(parents=True)
+        (folder / "fleet.csv").write_text(
+            f"requests,expired,wait_mean,idle_share\n4,{expired},10,0.5\n", encoding="utf-8"
+        )
+    from amps.results import fleet_summary
+
+    by_point = {row["point"]: row for row in fleet_summary(tmp_path)}
+    busy, alone = by_point["busy"], by_point["alone"]
+    assert busy["fleets"] == 2 and busy["fleet_labels_mean"] == 20.0
+    assert busy["auc_mean_mean"] == pytest.approx(0.9) and busy["auc_min_mean"] == 0.85
+    assert busy["expired_share_mean"] == 0.5 and busy["wait_mean_mean"] == 10.0
+    assert alone["fleet_labels_mean"] == 50.0 and alone["wait_mean_mean"] == ""
