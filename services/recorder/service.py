@@ -8,10 +8,19 @@ study's services are stored too (``alive.join`` / ``alive.leave`` rows).
 
 When a robot reports that it is done, the recorder asks the study's oracle for its teacher
 policy for that robot and stores the reply, so reports can normalise returns from the store.
+
+Receipts: what the recorder keeps to answer them stays bounded however long the study. Which of
+a robot's answers are stored it asks of the store itself (a read-only connection: committed rows
+only, of this session and of earlier ones); its episode numbers it keeps as ranges (a robot's
+summaries come in order: a few ranges for thousands of episodes); and of the ids a robot's
+requests repeat (refusals, answers taken, queries unanswered) only those of its last request, to
+write each once (a robot repeats an id only in consecutive requests, until every collector
+confirmed it).
 """
 
 from __future__ import annotations
 
+import bisect
 import logging
 import queue
 import threading
@@ -25,7 +34,6 @@ from schemas import DecodeError, decode_any, encode
 from schemas.keys import misplaced, segment
 from schemas.messages import (
     EpisodeSummary,
-    FeedbackLabel,
     Receipt,
     ReceiptRequest,
     RobotStatus,
@@ -90,6 +98,40 @@ class RecorderStats:
     policies: set[str] = field(default_factory=set)
 
 
+class EpisodeRanges:
+    """A set of episode numbers as sorted, disjoint ranges `[start, end)`: a robot's summaries
+    come in order, so its thousands of episodes take a range or two (one more per gap)."""
+
+    def __init__(self) -> None:
+        self.starts: list[int] = []
+        self.ends: list[int] = []
+
+    def add(self, n: int) -> None:
+        i = bisect.bisect_right(self.starts, n)  # the ranges before i start at n or before
+        if i > 0 and n < self.ends[i - 1]:
+            return
+        joins_left = i > 0 and self.ends[i - 1] == n
+        joins_right = i < len(self.starts) and self.starts[i] == n + 1
+        if joins_left and joins_right:
+            self.ends[i - 1] = self.ends[i]
+            del self.starts[i], self.ends[i]
+        elif joins_left:
+            self.ends[i - 1] = n + 1
+        elif joins_right:
+            self.starts[i] = n
+        else:
+            self.starts.insert(i, n)
+            self.ends.insert(i, n + 1)
+
+    def numbers(self) -> list[int]:
+        """Every number held, in increasing order."""
+        return [n for a, b in zip(self.starts, self.ends, strict=True) for n in range(a, b)]
+
+    def __len__(self) -> int:
+        """The number of ranges (not of numbers)."""
+        return len(self.starts)
+
+
 class Recorder:
     """The queue and the writer thread between the bus and the store."""
 
@@ -97,6 +139,8 @@ class Recorder:
         self.bus = bus
         self.config = config
         self.store = Store.create_or_append(config.store, study=bus.keys.study)
+        self._reader = Store.open_readonly(config.store, check=False)
+        """A connection of its own for receipts: it sees only committed rows."""
         self.queue: queue.Queue[_Item] = queue.Queue(maxsize=QUEUE_MAX)
         self.stats = RecorderStats()
         self._writer = threading.Thread(target=self._write_loop, name="recorder-writer")
@@ -105,18 +149,19 @@ class Recorder:
             target=self._policy_loop, name="recorder-policies", daemon=True
         )
         self._batch_episodes: list[tuple[str, int]] = []
-        self._batch_labels: list[tuple[str, str]] = []
-        self.episodes_stored: dict[str, set[int]] = {}
-        """Each robot's episode summaries committed in this session (for receipts)."""
-        self.labels_stored: dict[str, set[str]] = {}
-        """Each robot's label ids committed in this session (for receipts)."""
-        self._refusals_stored: dict[str, set[str]] = {}
-        """Answers each robot refused, as stored (receipt requests repeat them)."""
-        self._taken_stored: dict[str, set[str]] = {}
-        """Answers each robot took in, as stored (receipt requests repeat them)."""
-        self._unanswered_stored: dict[str, set[str]] = {}
-        """Queries each robot, done, took no answer to, as stored (receipt requests repeat them)."""
+        self.episodes_stored: dict[str, EpisodeRanges] = {}
+        """Each robot's episode numbers committed (for receipts): this session's commits, and
+        those of earlier sessions, read from the store on the robot's first receipt."""
+        self._episodes_read: set[str] = set()
+        """The robots whose episodes of earlier sessions were read from the store."""
+        self._refusals_asked: dict[str, set[str]] = {}
+        """The answers each robot's last receipt request named refused (stored)."""
+        self._taken_asked: dict[str, set[str]] = {}
+        """The answers each robot's last receipt request named taken in (stored)."""
+        self._unanswered_asked: dict[str, set[str]] = {}
+        """The queries each robot's last receipt request named unanswered (stored)."""
         self._stored_lock = threading.Lock()
+        self._reader_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
 
@@ -144,32 +189,60 @@ class Recorder:
         """Which of the robot's episode summaries are committed to the store (and, stored, the
         answers it refused and those it took, so that the labels view holds what the robot
         applied: not a refused answer, nor another answer to a query than the one it took,
-        such as one that never reached it from a teacher killed as it sent it)."""
+        such as one that never reached it from a teacher killed as it sent it).
+
+        Which answers it holds, the store says (committed rows, of any session); of the ids a
+        request names, those its robot's last request named too are not stored again (a robot
+        repeats one until every collector confirmed it, then forgets it)."""
+        robot = request.robot
+        rows: list[Record] = []
         with self._stored_lock:
-            if segment(key, -1) == request.robot:
-                for ids, noted, row in (
-                    (request.labels_refused, self._refusals_stored, refused_labels_record),
-                    (request.labels_taken, self._taken_stored, taken_labels_record),
+            if segment(key, -1) == robot:
+                for ids, asked, row in (
+                    (request.labels_refused, self._refusals_asked, refused_labels_record),
+                    (request.labels_taken, self._taken_asked, taken_labels_record),
                     (
                         request.queries_unanswered,
-                        self._unanswered_stored,
+                        self._unanswered_asked,
                         unanswered_queries_record,
                     ),
                 ):
-                    seen = noted.setdefault(request.robot, set())
-                    new = [i for i in ids if i not in seen]
+                    last = asked.get(robot, set())
+                    new = list(dict.fromkeys(i for i in ids if i not in last))
+                    asked[robot] = set(ids)
                     if new:
-                        seen.update(new)
-                        self.queue.put(row(request.robot, new, key, time.time()))
-            episodes = sorted(self.episodes_stored.get(request.robot, ()))
-            stored = self.labels_stored.get(request.robot, set())
-            missing = [i for i in request.labels_taken if i not in stored]
+                        rows.append(row(robot, new, key, time.time()))
+        for record in rows:  # not under the lock: a full queue waits for the writer, which
+            self.queue.put(record)  # takes the lock after each commit
+        with self._reader_lock:
+            if robot not in self._episodes_read:  # earlier sessions' summaries, once
+                earlier = self._reader.episode_numbers(robot)
+                with self._stored_lock:
+                    ranges = self.episodes_stored.setdefault(robot, EpisodeRanges())
+                    for n in earlier:
+                        ranges.add(n)
+                self._episodes_read.add(robot)
+            # committed before it is read: what it confirms is in the store
+            held = self._reader.labels_held(robot, request.labels_taken)
+        with self._stored_lock:
+            stored = self.episodes_stored.get(robot)
+            episodes = stored.numbers() if stored is not None else []
+        missing = [i for i in request.labels_taken if i not in held]
         return Receipt(
             collector=self.bus.name,
-            robot=request.robot,
+            robot=robot,
             episodes=episodes,
             labels_missing=missing,
         )
+
+    def held_ids(self) -> int:
+        """How many ids (and episode ranges) the recorder keeps for receipts: bounded by the
+        robots' requests, not by the study's length."""
+        with self._stored_lock:
+            asked = (self._refusals_asked, self._taken_asked, self._unanswered_asked)
+            return sum(len(ids) for noted in asked for ids in noted.values()) + sum(
+                len(ranges) for ranges in self.episodes_stored.values()
+            )
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Wait until everything received so far is committed; False if `timeout` passed."""
@@ -191,6 +264,8 @@ class Recorder:
         self.queue.put(None)
         self._writer.join()
         self.store.close()
+        with self._reader_lock:
+            self._reader.close()
         log.info(
             "recorder stopped: %d stored, %d duplicates, %d rejected in this session",
             self.stats.stored,
@@ -224,14 +299,11 @@ class Recorder:
             self._policy_jobs.put(message.robot)
         if isinstance(message, EpisodeSummary):
             self._batch_episodes.append((message.robot, message.episode))
-        elif isinstance(message, FeedbackLabel):
-            self._batch_labels.append((message.robot, message.label_id))
         records = [record_of(key, message, payload, received_at)]
         if isinstance(message, TakenLabels) and segment(key, -3) == message.robot:
             # each answer a robot sent again is stored as the label it is, once by its id
             for label in message.labels:
                 if label.robot == message.robot:
-                    self._batch_labels.append((label.robot, label.label_id))
                     label_key = self.bus.keys.label(label.teacher, label.robot)
                     records.append(record_of(label_key, label, encode(label), received_at))
         return records
@@ -271,7 +343,6 @@ class Recorder:
             return
         started = time.perf_counter()
         episodes, self._batch_episodes = self._batch_episodes, []
-        labels, self._batch_labels = self._batch_labels, []
         try:
             added = self.store.append(batch)
         except Exception:
@@ -279,9 +350,7 @@ class Recorder:
             return
         with self._stored_lock:
             for robot, episode in episodes:
-                self.episodes_stored.setdefault(robot, set()).add(episode)
-            for robot, label_id in labels:
-                self.labels_stored.setdefault(robot, set()).add(label_id)
+                self.episodes_stored.setdefault(robot, EpisodeRanges()).add(episode)
         elapsed_ms = (time.perf_counter() - started) * 1e3
         self.stats.stored += added
         self.stats.duplicates += len(batch) - added

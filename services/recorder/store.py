@@ -398,6 +398,34 @@ class Store:
             )
         return added
 
+    # -- receipts ---------------------------------------------------------------------------
+    def labels_held(self, robot: str, label_ids: list[str]) -> set[str]:
+        """Of `label_ids`, those stored as labels for `robot` (committed: what a reader sees).
+        One lookup per id in the index of ids, however many labels the store holds."""
+        if not label_ids:
+            return set()
+        try:
+            rows = self.con.execute(
+                "SELECT m.msg_id FROM json_each(?) AS ids CROSS JOIN messages AS m "
+                "WHERE m.type = 'feedback.label' AND m.msg_id = ids.value AND m.robot = ?",
+                (json.dumps(label_ids), robot),
+            ).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise _explain(self.path, exc) from None
+        return {row[0] for row in rows}
+
+    def episode_numbers(self, robot: str) -> list[int]:
+        """The episode numbers of `robot`'s summaries stored (committed), in increasing order."""
+        try:
+            rows = self.con.execute(
+                "SELECT DISTINCT json_extract(payload, '$.episode') AS n FROM messages "
+                "WHERE type = 'robot.episode' AND robot = ? ORDER BY n",
+                (robot,),
+            ).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise _explain(self.path, exc) from None
+        return [int(row[0]) for row in rows if row[0] is not None]
+
     def close(self) -> None:
         """Mark the session stopped (when appending) and close the file."""
         try:
