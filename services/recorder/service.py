@@ -164,6 +164,7 @@ class Recorder:
         self._reader_lock = threading.Lock()
         self._subscriber: zenoh.Subscriber[None] | None = None
         self._liveliness: zenoh.Subscriber[None] | None = None
+        self._receipts: zenoh.Queryable[None] | None = None
 
     # -- Zenoh callbacks: enqueue only --------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -183,7 +184,9 @@ class Recorder:
         self._liveliness = session.liveliness().declare_subscriber(
             self.bus.keys.alive(), self.on_alive, history=True
         )
-        self.bus.serve(self.bus.keys.receipt(self.bus.name, "*"), ReceiptRequest, self.receipt)
+        self._receipts = self.bus.serve(
+            self.bus.keys.receipt(self.bus.name, "*"), ReceiptRequest, self.receipt
+        )
 
     def receipt(self, request: ReceiptRequest, key: str) -> Receipt:
         """Which of the robot's episode summaries are committed to the store (and, stored, the
@@ -255,7 +258,7 @@ class Recorder:
         time.sleep(self.config.drain_s)
         self._policy_jobs.put(None)
         self._policy_worker.join(timeout=POLICY_TIMEOUT_S + 1)
-        for entity in (self._subscriber, self._liveliness):
+        for entity in (self._subscriber, self._liveliness, self._receipts):
             if entity is not None:
                 try:
                     entity.undeclare()
