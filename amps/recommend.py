@@ -1090,6 +1090,17 @@ def recommend_main(args: argparse.Namespace) -> int:
         try:
             for plan in plans:
                 sweep_file = write_rerun_sweep(plan, rerun_dir)
+                shape = (
+                    f"one study of {count(len(seeds), 'robot')}"
+                    if plan.robots > 1
+                    else f"{len(seeds)} {'study' if len(seeds) == 1 else 'studies'} of one robot"
+                )
+                out.print(
+                    f"{escape(plan.study)}: {escape(plan.choice.point)}, {shape} "
+                    f"({escape(str(sweep_file))})",
+                    highlight=False,
+                    soft_wrap=True,
+                )
                 reruns.append(
                     run_rerun(
                         plan, sweep_file, rerun_dir / plan.study, parallel, not args.no_progress

@@ -266,6 +266,7 @@ set = { "teacher.consistency" = 0.8 }
     fresh = amps(*args, "--seeds", "2", "--no-progress")
     assert fresh.returncode in (0, EXIT_MISSED), fresh.stdout + fresh.stderr
     assert "rerunning 1 recommendation on 2 seeds (2 to 3)" in fresh.stdout
+    assert "base: shaping_c8 consistency=0.8, one study of 2 robots (" in fresh.stdout
     assert "not fresh" not in fresh.stdout
     results = _csv(out / "rerun" / "base" / "results.csv")
     assert sorted(r["seed"] for r in results) == ["2", "3"]
