@@ -126,9 +126,12 @@ class LearnerParams(Strict):
     """Initial Q-values."""
     consistency: float = Field(default=0.9, gt=0.0, lt=1.0)
     """C, the assumed consistency of the teacher's feedback, strictly between 0 and 1."""
-    shaping_form: ShapingForm = "per_action"
-    """per_action: Pr_c(a) = C^Δ/(C^Δ+(1-C)^Δ) per action (the paper's form). single_optimal:
-    Griffith et al.'s form for one optimal action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj."""
+    shaping_form: ShapingForm = "single_optimal"
+    """per_action: Pr_c(a) = C^Δ/(C^Δ+(1-C)^Δ) per action (the paper's form, the default until
+    2026-12-24). single_optimal (the default since): Griffith et al.'s form for one optimal
+    action, Pr_c(a) ∝ C^Δa (1-C)^Σ_{j≠a}Δj: an approval of one action counts against the
+    others, so an action never labelled no longer outscores an approved one by its untried Q
+    (deploy/sweeps/active-single-optimal.toml)."""
     label_timeout_s: float = Field(default=5.0, gt=0.0)
     """How long the robot waits for the teacher's answer to a query before it goes on."""
     confidence_threshold: float = Field(default=0.9, ge=0.0, le=1.0)
@@ -240,17 +243,20 @@ class LearnerParams(Strict):
     actions have passed without a request it asks about its action however sure (an audit,
     spaced further while the model proves right: audit_cap), so that a model made confidently
     wrong by a stray label is found out."""
-    ask_elsewhere: Literal["never", "spare"] = "spare"
+    ask_elsewhere: Literal["never", "spare", "spare_and_audits"] = "spare_and_audits"
     """What the questions of an attention request that its own steps left unused ask about (a
-    step whose action the model is sure of is taken without one; an episode may end): spare
-    (the default since 2026-12-24) asks about states the robot is not in (the environment's
-    decision states) whose greedy action the teacher has not approved, one question each,
-    without acting: first where the teacher approves nothing, about the action the model
+    step whose action the model is sure of is taken without one; an episode may end). spare
+    asks about states the robot is not in (the environment's decision states), one question
+    each, without acting: first where the teacher approves nothing, about the action the model
     thinks it most likely approves among those it has not judged; then, where the model is
-    unsure (κ < c), the greedy action of a state where the teacher approves another. never
-    leaves them unused (deploy/sweeps/active-elsewhere.toml: spare had a higher AUC on 8 of 10
-    tasks, within a std on the others, and a higher final agreement on all, with -2% to +38%
-    labels)."""
+    unsure (κ < c), the greedy action of a state where the teacher approves another.
+    spare_and_audits (the default since 2026-12-24) asks so too, and also, last, about a greedy
+    action whose one label, an approval, the model holds bad; and an audit that falls due
+    where the teacher's labels settle the robot's choice asks its n questions so instead (the
+    audit spacing doubled by each). never leaves them unused. deploy/sweeps/active-elsewhere.toml
+    measured spare against never (a higher AUC on 8 of 10 tasks, within a std on the others, a
+    higher final agreement on all, -2% to +38% labels); deploy/sweeps/active-single-optimal.toml
+    measures spare_and_audits."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
     and then only where the model is unsure of the step's action (κ < c), taking the others

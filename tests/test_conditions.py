@@ -312,7 +312,16 @@ def test_in_a_request_the_robot_acts_on_the_teachers_net_judgement(
 def test_asking_only_where_unsure_asks_fewer_questions_on_the_same_seed() -> None:
     def questions(**settings: object) -> int:
         # the rule these were measured with: after a disapproval, the policy's next choice
-        episodes = run(study("active_amps", episodes=12, n_states=3, ask_next="policy", **settings))
+        # and no spare questions elsewhere
+        spec = study(
+            "active_amps",
+            episodes=12,
+            n_states=3,
+            ask_next="policy",
+            ask_elsewhere="never",
+            **settings,
+        )
+        episodes = run(spec)
         return sum(e.queries for e in episodes)
 
     every = questions(unsure_of="state")
@@ -419,7 +428,14 @@ def test_what_the_teachers_labels_settle_is_not_asked_again(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     robot = bare_robot(
-        study("active_amps", n_states=2, labels_settle=True, settle_consistency="assumed", t_cap=1)
+        study(
+            "active_amps",
+            n_states=2,
+            labels_settle=True,
+            settle_consistency="assumed",
+            t_cap=1,
+            ask_elsewhere="never",  # with spare, the audit asks elsewhere instead (below)
+        )
     )
     active = condition_class("active_amps")(robot)
     s0 = robot.ports.env.reset(0)
@@ -512,7 +528,7 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
 
 
 def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare"))
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits"))
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None and 0 < len(states) < robot.env.n_states  # walls, pits, goal out
@@ -540,6 +556,42 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
     assert active.elsewhere_question(here) == (elsewhere, 3)
     robot.taught[other] = 0  # a state with nothing approved comes first
     assert active.elsewhere_question(here)[0] == other
+
+
+def test_a_single_approval_the_model_contradicts_is_asked_about_again() -> None:
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits"))
+    active = condition_class("active_amps")(robot)
+    states = robot.env.decision_states
+    assert states is not None
+    here, elsewhere = states[0], states[1]
+    greedy = robot.agent.greedy_policy()
+    for s in states:
+        robot.taught[s, greedy[s]] = robot.judged[s, greedy[s]] = 2
+        robot.agent.delta[s, greedy[s]] = 2.0
+    robot.belief.p[:] = 0.9
+    g = int(greedy[elsewhere])
+    robot.taught[elsewhere, g] = robot.judged[elsewhere, g] = 1
+    assert active.elsewhere_question(here) is None  # one approval, and the model agrees
+    robot.belief.p[elsewhere, g] = 0.3
+    assert active.elsewhere_question(here) == (elsewhere, g)  # its neighbours outvote it
+    robot.taught[elsewhere, g] = 2
+    robot.judged[elsewhere, g] = 2
+    assert active.elsewhere_question(here) is None  # approved twice: settled
+
+
+def test_an_audit_where_the_labels_settle_the_choice_asks_elsewhere() -> None:
+    spec = study(
+        "active_amps", episodes=20, ask_elsewhere="spare_and_audits", ask_after_failure=False
+    )
+    sent: list[object] = []
+    Engine(spec, lambda _key, msg: sent.append(msg)).run_robot(spec.robot_runs()[0], lambda _: None)
+    by_request: dict[str, list[FeedbackQuery]] = {}
+    for m in sent:
+        if isinstance(m, FeedbackQuery) and m.request_id:
+            by_request.setdefault(m.request_id, []).append(m)
+    elsewhere_only = [qs for qs in by_request.values() if all(q.recalled for q in qs)]
+    assert elsewhere_only, "no audit asked about states elsewhere"
+    assert all(len(qs) <= 3 for qs in elsewhere_only)
 
 
 def test_spare_questions_fill_a_request_without_moving_the_robot() -> None:

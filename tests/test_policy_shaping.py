@@ -197,7 +197,9 @@ def test_scalar_log_sigmoid_equals_the_reference(z: float) -> None:
 
 
 def test_probs_see_writes_to_delta_and_a_new_consistency() -> None:
-    agent = PolicyShapingAgent(n_states=2, n_actions=3, tau=1.0, consistency=0.9, seed=0)
+    agent = PolicyShapingAgent(
+        n_states=2, n_actions=3, tau=1.0, consistency=0.9, form="per_action", seed=0
+    )
     agent.add_label(0, 1, 1)
     before = agent.probs(0)
     agent.delta[:] = [[0.0, 0.0, 3.0], [1.0, 0.0, 0.0]]  # as a checkpoint restores it
@@ -293,7 +295,8 @@ def test_a_copied_or_reassigned_agent_acts_on_its_own_tables() -> None:
     for twin in (copy.deepcopy(agent), pickle.loads(pickle.dumps(agent))):
         twin.q[0] = [0.0, 0.0, 50.0]
         assert twin.greedy_action(0) == 2 and agent.greedy_action(0) == 1
-        np.testing.assert_allclose(twin.probs(0), shaped_probs(twin.q[0], twin.delta[0], 1.0, 0.9))
+        expected = shaped_probs(twin.q[0], twin.delta[0], 1.0, 0.9, twin.form)
+        np.testing.assert_allclose(twin.probs(0), expected)
     agent.q = np.array([[0.0, 0.0, 50.0], [0.0, 0.0, 0.0]])
     agent.delta = np.zeros((2, 3))
     assert agent.act(0) == 2 and agent.greedy_action(0) == 2

@@ -92,12 +92,14 @@ class Condition:
         first: int | None = None,
         skip_confident: bool = False,
         recall: Sequence[tuple[int, int]] = (),
+        here: bool = True,
     ) -> Transition | None:
         """Request attention here; once granted, n questions (see `LearnerParams.ask_about`):
         the first about `first` when given. With `skip_confident`, a later step whose action
         the model is sure of (κ ≥ c) is taken without a question (still one of the n). With
         `recall`, (state, action) pairs taken before, it first asks about them (up to n more
-        questions), without taking them again."""
+        questions), without taking them again. With `here` false it asks nothing about where it
+        is: every question goes elsewhere (`ask_elsewhere`), and it takes no step (None)."""
         robot = self.robot
         request_id = robot.request_attention(confidence)
         if request_id is None:
@@ -128,7 +130,7 @@ class Condition:
             put(at, action, recalled=True)
         asked = 0  # the request's n questions about where the robot is follow
         asked_here = 0
-        while asked < robot.params.n_states:
+        while here and asked < robot.params.n_states:
             # The robot asks about the action it is about to take (or the one its model is
             # least sure of); an action the teacher disapproves of is not carried out: the
             # robot acts by its rule instead, with the new label counted (until_approved: asks
@@ -173,7 +175,7 @@ class Condition:
             state = out.state
             if out.terminated or out.truncated:
                 break
-        if robot.params.ask_elsewhere == "spare" and self.uses_model:
+        if robot.params.ask_elsewhere != "never" and self.uses_model:
             for _ in range(robot.params.n_states - asked_here):
                 pair = self.elsewhere_question(state)
                 if pair is None:
@@ -187,37 +189,45 @@ class Condition:
 
     def elsewhere_question(self, here: int) -> tuple[int, int] | None:
         """The pair a spare question asks about (`ask_elsewhere`), in a decision state other
-        than `here` whose greedy action has no approval of the teacher's. First the states where
-        the teacher approves nothing (open: what to do there is unknown, and the model's guess
-        enters the policy only where the robot goes), about the model's likeliest approved
-        action of those not judged; then, where the model is unsure of it (κ < c), the greedy
-        action of a state where the teacher approves another. Least sure first; None when
-        nothing is left to ask."""
+        than `here`, by rank, least sure first within a rank; None when nothing is left:
+
+        0. a state where the teacher approves nothing (open: what to do there is unknown, and
+           the model's guess enters the policy only where the robot goes): the model's likeliest
+           approved action of those not judged, however sure the model is;
+        1. a state where the teacher approves another action than the greedy one, which it has
+           not judged: the greedy action, where the model is unsure of it (κ < c);
+        2. (spare_and_audits) a state whose greedy action has a single label, an approval, that
+           the model (its neighbours outvoting it) holds bad: that action again (a stray label
+           is likelier there; one label in ten is wrong with C_T = 0.9)."""
         robot = self.robot
         states = robot.env.decision_states
         if not states:
             return None
         c = robot.params.confidence_threshold
         greedy = robot.agent.greedy_policy()
-        taught, p = robot.taught, robot.belief.p
-        best: tuple[bool, float, int, int] | None = None
+        taught, judged, p = robot.taught, robot.judged, robot.belief.p
+        strays = robot.params.ask_elsewhere == "spare_and_audits"
+        best: tuple[int, float, int, int] | None = None
         for s in states:
-            g = int(greedy[s])
-            if s == here or taught.item(s, g) > 0:
+            if s == here:
                 continue
-            known = bool(taught[s].max() > 0)
-            if known:
-                if taught.item(s, g) < 0:
-                    continue
-                a = g
-            else:
+            g = int(greedy[s])
+            if taught[s].max() <= 0:
                 unjudged = [b for b in range(robot.env.n_actions) if taught.item(s, b) == 0]
                 if not unjudged:
                     continue
-                a = max(unjudged, key=lambda b: (p.item(s, b), -b))
+                rank, a = 0, max(unjudged, key=lambda b: (p.item(s, b), -b))
+            elif taught.item(s, g) == 0:
+                rank, a = 1, g
+            elif strays and taught.item(s, g) > 0 and judged.item(s, g) == 1 and p.item(s, g) < 0.5:
+                rank, a = 2, g
+            else:
+                continue
             sure = robot.confidence(s, a)
-            if (sure < c or not known) and (best is None or (known, sure) < best[:2]):
-                best = (known, sure, s, a)
+            if rank == 1 and sure >= c:
+                continue
+            if best is None or (rank, sure) < best[:2]:
+                best = (rank, sure, s, a)
         return None if best is None else (best[2], best[3])
 
     def next_to_ask(self, state: int, disapproved: set[int]) -> int:
@@ -431,6 +441,23 @@ class ActiveAmps(Condition):
             pairs = [pair for pair in pairs if robot.settled(*pair) < c]
         return pairs[: robot.params.n_states]
 
+    def audit_elsewhere(self, episode: int, state: int) -> None:
+        """An audit due where the teacher's labels settle the robot's choice: its n questions
+        go to states elsewhere (`elsewhere_question`), without acting. Spaced as audits, the
+        spacing doubled by each one granted (up to audit_cap), however the model did: once the
+        robot stops asking where it goes, the teacher's spare time still teaches the states it
+        does not go to, ever more rarely."""
+        robot = self.robot
+        pair = self.elsewhere_question(state)
+        if pair is None:
+            return
+        self.auditing = False
+        queries = robot.stats.queries
+        self.attention_block(episode, state, robot.confidence(*pair), here=False)
+        if robot.stats.queries > queries:
+            p = robot.params
+            self.audit_every = max(p.t_cap, min(p.audit_cap, 2 * self.audit_every))
+
     def _decide(self, episode: int, state: int, fresh: bool) -> Transition | None:
         robot = self.robot
         belief = robot.belief
@@ -459,7 +486,8 @@ class ActiveAmps(Condition):
                     # Sure of it: still asked once audit_every actions have passed without a
                     # request, so that a confidently wrong model (a stray label) is found out.
                     self.auditing = confidence >= c
-                    due = robot.since_request >= self.audit_every and not (
+                    spaced = robot.since_request >= self.audit_every
+                    due = spaced and not (
                         robot.params.labels_settle and robot.settled(state, action) >= c
                     )  # an audit checks φ, not what the teacher's labels settled
                     if not self.auditing or due:
@@ -468,6 +496,8 @@ class ActiveAmps(Condition):
                         )
                         if out is not None:
                             return out
+                    elif spaced and robot.params.ask_elsewhere == "spare_and_audits":
+                        self.audit_elsewhere(episode, state)
                 return robot.take(episode, state, action, query=False)
             if robot.since_request >= robot.threshold.t:
                 confidence = float(belief.kappa[state].min())
