@@ -112,6 +112,8 @@ def test_the_recorders_receipt_bookkeeping_stays_bounded_over_many_labels(
         assert most <= BOUND, f"the recorder kept {most} items for {LABELS} labels"
     finally:
         recorder.stop()
+    # stopped, the store is one file: its journal folded in (its receipts' reader closed first)
+    assert not path.with_name(path.name + "-wal").exists()
     with Store.open_readonly(path) as store:
         named = [i for p in store.payloads("labels.taken") for i in p["labels"]]
         labels = store.rows("SELECT label_id FROM labels")

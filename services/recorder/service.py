@@ -266,9 +266,9 @@ class Recorder:
                     log.debug("undeclare failed", exc_info=True)
         self.queue.put(None)
         self._writer.join()
+        with self._reader_lock:  # before the writer's: the last connection to close folds the
+            self._reader.close()  # journal (WAL) into the store file, and a reader's cannot
         self.store.close()
-        with self._reader_lock:
-            self._reader.close()
         log.info(
             "recorder stopped: %d stored, %d duplicates, %d rejected in this session",
             self.stats.stored,
