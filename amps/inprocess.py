@@ -345,6 +345,8 @@ class LocalTeacher:
         self.spec, self.teacher, self.inbox, self.model = spec, teacher, inbox, model
         self.keys, self.record = keys, record
         self.team = team if team is not None and team.shared is not None else None
+        self.shared = None if self.team is None else self.team.shared
+        """The teacher's queue, when its time is limited (then `team` is set)."""
         self.granted: Item | None = None
         """The request the teacher is in with this robot (limited time)."""
 
@@ -353,12 +355,12 @@ class LocalTeacher:
 
     def send_query(self, query: FeedbackQuery) -> None:
         self.record(self.keys.query(query.robot), query)
-        team = self.team
-        if team is not None and team.shared is not None:
+        team, shared = self.team, self.shared
+        if team is not None and shared is not None:
             granted = self.granted
             if granted is not None and query.request_id == granted.item_id:
-                team.shared.answered(granted)
-                team.waited[query.robot] += team.shared.answer_actions
+                shared.answered(granted)
+                team.waited[query.robot] += shared.answer_actions
             elif self.spec.attending(query.total_steps, query.condition):
                 item = team.wait_teacher(
                     Item(
@@ -426,14 +428,10 @@ class LocalTeacher:
 
     def release(self, release: AttentionRelease) -> None:
         self.record(self.keys.attention_release(release.robot), release)
-        team, granted = self.team, self.granted
-        shared = None if team is None else team.shared
-        if (
-            team is not None
-            and shared is not None
-            and granted is not None
-            and (release.request_id == granted.item_id)
-        ):
+        team, shared, granted = self.team, self.shared, self.granted
+        if team is None or shared is None or granted is None:
+            return
+        if release.request_id == granted.item_id:
             shared.end(granted, team.fleet(release.robot))
             self.granted = None
 
