@@ -263,6 +263,8 @@ def _write_specs(spec: StudySpec, principals: list[Principal], host: str, folder
     host's to choose)."""
     here = [p for p in principals if p.host == host]
     for p in here:
+        if p.role == "sim" and spec.sim.kind == "external":
+            continue  # an outside program serves the environments: nothing of ours to start
         if p.role == "robot":
             path = folder / "robots" / f"{p.name}.json"
         elif p.role in ("sim", "teacher", "trainer"):
@@ -348,8 +350,8 @@ class HostPlan:
     host's robots wait for before their first episode: the sim, the teacher, the trainer, the
     recorder and the results collector (each at most a couple of minutes)."""
     joins: list[str] = field(default_factory=list)
-    """Outside programs (``role/name``: an outside teacher) this host's robots wait for,
-    however long they take to join."""
+    """Outside programs (``role/name``: an outside teacher, an outside environment) this host's
+    robots wait for, however long they take to join."""
 
     @property
     def collects_results(self) -> bool:
@@ -358,6 +360,18 @@ class HostPlan:
     @property
     def robots(self) -> list[str]:
         return [s.principal.name for s in self.services if s.principal.role == "robot"]
+
+
+def outside_roles(spec: StudySpec) -> set[ServiceRole]:
+    """The roles of the study that outside programs take, which `amps run` does not start: the
+    teacher with `[teacher] kind = "external"`, the sim with `[sim] kind = "external"` (each
+    still placed on a host: the one whose security folder holds its configuration)."""
+    found: set[ServiceRole] = set()
+    if spec.teacher is not None and spec.teacher.kind == "external":
+        found.add("teacher")
+    if spec.sim.kind == "external":
+        found.add("sim")
+    return found
 
 
 def plan_host(
@@ -388,13 +402,12 @@ def plan_host(
     router = None
     if host == router_host:
         router = _router_plan(hosts[host], zenoh_dir / ROUTER_CONFIG, connect)
-    outside = spec.teacher is not None and spec.teacher.kind == "external"
     tokens = {  # every placed service's liveliness token, wherever it runs
         p: f"{roles.bus_role(p.role)}/{p.name}"
         for p in principals
         if p.role != "robot" and p.host is not None
     }
-    joins = [token for p, token in tokens.items() if outside and p.role == "teacher"]
+    joins = [token for p, token in tokens.items() if p.role in outside_roles(spec)]
     wait_for = [token for token in tokens.values() if token not in joins]
     launcher_config = zenoh_dir / config_name(launcher) if launcher else None
     plan = HostPlan(host, secure, connect, router, services, launcher_config, wait_for, joins)

@@ -5,9 +5,11 @@ and says where; the sim, the oracle and one learner per robot connect to it (mul
 off). With an outside teacher (`[teacher] kind = "external"`) it starts everything but the
 teacher, writes the teacher's Zenoh configuration into the run folder and waits for the teacher's
 liveliness token before any robot starts; with an outside environment (`[sim] kind = "external"`)
-it does the same for the simulator. It shows a progress bar, and at the end (or on Ctrl-C,
-or when a service dies) stops every process it started, by pid, and writes the results into a
-fresh run folder.
+it does the same for the simulator. (Across hosts, `--host` on the host that [hosts] places an
+outside teacher or environment on copies its own configuration from the study's security bundle
+into the run folder, and the robots wait for it to join.) It shows a progress bar, and at the
+end (or on Ctrl-C, or when a service dies) stops every process it started, by pid, and writes
+the results into a fresh run folder.
 """
 
 from __future__ import annotations
@@ -108,11 +110,6 @@ MAX_RESTARTS = 3
 """How often a service killed by a signal is started again (a learner resumes from its
 checkpoint, the recorder appends to its store, the sim and the teacher start afresh)."""
 
-
-OUTSIDE_SIM_ACROSS_HOSTS = (
-    'an outside environment ([sim] kind = "external") joins a study on one machine only '
-    "(amps run --listen): not across hosts"
-)
 
 RECORDER_STOP_TIMEOUT_S = 15.0
 """How long the recorder gets to drain and close its store once everything else has stopped."""
@@ -255,12 +252,22 @@ def new_run_dir(base: Path, study_id: str) -> Path:
 
 
 class TokenWatch:
-    """Notices when a liveliness token goes, and when it comes back: an outside party (a
-    teacher the study did not start) leaving mid-study, which the robots otherwise only see as
-    answers that do not come."""
+    """Notices when a liveliness token comes, goes, and comes back: an outside party (a teacher
+    or an environment the study did not start) joining (across hosts, where the robots wait for
+    it themselves), leaving mid-study, which the robots otherwise only see as answers that do
+    not come, and joining again."""
 
-    def __init__(self, bus: Bus, token: str, what: str) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        token: str,
+        what: str,
+        meanwhile: str = "the robots go on without its answers until it joins again",
+    ) -> None:
         self._what = what
+        self._meanwhile = meanwhile
+        self._left = False
+        """Whether the token went since the watch began (it comes back, then)."""
         self._changes: queue.SimpleQueue[bool] = queue.SimpleQueue()
         self._subscriber = bus.session.liveliness().declare_subscriber(token, self._on_change)
 
@@ -272,12 +279,10 @@ class TokenWatch:
         said = []
         while not self._changes.empty():
             if self._changes.get():
-                said.append(f"{self._what} is back")
+                said.append(f"{self._what} is back" if self._left else f"{self._what} joined")
             else:
-                said.append(
-                    f"{self._what} left the study: the robots go on without its answers "
-                    "until it joins again"
-                )
+                self._left = True
+                said.append(f"{self._what} left the study: {self._meanwhile}")
         return said
 
     def __enter__(self) -> TokenWatch:
@@ -370,8 +375,6 @@ class Launcher:
             raise StudyFailed(LIMITED_TIME_OVER_PROCESSES)
         run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
-        if self.spec.sim.kind == "external" and host is not None:
-            raise StudyFailed(OUTSIDE_SIM_ACROSS_HOSTS)
         share: Share | None = None
         interrupted = False
         try:  # Ctrl-C from the first moment on: the study stopped, what it had kept
@@ -460,10 +463,14 @@ class Launcher:
             soft_wrap=True,
         )
         teacher_flags = next((s.flags for s in plan if s.role == "teacher"), None)
-        if spec.teacher is not None and spec.teacher.kind == "external":
-            for service in host.services:  # the teacher's own configuration, with its password
-                if service.principal.role == "teacher":
-                    self._invite_teacher(copy_teacher_config(service.config, run_dir, spec))
+        from amps.hosts import outside_roles
+
+        outside = outside_roles(spec)
+        for service in host.services:  # an outside program's own configuration (its password)
+            if service.principal.role == "sim" and "sim" in outside:
+                self._invite_sim(copy_sim_config(service.config, run_dir, spec))
+            if service.principal.role == "teacher" and "teacher" in outside:
+                self._invite_teacher(copy_teacher_config(service.config, run_dir, spec))
         return Share(
             plan,
             robots,
@@ -499,9 +506,12 @@ class Launcher:
         machine, wait for them to be up, and for an outside environment or teacher to join."""
         teacher = self.spec.teacher
         own_teacher = teacher is None or teacher.kind == "oracle"
+        own_sim = self.spec.sim.kind == "builtin"
         needed = set()
         for service in share.plan:
             if service.role == "robot" or (service.role == "teacher" and not own_teacher):
+                continue
+            if service.role == "sim" and not own_sim:  # an outside environment joins by itself
                 continue
             argv = self.service_argv(service.role, service.name, run_dir)
             procs.start(service.process, [*argv, *service.flags])
@@ -532,7 +542,9 @@ class Launcher:
                 self.console.print("[yellow]the teacher quit the console before the end[/]")
                 raise KeyboardInterrupt
         elif not learners:
-            self._serve_until_stopped(procs, self._study_over(total, bus))
+            with contextlib.ExitStack() as watching:
+                notices = None if bus is None else self._watch_outside(bus, watching)
+                self._serve_until_stopped(procs, self._study_over(total, bus), notices)
             if bus is not None:
                 self._fetch_policies(bus, names)
         else:
@@ -542,12 +554,8 @@ class Launcher:
             external = teacher is not None and teacher.kind == "external"
             with contextlib.ExitStack() as watching:
                 notices = None
-                if external and bus is not None:
-                    assert teacher is not None
-                    token = bus.keys.alive(roles.bus_role("teacher"), teacher.name)
-                    notices = watching.enter_context(
-                        TokenWatch(bus, token, f"the outside teacher {teacher.name}")
-                    ).notices
+                if bus is not None:
+                    notices = self._watch_outside(bus, watching)
                 self._watch(
                     procs,
                     names,
@@ -559,6 +567,31 @@ class Launcher:
                 )
             if bus is not None and not external:  # (one that serves a policy: the store)
                 self._fetch_policies(bus, names)
+
+    def _watch_outside(
+        self, bus: Bus, watching: contextlib.ExitStack
+    ) -> Callable[[], list[str]] | None:
+        """Where the results are collected: watch the tokens of the study's outside programs
+        (an outside teacher, an outside environment), to say when one leaves and is back;
+        what says so (None: there is none)."""
+        teacher, watches = self.spec.teacher, []
+        if teacher is not None and teacher.kind == "external":
+            token = bus.keys.alive(roles.bus_role("teacher"), teacher.name)
+            what = f"the outside teacher {teacher.name}"
+            watches.append(watching.enter_context(TokenWatch(bus, token, what)))
+        if self.spec.sim.kind == "external":
+            from services.learner.service import SIM_RECOVERY_WAIT_S
+
+            token = bus.keys.alive(roles.bus_role("sim"), roles.fixed_name("sim"))
+            meanwhile = (
+                "each robot waits for an environment to join again (up to "
+                f"{SIM_RECOVERY_WAIT_S:.0f} s), then ends the episode it was in and goes on"
+            )
+            what = "the outside environment"
+            watches.append(watching.enter_context(TokenWatch(bus, token, what, meanwhile)))
+        if not watches:
+            return None
+        return lambda: [notice for watch in watches for notice in watch.notices()]
 
     def _wait_for_services(self, bus: Bus, procs: ProcessGroup, needed: set[str]) -> None:
         """Wait for every service in `needed` to be up while its process lives: one that dies
@@ -697,13 +730,21 @@ class Launcher:
         write_fleet(run_dir, engine.fleet_records(), summary)  # a teacher's limited time
         return RunResult(run_dir, summary, table, interrupted)
 
-    def _serve_until_stopped(self, procs: ProcessGroup, over: Callable[[], bool]) -> None:
+    def _serve_until_stopped(
+        self,
+        procs: ProcessGroup,
+        over: Callable[[], bool],
+        notices: Callable[[], list[str]] | None = None,
+    ) -> None:
         """A host with services but no robots: keep them up until the study is `over` (known
-        where the results are collected), or Ctrl-C / SIGTERM."""
+        where the results are collected), or Ctrl-C / SIGTERM; say what `notices` say (an
+        outside program that left the study, and is back)."""
         self.console.print("[bold]serving this host's share of the study; Ctrl-C to stop[/]")
         while not over():
             for child in procs.restart_killed(set(procs.children), MAX_RESTARTS):
                 self.console.print(f"[yellow]{child.name} was killed: restarted it[/]")
+            for notice in notices() if notices is not None else ():
+                self.console.print(f"[yellow]{notice}[/]")
             procs.check()
             time.sleep(0.2)
         self._warn_missing(sum(r.episodes for r in self.spec.robot_runs()))
@@ -1063,19 +1104,33 @@ def write_sim_config(run_dir: Path, spec: StudySpec, endpoint: str) -> Path:
     return write_config(run_dir / SIM_CONFIG, conf, spec.study.id, what, by="amps run")
 
 
-def copy_teacher_config(source: Path, run_dir: Path, spec: StudySpec) -> Path:
-    """The teacher's own configuration from the study's security bundle (TLS, its user and
-    password: owner-only), in the run folder, made to wait for the router as
-    `write_teacher_config`'s does; a file not as `amps security` writes it is copied as is."""
-    path = run_dir / TEACHER_CONFIG
+def _copy_outside_config(source: Path, path: Path, spec: StudySpec, what: str) -> Path:
+    """An outside program's own configuration from the study's security bundle (TLS, its user
+    and password: owner-only) at `path`, made to wait for the router as `write_teacher_config`'s
+    does; a file not as `amps security` writes it is copied as is."""
     text = source.read_text(encoding="utf-8")
     try:
         conf = json.loads("\n".join(x for x in text.splitlines() if not x.startswith("//")))
     except ValueError:
         return copy_config(source, path)
-    assert spec.teacher is not None
-    what = f"the outside teacher {spec.teacher.name}, from {source}"
+    what = f"{what}, from {source}"
     return write_config(path, _patient(conf), spec.study.id, what, by="amps run --host")
+
+
+def copy_teacher_config(source: Path, run_dir: Path, spec: StudySpec) -> Path:
+    """The outside teacher's own configuration from the study's security bundle, in the run
+    folder (`_copy_outside_config`)."""
+    assert spec.teacher is not None
+    what = f"the outside teacher {spec.teacher.name}"
+    return _copy_outside_config(source, run_dir / TEACHER_CONFIG, spec, what)
+
+
+def copy_sim_config(source: Path, run_dir: Path, spec: StudySpec) -> Path:
+    """The outside environment's own configuration from the study's security bundle (the
+    user ``sim.sim``, and TLS with its host's certificate where the study has it), in the run
+    folder as `write_sim_config` names it (`_copy_outside_config`)."""
+    what = "an outside environment (the simulator)"
+    return _copy_outside_config(source, run_dir / SIM_CONFIG, spec, what)
 
 
 def check_environments(

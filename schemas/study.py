@@ -111,8 +111,9 @@ class SimSpec(Strict):
     """Who serves the robots' environments: the built-in simulator (services/sim), or an outside
     program that answers the simulator's keys over Zenoh by the protocol alone (docs/protocol.md,
     "An outside environment"; the shape of a bridge to a real robot): `amps run --listen`
-    starts everything but the simulator and waits for it to join. On one machine only (not
-    across hosts) and not with `--engine inprocess`."""
+    starts everything but the simulator and waits for it to join; across hosts, `amps run
+    --host` on the host [hosts] places the sim on writes its configuration (from the study's
+    security bundle) and the robots wait for it. Not with `--engine inprocess`."""
 
 
 class LearnerParams(Strict):
@@ -661,11 +662,6 @@ class StudySpec(Strict):
             and self.teacher.name == self.trainer.name
         ):
             raise ValueError("the teacher and the trainer need different names")
-        if self.sim.kind == "external" and self.hosts is not None:
-            raise ValueError(
-                'sim.kind = "external" runs a study on one machine only (amps run --listen): '
-                "leave out [hosts], or serve the environments with the built-in simulator"
-            )
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:

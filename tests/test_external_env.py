@@ -11,6 +11,7 @@ import importlib.util
 import json
 import signal
 import subprocess
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
@@ -19,8 +20,17 @@ from typing import Any
 import pytest
 import zenoh
 
-from amps.launcher import SIM_CONFIG, Launcher, check_environments, write_sim_config
+from amps.hosts import init_security, plan_host, write_insecure_configs
+from amps.launcher import (
+    SIM_CONFIG,
+    Launcher,
+    check_environments,
+    copy_sim_config,
+    write_sim_config,
+)
 from schemas.study import StudyFileError, parse_study
+from services.bus.config import CLIENT_CONNECT_TIMEOUT_MS, CLIENT_RETRY
+from services.recorder.store import STORE_NAME, Store
 from services.sim.envs import make_task
 from services.sim.messages import description_of, model_of
 from tests.endpoints import amps_listening
@@ -30,6 +40,7 @@ from tests.helpers import (
     amps,
     own_study_id,
     processes_with,
+    running_amps,
     running_example,
     wait_until,
 )
@@ -106,11 +117,80 @@ def test_a_wrong_sim_table_is_named(sim: Any, expected: str) -> None:
     assert expected in str(err.value)
 
 
-def test_an_outside_environment_across_hosts_is_refused_in_the_study_file() -> None:
-    hosts = {"lab": {"address": "127.0.0.1", "router": True, "services": ["sim"]}}
-    with pytest.raises(StudyFileError) as err:
-        parse_study(raw_study({"kind": "external"}, hosts=hosts), "study.toml")
-    assert "one machine only" in str(err.value) and "[hosts]" in str(err.value)
+HOSTS = {
+    "lab": {"address": "127.0.0.1", "router": True, "services": ["recorder", "teacher"]},
+    "bench": {"address": "127.0.0.2", "services": ["sim"], "robots": ["*"]},
+}
+
+
+def test_across_hosts_the_robots_wait_for_the_outside_environment_however_long(
+    tmp_path: Path,
+) -> None:
+    """The study's hosts place the sim on the host whose security folder holds the outside
+    environment's configuration; no host starts a simulator, and the robots wait for the
+    environment to join as they do for an outside teacher (--wait-for-join)."""
+    spec = parse_study(raw_study({"kind": "external"}, hosts=HOSTS), "study.toml")
+    assert spec.hosts is not None
+    write_insecure_configs(spec, spec.hosts, tmp_path)
+    bench = plan_host(spec, spec.hosts, "bench", tmp_path / "hosts" / "bench", secure=False)
+    assert bench.joins == ["sim/sim"]
+    assert "sim/sim" not in bench.wait_for and "teacher/oracle" in bench.wait_for
+    assert [s.principal.role for s in bench.services] == ["sim", "robot"]
+    share = Launcher(spec, None, tmp_path)._host_share(bench, tmp_path)
+    [robot] = [s for s in share.plan if s.role == "robot"]
+    assert robot.flags[-2:] == ["--wait-for-join", "sim/sim"]
+    config = tmp_path / SIM_CONFIG  # the environment's own, copied into the run folder
+    conf = zenoh.Config.from_file(str(config))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    # it waits for the router, and tries it again, as the study's own services do
+    assert json.loads(conf.get_json("connect/timeout_ms")) == CLIENT_CONNECT_TIMEOUT_MS
+    assert json.loads(conf.get_json("connect/retry")) == CLIENT_RETRY
+    lab = plan_host(spec, spec.hosts, "lab", tmp_path / "hosts" / "lab", secure=False)
+    assert not lab.robots and not [s for s in lab.services if s.principal.role == "sim"]
+
+
+def test_the_security_bundle_lets_an_outside_environment_join_with_its_own_credentials(
+    tmp_path: Path,
+) -> None:
+    """`amps security init` gives the sim's host the environment's client configuration (TLS
+    with the host's certificate, the user sim.sim and its password) and the router the sim's
+    access rules, bound to that host; it writes no spec file for a simulator nobody starts."""
+    spec = parse_study(raw_study({"kind": "external"}, hosts=HOSTS), "study.toml")
+    assert spec.hosts is not None
+    bundle = init_security(spec, spec.hosts, tmp_path)
+    bench = bundle.hosts["bench"]
+    source = bench / "zenoh" / "sim.sim.json5"
+    conf = zenoh.Config.from_file(str(source))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["connect_certificate"] == str(bench / "host.pem")
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "sim.sim"
+    assert not (bench / "specs" / "sim.json").exists()
+    router = json.loads(
+        "\n".join(
+            line
+            for line in (bundle.hosts["lab"] / "zenoh" / "router.json5").read_text().splitlines()
+            if not line.startswith("//")
+        )
+    )
+    acl = router["access_control"]
+    [subject] = [s for s in acl["subjects"] if s["id"] == "sim.sim"]
+    assert subject["cert_common_names"] == ["bench"]
+    [policy] = [p for p in acl["policies"] if p["id"] == "sim.sim"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    sent = [rules[r] for r in policy["rules"] if rules[r]["flows"] == ["ingress"]]
+    answers = [r["key_exprs"] for r in sent if "reply" in r["messages"]]
+    assert answers == [[f"amps/{spec.study.id}/sim/**"]], "it answers the sim's keys only"
+    tokens = [r["key_exprs"] for r in sent if "liveliness_token" in r["messages"]]
+    assert tokens == [[f"amps/{spec.study.id}/alive/sim/sim"]]
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    copied = copy_sim_config(source, run_dir, spec)
+    assert copied == run_dir / SIM_CONFIG and copied.stat().st_mode & 0o077 == 0
+    ours = zenoh.Config.from_file(str(copied))
+    assert json.loads(ours.get_json("transport/auth/usrpwd/user")) == "sim.sim"
+    assert json.loads(ours.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447"]
 
 
 def test_the_inprocess_engine_refuses_an_outside_environment(tmp_path: Path) -> None:
@@ -263,3 +343,180 @@ def test_the_built_in_task_check_is_left_to_the_outside_environment() -> None:
     raw.pop("sim")
     with pytest.raises(StudyFileError, match=r"env\.id"):
         check_environments(parse_study(raw), "study.toml")
+
+
+PACED = '[sim]\nkind = "external"\n[learner]\npace_s = 0.03'
+"""An outside environment, and robots slow enough for it to stop mid-study (a pause after each
+action: nothing of what the robots learn changes)."""
+
+
+@contextlib.contextmanager
+def episodes_seen(config: Path, study_id: str) -> Iterator[set[tuple[str, int]]]:
+    """The (robot, episode) of every episode summary published while the block runs, seen by a
+    session opened with the environment's own configuration `config` (a client of the study's
+    endpoint, multicast scouting off)."""
+    seen: set[tuple[str, int]] = set()
+
+    def on_summary(sample: zenoh.Sample) -> None:
+        summary = json.loads(sample.payload.to_bytes())
+        seen.add((summary["robot"], int(summary["episode"])))
+
+    conf = zenoh.Config.from_file(str(config))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf) as session:
+        subscriber = session.declare_subscriber(f"amps/{study_id}/robot/*/episode", on_summary)
+        try:
+            yield seen
+        finally:
+            subscriber.undeclare()
+
+
+def stop_and_rejoin(
+    hold: contextlib.ExitStack,
+    config: Path,
+    study_id: str,
+    folder: Path,
+    said: list[str],
+    total: int,
+) -> subprocess.Popen[bytes]:
+    """An environment joins with `config`; once a few episodes are in (not all), it is killed
+    (kill -9: it says nothing) and, once the study has said it left, a new one joins: returned
+    running (killed when `hold` closes if it still runs), its output in
+    `folder`/second/env.out."""
+    first, second = folder / "first", folder / "second"
+    first.mkdir(), second.mkdir()
+    with episodes_seen(config, study_id) as seen, outside_env(config, study_id, first) as env:
+        wait_until(lambda: len(seen) >= 4, "the first episodes", timeout=120)
+        assert len(seen) < total, "the study was over before its environment stopped"
+        env.kill()
+        env.wait(timeout=WAIT_S)
+    wait_until(lambda: any("environment left the study" in line for line in said), "the notice")
+    return hold.enter_context(outside_env(config, study_id, second))
+
+
+def check_every_episode_once(run_dir: Path, episodes: int) -> None:
+    """Every robot's every episode is in the results and in the store, each once."""
+    rows = _episodes(run_dir)
+    expected = sorted((f"{c.replace('_', '-')}-0", e) for c in CONDITIONS for e in range(episodes))
+    assert sorted((r["robot"], int(r["episode"])) for r in rows) == expected
+    with Store.open_readonly(run_dir / STORE_NAME) as store:
+        stored = sorted((r["robot"], r["episode"]) for r in store.rows("SELECT * FROM episodes"))
+    assert stored == expected
+
+
+def lost_and_back(logs: Path) -> list[str]:
+    """The robots whose logs say they lost the simulator and went on once it was back."""
+    return sorted(
+        log.name
+        for log in logs.glob("learner-*.log")
+        if "simulator lost" in (text := log.read_text()) and "simulator back" in text
+    )
+
+
+@pytest.mark.e2e
+def test_robots_wait_for_an_outside_environment_that_stops_and_go_on_with_a_new_one(
+    tmp_path: Path, study_id: str
+) -> None:
+    episodes = 8
+    study = tmp_path / "outside.toml"
+    study.write_text(study_text(study_id, episodes, PACED), encoding="utf-8")
+    runs = tmp_path / "runs"
+    args = ["run", str(study), "--runs", str(runs), "--no-progress", "--listen"]
+    said: list[str] = []
+    with contextlib.ExitStack() as hold:
+        found = sim_config(runs, study_id)
+        study_proc, _ = amps_listening(hold, lambda endpoint: [*args, endpoint], found)
+        reader = threading.Thread(target=lambda: said.extend(study_proc.stdout or ()))
+        reader.daemon = True  # (it ends when the study's output does)
+        reader.start()
+        [config] = found()
+        total = len(CONDITIONS) * episodes
+        env = stop_and_rejoin(hold, config, study_id, tmp_path, said, total)
+        assert study_proc.wait(timeout=300) == 0, "".join(said)
+        assert env.wait(timeout=WAIT_S) == 0, (tmp_path / "second" / "env.out").read_text()
+        reader.join(timeout=WAIT_S)
+    out = "".join(said)
+    assert out.index("the outside environment left the study") < out.index(
+        "the outside environment is back"
+    )
+    run_dir = config.parent
+    check_every_episode_once(run_dir, episodes)
+    assert lost_and_back(run_dir / "logs"), "a robot lost its environment mid-episode"
+    assert not processes_with(study_id), "processes left behind"
+
+
+def learner_logs_say(logs: Path, text: str, robots: int) -> Callable[[], bool]:
+    """Whether `robots` learners' logs in `logs` say `text`."""
+
+    def said() -> bool:
+        found = [log for log in logs.glob("learner-*.log") if text in log.read_text()]
+        return len(found) == robots
+
+    return said
+
+
+@pytest.mark.e2e
+def test_an_outside_environment_joins_a_study_across_hosts_late_and_again_after_it_stopped(
+    tmp_path: Path, study_id: str, tcp_port: int
+) -> None:
+    """Two hosts on loopback, TLS, passwords and access control on; the study places the sim
+    on the robots' host. That host starts no simulator, writes the environment's own
+    configuration (its host's certificate, the user sim.sim and its password) into its run
+    folder, and its robots wait for the environment to join; it joins once they wait, is
+    killed mid-study and another one joins: every episode of every robot is in, once."""
+    episodes = 8
+    hosts = f"""
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {tcp_port}
+services = ["recorder", "teacher", "trainer"]
+[hosts.bench]
+address = "127.0.0.1"
+services = ["sim"]
+robots = ["*"]
+"""
+    study = tmp_path / "study.toml"
+    study.write_text(study_text(study_id, episodes, PACED, hosts), encoding="utf-8")
+    sec = tmp_path / "security"
+    init = amps("security", "init", str(study), "--out", str(sec))
+    assert init.returncode == 0, init.stdout + init.stderr
+    lab_runs, bench_runs = tmp_path / "runs-lab", tmp_path / "runs-bench"
+    common = ["run", str(study), "--no-progress", "--host"]
+    lab_args = [*common, "lab", "--runs", str(lab_runs), "--security", str(sec / "hosts" / "lab")]
+    bench_args = [*common, "bench", "--runs", str(bench_runs)]
+    bench_args += ["--security", str(sec / "hosts" / "bench")]
+    said: list[str] = []
+    with contextlib.ExitStack() as hold:
+        lab = hold.enter_context(running_amps(*lab_args))
+        reader = threading.Thread(target=lambda: said.extend(lab.stdout or ()))
+        reader.daemon = True  # (it ends when the lab's output does)
+        reader.start()
+        bench = hold.enter_context(running_amps(*bench_args))
+        found = sim_config(bench_runs, study_id)
+        wait_until(lambda: found() or bench.poll() is not None, "the environment's configuration")
+        assert found(), bench.communicate(timeout=WAIT_S)[0]
+        [config] = found()
+        text = config.read_text(encoding="utf-8")
+        assert f"tls/127.0.0.1:{tcp_port}" in text and '"sim.sim"' in text
+        assert config.stat().st_mode & 0o077 == 0, "it holds a password: owner-only"
+        logs = config.parent / "logs"
+        robots = len(CONDITIONS)
+        wait_until(learner_logs_say(logs, "waits for sim/sim to join", robots), "robots waiting")
+        total = robots * episodes
+        env = stop_and_rejoin(hold, config, study_id, tmp_path, said, total)
+        bench_out, _ = bench.communicate(timeout=300)
+        assert bench.returncode == 0, bench_out
+        assert lab.wait(timeout=120) == 0, "".join(said)
+        assert env.wait(timeout=WAIT_S) == 0, (tmp_path / "second" / "env.out").read_text()
+        reader.join(timeout=WAIT_S)
+    assert "an outside environment may join" in bench_out
+    assert "sim-zenoh.json5" in bench_out and "examples/outside_env.py" in bench_out
+    out = "".join(said)
+    joined, left = out.index("the outside environment joined"), out.index("environment left")
+    assert joined < left < out.index("the outside environment is back")
+    assert not list(logs.glob("sim*")), "no simulator started"
+    [run_dir] = list((lab_runs / study_id).iterdir())
+    check_every_episode_once(run_dir, episodes)
+    assert lost_and_back(logs), "a robot lost its environment mid-episode"
+    assert not processes_with(study_id), "processes left behind"
