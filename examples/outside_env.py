@@ -13,6 +13,11 @@ it to join:
     .venv/bin/amps run STUDY.toml --listen tcp/127.0.0.1:7450
     python examples/outside_env.py --config runs/ID/TIME/sim-zenoh.json5 --study ID
 
+Across hosts, `amps run STUDY.toml --host HOST` on the host the study's `[hosts]` places the sim
+on writes the environment's own configuration there instead (TLS, the user sim.sim and its
+password, from the study's security bundle); the same command joins with it. Stopped mid-study,
+it may be started again with the same file: the robots ask every robot's `describe` again.
+
 What it does, as docs/protocol.md ("An outside environment") asks:
 
 1. opens a Zenoh session with the configuration given (multicast scouting forced off);

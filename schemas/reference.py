@@ -170,15 +170,37 @@ without slipping, the same states, rewards, features and model as the built-in s
 **Joining.** `amps run STUDY.toml --listen tcp/127.0.0.1:7450` starts every service but the
 simulator and writes `sim-zenoh.json5` into the run folder: a Zenoh client configuration that
 connects to that endpoint (multicast and gossip scouting off, listening nowhere). Open the
-session with it; never with Zenoh's default configuration. An outside environment joins a study
-on one machine only (not across hosts), and not `--engine inprocess`. The launcher does not check
-the study's `[env]` against the built-in tasks: the outside program answers what it serves.
+session with it; never with Zenoh's default configuration. Not with `--engine inprocess`. The
+launcher does not check the study's `[env]` against the built-in tasks: the outside program
+answers what it serves.
+
+**Across hosts.** Place `"sim"` on the host the program runs on (or reaches the router from) in
+the study's `[hosts]`. `amps run STUDY.toml --host HOST` there starts no simulator; it copies the
+environment's own configuration from that host's security folder (`zenoh/sim.sim.json5`: a
+client of the study's router over TLS with the host's certificate, the user `sim.sim` and its
+password; plain TCP with `--insecure`) into its run folder as `sim-zenoh.json5`, owner-only, made
+to wait for the router, and prints it and how to join. The router's access rules let the user
+`sim.sim`, from that host's certificate only, declare queryables and reply under
+`amps/STUDY/sim/`, hold the token `alive/sim/sim`, and watch the other tokens (docs/deploy.md).
 
 **Liveliness.** Declare the queryables below first and the liveliness token
-`amps/STUDY/alive/sim/sim` last: the launcher waits for it, for as long as it takes (after the
-recorder, the trainer and the oracle are up, before the teacher when the teacher is outside too),
-and starts the robots once it is seen. The study is over when the launcher's token
+`amps/STUDY/alive/sim/sim` last. On one machine the launcher waits for it, for as long as it
+takes (after the recorder, the trainer and the oracle are up, before the teacher when the
+teacher is outside too), and starts the robots once it is seen; across hosts each robot waits
+for it itself, for as long as it takes (`--wait-for-join sim/sim`; its log says every 30 s what
+it waits for). The launcher that collects the results says when the environment joins, when its
+token goes ("left the study") and when it is back. The study is over when the launcher's token
 `launcher/launcher` goes.
+
+**Stopping and joining again.** An environment may stop mid-study (a bridge restarted, a robot
+rebooted) and a new one join under the same token. The new one holds no robot's environment:
+it answers their requests "unknown_robot" until each asks `describe` again, which each does (a
+robot whose request went unanswered, or was answered "unknown_robot" or "not_started", asks
+`describe` again every 0.2 s for up to 120 s). The episode a robot was in ends there,
+truncated, with its summary; the robot goes on with its next episode, and no episode is lost
+(tests/test_external_env.py stops an environment with kill -9 mid-study, on one machine and
+across hosts). A robot whose environment is away longer than 120 s stops with an error (on one
+machine the study then ends, with the results so far).
 
 **What it must answer.** Queryables on `amps/STUDY/sim/*/OP` (the robot is the key's
 second-to-last segment, and the request's `robot` must be it); each query gets one reply, on the
@@ -200,9 +222,9 @@ query's key, a UTF-8 JSON object: the message below or an `error` whose `code` s
   robot's environment with it.
 
 A request for a robot whose environment it does not hold (before `describe`, or after the
-program restarted): code "unknown_robot". With "unknown_robot" or "not_started" a robot takes
-its environment as lost: it asks `describe` again (for up to 120 s) and ends the episode it was
-in. Every other error stops the robot.
+program restarted): code "unknown_robot". With "unknown_robot" or "not_started" (or no answer)
+a robot takes its environment as lost: it asks `describe` again (for up to 120 s) and ends the
+episode it was in. Every other error stops the robot.
 
 **Per robot.** Each robot has its own environment and its own episodes; requests of different
 robots may come at once, those of one robot come one at a time and wait for their reply (5 s at
