@@ -504,7 +504,9 @@ FLEET_FIELDS = [
 """fleet.csv: one row per teacher of limited time (docs/measures.md, "A teacher's limited
 time")."""
 REQUEST_FIELDS = ["teacher", "robot", "kind", "arrival", "outcome", "decided", "wait", "answers"]
-"""requests.csv: every request and plain query the teacher queued, in the order made."""
+REQUEST_FIELDS += ["ended"]
+"""requests.csv: every request and plain query the teacher queued, in the order made; `ended`,
+the fleet time the teacher was done with a granted item (its busy time: decided to ended)."""
 
 
 def fleet_rows(
@@ -536,6 +538,7 @@ def fleet_rows(
                 "decided": "" if i.decided is None else i.decided,
                 "wait": "" if i.wait is None else i.wait,
                 "answers": i.answers,
+                "ended": "" if i.ended is None else i.ended,
             }
             for i in record.items
         ]
@@ -605,22 +608,99 @@ def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
     return table
 
 
-def write_fleet_summary(sweep_dir: Path) -> Path:
-    """fleet_summary.csv in the sweep's folder (`python -m amps.results fleet SWEEP_DIR`)."""
-    table = fleet_summary(sweep_dir)
+SWEEP_FLEET_MEASURES = [
+    "requests",
+    "expired_share",
+    "wait_mean",
+    "teacher_actions",
+    "idle_share",
+    "auc_per_label",
+    "auc_per_kaction",
+]
+"""The columns (each `fleet_<name>`) a sweep's sweep_summary.csv gains when some of its runs
+had a teacher of limited time: per row (base study and point), the mean over its run folders'
+fleet.csv rows (one per teacher; a point's run is one fleet), blank for a point without."""
+
+
+def _fleet_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def sweep_fleet_columns(
+    sweep_dir: Path, rows: list[dict[str, Any]], table: list[dict[str, Any]]
+) -> list[str]:
+    """Add the fleet measures (`SWEEP_FLEET_MEASURES`) to each of sweep_summary.csv's entries
+    (`table`, keyed by study and point) from the fleet.csv of its robots' run folders
+    (`rows`, results.csv's); the columns added, none (and `table` as it was) when no run folder
+    of the sweep has a fleet.csv."""
+    folders: dict[tuple[str, str], set[str]] = defaultdict(set)
+    for row in rows:
+        folders[(str(row["study"]), str(row["point"]))].add(str(row["run_dir"]))
+    fleets: dict[str, list[dict[str, str]]] = {}
+    for run_dirs in folders.values():
+        for run_dir in run_dirs:
+            path = sweep_dir / run_dir / "fleet.csv"
+            if path.is_file():
+                fleets[run_dir] = _fleet_csv(path)
+    if not fleets:
+        return []
+    for entry in table:
+        values: dict[str, list[float]] = defaultdict(list)
+        for run_dir in sorted(folders.get((str(entry["study"]), str(entry["point"])), set())):
+            for fleet in fleets.get(run_dir, []):
+                requests = float(fleet.get("requests") or 0)
+                if requests:
+                    values["requests"].append(requests)
+                    values["expired_share"].append(float(fleet.get("expired") or 0) / requests)
+                for name in SWEEP_FLEET_MEASURES[2:]:
+                    if fleet.get(name):
+                        values[name].append(float(fleet[name]))
+        for name in SWEEP_FLEET_MEASURES:
+            entry[f"fleet_{name}"] = round(float(np.mean(values[name])), 6) if values[name] else ""
+    return [f"fleet_{name}" for name in SWEEP_FLEET_MEASURES]
+
+
+def fleet_summary_fields() -> list[str]:
     fields = ["point", "fleets"]
     for name in FLEET_SUMMARY_MEASURES:
         fields += [f"{name}_mean", f"{name}_std"]
+    return fields
+
+
+def write_fleet_summary(sweep_dir: Path) -> Path:
+    """fleet_summary.csv in the sweep's folder (`python -m amps.results fleet SWEEP_DIR`, and
+    `amps sweep` when some of its runs had a teacher of limited time); OSError if results.csv
+    cannot be read, ValueError or KeyError if it is not a sweep's."""
+    table = fleet_summary(sweep_dir)
     path = sweep_dir / "fleet_summary.csv"
-    write_csv(path, fields, table)
+    write_csv(path, fleet_summary_fields(), table)
     return path
+
+
+def fleet_main(argv: list[str]) -> int:
+    """`python -m amps.results fleet SWEEP_DIR`: fleet_summary.csv written and printed; a
+    one-line error (exit 2) when the folder is not a finished sweep's."""
+    import sys
+
+    if len(argv) != 2 or argv[0] != "fleet":
+        print("usage: python -m amps.results fleet SWEEP_DIR", file=sys.stderr)
+        return 2
+    folder = Path(argv[1])
+    try:
+        out = write_fleet_summary(folder)
+    except OSError as exc:
+        print(f"error: {folder}: no sweep's results.csv to read ({exc.strerror})", file=sys.stderr)
+        return 2
+    except (KeyError, ValueError) as exc:
+        print(f"error: {folder / 'results.csv'}: not a sweep's results ({exc})", file=sys.stderr)
+        return 2
+    with out.open(encoding="utf-8") as f:
+        print(f.read(), end="")
+    return 0
 
 
 if __name__ == "__main__":  # python -m amps.results fleet SWEEP_DIR
     import sys
 
-    if len(sys.argv) != 3 or sys.argv[1] != "fleet":
-        sys.exit("usage: python -m amps.results fleet SWEEP_DIR")
-    out = write_fleet_summary(Path(sys.argv[2]))
-    with out.open(encoding="utf-8") as f:
-        print(f.read(), end="")
+    raise SystemExit(fleet_main(sys.argv[1:]))

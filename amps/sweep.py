@@ -77,7 +77,7 @@ from rich.table import Table
 
 from amps.measures import pareto_front
 from amps.progress import PROGRESS_FILE, PipedLines, progress_bar, read_progress
-from amps.results import mean_std, write_csv
+from amps.results import mean_std, sweep_fleet_columns, write_csv, write_fleet_summary
 from amps.text import count, fitting_tables
 from schemas.keys import check_id
 from schemas.study import (
@@ -1238,8 +1238,9 @@ def run_sweep(
     progress: bool = True,
 ) -> SweepResult:
     """Run the sweep's unfinished points (here, `parallel` at a time, or as a SLURM job array
-    with `slurm`), then write results.csv, sweep_summary.csv, sweep.png and fronts.png;
-    `progress` off shows none."""
+    with `slurm`), then write results.csv, sweep_summary.csv (and, with a teacher of limited
+    time, fleet_summary.csv: `write_summaries`), sweep.png and fronts.png; `progress` off shows
+    none."""
     out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.toml").write_text(sweep.path.read_text(encoding="utf-8"), encoding="utf-8")
@@ -1253,13 +1254,26 @@ def run_sweep(
     outcomes = runner.run()
     rows = result_rows(sweep, outcomes, out)
     write_csv(out / "results.csv", result_fields(sweep), rows)
-    table = summarise(sweep, rows)
-    write_csv(out / "sweep_summary.csv", summary_fields(sweep), table)
+    table = write_summaries(sweep, out, rows)
     if not plot_sweep(rows, out / "sweep.png", f"{sweep.meta.id}: AUC against labels"):
         (out / "sweep.png").unlink(missing_ok=True)
     if not plot_fronts(table, out / "fronts.png", f"{sweep.meta.id}: AUC against labels"):
         (out / "fronts.png").unlink(missing_ok=True)
     return SweepResult(out, outcomes, rows, table, runner.interrupted)
+
+
+def write_summaries(sweep: Sweep, out: Path, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """sweep_summary.csv from results.csv's `rows` (its table returned) and, when some of the
+    sweep's runs had a teacher of limited time (a fleet.csv in their run folders), the fleet's
+    measures too: sweep_summary.csv's `fleet_*` columns and fleet_summary.csv (as `python -m
+    amps.results fleet` writes it). A sweep without such runs gets exactly the summary it got
+    before."""
+    table = summarise(sweep, rows)
+    fleet = sweep_fleet_columns(out, rows, table)
+    write_csv(out / "sweep_summary.csv", summary_fields(sweep) + fleet, table)
+    if fleet:
+        write_fleet_summary(out)
+    return table
 
 
 def describe(console: Console, sweep: Sweep, out: Path) -> None:
@@ -1307,7 +1321,13 @@ def report(console: Console, sweep: Sweep, result: SweepResult) -> int:
             soft_wrap=True,
         )
     console.print(f"results in {result.out}:", soft_wrap=True)
-    for name in ("results.csv", "sweep_summary.csv", "sweep.png", "fronts.png"):
+    for name in (
+        "results.csv",
+        "sweep_summary.csv",
+        "fleet_summary.csv",
+        "sweep.png",
+        "fronts.png",
+    ):
         if (result.out / name).exists():
             console.print(f"  {name:<18} {result.out / name}", soft_wrap=True)
     if result.interrupted:
