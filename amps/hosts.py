@@ -109,10 +109,19 @@ class Placement:
         return self.by_user[principal.user]
 
 
-def _one_host(hosts: dict[str, HostSpec], role: ServiceRole, required: bool) -> str | None:
+def _one_host(
+    hosts: dict[str, HostSpec], role: ServiceRole, required: bool, outside: bool = False
+) -> str | None:
+    """The host `role` is placed on; with `outside`, an outside program takes the role and
+    joins from that host (its security folder holds the program's configuration)."""
     found = [name for name, h in hosts.items() if role in h.services]
     if len(found) > 1:
         raise HostsError(f"the {role} is placed on several hosts ({', '.join(found)}): pick one")
+    if required and not found and outside:
+        raise HostsError(
+            f"no host is given the {role}, which an outside program takes: add {role!r} to the "
+            "services of the host it joins from (its configuration is written there)"
+        )
     if required and not found:
         raise HostsError(f"no host runs the {role}: add it to one host's services")
     return found[0] if found else None
@@ -146,7 +155,8 @@ def place(spec: StudySpec, hosts: dict[str, HostSpec]) -> Placement:
             where[p.user] = matched[0]
         else:
             role: ServiceRole = p.role
-            host = _one_host(hosts, role, required=p.role != "recorder")
+            outside = role in outside_roles(spec)
+            host = _one_host(hosts, role, required=p.role != "recorder", outside=outside)
             if host is not None:
                 where[p.user] = host
     robots = {p.name for p in security.study_principals(spec) if p.role == "robot"}

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from amps.hosts import init_security, plan_host, write_insecure_configs
+from amps.hosts import HostsError, init_security, place, plan_host, write_insecure_configs
 from amps.launcher import (
     SIM_CONFIG,
     Launcher,
@@ -147,6 +147,19 @@ def test_across_hosts_the_robots_wait_for_the_outside_environment_however_long(
     assert json.loads(conf.get_json("connect/retry")) == CLIENT_RETRY
     lab = plan_host(spec, spec.hosts, "lab", tmp_path / "hosts" / "lab", secure=False)
     assert not lab.robots and not [s for s in lab.services if s.principal.role == "sim"]
+
+
+def test_a_study_across_hosts_that_places_no_sim_is_told_where_the_environment_joins() -> None:
+    hosts = {"lab": {**HOSTS["lab"], "robots": ["*"]}}
+    spec = parse_study(raw_study({"kind": "external"}, hosts=hosts))
+    assert spec.hosts is not None
+    with pytest.raises(HostsError) as err:
+        place(spec, spec.hosts)
+    assert "an outside program takes" in str(err.value) and "'sim'" in str(err.value)
+    builtin = parse_study(raw_study(hosts=hosts))
+    assert builtin.hosts is not None
+    with pytest.raises(HostsError, match="no host runs the sim"):
+        place(builtin, builtin.hosts)
 
 
 def test_the_security_bundle_lets_an_outside_environment_join_with_its_own_credentials(
