@@ -170,9 +170,9 @@ without slipping, the same states, rewards, features and model as the built-in s
 **Joining.** `amps run STUDY.toml --listen tcp/127.0.0.1:7450` starts every service but the
 simulator and writes `sim-zenoh.json5` into the run folder: a Zenoh client configuration that
 connects to that endpoint (multicast and gossip scouting off, listening nowhere). Open the
-session with it; never with Zenoh's default configuration. Not with `--engine inprocess`. The
-launcher does not check the study's `[env]` against the built-in tasks: the outside program
-answers what it serves.
+session with it; never with Zenoh's default configuration. (`--engine inprocess`, which has no
+bus, refuses such a study.) The launcher does not check the study's `[env]` against the
+built-in tasks: the outside program answers what it serves.
 
 **Across hosts.** Place `"sim"` on the host the program runs on (or reaches the router from) in
 the study's `[hosts]`. `amps run STUDY.toml --host HOST` there starts no simulator; it copies the
