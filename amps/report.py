@@ -1,7 +1,10 @@
 """`amps report RUN_OR_SWEEP_FOLDER`: a study's report, computed from its recorded store.
 
 Every number comes from the store(s) the recorder wrote (``store.sqlite``), never from a
-process's memory. A run folder holds one store; a sweep folder holds run folders, and the report
+process's memory; but for a teacher of limited time (``[teacher] answer_actions``), whose
+fleet's clock the store does not hold: its measures are read from the run's ``fleet.csv`` and
+``requests.csv`` (amps/results.py's `write_fleet`, from the in-process teacher's log).
+A run folder holds one store; a sweep folder holds run folders, and the report
 aggregates over the runs of the sweep's results (its results.csv), titled by the sweep (its
 sweep.toml) and with the sweep's own figures. Written into the folder (or ``--out``):
 ``report.md``, ``report.html`` (one file: every figure embedded as a data URI),
@@ -112,6 +115,11 @@ class RunData:
     """The study's teacher's name, from ``study.json``."""
     description: str = ""
     """The study's description, from ``study.json``."""
+    fleet: list[dict[str, Any]] = field(default_factory=list)
+    """fleet.csv beside the store, one row per teacher of limited time (`[teacher]
+    answer_actions`, docs/measures.md); none without it."""
+    fleet_items: list[dict[str, Any]] = field(default_factory=list)
+    """requests.csv beside fleet.csv: every request and plain query the teacher queued."""
 
     @property
     def oracles(self) -> set[str]:
@@ -141,6 +149,7 @@ def load_run(path: Path, name: str) -> RunData:
     """Read one store; raises StoreError (one line) if it is not a whole study store."""
     study = read_study_json(path.parent / "study.json")
     settings = flatten_settings(study)
+    fleet, fleet_items = read_fleet(path.parent)
     with Store.open_readonly(path) as store:
         meta = store.meta()
         episodes = store.rows("SELECT * FROM episodes ORDER BY robot, episode")
@@ -204,7 +213,56 @@ def load_run(path: Path, name: str) -> RunData:
                 "json_extract(payload, '$.reason') AS reason, count(*) AS n FROM messages "
                 "WHERE type = 'error.rejected' GROUP BY service, reason ORDER BY n DESC"
             ),
+            fleet=fleet,
+            fleet_items=fleet_items,
         )
+
+
+FLEET_FILE = "fleet.csv"
+FLEET_ITEMS_FILE = "requests.csv"
+FLEET_ITEM_NUMBERS = ("arrival", "decided", "wait", "answers", "ended")
+"""requests.csv's numbers (`ended`, when the teacher was done with a granted item, is missing
+from the files of runs made before it was written: their teacher's busy spans are not drawn)."""
+
+
+def _csv_number(value: Any) -> float | None:
+    return None if value in ("", None) else float(value)
+
+
+def read_fleet(run_dir: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """A run's fleet.csv and requests.csv (a teacher of limited time: amps/results.py's
+    `write_fleet`), their numbers as numbers; nothing without fleet.csv. ReportError (one
+    line) if they cannot be read."""
+    path = run_dir / FLEET_FILE
+    if not path.is_file():
+        return [], []
+    fleet: list[dict[str, Any]] = []
+    items: list[dict[str, Any]] = []
+    try:
+        with path.open(encoding="utf-8", newline="") as f:
+            for row in csv.DictReader(f):
+                fleet.append(
+                    {
+                        k: (v if k == "teacher" else _csv_number(v))
+                        for k, v in row.items()
+                        if k is not None
+                    }
+                )
+        requests = run_dir / FLEET_ITEMS_FILE
+        if requests.is_file():
+            with requests.open(encoding="utf-8", newline="") as f:
+                for row in csv.DictReader(f):
+                    item: dict[str, Any] = {
+                        k: row[k] for k in ("teacher", "robot", "kind", "outcome")
+                    }
+                    item.update({k: _csv_number(row.get(k)) for k in FLEET_ITEM_NUMBERS})
+                    items.append(item)
+    except (OSError, UnicodeDecodeError, csv.Error, ValueError, KeyError, TypeError) as exc:
+        raise ReportError(
+            f"{run_dir}: its {FLEET_FILE} or {FLEET_ITEMS_FILE} cannot be read "
+            f"({type(exc).__name__}: {exc})"
+        ) from None
+    return fleet, items
 
 
 IGNORED_SETTINGS = ("study.id", "study.seed", "study.description")
@@ -782,6 +840,227 @@ def calibration(runs: list[RunData]) -> dict[str, list[tuple[float, float]]]:
     return pairs
 
 
+@dataclass
+class Fleet:
+    """One teacher of limited time in one run (a fleet of robots sharing it): its fleet.csv
+    row (amps/measures.py's `measure_fleet`), the items it queued (requests.csv) and its
+    robots' results."""
+
+    run: str
+    label: str
+    group: str
+    """What the fleet is of: its sweep point's name, else the run's name."""
+    task: str
+    teacher: str
+    measures: dict[str, Any]
+    items: list[dict[str, Any]]
+    robots: list[RobotResult]
+
+    def value(self, name: str) -> float | None:
+        """A fleet.csv measure; `auc_min` (its worst robot's AUC), `robot_labels` (the labels
+        its robots received, summed) and `expired_share` (of its requests) computed here."""
+        if name == "auc_min":
+            aucs = [r.auc for r in self.robots]
+            known = [a for a in aucs if a is not None]
+            return min(known) if known and len(known) == len(aucs) else None
+        if name == "robot_labels":
+            return float(sum(r.labels for r in self.robots))
+        if name == "expired_share":
+            requests = self.measures.get("requests")
+            expired = self.measures.get("expired")
+            return None if not requests or expired is None else float(expired) / requests
+        value = self.measures.get(name)
+        return None if value is None else float(value)
+
+    @property
+    def waits(self) -> list[float]:
+        """Actions of fleet time from each granted item's request to its grant."""
+        return [
+            float(i["wait"])
+            for i in self.items
+            if i["outcome"] == "granted" and i["wait"] is not None
+        ]
+
+    @property
+    def expired(self) -> int:
+        return sum(1 for i in self.items if i["outcome"] == "expired")
+
+    @property
+    def busy(self) -> list[tuple[float, float]] | None:
+        """The teacher's busy spans (a granted item from its grant to its end), in fleet time;
+        None when requests.csv does not say when each ended (written before it did)."""
+        granted = [i for i in self.items if i["outcome"] == "granted"]
+        if any(i["ended"] is None or i["decided"] is None for i in granted):
+            return None
+        return [(float(i["decided"]), float(i["ended"])) for i in granted]
+
+
+def fleets_of(runs: list[RunData], results: list[RobotResult]) -> list[Fleet]:
+    """Every teacher of limited time of the runs (their fleet.csv), with its robots: all of the
+    run's if it is the run's one teacher, else those that queued an item to it."""
+    fleets = []
+    for run in runs:
+        robots = [r for r in results if r.run == run.name]
+        tasks = {r.task for r in robots}
+        for row in run.fleet:
+            teacher = str(row.get("teacher") or "")
+            items = [i for i in run.fleet_items if i["teacher"] == teacher]
+            mine = robots
+            if len(run.fleet) > 1:
+                asked = {i["robot"] for i in items}
+                mine = [r for r in robots if r.robot in asked]
+            fleets.append(
+                Fleet(
+                    run=run.name,
+                    label=run.label,
+                    group=run.point or run.label,
+                    task=", ".join(sorted(tasks)),
+                    teacher=teacher,
+                    measures=row,
+                    items=items,
+                    robots=mine,
+                )
+            )
+    return fleets
+
+
+FLEET_MEASURES = [
+    "robots",
+    "auc_mean",
+    "auc_min",
+    "robot_labels",
+    "teacher_actions",
+    "fleet_actions",
+    "idle_share",
+    "wait_mean",
+    "wait_median",
+    "wait_max",
+    "requests",
+    "expired_share",
+    "labels",
+    "auc_per_label",
+    "auc_per_kaction",
+]
+"""The fleet measures the report gives per group of fleets (mean and std over its fleets):
+fleet.csv's (docs/measures.md, "A teacher's limited time"), and `auc_min`, `robot_labels` and
+`expired_share` (`Fleet.value`)."""
+FLEET_REFERENCE_MEASURES = ["robots", "auc_mean", "auc_min", "robot_labels"]
+"""What the reference's runs (robots that shared no teacher: alone, say) have of them."""
+
+
+def _run_values(rs: list[RobotResult]) -> dict[str, float | None]:
+    """A run's robots (of no fleet) as one fleet would be measured: their number, mean and
+    worst AUC, and labels summed."""
+    aucs = [r.auc for r in rs]
+    known = [a for a in aucs if a is not None]
+    every = bool(known) and len(known) == len(aucs)
+    return {
+        "robots": float(len(rs)),
+        "auc_mean": float(np.mean(known)) if every else None,
+        "auc_min": min(known) if every else None,
+        "robot_labels": float(sum(r.labels for r in rs)),
+    }
+
+
+def fleet_groups(
+    fleets: list[Fleet], results: list[RobotResult], reference: str | None
+) -> list[dict[str, Any]]:
+    """Per group of fleets (a sweep point, else a run), over its fleets: each of
+    `FLEET_MEASURES` as (mean, std), None where no fleet has it. First, when the report's
+    reference condition (or point) has runs that share no teacher of limited time (the
+    robots taught alone), those runs measured as fleets (`FLEET_REFERENCE_MEASURES`), as
+    `reference`: the fleets' AUC and labels are put against them (`auc_ratio`,
+    `labels_ratio`)."""
+    fleet_runs = {f.run for f in fleets}
+    by_run: dict[str, list[RobotResult]] = defaultdict(list)
+    for r in results:
+        if (
+            r.run not in fleet_runs
+            and reference is not None
+            and reference in (r.condition, r.point)
+        ):
+            by_run[r.run].append(r)
+    table: list[dict[str, Any]] = []
+    if by_run:
+        runs = [_run_values(rs) for rs in by_run.values()]
+        entry: dict[str, Any] = {"group": reference, "fleets": len(runs), "reference": True}
+        for name in FLEET_MEASURES:
+            known = [float(x) for v in runs if (x := v.get(name)) is not None]
+            entry[name] = mean_std(known) if known else None
+        table.append(entry)
+    groups: dict[str, list[Fleet]] = defaultdict(list)
+    for f in fleets:
+        groups[f.group].append(f)
+    for group, fs in groups.items():
+        entry = {"group": group, "fleets": len(fs), "reference": False}
+        for name in FLEET_MEASURES:
+            known = [x for f in fs if (x := f.value(name)) is not None]
+            entry[name] = mean_std(known) if known else None
+        table.append(entry)
+    ref = table[0] if table and table[0]["reference"] else None
+    for entry in table:
+        for name, ratio in (("auc_mean", "auc_ratio"), ("robot_labels", "labels_ratio")):
+            mine, theirs = entry[name], None if ref is None else ref[name]
+            entry[ratio] = (
+                mine[0] / theirs[0]
+                if mine is not None and theirs is not None and theirs[0] > 0
+                else None
+            )
+    return table
+
+
+def alone_pairs(
+    fleets: list[Fleet], results: list[RobotResult], reference: str | None
+) -> list[dict[str, Any]]:
+    """Each robot of a fleet beside the robot of the reference condition (or point) with its
+    task and seed that shared no teacher of limited time (itself taught alone, say): both
+    AUCs and labels. None where no such robot ran, or it has no AUC."""
+    if reference is None:
+        return []
+    fleet_runs = {f.run for f in fleets}
+    alone: dict[tuple[str, int], list[RobotResult]] = defaultdict(list)
+    for r in results:
+        if r.run not in fleet_runs and r.seed is not None and reference in (r.condition, r.point):
+            alone[(r.task, r.seed)].append(r)
+    pairs = []
+    for f in fleets:
+        for r in f.robots:
+            if r.seed is None or len(alone.get((r.task, r.seed), [])) != 1:
+                continue
+            (other,) = alone[(r.task, r.seed)]
+            if r.auc is None or other.auc is None:
+                continue
+            pairs.append(
+                {
+                    "group": f.group,
+                    "run": f.label,
+                    "teacher": f.teacher,
+                    "task": r.task,
+                    "robot": r.robot,
+                    "seed": r.seed,
+                    "auc": r.auc,
+                    "alone_auc": other.auc,
+                    "ratio": r.auc / other.auc if other.auc > 0 else None,
+                    "labels": r.labels,
+                    "alone_labels": other.labels,
+                }
+            )
+    return pairs
+
+
+def fleet_numbers(f: Fleet) -> dict[str, Any]:
+    """A fleet's numbers for report.json."""
+    return {
+        "run": f.run,
+        "group": f.group,
+        "task": f.task,
+        "teacher": f.teacher,
+        **{name: f.value(name) for name in FLEET_MEASURES},
+        "granted": f.value("granted"),
+        "expired": f.value("expired"),
+    }
+
+
 # ------------------------------------------------------------------------------------------
 # Figures
 # ------------------------------------------------------------------------------------------
@@ -1106,6 +1385,170 @@ def plot_teacher_time(rows: list[dict[str, Any]], path: Path, formats: Sequence[
     ax.set_xlim(0, 1)
     ax.set_xlabel("share of the study's time")
     ax.set_title("how the teacher's time was spent", loc="left", fontsize="medium")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    _finish(fig, path, formats)
+
+
+def _by_fleet_group(fleets: list[Fleet]) -> dict[str, list[Fleet]]:
+    groups: dict[str, list[Fleet]] = defaultdict(list)
+    for f in fleets:
+        groups[f.group].append(f)
+    return groups
+
+
+def plot_fleet_waits(fleets: list[Fleet], path: Path, formats: Sequence[str] = ()) -> bool:
+    """The waits of the granted requests, per group of fleets (one outline each); False (and
+    nothing drawn) when no request was granted."""
+    groups = {g: [w for f in fs for w in f.waits] for g, fs in _by_fleet_group(fleets).items()}
+    waits = [w for ws in groups.values() for w in ws]
+    if not waits:
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    top = max(waits)
+    bins = np.linspace(0.0, max(top, 1.0), min(40, int(top) + 2) if top >= 1 else 2)
+    for group, ws in groups.items():
+        expired = sum(f.expired for f in fleets if f.group == group)
+        if ws:
+            ax.hist(
+                ws,
+                bins=bins,
+                histtype="step",
+                linewidth=1.6,
+                label=f"{group}: {len(ws)} granted, {expired} expired",
+            )
+    ax.set_xlabel("wait for the teacher: actions of fleet time from request to grant")
+    ax.set_ylabel("granted requests and plain queries")
+    ax.set_title("how long the robots waited for the teacher", loc="left", fontsize="medium")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    _finish(fig, path, formats)
+    return True
+
+
+def queue_length(items: list[dict[str, Any]]) -> tuple[list[float], list[int]]:
+    """The teacher's queue over the fleet clock: (times, length from each time on); an item
+    is queued from when it was made until it was granted or expired."""
+    events: dict[float, int] = defaultdict(int)
+    for i in items:
+        if i["arrival"] is None or i["decided"] is None:
+            continue
+        events[float(i["arrival"])] += 1
+        events[float(i["decided"])] -= 1
+    times = sorted(events)
+    lengths = [int(n) for n in np.cumsum([events[t] for t in times])]
+    return [0.0, *times], [0, *lengths]
+
+
+def plot_fleet_clock(fleets: list[Fleet], path: Path, formats: Sequence[str] = ()) -> None:
+    """Per fleet (the first MAX_TIMELINE_RUNS): the teacher busy (bars) and idle (gaps) over
+    the fleet's action clock, and the length of its queue (line)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    plt = _pyplot()
+    shown = fleets[:MAX_TIMELINE_RUNS]
+    fig, axes = plt.subplots(
+        len(shown), 1, figsize=(10, 0.6 + 1.6 * len(shown)), dpi=110, squeeze=False
+    )
+    for ax, f in zip(axes[:, 0], shown, strict=True):
+        end = f.value("fleet_actions") or max([float(i["decided"] or 0) for i in f.items] or [1.0])
+        busy = f.busy
+        if busy:
+            ax.broken_barh(
+                [(a, b - a) for a, b in busy], (0.0, 1.0), color="tab:blue", alpha=0.55, linewidth=0
+            )
+        ax.set_xlim(0, end)
+        ax.set_ylim(0, 1)
+        ax.set_yticks([])
+        idle = f.value("idle_share")
+        share = "" if idle is None else f": busy {1 - idle:.0%} of {end:,.0f} actions"
+        ax.set_title(f"{f.label} / {f.teacher}{share}", loc="left", fontsize="small")
+        times, lengths = queue_length(f.items)
+        twin = ax.twinx()
+        twin.step([*times, end], [*lengths, lengths[-1]], where="post", color="tab:orange")
+        twin.set_ylim(0, max(1, *lengths) * 1.1)
+        twin.set_ylabel("queued", fontsize="small")
+    axes[-1, 0].set_xlabel("fleet time (actions)")
+    handles = [
+        Patch(color="tab:blue", alpha=0.55, label="teacher busy"),
+        Patch(facecolor="white", edgecolor="grey", label="teacher idle"),
+        Line2D([], [], color="tab:orange", label="requests queued"),
+    ]
+    fig.legend(handles=handles, loc="upper right", fontsize="small", frameon=False, ncol=3)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    _finish(fig, path, formats)
+
+
+def plot_fleet_robots(fleets: list[Fleet], path: Path, formats: Sequence[str] = ()) -> None:
+    """Per fleet (the first MAX_TIMELINE_RUNS), per robot: its requests granted and expired
+    (bars) and its AUC (diamonds): whom the teacher served, and how each learnt."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    plt = _pyplot()
+    shown = fleets[:MAX_TIMELINE_RUNS]
+    cols = min(2, len(shown))
+    rows = math.ceil(len(shown) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 3.4 * rows), dpi=110, squeeze=False)
+    for ax, f in zip(axes.flat, shown, strict=False):
+        robots = sorted({r.robot for r in f.robots} | {i["robot"] for i in f.items})
+        granted = [
+            sum(1 for i in f.items if i["robot"] == r and i["outcome"] == "granted") for r in robots
+        ]
+        expired = [
+            sum(1 for i in f.items if i["robot"] == r and i["outcome"] == "expired") for r in robots
+        ]
+        x = np.arange(len(robots))
+        ax.bar(x, granted, color="tab:blue", alpha=0.7)
+        ax.bar(x, expired, bottom=granted, color="tab:grey", alpha=0.5)
+        ax.set_xticks(x, robots, rotation=60, ha="right", fontsize="x-small")
+        ax.set_ylabel("requests", fontsize="small")
+        ax.set_title(f"{f.label} / {f.teacher}", loc="left", fontsize="small")
+        auc = {r.robot: r.auc for r in f.robots}
+        twin = ax.twinx()
+        ys = [auc.get(r) for r in robots]
+        twin.scatter(
+            [xi for xi, y in zip(x, ys, strict=True) if y is not None],
+            [y for y in ys if y is not None],
+            marker="D",
+            color="black",
+            zorder=3,
+        )
+        twin.set_ylim(min([0.0, *(y for y in ys if y is not None)]), 1.05)
+        twin.set_ylabel("AUC", fontsize="small")
+    for ax in list(axes.flat)[len(shown) :]:
+        ax.set_visible(False)
+    handles = [
+        Patch(color="tab:blue", alpha=0.7, label="granted"),
+        Patch(color="tab:grey", alpha=0.5, label="expired"),
+        Line2D([], [], marker="D", color="black", linestyle="none", label="robot's AUC"),
+    ]
+    fig.legend(handles=handles, loc="upper right", fontsize="small", frameon=False, ncol=3)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _finish(fig, path, formats)
+
+
+def plot_fleet_alone(pairs: list[dict[str, Any]], path: Path, formats: Sequence[str] = ()) -> None:
+    """Each robot of a fleet at its AUC taught alone (x) and in the fleet (y), one colour per
+    group: on the diagonal it kept all of it, above the dotted line 90%."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
+    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for p in pairs:
+        groups[p["group"]].append(p)
+    for group, ps in groups.items():
+        ax.scatter([p["alone_auc"] for p in ps], [p["auc"] for p in ps], alpha=0.75, label=group)
+    values = [v for p in pairs for v in (p["auc"], p["alone_auc"])]
+    low, high = min([0.0, *values]), max([1.0, *values])
+    ax.plot([low, high], [low, high], "--", color="grey", linewidth=1, label="as alone")
+    ax.plot(
+        [low, high], [0.9 * low, 0.9 * high], ":", color="grey", linewidth=1, label="90% of alone"
+    )
+    ax.set_xlabel("AUC taught alone (the reference's robot of the same seed)")
+    ax.set_ylabel("AUC in the fleet")
+    ax.set_title("each robot: in the fleet against alone", loc="left", fontsize="medium")
+    ax.grid(alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
     _finish(fig, path, formats)
 
@@ -1596,6 +2039,174 @@ def teacher_blocks(teachers: list[dict[str, Any]], figures: Figures) -> list[Blo
     return blocks
 
 
+def _fmt_ms(stats: tuple[float, float] | None, n: int, spec: str) -> str:
+    """A group's mean over its fleets (± std when more than one), or – without one."""
+    if stats is None:
+        return "–"
+    mean = format(stats[0], spec)
+    return mean if n < 2 else f"{mean} ± {format(stats[1], spec)}"
+
+
+def _times(ratio: float | None) -> str:
+    return "" if ratio is None else f" ({ratio:.3g}×)"
+
+
+def fleet_blocks(numbers: Numbers, figures: Figures) -> list[Block]:
+    """A teacher's limited time (`[teacher] answer_actions`), for runs with a fleet.csv: per
+    group of fleets the fleet's AUC, the teacher's busy and idle time, the waits, the requests
+    expired and the return on the teacher's effort; each robot against itself taught alone
+    where the reference ran so; the waits, the teacher's time over the fleet clock and whom it
+    served, drawn. Nothing for runs without a fleet.csv."""
+    fleets = numbers.fleets
+    if not fleets:
+        return []
+    table = numbers.fleet_table
+    ref = next((e for e in table if e["reference"]), None)
+    blocks: list[Block] = [
+        ("h2", "A teacher's limited time: many robots, one teacher"),
+        (
+            "p",
+            f"{count(len(fleets), 'fleet')} (a teacher of limited time, `[teacher] "
+            "answer_actions`, and the robots that shared it; from each run's fleet.csv and "
+            "requests.csv): the oracle answered in the fleet's time, one robot at a time, each "
+            "answer taking it `answer_actions` actions of the fleet's clock, so its time here "
+            'does apply (docs/measures.md, "A teacher\'s limited time").',
+        ),
+    ]
+    header = ["fleets of", "fleets", "robots", "fleet AUC" + (" (×ref)" if ref else "")]
+    header += ["worst robot's AUC", "labels" + (" (×ref)" if ref else ""), "teacher busy"]
+    header += ["idle share", "wait (mean)", "requests", "expired", "AUC per label"]
+    header += ["AUC per 1,000 teacher actions"]
+    rows = []
+    for e in table:
+        n = int(e["fleets"])
+        name = f"{e['group']} (reference: no shared teacher)" if e["reference"] else e["group"]
+        auc = _fmt_ms(e["auc_mean"], n, ".4f")
+        labels = _fmt_ms(e["robot_labels"], n, ".0f")
+        if ref is not None and not e["reference"]:
+            auc += _times(e["auc_ratio"])
+            labels += _times(e["labels_ratio"])
+        share = e["idle_share"]
+        expired = e["expired_share"]
+        rows.append(
+            [
+                name,
+                str(n),
+                _fmt_ms(e["robots"], 1, ".0f"),
+                auc,
+                _fmt_ms(e["auc_min"], n, ".3f"),
+                labels,
+                _fmt_ms(e["teacher_actions"], n, ",.0f"),
+                "–" if share is None else f"{share[0]:.1%}",
+                _fmt_ms(e["wait_mean"], n, ".1f"),
+                _fmt_ms(e["requests"], n, ",.0f"),
+                "–" if expired is None else f"{expired[0]:.1%}",
+                _fmt_ms(e["auc_per_label"], 1, ".3g"),
+                _fmt_ms(e["auc_per_kaction"], 1, ".3g"),
+            ]
+        )
+    blocks.append(("table", (header, rows)))
+    blocks.append(
+        (
+            "p",
+            "Per group (a sweep's point, else a run), mean ± std over its fleets: the fleet's "
+            "AUC (its robots' mean) and its worst robot's; labels: those its robots received, "
+            "summed; teacher busy: actions of fleet time the teacher spent serving (each "
+            "granted request from grant to release, each plain query's answer); idle share: "
+            "the rest of the fleet's time (its latest robot's clock); wait: actions from a "
+            "granted item's request to its grant; expired: the share of the requests and "
+            "plain queries never served; return on the teacher's effort: the fleet's AUC per "
+            "label the teacher gave, and per 1,000 actions of its busy time (the means over "
+            "the fleets)."
+            + (
+                f" ×ref: against the means of {ref['group']}'s runs, whose robots shared no "
+                "teacher of limited time (measured as fleets of the same robots)."
+                if ref
+                else ""
+            ),
+        )
+    )
+    pairs = numbers.fleet_pairs
+    if pairs:
+        plot_fleet_alone(pairs, figures.path("fleet_alone"), FIGURE_FORMATS)
+        blocks += [
+            ("h2", "Each robot of a fleet against itself taught alone"),
+            figures.added("fleet_alone", "each robot's AUC in its fleet against alone"),
+        ]
+        by_group: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for p in pairs:
+            by_group[p["group"]].append(p)
+        rows = []
+        for group, ps in by_group.items():
+            ratios = [p["ratio"] for p in ps if p["ratio"] is not None]
+            kept = sum(1 for r in ratios if r >= 0.9)
+            worst = min(ps, key=lambda p: p["auc"])
+            rows.append(
+                [
+                    group,
+                    str(len(ps)),
+                    f"{float(np.mean(ratios)):.1%}" if ratios else "–",
+                    f"{min(ratios):.1%}" if ratios else "–",
+                    f"{kept}/{len(ratios)}",
+                    f"{worst['robot']} of {worst['run']}: {worst['auc']:.3f} "
+                    f"(alone {worst['alone_auc']:.3f})",
+                ]
+            )
+        header = ["fleets of", "robots", "AUC kept (mean)", "lowest kept"]
+        header += ["robots keeping ≥ 90%", "worst robot"]
+        blocks.append(("table", (header, rows)))
+        blocks.append(
+            (
+                "p",
+                f"Each robot of a fleet beside the reference's ({numbers.reference}) robot with "
+                "its task and seed, which shared no teacher: its AUC in the fleet over its AUC "
+                "alone (the target: each robot keeps at least 90% of it).",
+            )
+        )
+    if plot_fleet_waits(fleets, figures.path("fleet_waits"), FIGURE_FORMATS):
+        blocks += [
+            ("h2", "The robots' waits"),
+            figures.added("fleet_waits", "histogram of the waits for the teacher"),
+            (
+                "p",
+                "Each granted request's (and plain query's) wait, in actions of fleet time "
+                "from the request to its grant, per group; the expired ones waited "
+                "`expire_actions` each and are counted in the legend.",
+            ),
+        ]
+    plot_fleet_clock(fleets, figures.path("fleet_clock"), FIGURE_FORMATS)
+    shown = min(len(fleets), MAX_TIMELINE_RUNS)
+    more = f" The first {shown} fleets of {len(fleets)} only." if len(fleets) > shown else ""
+    old = [f.label for f in fleets[:shown] if f.busy is None]
+    blocks += [
+        ("h2", "The teacher's time over the fleet's clock"),
+        figures.added("fleet_clock", "the teacher busy and idle over the fleet clock"),
+        (
+            "p",
+            "The teacher busy (bars: from a grant to its release) and idle (gaps) over the "
+            "fleet's action clock, and the items in its queue (line)."
+            + more
+            + (
+                f" No busy spans for {', '.join(old)}: its requests.csv, written before "
+                "requests.csv had its `ended` column, does not say when each grant ended."
+                if old
+                else ""
+            ),
+        ),
+    ]
+    plot_fleet_robots(fleets, figures.path("fleet_robots"), FIGURE_FORMATS)
+    blocks += [
+        ("h2", "Whom the teacher served"),
+        figures.added("fleet_robots", "each robot's requests granted and expired, and its AUC"),
+        (
+            "p",
+            "Per robot of a fleet: its requests and plain queries granted and expired (bars), "
+            "and its AUC (diamonds)." + more,
+        ),
+    ]
+    return blocks
+
+
 def build_report(source: Path, out: Path | None = None) -> Report:
     """Read the store(s) under `source` and write the report into `out` (default: `source`,
     or its folder when `source` is a store file): its numbers computed first, then its
@@ -1610,6 +2221,7 @@ def build_report(source: Path, out: Path | None = None) -> Report:
         blocks += results_blocks(numbers, figures, sweep)
         blocks += timeline_blocks(runs, figures)
         blocks += teacher_blocks(numbers.teachers, figures)
+        blocks += fleet_blocks(numbers, figures)
         blocks += model_blocks(runs, figures)
         blocks += paper_figures_blocks(figures)
     return write_report(out, title, blocks, numbers, sweep, left_out, figures)
@@ -1630,6 +2242,12 @@ class Numbers:
     """Why it is the reference, in words."""
     tested: list[Comparison]
     untested: list[str]
+    fleets: list[Fleet] = field(default_factory=list)
+    """The teachers of limited time (runs with a fleet.csv), none in most studies."""
+    fleet_table: list[dict[str, Any]] = field(default_factory=list)
+    """`fleet_groups`: their measures per group of fleets, the reference's first if any."""
+    fleet_pairs: list[dict[str, Any]] = field(default_factory=list)
+    """`alone_pairs`: each robot of a fleet beside itself taught alone, where it was."""
 
 
 def compute(runs: list[RunData], sweep: SweepInfo | None) -> Numbers:
@@ -1645,6 +2263,7 @@ def compute(runs: list[RunData], sweep: SweepInfo | None) -> Numbers:
     else:
         why = "the first condition; no AMPS robot ran"
     tested, untested = comparisons(results, reference)
+    fleets = fleets_of(runs, results)
     return Numbers(
         results,
         condition_rows(results),
@@ -1654,6 +2273,9 @@ def compute(runs: list[RunData], sweep: SweepInfo | None) -> Numbers:
         why,
         tested,
         untested,
+        fleets,
+        fleet_groups(fleets, results, reference) if fleets else [],
+        alone_pairs(fleets, results, reference) if fleets else [],
     )
 
 
@@ -1886,6 +2508,13 @@ def write_report(
     page = out / "report.html"
     page.write_text(to_html(blocks, title, out), encoding="utf-8")
     path = out / "report.json"
+    fleet: dict[str, Any] = {}
+    if numbers.fleets:  # a teacher of limited time: only then is the key there
+        fleet["fleet"] = {
+            "fleets": [fleet_numbers(f) for f in numbers.fleets],
+            "groups": numbers.fleet_table,
+            "alone": numbers.fleet_pairs,
+        }
     path.write_text(
         json.dumps(
             {
@@ -1900,6 +2529,7 @@ def write_report(
                 "robots": [robot_numbers(r) for r in numbers.results],
                 "teachers": numbers.teachers,
                 "left_out": [str(p) for p in left_out],
+                **fleet,
             },
             indent=2,
         ),
@@ -1976,7 +2606,8 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
         "report.html (one file, figures embedded), report.json and figures/ (PNG and PDF). "
         "Headline measures with bootstrap 95% confidence intervals, paired tests between "
         "conditions across seeds, learning curves, effort against performance, a sweep's own "
-        "figures, timelines, the teacher's time, the feedback model."
+        "figures, timelines, the teacher's time (and, for a teacher of limited time, its "
+        "fleet's measures), the feedback model."
     )
     parser.add_argument(
         "folder", type=Path, help=f"a run folder, a sweep folder of run folders, or a {STORE_NAME}"
