@@ -541,6 +541,11 @@ class Launcher:
             if not self._teach(procs, names, total, flags, run_dir, learners, done):
                 self.console.print("[yellow]the teacher quit the console before the end[/]")
                 raise KeyboardInterrupt
+        elif not learners and bus is None and not procs.children:
+            self.console.print(
+                "nothing of the study runs on this host but outside programs, which join by "
+                "themselves with the configuration written here: this host's part is done"
+            )
         elif not learners:
             with contextlib.ExitStack() as watching:
                 notices = None if bus is None else self._watch_outside(bus, watching)

@@ -533,3 +533,32 @@ robots = ["*"]
     check_every_episode_once(run_dir, episodes)
     assert lost_and_back(logs), "a robot lost its environment mid-episode"
     assert not processes_with(study_id), "processes left behind"
+
+
+def test_a_host_with_only_the_outside_environment_writes_its_configuration_and_ends(
+    tmp_path: Path, study_id: str
+) -> None:
+    """A host the study gives nothing but the sim, which an outside program takes, starts
+    nothing: it writes the environment's configuration, says how to join, and is done (it
+    does not wait for a study it takes no part in)."""
+    hosts = """
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+services = ["recorder", "teacher", "trainer"]
+robots = ["*"]
+[hosts.bridge]
+address = "127.0.0.2"
+services = ["sim"]
+"""
+    study = tmp_path / "study.toml"
+    study.write_text(study_text(study_id, 1, '[sim]\nkind = "external"', hosts), "utf-8")
+    runs = tmp_path / "runs"
+    out = amps("run", str(study), "--host", "bridge", "--insecure", "--runs", str(runs))
+    said = out.stdout + out.stderr
+    assert out.returncode == 0, said
+    [config] = sim_config(runs, study_id)()
+    conf = zenoh.Config.from_file(str(config))  # read as the environment reads it
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert "an outside environment may join" in said and "this host's part is done" in said
+    assert not list((config.parent / "logs").iterdir()), "no process started"
