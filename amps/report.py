@@ -1426,68 +1426,93 @@ def plot_fleet_waits(fleets: list[Fleet], path: Path, formats: Sequence[str] = (
     return True
 
 
-def queue_length(items: list[dict[str, Any]]) -> tuple[list[float], list[int]]:
-    """The teacher's queue over the fleet clock: (times, length from each time on); an item
-    is queued from when it was made until it was granted or expired."""
-    events: dict[float, int] = defaultdict(int)
-    for i in items:
-        if i["arrival"] is None or i["decided"] is None:
-            continue
-        events[float(i["arrival"])] += 1
-        events[float(i["decided"])] -= 1
-    times = sorted(events)
-    lengths = [int(n) for n in np.cumsum([events[t] for t in times])]
-    return [0.0, *times], [0, *lengths]
+FLEET_CLOCK_BINS = 100
+"""The fleet clock figure cuts each fleet's time into this many equal spans."""
+
+
+def _overlaps(spans: list[tuple[float, float]], edges: np.ndarray) -> np.ndarray:
+    """Per span between consecutive `edges`, the length of `spans` inside it, summed."""
+    if not spans:
+        return np.zeros(len(edges) - 1)
+    starts, ends = (np.array(x, dtype=float)[:, None] for x in zip(*spans, strict=True))
+    inside = np.minimum(ends, edges[None, 1:]) - np.maximum(starts, edges[None, :-1])
+    return np.clip(inside, 0.0, None).sum(axis=0)
+
+
+def fleet_clock(
+    f: Fleet, bins: int = FLEET_CLOCK_BINS
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The fleet's clock (0 to its latest robot's clock) cut into `bins` equal spans: their
+    edges, the share of each the teacher was busy (None when requests.csv does not say when
+    grants ended), and the items queued in each on average (an item is queued from when it was
+    made until it was granted or expired)."""
+    decided = [float(i["decided"]) for i in f.items if i["decided"] is not None]
+    end = f.value("fleet_actions") or max(decided, default=0.0) or 1.0
+    edges = np.linspace(0.0, end, bins + 1)
+    width = edges[1:] - edges[:-1]
+    busy = f.busy
+    share = None if busy is None else _overlaps(busy, edges) / width
+    queued = [
+        (float(i["arrival"]), float(i["decided"]))
+        for i in f.items
+        if i["arrival"] is not None and i["decided"] is not None
+    ]
+    return edges, share, _overlaps(queued, edges) / width
+
+
+def shown_fleets(fleets: list[Fleet]) -> list[Fleet]:
+    """The fleets a figure of a few shows (MAX_TIMELINE_RUNS): the first of each group, then
+    the next of each, and so on."""
+    groups = list(_by_fleet_group(fleets).values())
+    order = [fs[i] for i in range(max(map(len, groups), default=0)) for fs in groups if i < len(fs)]
+    return order[:MAX_TIMELINE_RUNS]
 
 
 def plot_fleet_clock(fleets: list[Fleet], path: Path, formats: Sequence[str] = ()) -> None:
-    """Per fleet (the first MAX_TIMELINE_RUNS): the teacher busy (bars) and idle (gaps) over
-    the fleet's action clock, and the length of its queue (line)."""
+    """Per fleet shown (`shown_fleets`): over the fleet's action clock, the share of each span
+    of it the teacher was busy (filled; the rest idle), and the items in its queue on average
+    (line)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     plt = _pyplot()
-    shown = fleets[:MAX_TIMELINE_RUNS]
+    shown = shown_fleets(fleets)
     fig, axes = plt.subplots(
-        len(shown), 1, figsize=(10, 0.6 + 1.6 * len(shown)), dpi=110, squeeze=False
+        len(shown), 1, figsize=(10, height := 0.7 + 1.8 * len(shown)), dpi=110, squeeze=False
     )
     for ax, f in zip(axes[:, 0], shown, strict=True):
-        end = f.value("fleet_actions") or max([float(i["decided"] or 0) for i in f.items] or [1.0])
-        busy = f.busy
-        if busy:
-            ax.broken_barh(
-                [(a, b - a) for a, b in busy], (0.0, 1.0), color="tab:blue", alpha=0.55, linewidth=0
-            )
-        ax.set_xlim(0, end)
-        ax.set_ylim(0, 1)
-        ax.set_yticks([])
+        edges, busy, queued = fleet_clock(f)
+        if busy is not None:
+            ax.stairs(busy, edges, fill=True, color="tab:blue", alpha=0.5)
+        ax.set_xlim(edges[0], edges[-1])
+        ax.set_ylim(0, 1.02)
+        ax.set_ylabel("busy share", fontsize="small")
         idle = f.value("idle_share")
-        share = "" if idle is None else f": busy {1 - idle:.0%} of {end:,.0f} actions"
+        share = "" if idle is None else f": busy {1 - idle:.0%} of {edges[-1]:,.0f} actions"
         ax.set_title(f"{f.label} / {f.teacher}{share}", loc="left", fontsize="small")
-        times, lengths = queue_length(f.items)
         twin = ax.twinx()
-        twin.step([*times, end], [*lengths, lengths[-1]], where="post", color="tab:orange")
-        twin.set_ylim(0, max(1, *lengths) * 1.1)
-        twin.set_ylabel("queued", fontsize="small")
-    axes[-1, 0].set_xlabel("fleet time (actions)")
+        twin.stairs(queued, edges, color="tab:orange", linewidth=1.4)
+        twin.set_ylim(0, max(1.0, float(queued.max(initial=0.0))) * 1.1)
+        twin.set_ylabel("queued (mean)", fontsize="small")
+    axes[-1, 0].set_xlabel(f"fleet time (actions), in {FLEET_CLOCK_BINS} equal spans")
     handles = [
-        Patch(color="tab:blue", alpha=0.55, label="teacher busy"),
+        Patch(color="tab:blue", alpha=0.5, label="teacher busy (share of the span)"),
         Patch(facecolor="white", edgecolor="grey", label="teacher idle"),
-        Line2D([], [], color="tab:orange", label="requests queued"),
+        Line2D([], [], color="tab:orange", label="items queued (mean over the span)"),
     ]
     fig.legend(handles=handles, loc="upper right", fontsize="small", frameon=False, ncol=3)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / height))  # the legend above the first title
     _finish(fig, path, formats)
 
 
 def plot_fleet_robots(fleets: list[Fleet], path: Path, formats: Sequence[str] = ()) -> None:
-    """Per fleet (the first MAX_TIMELINE_RUNS), per robot: its requests granted and expired
+    """Per fleet shown (`shown_fleets`), per robot: its requests granted and expired
     (bars) and its AUC (diamonds): whom the teacher served, and how each learnt."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     plt = _pyplot()
-    shown = fleets[:MAX_TIMELINE_RUNS]
+    shown = shown_fleets(fleets)
     cols = min(2, len(shown))
     rows = math.ceil(len(shown) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 3.4 * rows), dpi=110, squeeze=False)
@@ -1530,26 +1555,30 @@ def plot_fleet_robots(fleets: list[Fleet], path: Path, formats: Sequence[str] = 
 
 
 def plot_fleet_alone(pairs: list[dict[str, Any]], path: Path, formats: Sequence[str] = ()) -> None:
-    """Each robot of a fleet at its AUC taught alone (x) and in the fleet (y), one colour per
-    group: on the diagonal it kept all of it, above the dotted line 90%."""
+    """Per group of fleets, each robot's AUC in its fleet as a share of its AUC taught alone
+    (one dot per robot, spread sideways): at 100% it kept all of it, above the dotted line 90%."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
-    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    groups: dict[str, list[float]] = defaultdict(list)
     for p in pairs:
-        groups[p["group"]].append(p)
-    for group, ps in groups.items():
-        ax.scatter([p["alone_auc"] for p in ps], [p["auc"] for p in ps], alpha=0.75, label=group)
-    values = [v for p in pairs for v in (p["auc"], p["alone_auc"])]
-    low, high = min([0.0, *values]), max([1.0, *values])
-    ax.plot([low, high], [low, high], "--", color="grey", linewidth=1, label="as alone")
-    ax.plot(
-        [low, high], [0.9 * low, 0.9 * high], ":", color="grey", linewidth=1, label="90% of alone"
+        if p["ratio"] is not None:
+            groups[p["group"]].append(100.0 * p["ratio"])
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.4 * len(groups) + 2.5), 4.5), dpi=110)
+    spread = np.random.default_rng(0)  # the dots' sideways spread only, drawn the same each time
+    for x, kept in enumerate(groups.values()):
+        jitter = spread.uniform(-0.18, 0.18, len(kept))
+        ax.scatter(x + jitter, kept, alpha=0.7, s=22)
+        ax.plot([x - 0.3, x + 0.3], [np.mean(kept)] * 2, color="black", linewidth=1.5)
+    ax.axhline(100.0, color="grey", linestyle="--", linewidth=1, label="as alone")
+    ax.axhline(90.0, color="grey", linestyle=":", linewidth=1, label="90% of alone")
+    ax.set_xticks(range(len(groups)), list(groups), rotation=20, ha="right", fontsize="small")
+    ax.set_ylabel("AUC in the fleet, % of its AUC alone")
+    ax.set_title(
+        "each robot in its fleet against itself alone (bar: the mean)",
+        loc="left",
+        fontsize="medium",
     )
-    ax.set_xlabel("AUC taught alone (the reference's robot of the same seed)")
-    ax.set_ylabel("AUC in the fleet")
-    ax.set_title("each robot: in the fleet against alone", loc="left", fontsize="medium")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="lower left", fontsize="small")
     _finish(fig, path, formats)
 
 
@@ -2131,7 +2160,7 @@ def fleet_blocks(numbers: Numbers, figures: Figures) -> list[Block]:
         plot_fleet_alone(pairs, figures.path("fleet_alone"), FIGURE_FORMATS)
         blocks += [
             ("h2", "Each robot of a fleet against itself taught alone"),
-            figures.added("fleet_alone", "each robot's AUC in its fleet against alone"),
+            figures.added("fleet_alone", "each robot's AUC in its fleet as a share of alone"),
         ]
         by_group: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for p in pairs:
@@ -2175,20 +2204,25 @@ def fleet_blocks(numbers: Numbers, figures: Figures) -> list[Block]:
             ),
         ]
     plot_fleet_clock(fleets, figures.path("fleet_clock"), FIGURE_FORMATS)
-    shown = min(len(fleets), MAX_TIMELINE_RUNS)
-    more = f" The first {shown} fleets of {len(fleets)} only." if len(fleets) > shown else ""
-    old = [f.label for f in fleets[:shown] if f.busy is None]
+    shown = shown_fleets(fleets)
+    more = ""
+    if len(fleets) > len(shown):
+        more = (
+            f" {count(len(shown), 'fleet')} of {len(fleets)} only (the first of each group first)."
+        )
+    old = [f.label for f in shown if f.busy is None]
     blocks += [
         ("h2", "The teacher's time over the fleet's clock"),
         figures.added("fleet_clock", "the teacher busy and idle over the fleet clock"),
         (
             "p",
-            "The teacher busy (bars: from a grant to its release) and idle (gaps) over the "
-            "fleet's action clock, and the items in its queue (line)."
+            f"The fleet's action clock cut into {FLEET_CLOCK_BINS} equal spans: the share of "
+            "each the teacher was busy (filled: from a grant to its release; the rest idle), "
+            "and the items in its queue, on average over the span (line)."
             + more
             + (
-                f" No busy spans for {', '.join(old)}: its requests.csv, written before "
-                "requests.csv had its `ended` column, does not say when each grant ended."
+                f" No busy share for {', '.join(old)}: written before requests.csv had its "
+                "`ended` column, it does not say when each grant ended."
                 if old
                 else ""
             ),

@@ -15,7 +15,16 @@ from pathlib import Path
 import pytest
 
 from amps.launcher import run_study_file
-from amps.report import FLEET_FILE, ReportError, build_report, queue_length, read_fleet
+from amps.report import (
+    FLEET_FILE,
+    ReportError,
+    build_report,
+    fleet_clock,
+    fleets_of,
+    load_runs,
+    read_fleet,
+    robot_results,
+)
 from amps.results import REQUEST_FIELDS, fleet_summary_fields, sweep_fleet_columns
 from amps.sweep import load_sweep, summary_fields, write_summaries
 from tests.helpers import ROOT, amps, write_sweep
@@ -82,7 +91,7 @@ def test_a_fleets_run_report_has_its_fleet_section(busy_run: Path, tmp_path: Pat
         assert (tmp_path / "report" / "figures" / f"{name}.png").stat().st_size > 1000
         assert (tmp_path / "report" / "figures" / f"{name}.pdf").stat().st_size > 1000
     assert not (tmp_path / "report" / "figures" / "fleet_alone.png").exists()
-    assert "No busy spans" not in text, "requests.csv says when each grant ended"
+    assert "No busy share" not in text, "requests.csv says when each grant ended"
 
 
 def test_requests_csv_says_when_each_grant_ended(busy_run: Path) -> None:
@@ -107,13 +116,25 @@ def test_a_run_of_today_has_no_fleet_section(tmp_path: Path) -> None:
     assert not list((tmp_path / "report" / "figures").glob("fleet_*"))
 
 
+def test_the_fleet_clock_adds_up_to_the_teachers_time(busy_run: Path) -> None:
+    """The fleet clock figure's spans: the teacher's busy time in them sums to fleet.csv's
+    teacher_actions, the queue's to the items' waits."""
+    runs, _ = load_runs(busy_run)
+    [fleet] = fleets_of(runs, robot_results(runs))
+    edges, busy, queued = fleet_clock(fleet, bins=7)
+    width = edges[1:] - edges[:-1]
+    assert edges[0] == 0 and edges[-1] == fleet.value("fleet_actions") and len(width) == 7
+    assert busy is not None and busy.min() >= 0 and busy.max() <= 1 + 1e-9
+    assert float((busy * width).sum()) == pytest.approx(fleet.value("teacher_actions"))
+    waits = sum(float(i["wait"]) for i in fleet.items)
+    assert float((queued * width).sum()) == pytest.approx(waits)
+
+
 def test_an_older_requests_csv_and_a_broken_fleet_csv(busy_run: Path, tmp_path: Path) -> None:
     """A run written before requests.csv had `ended`: reported, its busy spans said missing;
     a fleet.csv that cannot be read: one line."""
     fleet, items = read_fleet(busy_run)
     assert fleet and items and all("ended" in i for i in items)
-    times, lengths = queue_length(items)
-    assert lengths[0] == 0 and lengths[-1] == 0 and min(lengths) >= 0 and len(times) > 1
     old = tmp_path / "old"
     old.mkdir()
     for name in ("store.sqlite", "study.json", FLEET_FILE):
@@ -124,7 +145,7 @@ def test_an_older_requests_csv_and_a_broken_fleet_csv(busy_run: Path, tmp_path: 
         writer.writeheader()
         writer.writerows(rows)
     build_report(old)
-    assert "No busy spans for old" in (old / "report.md").read_text(encoding="utf-8")
+    assert "No busy share for old" in (old / "report.md").read_text(encoding="utf-8")
     (old / FLEET_FILE).write_text("teacher,requests\noracle,many\n", encoding="utf-8")
     with pytest.raises(ReportError, match=r"fleet\.csv or requests\.csv cannot be read"):
         build_report(old)
