@@ -986,12 +986,9 @@ def fleet_groups(
         entry: dict[str, Any] = {"group": reference, "fleets": len(runs), "reference": True}
         for name in FLEET_MEASURES:
             known = [float(x) for v in runs if (x := v.get(name)) is not None]
-            entry[name] = mean_std(known) if known else None
+            entry[name] = mean_std(known) if known and name in FLEET_REFERENCE_MEASURES else None
         table.append(entry)
-    groups: dict[str, list[Fleet]] = defaultdict(list)
-    for f in fleets:
-        groups[f.group].append(f)
-    for group, fs in groups.items():
+    for group, fs in _by_fleet_group(fleets).items():
         entry = {"group": group, "fleets": len(fs), "reference": False}
         for name in FLEET_MEASURES:
             known = [x for f in fs if (x := f.value(name)) is not None]
