@@ -358,8 +358,18 @@ class Launcher:
         if spec.teacher is not None and spec.teacher.kind != "oracle":
             outside.add("teacher")
         here = [p for p in study_principals(spec) if p.role not in outside]
+        # the robots start once an outside environment has joined; told of it, they wait for
+        # it however long if it leaves mid-study
+        sim = f"{roles.bus_role('sim')}/{roles.fixed_name('sim')}"
+        joins = ["--wait-for-join", sim] if "sim" in outside else []
         return [
-            PlannedService(roles.process_name(p.role, p.name), p.role, p.name, flags) for p in here
+            PlannedService(
+                roles.process_name(p.role, p.name),
+                p.role,
+                p.name,
+                [*flags, *(joins if p.role == "robot" else [])],
+            )
+            for p in here
         ]
 
     def prepare_run_dir(self) -> Path:
@@ -585,12 +595,10 @@ class Launcher:
             what = f"the outside teacher {teacher.name}"
             watches.append(watching.enter_context(TokenWatch(bus, token, what)))
         if self.spec.sim.kind == "external":
-            from services.learner.service import SIM_RECOVERY_WAIT_S
-
             token = bus.keys.alive(roles.bus_role("sim"), roles.fixed_name("sim"))
             meanwhile = (
-                "each robot waits for an environment to join again (up to "
-                f"{SIM_RECOVERY_WAIT_S:.0f} s), then ends the episode it was in and goes on"
+                "each robot waits for an environment to join again, however long it takes, "
+                "then ends the episode it was in and goes on"
             )
             what = "the outside environment"
             watches.append(watching.enter_context(TokenWatch(bus, token, what, meanwhile)))

@@ -101,6 +101,38 @@ def test_external_is_a_sim_kind_and_the_launcher_starts_no_simulator() -> None:
     assert builtin.sim.kind == "builtin"
     plan = Launcher(builtin, None, Path("unused")).local_plan("tcp/127.0.0.1:7450")
     assert [role for _, role, _, _ in plan] == ["recorder", "sim", "teacher", "robot"]
+    told = {role: "--wait-for-join" in flags for _, role, _, flags in plan}
+    assert not any(told.values())
+    outside = Launcher(spec, None, Path("unused")).local_plan("tcp/127.0.0.1:7450")
+    for _, role, _, flags in outside:  # on one machine too: they wait for it if it leaves
+        assert ("sim/sim" in flags) == (role == "robot")
+
+
+@pytest.mark.parametrize("outside", [True, False])
+def test_a_robot_waits_for_an_outside_environment_however_long_it_is_away(
+    outside: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from services.bus import RequestTimeout
+    from services.learner import service
+
+    asked: list[float] = []
+
+    def describe(_bus: object, _run: object, wait_s: float) -> None:
+        asked.append(wait_s)
+        if len(asked) < 5:  # away for five waits: far past SIM_RECOVERY_WAIT_S in all
+            raise RequestTimeout("no simulator")
+
+    monkeypatch.setattr(service, "describe", describe)
+    [run] = parse_study(raw_study({"kind": "external"})).robot_runs()
+    env = object.__new__(service.BusEnv)  # recover needs no session of its own here
+    env.bus, env.spec, env.outside = None, run, outside  # type: ignore[assignment]
+    if outside:
+        env.recover(RuntimeError("lost"))
+        assert asked == [service.JOIN_NOTICE_S] * 5
+    else:
+        with pytest.raises(RequestTimeout):
+            env.recover(RuntimeError("lost"))
+        assert asked == [service.SIM_RECOVERY_WAIT_S]
 
 
 @pytest.mark.parametrize(

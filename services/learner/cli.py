@@ -93,7 +93,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         action="append",
         default=[],
         help="start only once this outside program (a teacher or an environment the study does "
-        "not start) has joined, however long it takes (repeatable; by its liveliness token)",
+        "not start) has joined, however long it takes (repeatable; by its liveliness token); "
+        "an outside environment (sim/NAME) that leaves mid-study is waited for so too",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     add_zenoh_arguments(parser)
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         try:
             wait_for_services(bus, set(args.wait_for))
             wait_for_joins(bus, set(args.wait_for_join))
-            run(bus, spec, args.checkpoints)
+            outside_env = any(join.split("/")[0] == "sim" for join in args.wait_for_join)
+            run(bus, spec, args.checkpoints, outside_env)
         except (RequestTimeout, RemoteError, CheckpointError) as exc:
             log.error("robot %s stopped: %s", spec.robot, exc)
             report_failure(bus, spec, str(exc))

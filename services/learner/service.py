@@ -70,7 +70,8 @@ PEERS_WAIT_S = 120.0
 SIM_LOST_CODES = frozenset({"unknown_robot", "not_started"})
 """Error codes that mean the simulator restarted and no longer holds this robot's episode."""
 SIM_RECOVERY_WAIT_S = 120.0
-"""How long a robot waits for a lost simulator to come back before it gives up."""
+"""How long a robot waits for a lost simulator to come back before it gives up (an outside
+environment, one it was told to wait for to join, it waits for however long)."""
 CLOCK_SKEW_S = 5.0
 """Margin on the teacher's clock when asking for the labels given since a checkpoint."""
 RESEND_EVERY_S = 2.0
@@ -145,10 +146,11 @@ def describe(bus: Bus, run: RobotRun, wait_s: float = SIM_WAIT_S) -> EnvDescript
 
 
 class BusEnv:
-    """The robot's environment in the sim service."""
+    """The robot's environment in the sim service; `outside` when an outside program serves it
+    (the robot was told to wait for it to join: `--wait-for-join sim/NAME`)."""
 
-    def __init__(self, bus: Bus, spec: RobotRun) -> None:
-        self.bus, self.spec = bus, spec
+    def __init__(self, bus: Bus, spec: RobotRun, outside: bool = False) -> None:
+        self.bus, self.spec, self.outside = bus, spec, outside
         self._reset = bus.requester(bus.keys.sim(spec.robot, "reset"), EnvResetReply)
         self._step = bus.requester(bus.keys.sim(spec.robot, "step"), EnvStepReply)
 
@@ -175,7 +177,20 @@ class BusEnv:
         """The simulator went away (or restarted and forgot this robot): wait for it, and make
         the robot's environment again. The episode it was in ends there."""
         log.warning("robot %s: simulator lost (%s); waiting for it", self.spec.robot, why)
-        describe(self.bus, self.spec, wait_s=SIM_RECOVERY_WAIT_S)
+        if self.outside:  # an outside environment may take however long to join again
+            started = time.monotonic()
+            while True:
+                try:
+                    describe(self.bus, self.spec, wait_s=JOIN_NOTICE_S)
+                    break
+                except RequestTimeout:
+                    log.info(
+                        "robot %s waits for the outside environment to join again (%.0f s)",
+                        self.spec.robot,
+                        time.monotonic() - started,
+                    )
+        else:
+            describe(self.bus, self.spec, wait_s=SIM_RECOVERY_WAIT_S)
         log.info("robot %s: simulator back; the interrupted episode ends here", self.spec.robot)
 
 
@@ -541,6 +556,7 @@ class Robot(RobotCore):
         spec: RobotRun,
         env: EnvDescription,
         store: CheckpointStore | None = None,
+        outside_env: bool = False,
     ) -> None:
         from services.learner.conditions import condition_class
 
@@ -558,7 +574,7 @@ class Robot(RobotCore):
             BusModel(bus, spec, (env.n_states, env.n_actions)) if condition.uses_model else None
         )
         ports = Ports(
-            env=BusEnv(bus, spec),
+            env=BusEnv(bus, spec, outside_env),
             teacher=self.bus_teacher,
             model=self.bus_model,
             events=self.bus_events,
@@ -635,9 +651,12 @@ class Robot(RobotCore):
         log.info("robot %s: %d labels given while it was down", self.name, len(fresh))
 
 
-def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShapingAgent:
+def run(
+    bus: Bus, spec: RobotRun, checkpoints: Path | None = None, outside_env: bool = False
+) -> PolicyShapingAgent:
     """Run the robot's episodes to the end; returns the trained agent. With a checkpoint
-    folder, resume where a previous run of the same robot stopped."""
+    folder, resume where a previous run of the same robot stopped. With `outside_env`, a lost
+    simulator (an outside program) is waited for however long it takes to join again."""
     robot = spec.robot
     status = bus.keys.robot_status(robot)
     bus.publish(
@@ -646,7 +665,7 @@ def run(bus: Bus, spec: RobotRun, checkpoints: Path | None = None) -> PolicyShap
     )
     env = describe(bus, spec)
     store = CheckpointStore(checkpoints, robot) if checkpoints is not None else None
-    learner = Robot(bus, spec, env, store)
+    learner = Robot(bus, spec, env, store, outside_env)
     first = learner.restore()
     learner.connect()
     learner.catch_up_labels()
