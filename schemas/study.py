@@ -258,6 +258,17 @@ class LearnerParams(Strict):
     measured spare against never (a higher AUC on 8 of 10 tasks, within a std on the others, a
     higher final agreement on all, -2% to +38% labels); deploy/sweeps/active-single-optimal.toml
     measures spare_and_audits."""
+    ask_noops: bool = True
+    """Whether Active AMPS asks about an action its own steps say does nothing: one that never
+    led elsewhere where the robot took it in that state, or, never taken there, in the nearest
+    state (by the states' features) where it was taken. true (the default) asks about it as
+    about any other; false neither asks about nor takes it in an attention request (the robot
+    asks about its next choice instead, as after a disapproval), and a spare question about a
+    state where the teacher approves nothing passes over it unless it is that state's greedy
+    action. Measured on ten tasks (deploy/sweeps/active-noops.toml): fewer labels on Taxi
+    (-17%) and rainy Taxi (-14%), within a std on the blocks task (-5% over 40 seeds), more on
+    slippery CliffWalking (+10%), slippery FrozenLake (+8%) and FrozenLake 8x8 (+6%), the AUC
+    within a std everywhere: a trade, not the default."""
     block_questions: Literal["all", "unsure"] = "all"
     """In an attention request: all asks at every one of its n steps; unsure asks at the first
     and then only where the model is unsure of the step's action (κ < c), taking the others

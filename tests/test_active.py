@@ -217,3 +217,24 @@ def test_model_counts_transitions() -> None:
         model.record(0, 1, nxt)
     assert model.counts[(0, 1)] == {1: 3, 2: 1}
     assert model.likely_next(0, 1) == 1
+
+
+def test_the_model_says_which_actions_do_nothing_from_the_nearest_state_where_taken() -> None:
+    features = np.array([[0.0], [0.1], [1.0], [0.9]])
+    model = LearnedModel(n_states=4, n_actions=2, features=features)
+    assert model.does_nothing(0) == set()  # nothing taken yet: nothing known
+    model.record(0, 1, 0)  # action 1 left state 0 as it was
+    assert model.does_nothing(0) == {1}
+    assert model.does_nothing(3) == {1}  # never taken there: the nearest state where it was
+    model.record(2, 1, 3)  # it moved in state 2, nearer to 3
+    assert model.does_nothing(3) == set() and model.does_nothing(1) == {1}
+    model.record(0, 1, 1)  # once it led elsewhere, it does something
+    assert model.does_nothing(0) == set() and model.does_nothing(1) == set()
+    twin = LearnedModel(n_states=4, n_actions=2, features=np.zeros((4, 1)))
+    twin.record(3, 0, 3)
+    twin.record(1, 0, 2)
+    assert twin.does_nothing(2) == set()  # equally near: the first of equals (state 1)
+    alone = LearnedModel(n_states=2, n_actions=1)  # without features: only where taken
+    alone.record(0, 0, 0, times=2)
+    assert alone.does_nothing(0) == {0} and alone.does_nothing(1) == set()
+    assert alone.stayed[0, 0] == 2 and alone.counts[(0, 0)] == {0: 2}

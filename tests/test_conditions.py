@@ -558,6 +558,51 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
     assert active.elsewhere_question(here)[0] == other
 
 
+def test_a_spare_question_skips_an_action_that_did_nothing_unless_it_is_greedy() -> None:
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare", ask_noops=False))
+    active = condition_class("active_amps")(robot)
+    states = robot.env.decision_states
+    assert states is not None
+    here, elsewhere = states[0], states[1]
+    greedy = robot.agent.greedy_policy()
+    for s in states:
+        robot.taught[s, greedy[s]] = 1
+        robot.agent.delta[s, greedy[s]] = 1.0
+    robot.taught[elsewhere] = 0
+    robot.agent.delta[elsewhere] = 0.0
+    robot.agent.q[elsewhere] = [0.0, 0.0, 0.0, 0.5]  # greedy: 3
+    robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
+    robot.model.record(elsewhere, 2, elsewhere)  # the likeliest did nothing there
+    assert active.elsewhere_question(here) == (elsewhere, 0)
+    robot.model.record(elsewhere, 3, elsewhere)  # the greedy one did nothing: still asked
+    robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.9]
+    assert active.elsewhere_question(here) == (elsewhere, 3)
+    robot.params = robot.params.model_copy(update={"ask_noops": True})
+    robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
+    assert active.elsewhere_question(here) == (elsewhere, 2)
+
+
+@pytest.mark.parametrize("ask_noops", [False, True])
+def test_a_request_asks_about_no_action_the_robot_saw_do_nothing(
+    ask_noops: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    asked_noops = asked = 0
+    real_ask = Robot.ask
+
+    def ask(robot: Robot, at: int, action: int, *args: object, **kwargs: object) -> object:
+        nonlocal asked_noops, asked
+        recalled = bool(args[3]) if len(args) > 3 else bool(kwargs.get("recalled", False))
+        if not recalled:
+            asked += 1
+            asked_noops += action in robot.model.does_nothing(at)
+        return real_ask(robot, at, action, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Robot, "ask", ask)
+    run(study("active_amps", episodes=12, ask_noops=ask_noops, ask_elsewhere="never"))
+    assert asked > 0
+    assert (asked_noops > 0) == ask_noops  # the grid's walls: moves into them do nothing
+
+
 def test_a_single_approval_the_model_contradicts_is_asked_about_again() -> None:
     robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits"))
     active = condition_class("active_amps")(robot)

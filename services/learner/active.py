@@ -101,18 +101,63 @@ def predicted_right(predicted: int, label: int, net_before: int, judged_on: str)
 
 @dataclass
 class LearnedModel:
-    """Transitions seen so far, counted; plans with the most often seen successor of (s, a)."""
+    """Transitions seen so far, counted; plans with the most often seen successor of (s, a),
+    and says which actions do nothing (`does_nothing`), from the states' `features`."""
 
     n_states: int
     n_actions: int
+    features: FloatArray | Sequence[Sequence[float]] | None = None
     counts: dict[tuple[int, int], dict[int, int]] = field(default_factory=lambda: defaultdict(dict))
+    moved: NDArray[np.int64] = field(init=False, repr=False)
+    """Per (s, a): the times it led to another state; `stayed`, the times it left s as it was."""
+    stayed: NDArray[np.int64] = field(init=False, repr=False)
+    nearest: NDArray[np.int64] = field(init=False, repr=False)
+    """Per (s, a): the state nearest to s (by features, the first of equals) where a was taken."""
+    nearest_d2: FloatArray = field(init=False, repr=False)
 
-    def record(self, state: int, action: int, next_state: int) -> None:
+    def __post_init__(self) -> None:
+        shape = (self.n_states, self.n_actions)
+        self.moved = np.zeros(shape, dtype=np.int64)
+        self.stayed = np.zeros(shape, dtype=np.int64)
+        self.nearest = np.full(shape, -1, dtype=np.int64)
+        self.nearest_d2 = np.full(shape, np.inf)
+        if self.features is not None:
+            self.features = np.asarray(self.features, dtype=np.float64)
+
+    def record(self, state: int, action: int, next_state: int, times: int = 1) -> None:
         successors = self.counts[state, action]
-        try:
-            successors[next_state] += 1
-        except KeyError:
-            successors[next_state] = 1
+        successors[next_state] = successors.get(next_state, 0) + times
+        if self.moved.item(state, action) + self.stayed.item(state, action) == 0:
+            self._first_taken(state, action)
+        if next_state == state:
+            self.stayed[state, action] += times
+        else:
+            self.moved[state, action] += times
+
+    def _first_taken(self, state: int, action: int) -> None:
+        """(s, a) taken for the first time: s becomes the nearest such state where it is nearer."""
+        if self.features is None:
+            d2 = np.full(self.n_states, np.inf)
+            d2[state] = 0.0
+        else:
+            f = np.asarray(self.features)
+            d2 = ((f - f[state]) ** 2).sum(axis=1)
+        best, best_d2 = self.nearest[:, action], self.nearest_d2[:, action]
+        nearer = (d2 < best_d2) | ((d2 == best_d2) & ((best < 0) | (state < best)))
+        nearer &= np.isfinite(d2)
+        best[nearer] = state
+        best_d2[nearer] = d2[nearer]
+
+    def does_nothing(self, state: int) -> set[int]:
+        """The actions that the robot's own steps say leave `state` as it is: taken there and
+        never led elsewhere; or, never taken there, never led elsewhere in the nearest state (by
+        the states' features, the first of equals) where they were taken."""
+        taken = (self.moved[state] + self.stayed[state]) > 0
+        near = self.nearest[state]
+        cols = np.arange(self.n_actions)
+        nowhere = np.where(taken, self.moved[state] == 0, near >= 0)
+        nowhere &= taken | (self.moved[np.maximum(near, 0), cols] == 0)
+        return {int(a) for a in np.flatnonzero(nowhere)}
 
     def likely_next(self, state: int, action: int) -> int | None:
         successors = self.counts.get((state, action))

@@ -143,6 +143,10 @@ class Condition:
                 action, first = first, None
             else:
                 action = self.choose(state)
+            noops = self.does_nothing(state)
+            if action in noops and len(disapproved_here | noops) < robot.env.n_actions:
+                disapproved_here |= noops  # as if disapproved: asked about last, not taken
+                action = self.next_to_ask(state, disapproved_here)
             skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
             if skip and robot.confidence(state, action) >= c:
                 asked += 1
@@ -213,7 +217,10 @@ class Condition:
                 continue
             g = int(greedy[s])
             if taught[s].max() <= 0:
-                unjudged = [b for b in range(robot.env.n_actions) if taught.item(s, b) == 0]
+                skip = self.does_nothing(s) - {g}
+                unjudged = [
+                    b for b in range(robot.env.n_actions) if not taught.item(s, b) and b not in skip
+                ]
                 if not unjudged:
                     continue
                 rank, a = 0, max(unjudged, key=lambda b: (p.item(s, b), -b))
@@ -229,6 +236,14 @@ class Condition:
             if best is None or (rank, sure) < best[:2]:
                 best = (rank, sure, s, a)
         return None if best is None else (best[2], best[3])
+
+    def does_nothing(self, state: int) -> set[int]:
+        """The actions not asked about in `state` (`ask_noops`): those the robot's own steps say
+        do nothing there; none for a condition without a model of the teacher."""
+        robot = self.robot
+        if robot.params.ask_noops or not self.uses_model:
+            return set()
+        return robot.model.does_nothing(state)
 
     def next_to_ask(self, state: int, disapproved: set[int]) -> int:
         """After a disapproval in `state`, the action asked about next (`ask_next`): the one

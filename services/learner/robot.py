@@ -312,7 +312,7 @@ class Robot:
         self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
         """With labels_settle: per pair, the teacher's labels of it and the failures since."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
-        self.model = LearnedModel(env.n_states, env.n_actions)
+        self.model = LearnedModel(env.n_states, env.n_actions, env.features)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)
         self.known: set[int] = set()
         self.model_delta = np.zeros((env.n_states, env.n_actions))
@@ -764,7 +764,7 @@ class Robot:
             self.agent.delta[:] = ckpt.delta
             self.judged[:] = ckpt.judged
             for s, a, s2, n in ckpt.transitions:
-                self.model.counts[(s, a)][s2] = n
+                self.model.record(s, a, s2, n)
             self.known = set(ckpt.known)
             self.threshold.t = ckpt.t
             self.inbox.seen = RecentIds(ckpt.labels_seen)
