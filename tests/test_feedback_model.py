@@ -111,6 +111,27 @@ def test_duplicates_merge_and_inconsistent_labels_vote() -> None:
     assert kappa[0, 0] == pytest.approx(0.8)
 
 
+def test_knn_evidence_grows_sure_with_the_net_count_of_labels() -> None:
+    """9 good and 1 bad: agreement stays at 0.8 (below c = 0.9) however often the teacher says
+    it; evidence counts the net of 8 under C = 0.9; one label each way settles nothing."""
+    f = np.array([0.5, 0.5])
+    for confidence, expected in (("agreement", 0.8), ("evidence", 1 - 2 / (1 + 9.0**8))):
+        model = FeedbackModel(2, 2, classifier="knn", knn_k=1, knn_confidence=confidence)
+        for label in [1] * 9 + [-1]:
+            model.add_label(f, 0.0, 0, label)
+        for label in (1, -1):
+            model.add_label(f, 0.0, 1, label)
+        model.fit()
+        p, kappa = model.predict(f[None, :], np.zeros(1))
+        assert p[0, 0] == pytest.approx(0.9)
+        assert kappa[0, 0] == pytest.approx(expected)
+        assert kappa[0, 1] == pytest.approx(0.0)
+    with pytest.raises(InvalidOptionError, match="knn_confidence"):
+        FeedbackModel(2, 2, classifier="knn", knn_confidence="votes")
+    with pytest.raises(InvalidOptionError, match="knn_consistency"):
+        FeedbackModel(2, 2, classifier="knn", knn_consistency=0.5)
+
+
 def test_bagging_grows_sure_with_repeated_labels() -> None:
     """A pair the teacher approved 40 times (and disapproved 3), next to a disapproved pair:
     bootstrapping the labels keeps it in nearly every tree, so the trees agree on it; the

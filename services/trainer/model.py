@@ -129,6 +129,15 @@ class FeedbackModelOptions:
     however many labels it has, so κ stayed near 0.5 on a pair labelled 40 times)."""
     knn_k: int = 5
     """Neighbours (distinct labelled inputs of the same action) in knn."""
+    knn_confidence: Literal["agreement", "evidence"] = "agreement"
+    """knn's κ (before the support factor): agreement, |2p − 1| of the neighbours' labels (the
+    default; with a teacher right a share C of the time it stays near 2C − 1 however many
+    labels there are: 0.8 for C = 0.9); evidence, the more of that and of how far the
+    neighbours' net count of labels (good minus bad) settles the judgement under a teacher of
+    consistency `knn_consistency` (1 − 2 / (1 + (C / (1 − C))^|net|): 0.98 at a net of two),
+    so that a pair taught many times, by one robot or by a teacher's many, is sure."""
+    knn_consistency: float = 0.9
+    """The teacher's consistency C that knn_confidence = evidence assumes."""
     logistic_c: float = 1.0
     """Inverse L2 regularisation of the logistic model."""
     refit_growth: float = 0.02
@@ -148,6 +157,15 @@ class FeedbackModelOptions:
                 raise InvalidOptionError(
                     f"option {name} must be positive, not {getattr(self, name)}"
                 )
+        if self.knn_confidence not in ("agreement", "evidence"):
+            raise InvalidOptionError(
+                "option knn_confidence must be 'agreement' or 'evidence', "
+                f"not {self.knn_confidence!r}"
+            )
+        if not 0.5 < self.knn_consistency < 1:
+            raise InvalidOptionError(
+                f"option knn_consistency must lie in (0.5, 1), not {self.knn_consistency}"
+            )
         if self.bootstrap not in ("labels", "inputs"):
             raise InvalidOptionError(
                 f"option bootstrap must be 'labels' or 'inputs', not {self.bootstrap!r}"
@@ -483,6 +501,7 @@ class KnnClassifier:
 
     def predict(self, z_states: FloatArray) -> tuple[FloatArray, FloatArray]:
         p = np.full((z_states.shape[0], self._n_actions), 0.5)
+        net = np.zeros_like(p)
         for a, entry in enumerate(self._per_action):
             if entry is None:
                 continue
@@ -490,8 +509,15 @@ class KnnClassifier:
             k = min(self._options.knn_k, n_pos.size)
             neighbours = index.kneighbors(z_states, k, return_distance=False)
             pos = n_pos[neighbours].sum(axis=1)
-            p[:, a] = pos / (pos + n_neg[neighbours].sum(axis=1))
-        return p, _margin_confidence(p)
+            neg = n_neg[neighbours].sum(axis=1)
+            p[:, a] = pos / (pos + neg)
+            net[:, a] = pos - neg
+        kappa = _margin_confidence(p)
+        if self._options.knn_confidence == "evidence":
+            c = self._options.knn_consistency
+            settled = 1.0 - 2.0 / (1.0 + (c / (1.0 - c)) ** np.abs(net))
+            kappa = np.maximum(kappa, settled)
+        return p, kappa
 
 
 class LogisticClassifier:
