@@ -1039,6 +1039,9 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
     ref = sweep.meta.reference
     headers = ["runs", "AUC", "×ref" if ref else "", "labels", "×ref" if ref else ""]
     headers += ["to path", "agree", "req.", "model", "hazards"]
+    fleets = any(e.get("fleet_idle_share", "") != "" for e in table)
+    if fleets:  # a teacher of limited time: its queue's measures (sweep_summary.csv's fleet_*)
+        headers += ["expired", "wait", "idle"]
     headers = ["point", *(h for h in headers if h)]
     for study in dict.fromkeys(e["study"] for e in table):
         entries = [e for e in table if e["study"] == study]
@@ -1060,6 +1063,12 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
             cells.append(_mean(entry, "attention_requests"))
             cells.append(_mean(entry, "model_labels"))
             cells.append(_pm(entry, "hazards", ".1f"))
+            if fleets:
+                cells += [
+                    _share(entry.get("fleet_expired_share", "")),
+                    _mean(entry, "fleet_wait"),
+                    _share(entry.get("fleet_idle_share", "")),
+                ]
             rows.append(cells)
         more = f"{sweep.meta.id} · {study} (continued)"
         for part in fitting_tables(console, title, headers, rows, more):
@@ -1070,7 +1079,14 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
         "per robot run; to path: median episode from which the greedy policy keeps to the "
         "teacher's path (runs that got there); agree: final share of states where the greedy "
         "action is one the teacher approves"
-        + (f"; ×ref: ratio of the means to {ref}'s." if ref else "."),
+        + (f"; ×ref: ratio of the means to {ref}'s" if ref else "")
+        + (
+            "; expired, wait, idle (a teacher of limited time): the share of its requests that "
+            "expired in the queue, their mean wait in the fleet's actions, the teacher's idle "
+            "share (fleet_summary.csv has the rest)."
+            if any(e.get("fleet_idle_share", "") != "" for e in table)
+            else "."
+        ),
         style="dim",
     )
 
@@ -1078,6 +1094,10 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
 def _mean(entry: dict[str, Any], measure: str) -> str:
     mean = entry[f"{measure}_mean"]
     return "n/a" if mean == "" else f"{mean:.0f}"
+
+
+def _share(value: Any) -> str:
+    return "n/a" if value == "" else f"{value:.0%}"
 
 
 def _times(value: Any) -> str:

@@ -190,6 +190,7 @@ def fleet_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     done = amps("sweep", str(path), "--out", str(out), "--parallel", "2", timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "fleet_summary.csv" in done.stdout
+    assert "expired" in done.stdout and "idle" in done.stdout  # the table's fleet columns
     return out
 
 
