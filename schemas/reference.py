@@ -196,11 +196,13 @@ token goes ("left the study") and when it is back. The study is over when the la
 rebooted) and a new one join under the same token. The new one holds no robot's environment:
 it answers their requests "unknown_robot" until each asks `describe` again, which each does (a
 robot whose request went unanswered, or was answered "unknown_robot" or "not_started", asks
-`describe` again every 0.2 s for up to 120 s). The episode a robot was in ends there,
-truncated, with its summary; the robot goes on with its next episode, and no episode is lost
-(tests/test_external_env.py stops an environment with kill -9 mid-study, on one machine and
-across hosts). A robot whose environment is away longer than 120 s stops with an error (on one
-machine the study then ends, with the results so far).
+`describe` again every 0.2 s, however long it takes: the launcher tells the robots of a study
+with an outside environment to wait for it, `--wait-for-join sim/sim`, on one machine and
+across hosts, and says every 30 s in each robot's log that it still waits). The episode a
+robot was in ends there, truncated, with its summary; the robot goes on with its next episode,
+and no episode is lost (tests/test_external_env.py stops an environment with kill -9
+mid-study, on one machine and across hosts). A robot of the built-in simulator (not told to
+wait for an outside one) gives up after 120 s and stops with an error.
 
 **What it must answer.** Queryables on `amps/STUDY/sim/*/OP` (the robot is the key's
 second-to-last segment, and the request's `robot` must be it); each query gets one reply, on the
@@ -223,8 +225,9 @@ query's key, a UTF-8 JSON object: the message below or an `error` whose `code` s
 
 A request for a robot whose environment it does not hold (before `describe`, or after the
 program restarted): code "unknown_robot". With "unknown_robot" or "not_started" (or no answer)
-a robot takes its environment as lost: it asks `describe` again (for up to 120 s) and ends the
-episode it was in. Every other error stops the robot.
+a robot takes its environment as lost: it asks `describe` again (however long, for an outside
+environment; up to 120 s for the built-in simulator) and ends the episode it was in. Every
+other error stops the robot.
 
 **Per robot.** Each robot has its own environment and its own episodes; requests of different
 robots may come at once, those of one robot come one at a time and wait for their reply (5 s at
