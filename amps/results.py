@@ -589,16 +589,9 @@ def fleet_summary(sweep_dir: Path) -> list[dict[str, Any]]:
                 values["auc_mean"].append(float(np.mean(aucs)))
                 values["auc_min"].append(min(aucs))
             path = sweep_dir / run_dir / "fleet.csv"
-            if not path.exists():
-                continue
-            with path.open(encoding="utf-8", newline="") as f:
-                for fleet in csv.DictReader(f):
-                    requests = float(fleet["requests"] or 0)
-                    if requests:
-                        values["expired_share"].append(float(fleet["expired"]) / requests)
-                    for name in ("wait_mean", "idle_share", "auc_per_label", "auc_per_kaction"):
-                        if fleet.get(name):
-                            values[name].append(float(fleet[name]))
+            if path.exists():
+                for fleet in _fleet_csv(path):
+                    _add_fleet_values(fleet, values)
         entry: dict[str, Any] = {"point": point, "fleets": len(fleets)}
         for name in FLEET_SUMMARY_MEASURES:
             stats = mean_std(values[name]) if values[name] else None
@@ -627,6 +620,18 @@ def _fleet_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _add_fleet_values(fleet: dict[str, str], values: dict[str, list[float]]) -> None:
+    """One fleet.csv row's measures into `values`: its requests and the share of them that
+    expired (where it had any), and each other measure of `SWEEP_FLEET_MEASURES` it has."""
+    requests = float(fleet.get("requests") or 0)
+    if requests:
+        values["requests"].append(requests)
+        values["expired_share"].append(float(fleet.get("expired") or 0) / requests)
+    for name in SWEEP_FLEET_MEASURES[2:]:
+        if fleet.get(name):
+            values[name].append(float(fleet[name]))
+
+
 def sweep_fleet_columns(
     sweep_dir: Path, rows: list[dict[str, Any]], table: list[dict[str, Any]]
 ) -> list[str]:
@@ -649,13 +654,7 @@ def sweep_fleet_columns(
         values: dict[str, list[float]] = defaultdict(list)
         for run_dir in sorted(folders.get((str(entry["study"]), str(entry["point"])), set())):
             for fleet in fleets.get(run_dir, []):
-                requests = float(fleet.get("requests") or 0)
-                if requests:
-                    values["requests"].append(requests)
-                    values["expired_share"].append(float(fleet.get("expired") or 0) / requests)
-                for name in SWEEP_FLEET_MEASURES[2:]:
-                    if fleet.get(name):
-                        values[name].append(float(fleet[name]))
+                _add_fleet_values(fleet, values)
         for name in SWEEP_FLEET_MEASURES:
             entry[f"fleet_{name}"] = round(float(np.mean(values[name])), 6) if values[name] else ""
     return [f"fleet_{name}" for name in SWEEP_FLEET_MEASURES]

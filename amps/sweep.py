@@ -1084,7 +1084,7 @@ def print_summary(console: Console, sweep: Sweep, table: list[dict[str, Any]]) -
             "; expired, wait, idle (a teacher of limited time): the share of its requests that "
             "expired in the queue, their mean wait in the fleet's actions, the teacher's idle "
             "share (fleet_summary.csv has the rest)."
-            if any(e.get("fleet_idle_share", "") != "" for e in table)
+            if fleets
             else "."
         ),
         style="dim",
