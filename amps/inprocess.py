@@ -304,6 +304,7 @@ class LocalModel:
         self.basis = basis
         from services.trainer.model import learn_and_predict
 
+        team: list[tuple[int, int, int, int]] = []
         if self.team is None:
             new = self.new_labels
         else:  # the turn is this robot's: hand it over until its team has caught up
@@ -312,6 +313,7 @@ class LocalModel:
             snapshot = max(self.values_seq, 0) if self.fleet is None else self.snapshot_at
             self.team.wait_ready(self.robot, snapshot)
             new = self.team.pools[self.robot].take(self.robot, snapshot)
+            team = self.team.pools[self.robot].team_counts(self.robot)
         p, kappa, _ = learn_and_predict(self.model, self.features, new, self.values)
         self.new_labels = []
         self.last = FeedbackPredictions(
@@ -323,6 +325,7 @@ class LocalModel:
             classifier=self.spec.classifier,
             p=p.tolist(),
             kappa=kappa.tolist(),
+            team_labels=team,
         )
         self.seq += 1
         return self.last

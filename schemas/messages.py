@@ -653,6 +653,12 @@ class FeedbackPredictions(Message):
     """P(positive | s, a) for every state id and action; 0.5 before both labels were seen."""
     kappa: list[list[float]]
     """Confidence κ(s, a) in [0, 1] for every state id and action; 0 before both labels."""
+    team_labels: list[tuple[int, int, int, int]] = Field(default_factory=list)
+    """With one model per teacher (`trainer.scope = "teacher"`): the labels the teacher gave the
+    robot's teammates that this model has learnt from, per (state, action), as [state, action,
+    positive labels, negative labels], all of them so far (the robot takes what is new: a
+    teammate's label can count as its own, `learner.team_labels`); empty with one model per
+    robot (protocol 1.6)."""
 
 
 class ModelReport(Message):

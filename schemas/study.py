@@ -258,6 +258,13 @@ class LearnerParams(Strict):
     measured spare against never (a higher AUC on 8 of 10 tasks, within a std on the others, a
     higher final agreement on all, -2% to +38% labels); deploy/sweeps/active-single-optimal.toml
     measures spare_and_audits."""
+    team_labels: bool = True
+    """With one model per teacher (`trainer.scope = "teacher"`): whether a label the teacher
+    gave a teammate counts as the robot's own once its model has learnt from it (it arrives
+    with the model's predictions, so when does not depend on timing): it shapes the robot's
+    policy and settles the pair as the robot's own labels do (`labels_settle`), so a robot does
+    not ask what the teacher already taught its team. false: the teammates' labels reach the
+    robot only through the shared model (as before 2026-12-24)."""
     ask_noops: bool = True
     """Whether Active AMPS asks about an action its own steps say does nothing: one that never
     led elsewhere where the robot took it in that state, or, never taken there, in the nearest

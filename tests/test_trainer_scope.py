@@ -94,6 +94,63 @@ def test_a_guest_of_a_synchronised_pool_takes_all_and_holds_nobody_back() -> Non
     assert pool.take("a", 3) == [lab(1), lab(2)], "nor take its labels: a has its own only"
 
 
+def test_the_pool_counts_the_teammates_labels_a_view_has_taken() -> None:
+    pool = TeacherPool(("a", "b"), synchronised=True)
+    pool.join("a")
+    pool.join("b")
+    pool.add("b", Label(4, 1, 0.0, 1))
+    pool.add("b", Label(4, 1, 0.0, -1))
+    pool.add("b", Label(2, 0, 0.0, 1))
+    pool.add("a", Label(4, 1, 0.0, 1))
+    pool.take("a", 0)
+    assert pool.team_counts("a") == [], "b's labels are not in a's view yet"
+    pool.at_snapshot("a", 1)
+    pool.at_snapshot("b", 1)
+    pool.add("b", Label(3, 0, 0.0, 1))  # b's interval 1: not in a's view after its first
+    pool.take("a", 1)
+    assert pool.team_counts("a") == [(2, 0, 1, 0), (4, 1, 1, 1)], "a's own label not counted"
+    pool.take("b", 1)
+    assert pool.team_counts("b") == [(4, 1, 1, 0)]
+
+
+def test_a_robot_counts_each_teammates_label_once_as_its_own() -> None:
+    from tests.test_conditions import bare_robot, study
+
+    robot = bare_robot(study("active_amps"))
+    before = robot.agent.delta.copy()
+    robot.take_team_labels([(3, 1, 2, 0), (5, 0, 0, 1)])
+    robot.take_team_labels([(3, 1, 2, 0), (5, 0, 0, 2), (99_999, 0, 1, 0)])  # all so far
+    assert robot.judged[3, 1] == 2 and robot.taught[3, 1] == 2
+    assert robot.judged[5, 0] == 2 and robot.taught[5, 0] == -2
+    assert robot.agent.delta[3, 1] > before[3, 1], "it shapes the robot's policy"
+    assert robot.stats.positive == robot.stats.negative == 0, "not the robot's own labels"
+    taught = bare_robot(study("active_amps"))
+    for state, action, sign in [(3, 1, 1), (3, 1, 1), (5, 0, -1), (5, 0, -1)]:
+        taught.apply_label(state, action, sign)
+    assert robot.settled(3, 1) == taught.settled(3, 1) > 0, "it settles as the robot's own"
+    assert np.array_equal(robot.agent.delta, taught.agent.delta)
+    robot.take_team_labels([(3, 1, 1, 0)])  # fewer than counted (a trainer that lost some)
+    assert robot.judged[3, 1] == 2, "never counted twice, never taken back"
+
+
+def test_a_resumed_robot_keeps_the_teammates_labels_it_counted(tmp_path: Path) -> None:
+    from services.learner.checkpoint import CheckpointStore
+    from tests.test_conditions import bare_robot, study
+
+    spec = study("active_amps")
+    robot = bare_robot(spec)
+    robot.store = CheckpointStore(tmp_path, "r")
+    robot.take_team_labels([(3, 1, 2, 0)])
+    robot.save_checkpoint(1)
+    robot.store.close()
+    again = bare_robot(spec)
+    again.store = CheckpointStore(tmp_path, "r")
+    assert again.restore() == 1
+    again.take_team_labels([(3, 1, 2, 0), (4, 0, 1, 0)])  # a rejoined view: all so far again
+    assert again.judged[3, 1] == 2 and again.judged[4, 0] == 1
+    again.store.close()
+
+
 # -- the trainer service -----------------------------------------------------------------------
 
 
@@ -152,6 +209,9 @@ def test_one_model_learns_from_two_robots_labels(make_bus: BusFactory) -> None:
         first = r0.predictions.wait_for(lambda m: m.labels_used == len(good) and learnt(m))
         second = r1.predictions.wait_for(lambda m: m.labels_used == len(bad) and learnt(m))
         assert np.array_equal(as_arrays(first)[0], as_arrays(second)[0])
+        # each robot's predictions carry its teammate's labels, counted per pair
+        assert first.team_labels == sorted((lb.state, lb.action, 0, 1) for lb in bad)
+        assert second.team_labels == sorted((lb.state, lb.action, 1, 0) for lb in good)
 
 
 @pytest.mark.zenoh

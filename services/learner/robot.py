@@ -310,6 +310,8 @@ class Robot:
         """Teacher labels counted so far (keys the consistency estimate's cache)."""
         self._consistency = (-1, p.consistency)
         self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
+        self.team_taken: dict[tuple[int, int], tuple[int, int]] = {}
+        """With team_labels: per pair, the teammates' (positive, negative) labels counted."""
         """With labels_settle: per pair, the teacher's labels of it and the failures since."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions, env.features)
@@ -470,8 +472,27 @@ class Robot:
         except ValueError as exc:
             log.warning("robot %s: predictions dropped: %s", self.name, exc)
             return
+        if self.params.team_labels:
+            self.take_team_labels(msg.team_labels)
         if self.params.model_labels == "everywhere":
             self.spread_model_labels()
+
+    def take_team_labels(self, counts: list[tuple[int, int, int, int]]) -> None:
+        """Count the teammates' labels the model has learnt from and this robot has not yet
+        counted (`team_labels`) as its own: they shape its policy and settle their pairs."""
+        n_states, n_actions = self.judged.shape
+        for state, action, positive, negative in counts:
+            if not (0 <= state < n_states and 0 <= action < n_actions):
+                continue
+            had_positive, had_negative = self.team_taken.get((state, action), (0, 0))
+            self.team_taken[(state, action)] = (
+                max(positive, had_positive),
+                max(negative, had_negative),
+            )
+            for _ in range(positive - had_positive):
+                self.apply_label(state, action, 1, own=False)
+            for _ in range(negative - had_negative):
+                self.apply_label(state, action, -1, own=False)
 
     def spread_model_labels(self) -> None:
         """`everywhere`: φ's confident label stands in at every pair the teacher has not
@@ -572,7 +593,9 @@ class Robot:
             if new:
                 self.stats.model_labels += 1
 
-    def apply_label(self, state: int, action: int, label: int) -> None:
+    def apply_label(self, state: int, action: int, label: int, own: bool = True) -> None:
+        """Count a teacher's label of (state, action); `own`: given to this robot (else a
+        teammate's, `team_labels`: not in the robot's label counts)."""
         self.judged[state, action] += 1
         self.taught[state, action] += label
         self.labels_counted += 1
@@ -583,8 +606,9 @@ class Robot:
             self.agent.delta[state, action] -= stood_in
             self.model_delta[state, action] = 0.0
         self.agent.add_label(state, action, label)
-        self.stats.positive += label > 0
-        self.stats.negative += label < 0
+        if own:
+            self.stats.positive += label > 0
+            self.stats.negative += label < 0
 
     def request_attention(self, confidence: float) -> str | None:
         """Ask for the teacher's attention; the request id when granted, None when not."""
@@ -743,6 +767,9 @@ class Robot:
                         [int(s), int(a), int(self.taught[s, a])]
                         for s, a in zip(*self.taught.nonzero(), strict=True)
                     ],
+                    "team_taken": [
+                        [s, a, pos, neg] for (s, a), (pos, neg) in self.team_taken.items()
+                    ],
                 },
             )
         )
@@ -774,6 +801,8 @@ class Robot:
             self.condition.restore_state(ckpt.extra.get("condition", {}))
             for s, a, net in ckpt.extra.get("taught", []):
                 self.taught[int(s), int(a)] = int(net)
+            for s, a, pos, neg in ckpt.extra.get("team_taken", []):
+                self.team_taken[(int(s), int(a))] = (int(pos), int(neg))
             for raw in ckpt.pending_labels:
                 pending = FeedbackLabel.model_validate(raw)
                 self.inbox.seen.discard(pending.label_id)

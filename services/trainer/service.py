@@ -406,6 +406,7 @@ class Trainer:
             values, values_seq = entry.values, entry.values_seq
             known = entry.known_states
             own = 0
+            team: list[tuple[int, int, int, int]] = []
             if entry.pool is None:
                 labels, entry.new_labels = entry.new_labels, []
             else:
@@ -415,6 +416,7 @@ class Trainer:
                     return
                 labels = entry.pool.take(robot, snapshot)
                 own = entry.pool.own(robot)
+                team = entry.pool.team_counts(robot)
         start = time.perf_counter()
         fitted_on = entry.model.fitted_on
         p, kappa, problems = learn_and_predict(entry.model, entry.features, labels, values)
@@ -434,6 +436,7 @@ class Trainer:
             classifier=self.spec.classifier,
             p=p.tolist(),
             kappa=kappa.tolist(),
+            team_labels=team,
         )
         self.bus.publish(self.bus.keys.predictions(self.spec.name, robot), message)
         entry.seq += 1

@@ -125,6 +125,18 @@ class TeacherPool:
         fed[robot] = len(mine)
         return labels
 
+    def team_counts(self, robot: str) -> list[tuple[int, int, int, int]]:
+        """The labels of the other robots that `robot`'s view has taken, per (state, action):
+        (state, action, positive, negative), by state and action."""
+        counts: dict[tuple[int, int], list[int]] = {}
+        for other, taken in self.fed.get(robot, {}).items():
+            if other == robot:
+                continue
+            for _, label in self.given.get(other, [])[:taken]:
+                count = counts.setdefault((label.state, label.action), [0, 0])
+                count[0 if label.sign > 0 else 1] += 1
+        return [(s, a, pos, neg) for (s, a), (pos, neg) in sorted(counts.items())]
+
 
 def teams_of(rosters: Iterable[Iterable[str]]) -> dict[str, int]:
     """Robot id → the index of its team in `rosters` (a robot named twice keeps its first)."""
