@@ -310,9 +310,9 @@ class Robot:
         """Teacher labels counted so far (keys the consistency estimate's cache)."""
         self._consistency = (-1, p.consistency)
         self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
+        """With labels_settle: per pair, the teacher's labels of it and the failures since."""
         self.team_taken: dict[tuple[int, int], tuple[int, int]] = {}
         """With team_labels: per pair, the teammates' (positive, negative) labels counted."""
-        """With labels_settle: per pair, the teacher's labels of it and the failures since."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)
         self.model = LearnedModel(env.n_states, env.n_actions, env.features)
         self.threshold = TimeThreshold(p.t_schedule, p.t_start, p.t_growth, p.t_cap, p.t_agreement)

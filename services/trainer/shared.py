@@ -53,6 +53,9 @@ class TeacherPool:
     """Robots that have finished: all their labels are in."""
     fed: dict[str, dict[str, int]] = field(default_factory=dict)
     """Per robot, how many of each robot's labels (its own included) its model has taken."""
+    team: dict[str, dict[tuple[int, int], list[int]]] = field(default_factory=dict)
+    """Per robot, the other robots' labels its view has taken: per (state, action), the
+    positive and the negative ones."""
 
     def __post_init__(self) -> None:
         self.members = tuple(sorted(set(self.members)))
@@ -66,6 +69,7 @@ class TeacherPool:
         """A robot's model starts (again) from nothing: its view has taken no label."""
         self.given.setdefault(robot, [])
         self.fed[robot] = {}
+        self.team[robot] = {}
 
     def add(self, robot: str, label: Label, at: int | None = None) -> None:
         """A label `robot` received, in its current interval; or, with `at`, at that time of
@@ -106,6 +110,7 @@ class TeacherPool:
         """The labels `robot`'s view is to take now, after its snapshot `snapshot` (`ready`):
         the others' due by the rule, by robot id, then its own new ones; marked taken."""
         fed = self.fed.setdefault(robot, {})
+        counts = self.team.setdefault(robot, {})
         synchronised = self.synchronised_view(robot)
         labels: list[Label] = []
         for other in self.members if synchronised else self.robots:
@@ -118,7 +123,10 @@ class TeacherPool:
                     end += 1
             else:
                 end = len(given)
-            labels.extend(label for _, label in given[start:end])
+            for _, label in given[start:end]:
+                labels.append(label)
+                count = counts.setdefault((label.state, label.action), [0, 0])
+                count[0 if label.sign > 0 else 1] += 1
             fed[other] = end
         mine = self.given.get(robot, [])
         labels.extend(label for _, label in mine[fed.get(robot, 0) :])
@@ -128,13 +136,7 @@ class TeacherPool:
     def team_counts(self, robot: str) -> list[tuple[int, int, int, int]]:
         """The labels of the other robots that `robot`'s view has taken, per (state, action):
         (state, action, positive, negative), by state and action."""
-        counts: dict[tuple[int, int], list[int]] = {}
-        for other, taken in self.fed.get(robot, {}).items():
-            if other == robot:
-                continue
-            for _, label in self.given.get(other, [])[:taken]:
-                count = counts.setdefault((label.state, label.action), [0, 0])
-                count[0 if label.sign > 0 else 1] += 1
+        counts = self.team.get(robot, {})
         return [(s, a, pos, neg) for (s, a), (pos, neg) in sorted(counts.items())]
 
 
