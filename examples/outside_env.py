@@ -46,7 +46,7 @@ from typing import Any
 
 import zenoh
 
-PROTOCOL = "1.5"
+PROTOCOL = "1.6"
 """The protocol version this environment was written from (docs/protocol.md)."""
 ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Study and robot ids (docs/protocol.md, Keys)."""
@@ -107,6 +107,17 @@ def decision_states() -> list[int]:
     return sorted(seen - ENDS)
 
 
+def noop_actions() -> list[list[int]]:
+    """The (state, action) pairs of the decision states where the action does nothing: a move
+    into the edge, which stays where it is (the robot need not ask about them)."""
+    return [
+        [s, a]
+        for s in decision_states()
+        for a in range(N_ACTIONS)
+        if transition(s, a)[0] == s and not transition(s, a)[2]
+    ]
+
+
 def message(kind: str, **fields: Any) -> dict[str, Any]:
     """A message of the protocol: its fields with the three every message has."""
     return {"protocol": PROTOCOL, "sent_at": time.time(), "type": kind, **fields}
@@ -130,6 +141,7 @@ def description(robot: str) -> dict[str, Any]:
         start_states=[START],
         max_episode_steps=MAX_EPISODE_STEPS,
         decision_states=decision_states(),
+        noop_actions=noop_actions(),
     )
 
 

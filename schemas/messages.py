@@ -98,6 +98,11 @@ class EnvDescription(Message):
     """The states a robot can act in: reachable from a start state and not terminal, sorted;
     null where the environment's model does not list them (protocol 1.5). A robot may ask its
     teacher about any of them, also one it has never been in."""
+    noop_actions: list[tuple[StateId, int]] | None = None
+    """The (state, action) pairs of the decision states where the action surely does nothing:
+    every outcome the model gives it is that same state, the episode going on (a move into a
+    wall, a pick with a full hand), by state and action; null where the environment's model
+    does not list them (protocol 1.6). What an action mask tells an agent, in the other sense."""
 
 
 class EnvResetRequest(Message):

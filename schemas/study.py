@@ -258,6 +258,17 @@ class LearnerParams(Strict):
     measured spare against never (a higher AUC on 8 of 10 tasks, within a std on the others, a
     higher final agreement on all, -2% to +38% labels); deploy/sweeps/active-single-optimal.toml
     measures spare_and_audits."""
+    declared_noops: Literal["skip", "ask"] = "skip"
+    """What Active AMPS does with the actions its environment declares do nothing in a state
+    (`EnvDescription.noop_actions`, from the environment's model: every outcome the same
+    state): skip them (the default since 2026-12-24), as `ask_noops = false` skips those its
+    own steps say do nothing (a request neither asks about nor takes one, unless the teacher
+    disapproved every other action there; a spare question passes over it unless it is the
+    state's greedy action), or ask about them as about any other (before). Where the
+    environment declares none (no model, or an outside one that does not say), nothing is
+    skipped. Measured on ten tasks (deploy/sweeps/active-declared-noops.toml): fewer labels on
+    seven (the blocks task -56%, Taxi -29%, rainy Taxi -23%, the grid -16%), the same episodes
+    on the slippery FrozenLakes (nothing is sure to do nothing there), AUC within a std."""
     team_labels: bool = True
     """With one model per teacher (`trainer.scope = "teacher"`): whether a label the teacher
     gave a teammate counts as the robot's own once its model has learnt from it (it arrives

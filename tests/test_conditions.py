@@ -528,7 +528,7 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
 
 
 def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits"))
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits", declared_noops="ask"))
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None and 0 < len(states) < robot.env.n_states  # walls, pits, goal out
@@ -559,7 +559,9 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
 
 
 def test_a_spare_question_skips_an_action_that_did_nothing_unless_it_is_greedy() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare", ask_noops=False))
+    robot = bare_robot(
+        study("active_amps", ask_elsewhere="spare", ask_noops=False, declared_noops="ask")
+    )
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None
@@ -598,13 +600,64 @@ def test_a_request_asks_about_no_action_the_robot_saw_do_nothing(
         return real_ask(robot, at, action, *args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(Robot, "ask", ask)
-    run(study("active_amps", episodes=12, ask_noops=ask_noops, ask_elsewhere="never"))
+    run(
+        study(
+            "active_amps",
+            episodes=12,
+            ask_noops=ask_noops,
+            ask_elsewhere="never",
+            declared_noops="ask",
+        )
+    )
     assert asked > 0
     assert (asked_noops > 0) == ask_noops  # the grid's walls: moves into them do nothing
 
 
+def test_the_environment_declares_the_moves_that_surely_do_nothing() -> None:
+    from services.sim.envs import make_task
+    from services.sim.messages import decision_states, noop_actions
+
+    task = make_task("amps/CautiousGrid-v0", seed=0)
+    model = task.model()
+    declared = noop_actions(task)
+    assert declared and declared == sorted(set(declared))
+    states = set(decision_states(task))
+    for s, a in declared:
+        outcomes = (model.state == s) & (model.action == a)
+        assert s in states and np.all(model.next_state[outcomes] == s)
+        assert not model.terminated[outcomes].any()
+    rows = zip(model.state, model.action, model.next_state, strict=True)
+    moving = {(s, a) for s, a, n in rows if n != s}
+    assert not moving & set(declared)
+    assert bare_robot(study("active_amps")).env.noop_actions == declared
+    slippery = make_task("FrozenLake-v1", seed=0)  # a slip can always move the robot
+    assert noop_actions(slippery) == []
+
+
+def test_a_request_skips_what_the_environment_declares_does_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    asked: Counter[bool] = Counter()
+    real_ask = Robot.ask
+
+    def ask(robot: Robot, at: int, action: int, *args: object, **kwargs: object) -> object:
+        recalled = bool(args[3]) if len(args) > 3 else bool(kwargs.get("recalled", False))
+        if not recalled:
+            asked[action in robot.declared_noops.get(at, set())] += 1
+        return real_ask(robot, at, action, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Robot, "ask", ask)
+    run(study("active_amps", episodes=12, declared_noops="ask", ask_elsewhere="never"))
+    asking = dict(asked)
+    asked.clear()
+    run(study("active_amps", episodes=12, declared_noops="skip", ask_elsewhere="never"))
+    assert asked[False] > 0 and asking[True] > 0
+    # skipped: asked about only where the teacher disapproved every action that moves
+    assert asked[True] <= asking[True] / 4
+
+
 def test_a_single_approval_the_model_contradicts_is_asked_about_again() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits"))
+    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits", declared_noops="ask"))
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None

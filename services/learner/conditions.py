@@ -238,12 +238,16 @@ class Condition:
         return None if best is None else (best[2], best[3])
 
     def does_nothing(self, state: int) -> set[int]:
-        """The actions not asked about in `state` (`ask_noops`): those the robot's own steps say
-        do nothing there; none for a condition without a model of the teacher."""
+        """The actions not asked about in `state`: those the robot's own steps say do nothing
+        there (`ask_noops = false`), and those its environment declares do nothing
+        (`declared_noops = "skip"`); none for a condition without a model of the teacher."""
         robot = self.robot
-        if robot.params.ask_noops or not self.uses_model:
+        if not self.uses_model:
             return set()
-        return robot.model.does_nothing(state)
+        noops = set() if robot.params.ask_noops else robot.model.does_nothing(state)
+        if robot.params.declared_noops == "skip":
+            noops |= robot.declared_noops.get(state, set())
+        return noops
 
     def next_to_ask(self, state: int, disapproved: set[int]) -> int:
         """After a disapproval in `state`, the action asked about next (`ask_next`): the one

@@ -311,6 +311,10 @@ class Robot:
         self._consistency = (-1, p.consistency)
         self.strikes: dict[tuple[int, int], tuple[int, int]] = {}
         """With labels_settle: per pair, the teacher's labels of it and the failures since."""
+        self.declared_noops: dict[int, set[int]] = {}
+        """Per state, the actions the environment declares do nothing there (noop_actions)."""
+        for state, action in env.noop_actions or []:
+            self.declared_noops.setdefault(state, set()).add(action)
         self.team_taken: dict[tuple[int, int], tuple[int, int]] = {}
         """With team_labels: per pair, the teammates' (positive, negative) labels counted."""
         self.belief = FeedbackBelief(env.n_states, env.n_actions)

@@ -21,7 +21,19 @@ def description_of(task: DiscreteTask, robot: str, env_id: str) -> EnvDescriptio
         start_states=[int(s) for s in task.model().start_states],
         max_episode_steps=task.max_episode_steps,
         decision_states=decision_states(task) if states is not None else None,
+        noop_actions=noop_actions(task) if states is not None else None,
     )
+
+
+def noop_actions(task: DiscreteTask) -> list[tuple[int, int]]:
+    """The (state, action) pairs of the decision states whose every outcome is the same state,
+    not ending the episode: actions that surely do nothing there."""
+    m = task.model()
+    moves = (m.next_state != m.state) | m.terminated
+    moving = set(zip(m.state[moves].tolist(), m.action[moves].tolist(), strict=True))
+    taken = set(zip(m.state.tolist(), m.action.tolist(), strict=True))
+    states = set(decision_states(task))
+    return sorted((s, a) for s, a in taken - moving if s in states)
 
 
 def decision_states(task: DiscreteTask) -> list[int]:
