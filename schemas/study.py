@@ -267,8 +267,9 @@ class LearnerParams(Strict):
     state's greedy action), or ask about them as about any other (before). Where the
     environment declares none (no model, or an outside one that does not say), nothing is
     skipped. Measured on ten tasks (deploy/sweeps/active-declared-noops.toml): fewer labels on
-    all eight that declare any (the blocks task -56%, Taxi -29%, rainy Taxi -23%, the grid -16%), the same episodes
-    on the slippery FrozenLakes (nothing is sure to do nothing there), AUC within a std."""
+    all eight that declare any (the blocks task -56%, Taxi -29%, rainy Taxi -23%, the grid
+    -16%), the same episodes on the slippery FrozenLakes (nothing is sure to do nothing there),
+    AUC within a std."""
     team_labels: bool = True
     """With one model per teacher (`trainer.scope = "teacher"`): whether a label the teacher
     gave a teammate counts as the robot's own once its model has learnt from it (it arrives
