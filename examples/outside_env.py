@@ -110,12 +110,13 @@ def decision_states() -> list[int]:
 def noop_actions() -> list[list[int]]:
     """The (state, action) pairs of the decision states where the action does nothing: a move
     into the edge, which stays where it is (the robot need not ask about them)."""
-    return [
-        [s, a]
-        for s in decision_states()
-        for a in range(N_ACTIONS)
-        if transition(s, a)[0] == s and not transition(s, a)[2]
-    ]
+    stays = []
+    for s in decision_states():
+        for a in range(N_ACTIONS):
+            after, _, terminated, _ = transition(s, a)
+            if after == s and not terminated:
+                stays.append([s, a])
+    return stays
 
 
 def message(kind: str, **fields: Any) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from services.sim.envs import DiscreteTask
 
 def description_of(task: DiscreteTask, robot: str, env_id: str) -> EnvDescription:
     states = task.states()
+    decisions = decision_states(task) if states is not None else None
     return EnvDescription(
         robot=robot,
         env_id=env_id,
@@ -20,19 +21,19 @@ def description_of(task: DiscreteTask, robot: str, env_id: str) -> EnvDescriptio
         states_listable=states is not None,
         start_states=[int(s) for s in task.model().start_states],
         max_episode_steps=task.max_episode_steps,
-        decision_states=decision_states(task) if states is not None else None,
-        noop_actions=noop_actions(task) if states is not None else None,
+        decision_states=decisions,
+        noop_actions=noop_actions(task, decisions) if decisions is not None else None,
     )
 
 
-def noop_actions(task: DiscreteTask) -> list[tuple[int, int]]:
-    """The (state, action) pairs of the decision states whose every outcome is the same state,
-    not ending the episode: actions that surely do nothing there."""
+def noop_actions(task: DiscreteTask, decisions: list[int] | None = None) -> list[tuple[int, int]]:
+    """The (state, action) pairs of the decision states (`decisions`, when already known) whose
+    every outcome is the same state, not ending the episode: actions that surely do nothing."""
     m = task.model()
     moves = (m.next_state != m.state) | m.terminated
     moving = set(zip(m.state[moves].tolist(), m.action[moves].tolist(), strict=True))
     taken = set(zip(m.state.tolist(), m.action.tolist(), strict=True))
-    states = set(decision_states(task))
+    states = set(decision_states(task) if decisions is None else decisions)
     return sorted((s, a) for s, a in taken - moving if s in states)
 
 
