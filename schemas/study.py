@@ -258,6 +258,15 @@ class LearnerParams(Strict):
     measured spare against never (a higher AUC on 8 of 10 tasks, within a std on the others, a
     higher final agreement on all, -2% to +38% labels); deploy/sweeps/active-single-optimal.toml
     measures spare_and_audits."""
+    ask_open_elsewhere: Literal["always", "while_coverable"] = "while_coverable"
+    """Whether a question elsewhere (`ask_elsewhere`) asks about a state where the teacher
+    approves nothing (its first rank): always (before), or while_coverable (the default since
+    2026-12-25): only while such states number no more than the teacher's labels the robot has
+    counted. A state space too large to teach at the robot's rate of asking is then taught where
+    the robot goes (the blocks task: 179 decision states, a robot acting in 5 to 11 of them),
+    one small enough is taught everywhere (the cautious grid: 19). Questions about states where
+    the teacher approves an action (the other ranks) are asked either way.
+    deploy/sweeps/active-open-elsewhere.toml measures it on ten tasks."""
     declared_noops: Literal["skip", "ask"] = "skip"
     """What Active AMPS does with the actions its environment declares do nothing in a state
     (`EnvDescription.noop_actions`, from the environment's model: every outcome the same

@@ -528,7 +528,14 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
 
 
 def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits", declared_noops="ask"))
+    robot = bare_robot(
+        study(
+            "active_amps",
+            ask_elsewhere="spare_and_audits",
+            declared_noops="ask",
+            ask_open_elsewhere="always",
+        )
+    )
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None and 0 < len(states) < robot.env.n_states  # walls, pits, goal out
@@ -558,9 +565,45 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
     assert active.elsewhere_question(here)[0] == other
 
 
+def test_open_states_elsewhere_are_asked_about_only_while_the_labels_could_cover_them() -> None:
+    robot = bare_robot(study("active_amps", declared_noops="ask"))  # while_coverable: default
+    active = condition_class("active_amps")(robot)
+    states = robot.env.decision_states
+    assert states is not None
+    here, elsewhere, other = states[0], states[1], states[2]
+    greedy = robot.agent.greedy_policy()
+    for s in states:
+        robot.taught[s, greedy[s]] = 1
+        robot.judged[s, greedy[s]] = 1
+        robot.agent.delta[s, greedy[s]] = 1.0
+    robot.taught[elsewhere] = robot.judged[elsewhere] = 0
+    robot.agent.delta[elsewhere] = 0.0
+    robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
+    assert active.elsewhere_question(here) == (elsewhere, 2)  # one open state, many labels
+    robot.judged[:] = 0
+    robot.judged[here, 0] = 1
+    assert active.elsewhere_question(here) == (elsewhere, 2)  # one open state, one label
+    robot.taught[other] = robot.judged[other] = 0  # two open states, one label: not asked
+    assert active.elsewhere_question(here) is None
+    robot.agent.q[states[3], (greedy[states[3]] + 1) % 4] = 10.0  # a greedy action not approved
+    robot.belief.kappa[states[3]] = 0.2
+    assert active.elsewhere_question(here) == (
+        states[3],
+        int(robot.agent.greedy_policy()[states[3]]),
+    )
+    robot.params = robot.params.model_copy(update={"ask_open_elsewhere": "always"})
+    assert active.elsewhere_question(here)[0] in (elsewhere, other)
+
+
 def test_a_spare_question_skips_an_action_that_did_nothing_unless_it_is_greedy() -> None:
     robot = bare_robot(
-        study("active_amps", ask_elsewhere="spare", ask_noops=False, declared_noops="ask")
+        study(
+            "active_amps",
+            ask_elsewhere="spare",
+            ask_noops=False,
+            declared_noops="ask",
+            ask_open_elsewhere="always",
+        )
     )
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
@@ -657,7 +700,14 @@ def test_a_request_skips_what_the_environment_declares_does_nothing(
 
 
 def test_a_single_approval_the_model_contradicts_is_asked_about_again() -> None:
-    robot = bare_robot(study("active_amps", ask_elsewhere="spare_and_audits", declared_noops="ask"))
+    robot = bare_robot(
+        study(
+            "active_amps",
+            ask_elsewhere="spare_and_audits",
+            declared_noops="ask",
+            ask_open_elsewhere="always",
+        )
+    )
     active = condition_class("active_amps")(robot)
     states = robot.env.decision_states
     assert states is not None

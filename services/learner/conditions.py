@@ -197,7 +197,9 @@ class Condition:
 
         0. a state where the teacher approves nothing (open: what to do there is unknown, and
            the model's guess enters the policy only where the robot goes): the model's likeliest
-           approved action of those not judged, however sure the model is;
+           approved action of those not judged, however sure the model is; with
+           ask_open_elsewhere = while_coverable, only while the open states number no more than
+           the teacher's labels counted so far;
         1. a state where the teacher approves another action than the greedy one, which it has
            not judged: the greedy action, where the model is unsure of it (κ < c);
         2. (spare_and_audits) a state whose greedy action has a single label, an approval, that
@@ -211,12 +213,18 @@ class Condition:
         greedy = robot.agent.greedy_policy()
         taught, judged, p = robot.taught, robot.judged, robot.belief.p
         strays = robot.params.ask_elsewhere == "spare_and_audits"
+        open_states = taught.max(axis=1) <= 0
+        ask_open = robot.params.ask_open_elsewhere == "always" or int(
+            open_states[states].sum()
+        ) <= int(judged.sum())
         best: tuple[int, float, int, int] | None = None
         for s in states:
             if s == here:
                 continue
             g = int(greedy[s])
-            if taught[s].max() <= 0:
+            if open_states[s]:
+                if not ask_open:
+                    continue
                 skip = self.does_nothing(s) - {g}
                 unjudged = [
                     b for b in range(robot.env.n_actions) if not taught.item(s, b) and b not in skip
