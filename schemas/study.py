@@ -267,6 +267,13 @@ class LearnerParams(Strict):
     one small enough is taught everywhere (the cautious grid: 19). Questions about states where
     the teacher approves an action (the other ranks) are asked either way.
     deploy/sweeps/active-open-elsewhere.toml measures it on ten tasks."""
+    ask_again_if_all_disapproved: bool = True
+    """Where the teacher has disapproved every action of a state the robot is not in (one label
+    each is all a question elsewhere asks), whether a question elsewhere asks again about the
+    least disapproved of them, the one the model thinks likeliest approved first: a teacher
+    approves some action in every state, so one of those labels is likely wrong (one in ten
+    with C_T = 0.9). Without it (before 2026-12-25) such a state keeps its tie, and its greedy
+    action is whichever comes first. deploy/sweeps/grid-agreement.toml measures it."""
     declared_noops: Literal["skip", "ask"] = "skip"
     """What Active AMPS does with the actions its environment declares do nothing in a state
     (`EnvDescription.noop_actions`, from the environment's model: every outcome the same

@@ -595,6 +595,29 @@ def test_open_states_elsewhere_are_asked_about_only_while_the_labels_could_cover
     assert active.elsewhere_question(here)[0] in (elsewhere, other)
 
 
+def test_a_state_whose_every_action_the_teacher_disapproved_is_asked_about_again() -> None:
+    robot = bare_robot(study("active_amps", declared_noops="ask", ask_open_elsewhere="always"))
+    active = condition_class("active_amps")(robot)
+    states = robot.env.decision_states
+    assert states is not None
+    here, elsewhere = states[0], states[1]
+    greedy = robot.agent.greedy_policy()
+    for s in states:
+        robot.taught[s, greedy[s]] = robot.judged[s, greedy[s]] = 1
+        robot.agent.delta[s, greedy[s]] = 1.0
+    robot.taught[elsewhere] = [-1, -2, -1, -1]  # every action disapproved: one label is wrong
+    robot.judged[elsewhere] = [1, 2, 1, 1]
+    robot.agent.delta[elsewhere] = 0.0
+    robot.belief.p[elsewhere] = [0.3, 0.9, 0.6, 0.1]
+    # the least disapproved, the model's likeliest approved first (not 1: disapproved twice)
+    assert active.elsewhere_question(here) == (elsewhere, 2)
+    robot.taught[elsewhere, 2] = -2
+    robot.judged[elsewhere, 2] = 2
+    assert active.elsewhere_question(here) == (elsewhere, 0)
+    robot.params = robot.params.model_copy(update={"ask_again_if_all_disapproved": False})
+    assert active.elsewhere_question(here) is None  # before: the state kept its tie
+
+
 def test_a_spare_question_skips_an_action_that_did_nothing_unless_it_is_greedy() -> None:
     robot = bare_robot(
         study(

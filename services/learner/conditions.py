@@ -199,7 +199,8 @@ class Condition:
            the model's guess enters the policy only where the robot goes): the model's likeliest
            approved action of those not judged, however sure the model is; with
            ask_open_elsewhere = while_coverable, only while the open states number no more than
-           the teacher's labels counted so far;
+           the teacher's labels counted so far; where the teacher has disapproved every action
+           (`ask_again_if_all_disapproved`), the least disapproved again, the likeliest first;
         1. a state where the teacher approves another action than the greedy one, which it has
            not judged: the greedy action, where the model is unsure of it (κ < c);
         2. (spare_and_audits) a state whose greedy action has a single label, an approval, that
@@ -217,6 +218,7 @@ class Condition:
         ask_open = robot.params.ask_open_elsewhere == "always" or int(
             open_states[states].sum()
         ) <= int(judged.sum())
+        again = robot.params.ask_again_if_all_disapproved
         best: tuple[int, float, int, int] | None = None
         for s in states:
             if s == here:
@@ -226,12 +228,16 @@ class Condition:
                 if not ask_open:
                     continue
                 skip = self.does_nothing(s) - {g}
-                unjudged = [
-                    b for b in range(robot.env.n_actions) if not taught.item(s, b) and b not in skip
-                ]
-                if not unjudged:
+                askable = [b for b in range(robot.env.n_actions) if b not in skip]
+                unjudged = [b for b in askable if not taught.item(s, b)]
+                if unjudged:
+                    rank, a = 0, max(unjudged, key=lambda b: (p.item(s, b), -b))
+                elif askable and again:
+                    # every action disapproved: a teacher approves some action in every state,
+                    # so one of these labels is likely wrong
+                    rank, a = 0, max(askable, key=lambda b: (taught.item(s, b), p.item(s, b), -b))
+                else:
                     continue
-                rank, a = 0, max(unjudged, key=lambda b: (p.item(s, b), -b))
             elif taught.item(s, g) == 0:
                 rank, a = 1, g
             elif strays and taught.item(s, g) > 0 and judged.item(s, g) == 1 and p.item(s, g) < 0.5:
