@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed-$(shell $(PYTHON) -c "import hashlib,sys;print(hashlib.sha1(open('pyproject.toml','rb').read()).hexdigest()[:10])")
 
-.PHONY: setup demo test lint typecheck pytest bench clean help
+.PHONY: setup demo test test-slurm lint typecheck pytest bench clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -33,6 +33,9 @@ typecheck: setup
 
 pytest: setup
 	$(BIN)/pytest
+
+test-slurm: setup  ## the tests that bring up a one-node SLURM cluster (CI runs them; needs root and deploy/slurm/test-cluster.sh install)
+	$(BIN)/pytest -m slurm
 
 bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_bus

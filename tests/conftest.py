@@ -16,6 +16,16 @@ from tests.endpoints import held_port, unix_endpoint
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test that needs the one-node SLURM cluster (the `cluster` fixture of
+    tests/test_slurm.py) is marked `slurm`: outside the default suite, run by `make test-slurm`
+    (which CI runs after `make test`)."""
+    for item in items:
+        if "cluster" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slurm)
+
+
 @pytest.fixture
 def endpoint(tmp_path: Path) -> Iterator[str]:
     """A Zenoh endpoint of this test's own: a unix socket in its folder."""

@@ -175,7 +175,7 @@ def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subp
 
 class Teacher:
     """`amps ARGS` on a terminal of its own (a pty), with a person at it who approves whatever
-    the console shows, ten times a second; what it draws is kept in `screen`."""
+    the console shows, thirty times a second; what it draws is kept in `screen`."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
         import fcntl
@@ -216,7 +216,7 @@ class Teacher:
             self.screen.extend(chunk)
 
     def _approve(self) -> None:
-        while not self._done.wait(0.1):
+        while not self._done.wait(1 / 30):
             with contextlib.suppress(OSError):
                 os.write(self.master, b"a")
 

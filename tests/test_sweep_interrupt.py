@@ -87,11 +87,11 @@ study = "base.toml"
 seeds = 1
 [[sweep.points]]
 condition = "q_learning"
-set = { "study.episodes" = 100000 }
+set = { "study.episodes" = 50000 }
 [[sweep.points]]
 condition = "q_learning"
 name = "other"
-set = { "study.episodes" = 80000, "learner.tau" = 0.3 }
+set = { "study.episodes" = 40000, "learner.tau" = 0.3 }
 [[sweep.points]]
 condition = "q_learning"
 name = "short"
@@ -128,7 +128,7 @@ set = { "study.episodes" = 20 }
         assert took < STOP_GRACE_S + 20, f"the sweep took {took:.1f} s to stop:\n{stdout}"
         assert wait_for(lambda: not [p for p in started if alive(p)], timeout=30)
     assert "interrupted: stopping the 2 running points" in stdout, stdout
-    for label in ("q_learning episodes=100000", "other episodes=80000 tau=0.3"):
+    for label in ("q_learning episodes=50000", "other episodes=40000 tau=0.3"):
         assert f"stopped {label} on base: killed after {STOP_GRACE_S:g} s" in stdout, stdout
     assert "1 done" in stdout and "2 interrupted" in stdout
     short = json.loads((point(out, "short") / "done").read_text())
