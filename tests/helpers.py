@@ -145,15 +145,25 @@ def running_example(script: Path, args: list[str], out: Path) -> Iterator[subpro
 
 
 @contextlib.contextmanager
-def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
-    """`amps ARGS` started in the background (stdout and stderr together, as text; `env` its
-    environment when given); killed, by its pid, if it is still running when the block ends —
-    also when the test fails. Ctrl-C (SIGINT) reaches it even when the tests run in the
+def ctrl_c_reaches_children() -> Iterator[None]:
+    """Children started in the block take Ctrl-C (SIGINT) even when the tests run in the
     background of a shell, which starts them with SIGINT ignored: a child would inherit that."""
     ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
     if ignored:
         signal.signal(signal.SIGINT, signal.SIG_DFL)
     try:
+        yield
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
+    """`amps ARGS` started in the background (stdout and stderr together, as text; `env` its
+    environment when given); killed, by its pid, if it is still running when the block ends —
+    also when the test fails. Ctrl-C reaches it (`ctrl_c_reaches_children`)."""
+    with ctrl_c_reaches_children():
         proc = subprocess.Popen(
             [sys.executable, "-m", "amps.cli", *args],
             cwd=ROOT,
@@ -162,9 +172,6 @@ def running_amps(*args: str, env: dict[str, str] | None = None) -> Iterator[subp
             text=True,
             env=env,
         )
-    finally:
-        if ignored:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield proc
     finally:

@@ -489,15 +489,16 @@ def test_ctrl_c_on_a_terminal_asks_whether_to_cancel(
             while chunk := os.read(master, 65536):
                 screen.extend(chunk)
 
-    proc = subprocess.Popen(
-        sweep_cmd(str(path), "--backend", "slurm", "--out", str(tmp_path / "out")),
-        cwd=ROOT,
-        stdin=slave,
-        stdout=slave,
-        stderr=slave,
-        env=cluster,
-        start_new_session=True,
-    )
+    with helpers.ctrl_c_reaches_children():
+        proc = subprocess.Popen(
+            sweep_cmd(str(path), "--backend", "slurm", "--out", str(tmp_path / "out")),
+            cwd=ROOT,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env=cluster,
+            start_new_session=True,
+        )
     os.close(slave)
     threading.Thread(target=read, daemon=True).start()
     try:
@@ -531,7 +532,7 @@ def test_what_the_cluster_refuses_or_cannot_give_is_said(
     assert "Invalid partition" in refused.stdout and "Traceback" not in refused.stdout
     args = ("--cpus-per-task", "4096", "--on-interrupt", "cancel")
     said = tmp_path / "said.txt"
-    with said.open("w") as log:
+    with said.open("w") as log, helpers.ctrl_c_reaches_children():
         p = subprocess.Popen(
             sweep_cmd(str(SMOKE), "--backend", "slurm", "--out", str(out), *args),
             cwd=ROOT,

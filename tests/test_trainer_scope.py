@@ -7,6 +7,7 @@ processes, on a quiet machine and a loaded one."""
 from __future__ import annotations
 
 import _thread
+import signal
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -421,6 +422,16 @@ def test_a_team_robot_that_fails_stops_the_run() -> None:
 
 
 def test_ctrl_c_stops_a_team_at_its_next_wait() -> None:
+    # Python's own Ctrl-C handler, also where the tests were started with SIGINT ignored (in
+    # a shell's background), where interrupt_main would do nothing
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        stopped_at_next_wait()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def stopped_at_next_wait() -> None:
     spec = parse_study_text(study("scope-d", episodes=300))
     episodes: list[EpisodeSummary] = []
 
