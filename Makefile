@@ -31,8 +31,8 @@ lint: setup
 typecheck: setup
 	$(BIN)/mypy
 
-pytest: setup
-	$(BIN)/pytest
+pytest: setup  ## the default test suite, a worker per core (at most 4), each test file in one worker
+	$(BIN)/pytest -n auto --maxprocesses 4 --dist loadfile
 
 test-slurm: setup  ## the tests that bring up a one-node SLURM cluster (CI runs them; needs root and deploy/slurm/test-cluster.sh install)
 	$(BIN)/pytest -m slurm

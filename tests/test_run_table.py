@@ -43,6 +43,8 @@ def printed(width: int, tmp_path: Path) -> str:
 def test_the_results_table_prints_every_cell_whole(width: int, tmp_path: Path) -> None:
     text = printed(width, tmp_path)
     lines = text.splitlines()
+    # the run folder's paths are printed whole (soft-wrapped, to be copied), however long
+    lines = [line for line in lines if str(tmp_path) not in line]
     assert "…" not in text and max(len(line) for line in lines) <= width
     headers = ["final ret.", "AUC", "to path", "agr.", "acting path", "acting agr.", "labels"]
     for cell in [*headers, "hazards", "-13.2", "0.83 ± 0.12", "88%", "100%", "1234", "12.5"]:
