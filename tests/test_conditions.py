@@ -527,6 +527,18 @@ def test_an_episode_that_runs_out_of_time_points_at_the_pairs_it_repeated() -> N
     assert active.failure_pairs(hazard=True) == []  # a good move that slipped
 
 
+def approve_every_greedy_action(robot: Robot, labels: int = 1) -> tuple[list[int], list[int]]:
+    """The teacher approved each decision state's greedy action, `labels` times; the decision
+    states and the greedy policy."""
+    states = robot.env.decision_states
+    assert states is not None
+    greedy = [int(a) for a in robot.agent.greedy_policy()]
+    for s in states:
+        robot.taught[s, greedy[s]] = robot.judged[s, greedy[s]] = labels
+        robot.agent.delta[s, greedy[s]] = float(labels)
+    return list(states), greedy
+
+
 def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None:
     robot = bare_robot(
         study(
@@ -537,13 +549,9 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
         )
     )
     active = condition_class("active_amps")(robot)
-    states = robot.env.decision_states
-    assert states is not None and 0 < len(states) < robot.env.n_states  # walls, pits, goal out
+    states, _ = approve_every_greedy_action(robot)
+    assert 0 < len(states) < robot.env.n_states  # walls, pits, goal out
     here, elsewhere, other = states[0], states[1], states[2]
-    greedy = robot.agent.greedy_policy()
-    for s in states:
-        robot.taught[s, greedy[s]] = 1
-        robot.agent.delta[s, greedy[s]] = 1.0
     assert active.elsewhere_question(here) is None  # every greedy action approved
     robot.taught[elsewhere] = 0
     robot.agent.delta[elsewhere] = 0.0
@@ -568,14 +576,8 @@ def test_spare_questions_ask_about_decision_states_the_robot_is_not_in() -> None
 def test_open_states_elsewhere_are_asked_about_only_while_the_labels_could_cover_them() -> None:
     robot = bare_robot(study("active_amps", declared_noops="ask"))  # while_coverable: default
     active = condition_class("active_amps")(robot)
-    states = robot.env.decision_states
-    assert states is not None
+    states, greedy = approve_every_greedy_action(robot)
     here, elsewhere, other = states[0], states[1], states[2]
-    greedy = robot.agent.greedy_policy()
-    for s in states:
-        robot.taught[s, greedy[s]] = 1
-        robot.judged[s, greedy[s]] = 1
-        robot.agent.delta[s, greedy[s]] = 1.0
     robot.taught[elsewhere] = robot.judged[elsewhere] = 0
     robot.agent.delta[elsewhere] = 0.0
     robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
@@ -598,13 +600,8 @@ def test_open_states_elsewhere_are_asked_about_only_while_the_labels_could_cover
 def test_a_state_whose_every_action_the_teacher_disapproved_is_asked_about_again() -> None:
     robot = bare_robot(study("active_amps", declared_noops="ask", ask_open_elsewhere="always"))
     active = condition_class("active_amps")(robot)
-    states = robot.env.decision_states
-    assert states is not None
+    states, _ = approve_every_greedy_action(robot)
     here, elsewhere = states[0], states[1]
-    greedy = robot.agent.greedy_policy()
-    for s in states:
-        robot.taught[s, greedy[s]] = robot.judged[s, greedy[s]] = 1
-        robot.agent.delta[s, greedy[s]] = 1.0
     robot.taught[elsewhere] = [-1, -2, -1, -1]  # every action disapproved: one label is wrong
     robot.judged[elsewhere] = [1, 2, 1, 1]
     robot.agent.delta[elsewhere] = 0.0
@@ -629,14 +626,9 @@ def test_a_spare_question_skips_an_action_that_did_nothing_unless_it_is_greedy()
         )
     )
     active = condition_class("active_amps")(robot)
-    states = robot.env.decision_states
-    assert states is not None
+    states, _ = approve_every_greedy_action(robot)
     here, elsewhere = states[0], states[1]
-    greedy = robot.agent.greedy_policy()
-    for s in states:
-        robot.taught[s, greedy[s]] = 1
-        robot.agent.delta[s, greedy[s]] = 1.0
-    robot.taught[elsewhere] = 0
+    robot.taught[elsewhere] = robot.judged[elsewhere] = 0
     robot.agent.delta[elsewhere] = 0.0
     robot.agent.q[elsewhere] = [0.0, 0.0, 0.0, 0.5]  # greedy: 3
     robot.belief.p[elsewhere] = [0.3, 0.2, 0.8, 0.1]
@@ -732,13 +724,8 @@ def test_a_single_approval_the_model_contradicts_is_asked_about_again() -> None:
         )
     )
     active = condition_class("active_amps")(robot)
-    states = robot.env.decision_states
-    assert states is not None
+    states, greedy = approve_every_greedy_action(robot, labels=2)
     here, elsewhere = states[0], states[1]
-    greedy = robot.agent.greedy_policy()
-    for s in states:
-        robot.taught[s, greedy[s]] = robot.judged[s, greedy[s]] = 2
-        robot.agent.delta[s, greedy[s]] = 2.0
     robot.belief.p[:] = 0.9
     g = int(greedy[elsewhere])
     robot.taught[elsewhere, g] = robot.judged[elsewhere, g] = 1
