@@ -107,11 +107,11 @@ def decision_states() -> list[int]:
     return sorted(seen - ENDS)
 
 
-def noop_actions() -> list[list[int]]:
-    """The (state, action) pairs of the decision states where the action does nothing: a move
-    into the edge, which stays where it is (the robot need not ask about them)."""
+def noop_actions(states: list[int]) -> list[list[int]]:
+    """The (state, action) pairs of the decision states (`states`) where the action does
+    nothing: a move into the edge, which stays where it is (the robot need not ask about them)."""
     stays = []
-    for s in decision_states():
+    for s in states:
         for a in range(N_ACTIONS):
             after, _, terminated, _ = transition(s, a)
             if after == s and not terminated:
@@ -129,6 +129,7 @@ def error(code: str, text: str) -> dict[str, Any]:
 
 
 def description(robot: str) -> dict[str, Any]:
+    states = decision_states()
     return message(
         "env.description",
         robot=robot,
@@ -141,8 +142,8 @@ def description(robot: str) -> dict[str, Any]:
         states_listable=True,
         start_states=[START],
         max_episode_steps=MAX_EPISODE_STEPS,
-        decision_states=decision_states(),
-        noop_actions=noop_actions(),
+        decision_states=states,
+        noop_actions=noop_actions(states),
     )
 
 
