@@ -237,7 +237,9 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
     out.print(f"{args.study}: valid; {count(len(runs), 'robot')}:")
     for run in runs:
         episodes = count(run.episodes, "episode")
-        out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes})")
+        late = run.start_after_snapshots * run.learner.values_every
+        start = f"; starts after {count(late, 'action')} of its team's" if late else ""
+        out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes}{start})")
     return 0
 
 

@@ -434,6 +434,12 @@ class RobotGroup(Strict):
     """An environment for this group, overriding the study's."""
     learner: dict[str, Any] = Field(default_factory=dict)
     """Learner parameters for this group, overriding the study's one by one."""
+    start_after_actions: int = Field(default=0, ge=0)
+    """A late start, in a repeatable study with one model per teacher (`trainer.scope =
+    "teacher"`): this group's robots start once every other robot of their team has taken this
+    many actions (rounded up to a whole value snapshot, `values_every` actions) or is done,
+    from all the teacher taught the team until then. Where nothing is shared (scope "robot"), a
+    robot's results do not depend on when it starts, and it starts at once."""
 
     @field_validator("id")
     @classmethod
@@ -465,6 +471,10 @@ class RobotRun(Strict):
     repeatable: bool = False
     """Wait for every label and for the model's predictions of the labels so far before each
     decision, so that a seeded run repeats exactly (oracle studies; see robot.py)."""
+    start_after_snapshots: int = Field(default=0, ge=0)
+    """A late start (`RobotGroup.start_after_actions`, with one model per teacher): the robot's
+    value snapshots count from this one, and it takes its first action once every other robot
+    of its team has sent this many snapshots or is done (services/trainer/shared.py)."""
 
 
 # -- what each service runs with --------------------------------------------------------------
@@ -708,6 +718,18 @@ class StudySpec(Strict):
             and self.teacher.name == self.trainer.name
         ):
             raise ValueError("the teacher and the trainer need different names")
+        late = [g for g in self.robots if g.start_after_actions > 0]
+        if late and not self.repeatable:
+            raise ValueError(
+                "robots.start_after_actions: a late start is counted in the other robots' "
+                "actions, which a person teaching does not wait on: start a late robot by hand "
+                "(`amps learner`), and it learns from all the teacher has taught (a team's guest)"
+            )
+        if late and self.teacher is not None and self.teacher.answer_actions is not None:
+            raise ValueError(
+                "robots.start_after_actions: a late start with a teacher of limited time "
+                "(teacher.answer_actions) is not supported"
+            )
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
@@ -798,9 +820,17 @@ class StudySpec(Strict):
                         else None,
                         trainer=self.trainer.name if uses_model(group.condition) else None,
                         repeatable=self.repeatable,
+                        start_after_snapshots=self._late_snapshots(group, learner),
                     )
                 )
         return runs
+
+    def _late_snapshots(self, group: RobotGroup, learner: LearnerParams) -> int:
+        """The value snapshot a robot of `group` starts at: its late start, rounded up to a
+        whole snapshot; 0 where it shares no model (nothing to start late from)."""
+        if self.trainer.scope != "teacher" or not uses_model(group.condition):
+            return 0
+        return -(-group.start_after_actions // learner.values_every)
 
 
 def format_validation_error(exc: ValidationError, source: str) -> str:

@@ -17,8 +17,14 @@ import numpy as np
 import pytest
 
 from amps.inprocess import Engine
-from schemas.messages import EpisodeSummary, FeedbackLabel, FeedbackPredictions, RobotStatus
-from schemas.study import StudySpec, TrainerSpec, parse_study
+from schemas.messages import (
+    EpisodeSummary,
+    FeedbackLabel,
+    FeedbackPredictions,
+    RobotStatus,
+    ValueSnapshot,
+)
+from schemas.study import StudyFileError, StudySpec, TrainerSpec, parse_study
 from services.trainer.model import Label
 from services.trainer.service import Trainer
 from services.trainer.shared import TeacherPool
@@ -285,7 +291,17 @@ def test_a_synchronised_team_waits_for_each_other(make_bus: BusFactory) -> None:
 # -- studies -----------------------------------------------------------------------------------
 
 
-def study(study_id: str, scope: str = "teacher", episodes: int = 15) -> str:
+def study(study_id: str, scope: str = "teacher", episodes: int = 15, late: int = 0) -> str:
+    late_group = (
+        f"""
+[[robots]]
+id = "late"
+condition = "active_amps"
+start_after_actions = {late}
+"""
+        if late
+        else ""
+    )
     return f"""
 [study]
 id = "{study_id}"
@@ -310,7 +326,7 @@ count = 3
 
 [[robots]]
 condition = "amps"
-"""
+{late_group}"""
 
 
 def run_inprocess(spec: StudySpec) -> tuple[dict[str, list[EpisodeSummary]], list[FeedbackLabel]]:
@@ -358,6 +374,56 @@ def test_a_shared_model_study_repeats_and_differs_from_scope_robot() -> None:
     assert outcome(alone) != outcome(first), "the shared model changes what robots do"
 
 
+def test_a_late_robot_starts_once_its_team_got_so_far_from_all_it_was_taught(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """start_after_actions = 95 with values_every = 10: the late robot's first view is taken
+    after its snapshot 10, once the three others have sent theirs, with their labels until
+    then; the study still repeats, and the others do not wait for it before that snapshot."""
+    spec = parse_study_text(study("scope-late", late=95))
+    late = next(run for run in spec.robot_runs() if run.robot == "late-0")
+    assert late.start_after_snapshots == 10
+    assert spec.trainer_run().teams == [[*(f"active-amps-{i}" for i in range(3)), "late-0"]]
+    starts: list[tuple[int, dict[str, int], int, int]] = []
+    take = TeacherPool.take
+
+    def logged(pool: TeacherPool, robot: str, snapshot: int) -> list[Label]:
+        if robot == "late-0" and not pool.fed.get(robot):
+            others = [r for r in pool.members if r != robot]
+            due = sum(1 for r in others for at, _ in pool.given.get(r, []) if at < snapshot)
+            reached = {r: pool.snapshots.get(r, 0) for r in others if r not in pool.done}
+            labels = take(pool, robot, snapshot)
+            starts.append((snapshot, reached, due, len(labels)))
+            return labels
+        return take(pool, robot, snapshot)
+
+    monkeypatch.setattr(TeacherPool, "take", logged)
+    first, labels = run_inprocess(spec)
+    monkeypatch.undo()
+    snapshot, reached, due, taken = starts[0]
+    assert snapshot == 10
+    assert all(n >= 10 for n in reached.values()), reached
+    assert taken == due > 0, "the late robot starts from all the team was taught until then"
+    again, labels_again = run_inprocess(spec)
+    assert outcome(first) == outcome(again)
+    assert per_robot_labels(labels) == per_robot_labels(labels_again)
+
+
+def test_a_late_start_needs_a_clock_to_start_by() -> None:
+    """Scope robot: nothing shared, so it starts at once; a person teaching, or a teacher of
+    limited time: refused, with the reason."""
+    text = study("scope-late-b", scope="robot", late=95)
+    alone = parse_study_text(text)
+    assert {run.start_after_snapshots for run in alone.robot_runs()} == {0}
+    at_once = parse_study_text(text.replace("start_after_actions = 95", ""))
+    assert outcome(run_inprocess(alone)[0]) == outcome(run_inprocess(at_once)[0])
+    text = study("scope-late-c", late=95)
+    with pytest.raises(StudyFileError, match="a person teaching does not wait"):
+        parse_study_text(text.replace('policy = "cautious"', 'kind = "human"'))
+    with pytest.raises(StudyFileError, match="teacher of limited time"):
+        parse_study_text(text.replace("consistency = 0.9", "consistency = 0.9\nanswer_actions = 5"))
+
+
 def test_scope_robot_is_the_default_and_has_no_teams() -> None:
     spec = parse_study_text(study("scope-b", scope="robot"))
     default = parse_study_text(study("scope-b").replace('scope = "teacher"', ""))
@@ -381,7 +447,7 @@ def study_id() -> Iterator[str]:
 @pytest.mark.e2e
 def test_both_engines_give_the_same_shared_model_study(tmp_path: Path, study_id: str) -> None:
     path = tmp_path / "study.toml"
-    path.write_text(study(study_id), encoding="utf-8")
+    path.write_text(study(study_id, late=45), encoding="utf-8")  # one robot starts late
 
     def run(name: str, *flags: str) -> Path:
         runs = tmp_path / name
@@ -397,7 +463,7 @@ def test_both_engines_give_the_same_shared_model_study(tmp_path: Path, study_id:
     assert not processes_with(study_id), "the launcher left processes behind"
     expected = per_robot(inprocess / "episodes.csv")
     labels = per_robot(inprocess / "labels.csv")
-    assert len(expected) == 4 and all(len(rows) == 15 for rows in expected.values())
+    assert len(expected) == 5 and all(len(rows) == 15 for rows in expected.values())
     assert sum(len(rows) for robot, rows in labels.items() if "active" in robot) > 50
     for other in (processes, loaded):
         assert per_robot(other / "episodes.csv") == expected, other
@@ -444,3 +510,67 @@ def stopped_at_next_wait() -> None:
     with pytest.raises(KeyboardInterrupt):
         engine.run_robot(spec.robot_runs()[0], on_episode)
     assert len(episodes) < 50, "the robots stopped at their next wait"
+
+
+@pytest.mark.zenoh
+def test_a_late_robot_waits_for_its_team_as_long_as_the_team_goes_on(
+    make_bus: BusFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Over the bus, a late robot's wait for its first predictions outlasts the robot's usual
+    limit while the others' value snapshots keep coming."""
+    import threading
+
+    import services.learner.service as learner_service
+
+    monkeypatch.setattr(learner_service, "REPEATABLE_WAIT_S", 1.0)
+    spec = parse_study_text(study("scope-late-e", late=95))
+    late = next(run for run in spec.robot_runs() if run.robot == "late-0")
+    robot_bus, team_bus = (
+        make_bus("robot", "late-0", "scope-late-e"),
+        make_bus("robot", "active-amps-0", "scope-late-e"),
+    )
+    model = learner_service.BusModel(robot_bus, late, (2, N_ACTIONS))
+    model.connect()
+    stop = threading.Event()
+
+    def team_goes_on() -> None:
+        for seq in range(1, 40):  # bounded: ~4 s
+            if stop.wait(0.1):
+                return
+            team_bus.publish(
+                team_bus.keys.values("active-amps-0"),
+                ValueSnapshot(
+                    robot="active-amps-0",
+                    seq=seq,
+                    total_steps=seq,
+                    values=[0.0, 0.0],
+                    known_states=[],
+                ),
+            )
+
+    sender = threading.Thread(target=team_goes_on, daemon=True)
+    sender.start()
+    answer = FeedbackPredictions(
+        robot="late-0",
+        trainer=spec.trainer.name,
+        seq=0,
+        values_seq=10,
+        labels_used=0,
+        classifier="knn",
+        p=[[0.5] * N_ACTIONS] * 2,
+        kappa=[[0.0] * N_ACTIONS] * 2,
+    )
+    timer = threading.Timer(
+        2.5,
+        lambda: team_bus.publish(team_bus.keys.predictions(spec.trainer.name, "late-0"), answer),
+    )
+    timer.start()
+    try:
+        started = time.monotonic()
+        got = model.predictions(0, 10, wait=True)
+        assert got is not None and got.values_seq == 10, "it gave up before its predictions came"
+        assert model.waiting and time.monotonic() - started >= 2.0
+    finally:
+        stop.set()
+        timer.cancel()
+        sender.join(timeout=5)

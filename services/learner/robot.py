@@ -332,7 +332,8 @@ class Robot:
         """The state it led to."""
         self.episode_pairs: Counter[tuple[int, int]] = Counter()
         """How often each (state, action) was taken in this episode."""
-        self.snapshots = 0
+        self.snapshots = spec.start_after_snapshots
+        """Value snapshots sent, counted from the team's snapshot a late robot starts at."""
         self.attending = True
         self.stats = EpisodeStats()
         self.resumed_since: float | None = None
@@ -453,6 +454,24 @@ class Robot:
                 total_steps=self.clock,
                 values=self.agent.values().tolist(),
                 known_states=sorted(self.known),
+            )
+        )
+        self.refresh_belief()
+
+    def wait_for_team(self) -> None:
+        """A late start: send the snapshot the robot starts at, and wait for the model's
+        predictions after it, made once every other robot of its team has got so far, from
+        all the teacher taught them until then."""
+        if not self.uses_model:
+            return
+        assert self.ports.model is not None
+        self.ports.model.send_values(
+            ValueSnapshot(
+                robot=self.name,
+                seq=self.snapshots,
+                total_steps=self.clock,
+                values=self.agent.values().tolist(),
+                known_states=[],
             )
         )
         self.refresh_belief()
@@ -719,6 +738,8 @@ class Robot:
 
     def run(self, first: int = 0) -> PolicyShapingAgent:
         """Run the episodes from `first` to the end; returns the trained agent."""
+        if first == 0 and self.clock == 0 and self.spec.start_after_snapshots > 0:
+            self.wait_for_team()
         for episode in range(first, self.spec.episodes):
             self.run_episode(episode)
         if self.repeatable:

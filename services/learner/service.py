@@ -301,11 +301,20 @@ class BusModel:
         self.snapshot: ValueSnapshot | None = None
         self.waiting = True
         self._changed = threading.Condition()
+        self.others_moved = 0.0
+        """When another robot last sent a value snapshot (a late start: its team goes on)."""
 
     def connect(self) -> None:
         trainer = self.spec.trainer or "*"
         key = self.bus.keys.predictions(trainer, self.spec.robot)
         self.bus.subscribe(key, FeedbackPredictions, self._on_predictions)
+        if self.spec.start_after_snapshots > 0:
+            self.bus.watch(self.bus.keys.values("*"), self._on_values_elsewhere)
+
+    def _on_values_elsewhere(self, key: str) -> None:
+        if key != self.bus.keys.values(self.spec.robot):
+            with self._changed:
+                self.others_moved = time.monotonic()
 
     def _on_predictions(self, msg: FeedbackPredictions, key: str) -> None:
         rows, cols = self.shape
@@ -355,7 +364,8 @@ class BusModel:
                 else:
                     mismatch_since = None
                 lost = mismatch_since is not None and now - mismatch_since > MISMATCH_GRACE_S
-                if lost or now - start > REPEATABLE_WAIT_S:
+                # a late robot waits for its team as long as the team goes on
+                if lost or now - max(start, self.others_moved) > REPEATABLE_WAIT_S:
                     break
                 if now >= resend_at:
                     resend_at = now + RESEND_EVERY_S
