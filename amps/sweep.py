@@ -29,6 +29,11 @@ A sweep file (TOML); every field is optional except `id`, `study` and `points`:
     set = { "learner.t_schedule" = "constant" }
     grid = { "learner.confidence_threshold" = [0.5, 0.8], "learner.n_states" = [1, 3] }
 
+    [[sweep.points]]                 # the last robot starts late (ids late-0, ...)
+    condition = "active_amps"
+    name = "late"
+    late = { robots = 1, start_after_actions = 1000 }
+
 A dotted path names a field of the study file (`learner.tau`, `teacher.consistency`,
 `env.kwargs.max_episode_steps`, `study.episodes`); `robots`, `study.id` and `study.seed` belong
 to the sweep. Every generated point is validated as a study before anything runs.
@@ -125,6 +130,15 @@ def _check_paths(paths: list[str]) -> None:
             raise ValueError(f"{path!r} is set by the sweep itself (robots, study.id, study.seed)")
 
 
+class LateRobots(Strict):
+    """`late`: some of a point's robots start late (`RobotGroup.start_after_actions`)."""
+
+    robots: int = Field(1, ge=1)
+    """How many of the point's robots (the last ones, ids late-0, late-1, ...) start late."""
+    start_after_actions: int = Field(ge=1)
+    """They start once every other robot of their team has taken this many actions."""
+
+
 class PointSpec(Strict):
     condition: Condition
     """The condition this point's robots run."""
@@ -134,6 +148,9 @@ class PointSpec(Strict):
     """`set`: overrides for this point, by dotted path into the study."""
     grid: dict[str, list[Any]] = Field(default_factory=dict)
     """Values to cross, by dotted path into the study: one study per combination."""
+    late: LateRobots | None = None
+    """`late = { robots = 1, start_after_actions = 1000 }`: the point's last robots start late
+    (with one model per teacher: from what the teacher taught the others until then)."""
 
     @model_validator(mode="after")
     def _valid(self) -> PointSpec:
@@ -343,6 +360,27 @@ def check_environments(sweep: Sweep) -> None:
             raise SweepFileError(str(exc)) from None
 
 
+def _robot_groups(point: PointSpec, seeds: int, where: str) -> list[dict[str, Any]]:
+    """The point's robot groups: `seeds` robots of its condition, the last of them late."""
+    late = point.late
+    if late is None:
+        return [{"condition": point.condition, "count": seeds}]
+    if late.robots >= seeds:
+        raise SweepFileError(
+            f"{where}: late.robots: {late.robots} late of {seeds} robots leaves none to start "
+            "before them (with a list of seeds, a study has one robot)"
+        )
+    return [
+        {"condition": point.condition, "count": seeds - late.robots},
+        {
+            "condition": point.condition,
+            "count": late.robots,
+            "id": "late",
+            "start_after_actions": late.start_after_actions,
+        },
+    ]
+
+
 def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
     """Every study of the sweep: base studies × points × grid combinations × seed blocks."""
     seed_blocks: list[tuple[int | None, int]] = (
@@ -381,7 +419,7 @@ def expand(meta: SweepMeta, path: Path) -> Iterator[Point]:
                     study["study"]["id"] = meta.id
                     if seed is not None:
                         study["study"]["seed"] = seed
-                    study["robots"] = [{"condition": point.condition, "count": seeds}]
+                    study["robots"] = _robot_groups(point, seeds, where)
                     try:
                         spec = parse_study(study, where)
                     except StudyFileError as exc:

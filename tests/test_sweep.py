@@ -116,6 +116,31 @@ condition = "policy_shaping"
     assert taus == [("q_learning", 0.3), ("policy_shaping", 0.1), ("policy_shaping", 0.2)]
 
 
+def test_a_late_point_starts_its_last_robots_late(tmp_path: Path) -> None:
+    body = """
+[sweep]
+id = "late"
+study = "base.toml"
+seeds = 4
+set = { "trainer.scope" = "teacher" }
+[[sweep.points]]
+condition = "active_amps"
+name = "late"
+late = { robots = 1, start_after_actions = 60 }
+"""
+    [point] = load_sweep(write_sweep(tmp_path, body)).points
+    runs = point.spec.robot_runs()
+    assert [(r.robot, r.seed, r.start_after_snapshots) for r in runs] == [
+        ("active-amps-0", 0, 0),
+        ("active-amps-1", 1, 0),
+        ("active-amps-2", 2, 0),
+        ("late-0", 3, 3),  # 60 actions: three snapshots of 25, rounded up
+    ]
+    path = write_sweep(tmp_path, body.replace("seeds = 4", "seeds = 1"))
+    with pytest.raises(SweepFileError, match="leaves none to start before them"):
+        load_sweep(path)
+
+
 def test_summary_ratios_against_the_reference(tmp_path: Path) -> None:
     path = write_sweep(
         tmp_path,
