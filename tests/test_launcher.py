@@ -197,6 +197,21 @@ def test_check_says_one_robot_and_one_episode(
     assert [cli.count(n, "point") for n in (0, 1, 2)] == ["0 points", "1 point", "2 points"]
 
 
+def test_check_says_when_a_late_robot_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "late.toml"
+    path.write_text(
+        '[study]\nid = "late"\nepisodes = 2\n[trainer]\nscope = "teacher"\n'
+        '[[robots]]\ncondition = "active_amps"\n'
+        '[[robots]]\nid = "late"\ncondition = "active_amps"\nstart_after_actions = 40\n',
+        encoding="utf-8",
+    )
+    assert cli.main(["check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "(2 episodes; starts after 50 actions of its team's)" in out  # two snapshots of 25
+
+
 def test_a_service_stopped_before_it_handles_the_stop_itself_ends_quietly(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
