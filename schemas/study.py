@@ -439,7 +439,9 @@ class RobotGroup(Strict):
     "teacher"`): this group's robots start once every other robot of their team has taken this
     many actions (rounded up to a whole value snapshot, `values_every` actions) or is done,
     from all the teacher taught the team until then. Where nothing is shared (scope "robot"), a
-    robot's results do not depend on when it starts, and it starts at once."""
+    robot's results do not depend on when it starts, and it starts at once. Only for
+    conditions that use the model, in a team with a robot that is not late and one
+    `values_every` (docs/feedback-model.md)."""
 
     @field_validator("id")
     @classmethod
@@ -734,7 +736,35 @@ class StudySpec(Strict):
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
             raise ValueError(f"robot ids repeat: {', '.join(dupes)}; give the groups an id")
+        self._check_late_starts(late)
         return self
+
+    def _check_late_starts(self, late: list[RobotGroup]) -> None:
+        """A late start needs a model to start from and teammates to start after."""
+        for group in late:
+            if not uses_model(group.condition):
+                raise ValueError(
+                    f"robots.start_after_actions: condition {group.condition!r} uses no "
+                    "feedback model, so it has nothing to start late from"
+                )
+        if not late or self.trainer.scope != "teacher":
+            return
+        runs = {run.robot: run for run in self.robot_runs()}
+        for team in self.trainer_teams():
+            starts = [runs[robot].start_after_snapshots for robot in team]
+            if not any(starts):
+                continue
+            if all(starts):
+                raise ValueError(
+                    f"robots.start_after_actions: every robot of the team {', '.join(team)} "
+                    "starts late, so none is there to start after: leave one group at 0"
+                )
+            if len({runs[robot].learner.values_every for robot in team}) > 1:
+                raise ValueError(
+                    "robots.start_after_actions: a late start is counted in the team's value "
+                    f"snapshots: give the robots of the team {', '.join(team)} one "
+                    "learner.values_every"
+                )
 
     @property
     def repeatable(self) -> bool:

@@ -378,8 +378,8 @@ def test_a_late_robot_starts_once_its_team_got_so_far_from_all_it_was_taught(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """start_after_actions = 95 with values_every = 10: the late robot's first view is taken
-    after its snapshot 10, once the three others have sent theirs, with their labels until
-    then; the study still repeats, and the others do not wait for it before that snapshot."""
+    after its snapshot 10, once the three others have sent theirs, with every label they had
+    received before it; the study still repeats."""
     spec = parse_study_text(study("scope-late", late=95))
     late = next(run for run in spec.robot_runs() if run.robot == "late-0")
     assert late.start_after_snapshots == 10
@@ -409,19 +409,33 @@ def test_a_late_robot_starts_once_its_team_got_so_far_from_all_it_was_taught(
     assert per_robot_labels(labels) == per_robot_labels(labels_again)
 
 
-def test_a_late_start_needs_a_clock_to_start_by() -> None:
-    """Scope robot: nothing shared, so it starts at once; a person teaching, or a teacher of
-    limited time: refused, with the reason."""
-    text = study("scope-late-b", scope="robot", late=95)
-    alone = parse_study_text(text)
+def test_a_late_start_is_refused_where_it_has_nothing_to_start_after() -> None:
+    """Scope robot: nothing shared, so it starts at once (the runs say so). Refused, each with
+    its reason: a person teaching, a teacher of limited time, a condition without a model, a
+    team whose every robot starts late, a team of robots snapshotting at different rates."""
+    alone = parse_study_text(study("scope-late-b", scope="robot", late=95))
     assert {run.start_after_snapshots for run in alone.robot_runs()} == {0}
-    at_once = parse_study_text(text.replace("start_after_actions = 95", ""))
-    assert outcome(run_inprocess(alone)[0]) == outcome(run_inprocess(at_once)[0])
     text = study("scope-late-c", late=95)
-    with pytest.raises(StudyFileError, match="a person teaching does not wait"):
-        parse_study_text(text.replace('policy = "cautious"', 'kind = "human"'))
-    with pytest.raises(StudyFileError, match="teacher of limited time"):
-        parse_study_text(text.replace("consistency = 0.9", "consistency = 0.9\nanswer_actions = 5"))
+    refused = {
+        "a person teaching does not wait": text.replace('policy = "cautious"', 'kind = "human"'),
+        "teacher of limited time": text.replace(
+            "consistency = 0.9", "consistency = 0.9\nanswer_actions = 5"
+        ),
+        "'amps' uses no feedback model": text.replace(
+            'condition = "amps"\n', 'condition = "amps"\nstart_after_actions = 10\n'
+        ),
+        "none is there to start after": text.replace(
+            'condition = "active_amps"\ncount = 3\n',
+            'condition = "active_amps"\ncount = 3\nstart_after_actions = 10\n',
+        ),
+        "one learner.values_every": text.replace(
+            "start_after_actions = 95", "start_after_actions = 95\nlearner = { values_every = 5 }"
+        ),
+    }
+    for reason, bad in refused.items():
+        assert bad != text, reason
+        with pytest.raises(StudyFileError, match=reason):
+            parse_study_text(bad)
 
 
 def test_scope_robot_is_the_default_and_has_no_teams() -> None:
@@ -513,11 +527,13 @@ def stopped_at_next_wait() -> None:
 
 
 @pytest.mark.zenoh
-def test_a_late_robot_waits_for_its_team_as_long_as_the_team_goes_on(
-    make_bus: BusFactory, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize("others_go_on", [True, False])
+def test_a_late_robot_waits_to_start_as_long_as_the_others_go_on(
+    make_bus: BusFactory, monkeypatch: pytest.MonkeyPatch, others_go_on: bool
 ) -> None:
     """Over the bus, a late robot's wait for its first predictions outlasts the robot's usual
-    limit while the others' value snapshots keep coming."""
+    limit while the others send new value snapshots; a snapshot sent again (a waiting robot's
+    resend) is no progress, and the wait then runs out as any other."""
     import threading
 
     import services.learner.service as learner_service
@@ -525,28 +541,24 @@ def test_a_late_robot_waits_for_its_team_as_long_as_the_team_goes_on(
     monkeypatch.setattr(learner_service, "REPEATABLE_WAIT_S", 1.0)
     spec = parse_study_text(study("scope-late-e", late=95))
     late = next(run for run in spec.robot_runs() if run.robot == "late-0")
-    robot_bus, team_bus = (
-        make_bus("robot", "late-0", "scope-late-e"),
-        make_bus("robot", "active-amps-0", "scope-late-e"),
-    )
+    robot_bus = make_bus("robot", "late-0", "scope-late-e")
+    team_bus = make_bus("robot", "active-amps-0", "scope-late-e")
     model = learner_service.BusModel(robot_bus, late, (2, N_ACTIONS))
     model.connect()
     stop = threading.Event()
 
     def team_goes_on() -> None:
-        for seq in range(1, 40):  # bounded: ~4 s
+        for n in range(1, 40):  # bounded: ~4 s
             if stop.wait(0.1):
                 return
-            team_bus.publish(
-                team_bus.keys.values("active-amps-0"),
-                ValueSnapshot(
-                    robot="active-amps-0",
-                    seq=seq,
-                    total_steps=seq,
-                    values=[0.0, 0.0],
-                    known_states=[],
-                ),
+            snapshot = ValueSnapshot(
+                robot="active-amps-0",
+                seq=n if others_go_on else 1,
+                total_steps=n,
+                values=[0.0, 0.0],
+                known_states=[],
             )
+            team_bus.publish(team_bus.keys.values("active-amps-0"), snapshot)
 
     sender = threading.Thread(target=team_goes_on, daemon=True)
     sender.start()
@@ -560,16 +572,20 @@ def test_a_late_robot_waits_for_its_team_as_long_as_the_team_goes_on(
         p=[[0.5] * N_ACTIONS] * 2,
         kappa=[[0.0] * N_ACTIONS] * 2,
     )
-    timer = threading.Timer(
-        2.5,
-        lambda: team_bus.publish(team_bus.keys.predictions(spec.trainer.name, "late-0"), answer),
-    )
+    key = team_bus.keys.predictions(spec.trainer.name, "late-0")
+    timer = threading.Timer(2.5, lambda: team_bus.publish(key, answer))
     timer.start()
     try:
         started = time.monotonic()
         got = model.predictions(0, 10, wait=True)
-        assert got is not None and got.values_seq == 10, "it gave up before its predictions came"
-        assert model.waiting and time.monotonic() - started >= 2.0
+        waited = time.monotonic() - started
+        if others_go_on:
+            assert got is not None and got.values_seq == 10, "it gave up while the others went on"
+            assert model.waiting and waited >= 2.0
+        else:
+            assert got is None and not model.waiting, "a resent snapshot kept it waiting"
+            assert waited < 2.5
+        assert model._others is None, "it still watches the others once it has started"
     finally:
         stop.set()
         timer.cancel()

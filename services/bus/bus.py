@@ -201,16 +201,12 @@ class Bus:
         self._entities.append(sub)
         return sub
 
-    def watch(self, key: str, handler: Callable[[str], None]) -> zenoh.Subscriber[None]:
-        """Call `handler(key)` for every put on `key`, undecoded: to see that others go on."""
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                handler(str(sample.key_expr))
-
-        sub = self.session.declare_subscriber(key, on_sample)
-        self._entities.append(sub)
-        return sub
+    def undeclare(self, entity: zenoh.Subscriber[None]) -> None:
+        """Stop a subscription made here before the session closes."""
+        with contextlib.suppress(zenoh.ZError):
+            entity.undeclare()
+        with contextlib.suppress(ValueError):
+            self._entities.remove(entity)
 
     # -- queries ----------------------------------------------------------------------------
     def serve(

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 from schemas.codec import encode
 from schemas.keys import segment
@@ -302,19 +303,33 @@ class BusModel:
         self.waiting = True
         self._changed = threading.Condition()
         self.others_moved = 0.0
-        """When another robot last sent a value snapshot (a late start: its team goes on)."""
+        """A late start: when another robot last sent a new value snapshot (the others go on)."""
+        self.others_seq: dict[str, int] = {}
+        self._others: Any = None
+        """The subscription to the others' snapshots, while a late robot waits to start."""
 
     def connect(self) -> None:
         trainer = self.spec.trainer or "*"
         key = self.bus.keys.predictions(trainer, self.spec.robot)
         self.bus.subscribe(key, FeedbackPredictions, self._on_predictions)
-        if self.spec.start_after_snapshots > 0:
-            self.bus.watch(self.bus.keys.values("*"), self._on_values_elsewhere)
+        if self.spec.start_after_snapshots > 0:  # watched until the robot has started
+            self._others = self.bus.subscribe(
+                self.bus.keys.values("*"), ValueSnapshot, self._on_values_elsewhere
+            )
 
-    def _on_values_elsewhere(self, key: str) -> None:
-        if key != self.bus.keys.values(self.spec.robot):
-            with self._changed:
-                self.others_moved = time.monotonic()
+    def _on_values_elsewhere(self, msg: ValueSnapshot, _key: str) -> None:
+        """Another robot's snapshot: progress if it is a new one (not one sent again)."""
+        if msg.robot == self.spec.robot or msg.seq <= self.others_seq.get(msg.robot, -1):
+            return
+        with self._changed:
+            self.others_seq[msg.robot] = msg.seq
+            self.others_moved = time.monotonic()
+
+    def _stop_watching_others(self) -> None:
+        if self._others is not None:
+            self.bus.undeclare(self._others)
+            self._others = None
+            self.others_moved = 0.0
 
     def _on_predictions(self, msg: FeedbackPredictions, key: str) -> None:
         rows, cols = self.shape
@@ -349,6 +364,15 @@ class BusModel:
                 return None
             self.taken_seq = msg.seq
             return msg
+        try:
+            return self._wait_for(labels, values_seq)
+        finally:
+            if values_seq == self.spec.start_after_snapshots:  # a late robot has started
+                self._stop_watching_others()
+
+    def _wait_for(self, labels: int, values_seq: int) -> FeedbackPredictions | None:
+        """Repeatable mode: the predictions of exactly these labels and this snapshot, waited
+        for (bounded: a robot waiting to start late waits as long as the others go on)."""
         start = time.monotonic()
         resend_at = start + RESEND_EVERY_S
         mismatch_since: float | None = None
@@ -364,7 +388,6 @@ class BusModel:
                 else:
                     mismatch_since = None
                 lost = mismatch_since is not None and now - mismatch_since > MISMATCH_GRACE_S
-                # a late robot waits for its team as long as the team goes on
                 if lost or now - max(start, self.others_moved) > REPEATABLE_WAIT_S:
                     break
                 if now >= resend_at:
