@@ -90,6 +90,7 @@ class LocalTeam:
         robots: list[str],
         pools: list[list[str]] | None = None,
         teacher: TeacherSpec | None = None,
+        starts: dict[str, int] | None = None,
     ) -> None:
         from services.trainer.shared import TeacherPool
 
@@ -109,6 +110,8 @@ class LocalTeam:
         """Each started robot's action clock."""
         self.waited: dict[str, int] = dict.fromkeys(robots, 0)
         """Each robot's actions' worth of time waited for the teacher (answer_actions)."""
+        self.starts: dict[str, int] = starts or {}
+        """With answer_actions: the fleet time a late robot starts at (its clock's start)."""
         self.queued: dict[str, Item] = {}
         """Robots waiting in the teacher's queue, with their item."""
         self.turn = threading.Condition(threading.Lock())
@@ -131,7 +134,8 @@ class LocalTeam:
     def fleet(self, robot: str) -> int:
         """`robot`'s fleet clock: its actions plus its waits for the teacher."""
         clock = self.clocks.get(robot)
-        return (clock() if clock is not None else 0) + self.waited[robot]
+        start = self.starts.get(robot, 0)
+        return start + (clock() if clock is not None else 0) + self.waited[robot]
 
     def progress(self, robot: str) -> float:
         """The earliest fleet time `robot` can next receive a label: its clock, or, waiting in
@@ -468,9 +472,14 @@ class Engine:
         pools = spec.trainer_teams() if spec.trainer.scope == "teacher" else []
         teacher = spec.teacher
         if teacher is not None and teacher.answer_actions is not None:
-            fleet = [run.robot for run in spec.robot_runs() if run.teacher is not None]
+            runs = [run for run in spec.robot_runs() if run.teacher is not None]
+            fleet = [run.robot for run in runs]
+            starts = {
+                run.robot: run.start_after_snapshots * run.learner.values_every for run in runs
+            }
             if fleet:
-                self.teams.update(dict.fromkeys(fleet, LocalTeam(fleet, pools, teacher)))
+                team = LocalTeam(fleet, pools, teacher, starts)
+                self.teams.update(dict.fromkeys(fleet, team))
         else:
             for robots in pools:
                 team = LocalTeam(robots)

@@ -439,9 +439,10 @@ class RobotGroup(Strict):
     "teacher"`): this group's robots start once every other robot of their team has taken this
     many actions (rounded up to a whole value snapshot, `values_every` actions) or is done,
     from all the teacher taught the team until then. Where nothing is shared (scope "robot"), a
-    robot's results do not depend on when it starts, and it starts at once. Only for
-    conditions that use the model, in a team with a robot that is not late and one
-    `values_every` (docs/feedback-model.md)."""
+    robot's results do not depend on when it starts, and it starts at once; with a teacher of
+    limited time (`teacher.answer_actions`, in one process) it starts at that time of the
+    fleet's clock, whatever the scope. Only for conditions that use the model, in a team with a
+    robot that is not late and one `values_every` (docs/feedback-model.md)."""
 
     @field_validator("id")
     @classmethod
@@ -727,11 +728,6 @@ class StudySpec(Strict):
                 "actions, which a person teaching does not wait on: start a late robot by hand "
                 "(`amps learner`), and it learns from all the teacher has taught (a team's guest)"
             )
-        if late and self.teacher is not None and self.teacher.answer_actions is not None:
-            raise ValueError(
-                "robots.start_after_actions: a late start with a teacher of limited time "
-                "(teacher.answer_actions) is not supported"
-            )
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
@@ -857,8 +853,9 @@ class StudySpec(Strict):
 
     def _late_snapshots(self, group: RobotGroup, learner: LearnerParams) -> int:
         """The value snapshot a robot of `group` starts at: its late start, rounded up to a
-        whole snapshot; 0 where it shares no model (nothing to start late from)."""
-        if self.trainer.scope != "teacher" or not uses_model(group.condition):
+        whole snapshot; 0 where it shares neither a model nor a teacher's limited time."""
+        limited = self.teacher is not None and self.teacher.answer_actions is not None
+        if not uses_model(group.condition) or (self.trainer.scope != "teacher" and not limited):
             return 0
         return -(-group.start_after_actions // learner.values_every)
 

@@ -411,16 +411,13 @@ def test_a_late_robot_starts_once_its_team_got_so_far_from_all_it_was_taught(
 
 def test_a_late_start_is_refused_where_it_has_nothing_to_start_after() -> None:
     """Scope robot: nothing shared, so it starts at once (the runs say so). Refused, each with
-    its reason: a person teaching, a teacher of limited time, a condition without a model, a
-    team whose every robot starts late, a team of robots snapshotting at different rates."""
+    its reason: a person teaching, a condition without a model, a team whose every robot
+    starts late, a team of robots snapshotting at different rates."""
     alone = parse_study_text(study("scope-late-b", scope="robot", late=95))
     assert {run.start_after_snapshots for run in alone.robot_runs()} == {0}
     text = study("scope-late-c", late=95)
     refused = {
         "a person teaching does not wait": text.replace('policy = "cautious"', 'kind = "human"'),
-        "teacher of limited time": text.replace(
-            "consistency = 0.9", "consistency = 0.9\nanswer_actions = 5"
-        ),
         "'amps' uses no feedback model": text.replace(
             'condition = "amps"\n', 'condition = "amps"\nstart_after_actions = 10\n'
         ),
@@ -436,6 +433,35 @@ def test_a_late_start_is_refused_where_it_has_nothing_to_start_after() -> None:
         assert bad != text, reason
         with pytest.raises(StudyFileError, match=reason):
             parse_study_text(bad)
+
+
+@pytest.mark.parametrize("scope", ["teacher", "robot"])
+def test_a_late_robot_of_a_busy_teacher_starts_at_that_time_of_the_fleets_clock(
+    scope: str,
+) -> None:
+    """With a teacher of limited time the late robot's clock starts at its start (100 actions
+    of the fleet's time, whatever the scope): it asks the teacher nothing before then, and the
+    study repeats."""
+    text = study(f"scope-late-f-{scope}", scope=scope, late=95).replace(
+        "consistency = 0.9", "consistency = 0.9\nanswer_actions = 5\nexpire_actions = 20"
+    )
+    spec = parse_study_text(text)
+    assert {r.robot: r.start_after_snapshots for r in spec.robot_runs()}["late-0"] == 10
+
+    def run() -> tuple[dict[str, list[dict[str, object]]], list[tuple[str, int, str]]]:
+        episodes: dict[str, list[EpisodeSummary]] = {}
+        engine = Engine(spec, lambda _key, _msg: None)
+        for robot_run in spec.robot_runs():
+            engine.run_robot(robot_run, lambda s: episodes.setdefault(s.robot, []).append(s))
+        [record] = engine.fleet_records()
+        return outcome(episodes), [(i.robot, i.arrival, i.outcome) for i in record.items]
+
+    first, items = run()
+    assert len(first["late-0"]) == 15
+    late = [arrival for robot, arrival, _ in items if robot == "late-0"]
+    assert late and min(late) >= 100, "the late robot asked before its start"
+    assert any(arrival < 100 for robot, arrival, _ in items if robot != "late-0")
+    assert run() == (first, items)
 
 
 def test_scope_robot_is_the_default_and_has_no_teams() -> None:
