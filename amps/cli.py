@@ -238,7 +238,7 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
     for run in runs:
         episodes = count(run.episodes, "episode")
         late = run.start_after_snapshots * run.learner.values_every
-        start = f"; starts after {count(late, 'action')} of its team's" if late else ""
+        start = f"; starts once each teammate took {count(late, 'action')}" if late else ""
         out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes}{start})")
     return 0
 

@@ -432,6 +432,16 @@ class RerunPlan:
         return sum(int(g.get("count", 1)) for g in groups if isinstance(g, dict))
 
     @property
+    def late(self) -> dict[str, int] | None:
+        """The point's late robots (a sweep point's `late`), from its study's robot groups:
+        the rerun starts as many of its robots as late."""
+        for group in self.resolved.get("robots") or []:
+            start = group.get("start_after_actions", 0) if isinstance(group, dict) else 0
+            if isinstance(start, int) and start > 0:
+                return {"robots": int(group.get("count", 1)), "start_after_actions": start}
+        return None
+
+    @property
     def shares_model(self) -> bool:
         """Whether the point's robots share one feedback model (trainer.scope = "teacher"), so
         that how many learn together is part of the setting."""
@@ -509,6 +519,8 @@ def write_rerun_sweep(plan: RerunPlan, folder: Path) -> Path:
         point["name"] = plan.label
     if plan.params:
         point["set"] = plan.params
+    if plan.late is not None and one_study:
+        point["late"] = plan.late
     sweep = {
         "sweep": {
             "id": rerun_id(plan.study),

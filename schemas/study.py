@@ -438,11 +438,11 @@ class RobotGroup(Strict):
     """A late start, in a repeatable study with one model per teacher (`trainer.scope =
     "teacher"`): this group's robots start once every other robot of their team has taken this
     many actions (rounded up to a whole value snapshot, `values_every` actions) or is done,
-    from all the teacher taught the team until then. Where nothing is shared (scope "robot"), a
-    robot's results do not depend on when it starts, and it starts at once; with a teacher of
-    limited time (`teacher.answer_actions`, in one process) it starts at that time of the
-    fleet's clock, whatever the scope. Only for conditions that use the model, in a team with a
-    robot that is not late and one `values_every` (docs/feedback-model.md)."""
+    from all the teacher taught the team until then; with a teacher of limited time
+    (`teacher.answer_actions`, in one process), at that time of the fleet's clock, whatever the
+    scope. Only for conditions that use the model, in a team with a robot that is not late and
+    one `values_every`; refused where the robots share nothing (scope "robot" and a teacher
+    whose time is not limited: a robot's results then do not depend on when it starts)."""
 
     @field_validator("id")
     @classmethod
@@ -743,6 +743,13 @@ class StudySpec(Strict):
                     f"robots.start_after_actions: condition {group.condition!r} uses no "
                     "feedback model, so it has nothing to start late from"
                 )
+        limited = self.teacher is not None and self.teacher.answer_actions is not None
+        if late and self.trainer.scope != "teacher" and not limited:
+            raise ValueError(
+                "robots.start_after_actions: with a model per robot (trainer.scope = "
+                '"robot") the robots share nothing for a late one to start from: set '
+                'trainer.scope = "teacher"'
+            )
         if not late or self.trainer.scope != "teacher":
             return
         runs = {run.robot: run for run in self.robot_runs()}
@@ -864,7 +871,7 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     lines = [f"{source}: {exc.error_count()} problem(s):"]
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"]
+        msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown field (check its spelling and the documented fields)"
         lines.append(f"  {where}: {msg}")

@@ -209,7 +209,7 @@ def test_check_says_when_a_late_robot_starts(
     )
     assert cli.main(["check", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "(2 episodes; starts after 50 actions of its team's)" in out  # two snapshots of 25
+    assert "(2 episodes; starts once each teammate took 50 actions)" in out  # 2 snapshots of 25
 
 
 def test_a_service_stopped_before_it_handles_the_stop_itself_ends_quietly(

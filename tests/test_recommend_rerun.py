@@ -110,6 +110,24 @@ def test_a_rerun_is_the_points_study_under_the_base_id_on_other_seeds(folder: Pa
     assert point.spec.learner.tau == 0.2 and point.spec.study.episodes == 4
 
 
+def test_a_rerun_starts_as_many_robots_late_as_the_point_did(folder: Path) -> None:
+    study = folder / "points" / "grid-fast-abc" / "study.toml"
+    study.write_text(
+        study.read_text().replace("count = 2\n", "count = 1\n")
+        + '[[robots]]\ncondition = "active_amps"\ncount = 1\nid = "late"\n'
+        'start_after_actions = 50\n[trainer]\nscope = "teacher"\n',
+        encoding="utf-8",
+    )
+    plan = plan_rerun(read_sweep(folder), _recommendation(folder), [5, 6, 7])
+    assert plan.late == {"robots": 1, "start_after_actions": 50} and plan.robots == 2
+    (point,) = load_sweep(write_rerun_sweep(plan, folder / "rerun")).points
+    assert [(r.robot, r.seed, r.start_after_snapshots) for r in point.spec.robot_runs()] == [
+        ("active-amps-0", 5, 0),
+        ("active-amps-1", 6, 0),
+        ("late-0", 7, 2),  # 50 actions: two snapshots of 25
+    ]
+
+
 def test_a_point_of_one_robot_reruns_as_a_study_per_seed(folder: Path) -> None:
     study = folder / "points" / "grid-fast-abc" / "study.toml"
     study.write_text(study.read_text().replace("count = 2", "count = 1"), encoding="utf-8")

@@ -410,11 +410,11 @@ def test_a_late_robot_starts_once_its_team_got_so_far_from_all_it_was_taught(
 
 
 def test_a_late_start_is_refused_where_it_has_nothing_to_start_after() -> None:
-    """Scope robot: nothing shared, so it starts at once (the runs say so). Refused, each with
-    its reason: a person teaching, a condition without a model, a team whose every robot
-    starts late, a team of robots snapshotting at different rates."""
-    alone = parse_study_text(study("scope-late-b", scope="robot", late=95))
-    assert {run.start_after_snapshots for run in alone.robot_runs()} == {0}
+    """Refused, each with its reason: robots that share nothing (scope robot), a person
+    teaching, a condition without a model, a team whose every robot starts late, a team of
+    robots snapshotting at different rates."""
+    with pytest.raises(StudyFileError, match="a late one to start from"):
+        parse_study_text(study("scope-late-b", scope="robot", late=95))
     text = study("scope-late-c", late=95)
     refused = {
         "a person teaching does not wait": text.replace('policy = "cautious"', 'kind = "human"'),
