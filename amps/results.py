@@ -369,14 +369,39 @@ def label_rows(collector: Collector) -> list[dict[str, Any]]:
     return [lab.model_dump(include=set(LABEL_FIELDS)) for lab in labels]
 
 
+def group_labels(rows: list[dict[str, Any]]) -> dict[str, str]:
+    """Each robot's group in tables and plots: its condition; where the study has two groups
+    of one condition (robots PREFIX-i of two prefixes: e.g. robots that start late), the
+    condition and the group's prefix (but for the group the condition names), so that the
+    groups stay apart."""
+    prefixes: dict[str, set[str]] = defaultdict(set)
+    of_robot: dict[str, tuple[str, str | None]] = {}
+    for row in rows:
+        robot, condition = str(row["robot"]), str(row["condition"])
+        head, _, tail = robot.rpartition("-")
+        prefix = head if head and tail.isdigit() else None
+        of_robot[robot] = (condition, prefix)
+        if prefix is not None:
+            prefixes[condition].add(prefix)
+
+    def label(condition: str, prefix: str | None) -> str:
+        apart = prefix is not None and len(prefixes[condition]) > 1
+        default = prefix == condition.replace("_", "-")  # the group named by its condition
+        return f"{condition} · {prefix}" if apart and not default else condition
+
+    return {robot: label(*of) for robot, of in of_robot.items()}
+
+
 def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per condition: robots, mean final return, area under the learning curve (mean and std
-    across robots; None unless every robot has one), episodes to the teacher's path, final
-    agreement (None unless every robot has one), and mean labels, attention requests, model
-    labels and hazards per robot."""
+    """Per condition (and group, where a study has two of one condition: `group_labels`):
+    robots, mean final return, area under the learning curve (mean and std across robots; None
+    unless every robot has one), episodes to the teacher's path, final agreement (None unless
+    every robot has one), and mean labels, attention requests, model labels and hazards per
+    robot."""
     groups: dict[str, list[RobotMeasures]] = defaultdict(list)
+    label = group_labels(summary)
     for row in summary:
-        groups[str(row["condition"])].append(_robot_of_row(row))
+        groups[label[str(row["robot"])]].append(_robot_of_row(row))
     table = []
     for condition, robots in groups.items():
         c = summarise_condition(robots)
@@ -414,9 +439,11 @@ def plot_learning_curves(
 
     curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     hazards: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    label = group_labels(rows)
     for row in rows:
-        curves[row["condition"]][row["robot"]].append(float(row["return"]))
-        hazards[row["condition"]][row["robot"]].append(float(row["hazards"]))
+        group = label[str(row["robot"])]
+        curves[group][row["robot"]].append(float(row["return"]))
+        hazards[group][row["robot"]].append(float(row["hazards"]))
     fig, (ax, ax_h) = plt.subplots(
         1, 2, figsize=(11, 4.5), dpi=110, gridspec_kw={"width_ratios": [2, 1]}
     )
@@ -449,10 +476,11 @@ def plot_normalised_curves(rows: list[dict[str, Any]], path: Path, title: str) -
     """Normalised return per episode, mean over each condition's robots with a ±1 std band;
     0 is a random policy, 1 the teacher's. Writes nothing (returns False) if no row has one."""
     curves: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    label = group_labels(rows)
     for row in rows:
         value = _episode_of_row(row).normalised_return
         if value is not None:
-            curves[row["condition"]][row["robot"]].append(value)
+            curves[label[str(row["robot"])]][row["robot"]].append(value)
     if not curves:
         return False
     import matplotlib

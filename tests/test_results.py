@@ -20,6 +20,7 @@ from amps.results import (
     condition_table,
     episode_rows,
     episodes_to_path,
+    group_labels,
     normalised_return,
     on_path,
     plot_learning_curves,
@@ -180,6 +181,28 @@ def test_condition_table_averages_across_robots() -> None:
     assert q["auc"] == pytest.approx(0.5) and q["auc_std"] == 0.0
     assert q["episodes_to_teacher_path"] == "never (0/1)"
     assert q["hazards"] == 3.0
+
+
+def test_two_groups_of_one_condition_stay_apart() -> None:
+    eps = [
+        episode("active-amps-0", 0, 10.0, GOOD, condition="active_amps", positive=4),
+        episode("active-amps-1", 0, 10.0, GOOD, condition="active_amps", positive=2),
+        episode("late-0", 0, 10.0, GOOD, condition="active_amps"),
+        episode("ps-0", 0, -10.0, BAD, positive=2),
+        episode("alice", 0, -10.0, BAD, positive=2),  # started by hand: no group of its own
+    ]
+    summary = summary_rows(episode_rows(collector(eps)))
+    assert group_labels(summary) == {
+        "active-amps-0": "active_amps",
+        "active-amps-1": "active_amps",
+        "late-0": "active_amps · late",
+        "ps-0": "policy_shaping",
+        "alice": "policy_shaping",
+    }
+    table = {r["condition"]: r for r in condition_table(summary)}
+    assert table["active_amps · late"]["labels"] == 0.0
+    assert table["active_amps"]["labels"] == 3.0
+    assert table["policy_shaping"]["robots"] == 2
 
 
 def test_summary_reads_back_from_csv(tmp_path: Path) -> None:
