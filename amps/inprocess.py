@@ -41,6 +41,7 @@ from schemas.messages import (
     FeedbackLabel,
     FeedbackPredictions,
     FeedbackQuery,
+    ModelReport,
     RobotStatus,
     TeacherPolicy,
     ValueSnapshot,
@@ -251,6 +252,9 @@ class LocalModel:
         n_actions: int,
         spec: TrainerSpec,
         team: LocalTeam | None = None,
+        report: Callable[[ModelReport], None] | None = None,
+        policy: TeacherPolicy | None = None,
+        threshold: float = 0.9,
     ):
         from services.trainer.model import FeedbackModel  # scikit-learn: only where a robot uses it
 
@@ -265,6 +269,9 @@ class LocalModel:
         self.seq = 0
         self.basis: tuple[int, int] | None = None
         self.last: FeedbackPredictions | None = None
+        self.report, self.policy, self.threshold = report, policy, threshold
+        """Where a fit's report goes (as the trainer service publishes it), against `policy`."""
+        self.known: list[int] = []
         self.team = team if team is not None and robot in team.pools else None
         """Its team, when it shares its teacher's model (scope teacher)."""
         self.fleet = team if team is not None and team.shared is not None else None
@@ -295,6 +302,7 @@ class LocalModel:
     def send_values(self, snapshot: ValueSnapshot) -> None:
         self.values = np.asarray(snapshot.values, dtype=np.float64)
         self.values_seq = snapshot.seq
+        self.known = sorted(set(snapshot.known_states))
         if self.team is not None:
             self.team.pools[self.robot].at_snapshot(self.robot, snapshot.seq)
         if self.fleet is not None:
@@ -306,7 +314,7 @@ class LocalModel:
         if basis == self.basis:
             return None
         self.basis = basis
-        from services.trainer.model import learn_and_predict
+        from services.trainer.model import learn_and_predict, model_report
 
         team: list[tuple[int, int, int, int]] = []
         if self.team is None:
@@ -318,8 +326,24 @@ class LocalModel:
             self.team.wait_ready(self.robot, snapshot)
             new = self.team.pools[self.robot].take(self.robot, snapshot)
             team = self.team.pools[self.robot].team_counts(self.robot)
+        fitted_on, started = self.model.fitted_on, time.perf_counter()
         p, kappa, _ = learn_and_predict(self.model, self.features, new, self.values)
         self.new_labels = []
+        if self.report is not None and self.model.fitted_on != fitted_on:
+            fit_ms = (time.perf_counter() - started) * 1e3
+            self.report(
+                model_report(
+                    self.robot,
+                    self.spec.name,
+                    self.model.n_labels,
+                    p,
+                    kappa,
+                    self.known,
+                    self.policy,
+                    self.threshold,
+                    fit_ms,
+                )
+            )
         self.last = FeedbackPredictions(
             robot=self.robot,
             trainer=self.spec.name,
@@ -577,7 +601,17 @@ class Engine:
                     policy.policy, spec.teacher, spec.study.seed, run.robot
                 )
             if run.trainer is not None and env.features is not None:
-                model = LocalModel(run.robot, env.features, env.n_actions, spec.trainer, team)
+                report_key = keys.model_report(spec.trainer.name, run.robot)
+                model = LocalModel(
+                    run.robot,
+                    env.features,
+                    env.n_actions,
+                    spec.trainer,
+                    team,
+                    report=lambda message: self.record(report_key, message),
+                    policy=self.policies.get(run.robot),
+                    threshold=run.learner.confidence_threshold,
+                )
             if run.teacher is not None and spec.teacher is not None and oracle is not None:
                 teacher_port = LocalTeacher(
                     spec.teacher, oracle, inbox, model, keys, self.record, team

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import sqlite3
 import subprocess
 import sys
 from collections import defaultdict
@@ -107,6 +108,9 @@ def test_both_engines_and_a_loaded_machine_give_the_same_study(
     for other in (processes, loaded):
         assert per_robot(other / "episodes.csv") == expected, other
         assert per_robot(other / "labels.csv") == labels, other
-    # The in-process store is one `amps report` reads.
+    # The in-process store is one `amps report` reads, the feedback model's reports in it.
     report = amps("report", str(inprocess))
     assert report.returncode == 0, report.stdout + report.stderr
+    with sqlite3.connect(inprocess / "store.sqlite") as store:
+        [(reports,)] = store.execute("SELECT count(*) FROM model_reports").fetchall()
+    assert reports > 0, "the in-process engine records the model's reports, as the trainer does"

@@ -68,6 +68,7 @@ from sklearn.svm import SVC
 from sklearn.tree import DecisionTreeRegressor
 from threadpoolctl import ThreadpoolController
 
+from schemas.messages import ModelReport, TeacherPolicy
 from schemas.study import ClassifierName, TrainerSpec, field_default
 
 CLASSIFIER_NAMES: tuple[ClassifierName, ...] = get_args(ClassifierName)
@@ -887,3 +888,37 @@ def confident_share(kappa: Any, c: float) -> float:
     if k.size == 0:
         raise ValueError("no confidences given")
     return float(np.mean(k >= c))
+
+
+def model_report(
+    robot: str,
+    trainer: str,
+    labels_used: int,
+    p: Any,
+    kappa: Any,
+    known: list[int] | None,
+    policy: TeacherPolicy | None,
+    threshold: float,
+    fit_ms: float,
+) -> ModelReport:
+    """φ against the teacher's approval over its relevant states (when its policy is known),
+    and its confident share over the known states (all states when none is known)."""
+    p, kappa = np.asarray(p, dtype=np.float64), np.asarray(kappa, dtype=np.float64)
+    scores: dict[str, Any] = {"accuracy": None, "brier": None, "ece": None}
+    if policy is not None and policy.relevant_states:
+        states = np.asarray(policy.relevant_states, dtype=np.int64)
+        truth = np.zeros((states.size, p.shape[1]), dtype=bool)
+        for row, s in enumerate(states):
+            truth[row, policy.approved[s]] = True
+        measured = accuracy_and_calibration(p[states], truth)
+        scores = {key: measured[key] for key in ("accuracy", "brier", "ece")}
+    over = kappa[known] if known else kappa
+    return ModelReport(
+        robot=robot,
+        trainer=trainer,
+        labels_used=labels_used,
+        confident_share=confident_share(over, threshold),
+        threshold=threshold,
+        fit_ms=fit_ms,
+        **scores,
+    )

@@ -27,7 +27,6 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -52,9 +51,8 @@ from services.bus import Bus, RemoteError, RequestTimeout
 from services.trainer.model import (
     FeedbackModel,
     Label,
-    accuracy_and_calibration,
-    confident_share,
     learn_and_predict,
+    model_report,
 )
 from services.trainer.shared import TeacherPool, teams_of
 
@@ -460,28 +458,16 @@ class Trainer:
         self, entry: RobotModel, p: FloatArray, kappa: FloatArray, known: list[int] | None
     ) -> ModelReport:
         """φ against the teacher's approval (when its policy is known), and its confident share."""
-        scores: dict[str, Any] = {"accuracy": None, "brier": None, "ece": None}
-        policy = entry.policy
-        if policy is not None and policy.relevant_states:
-            states = np.asarray(policy.relevant_states, dtype=np.int64)
-            truth = np.zeros((states.size, entry.n_actions), dtype=bool)
-            for row, s in enumerate(states):
-                truth[row, policy.approved[s]] = True
-            measured = accuracy_and_calibration(p[states], truth)
-            scores = {
-                "accuracy": measured["accuracy"],
-                "brier": measured["brier"],
-                "ece": measured["ece"],
-            }
-        over = kappa[known] if known else kappa
-        return ModelReport(
-            robot=entry.robot,
-            trainer=self.spec.name,
-            labels_used=entry.model.n_labels,
-            confident_share=confident_share(over, self.threshold),
-            threshold=self.threshold,
-            fit_ms=entry.fit_ms,
-            **scores,
+        return model_report(
+            entry.robot,
+            self.spec.name,
+            entry.model.n_labels,
+            p,
+            kappa,
+            known,
+            entry.policy,
+            self.threshold,
+            entry.fit_ms,
         )
 
     def _fetch_policies(self) -> None:
