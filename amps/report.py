@@ -55,7 +55,7 @@ from amps.measures import (
     summarise_robot,
 )
 from amps.stats import RESAMPLES, PairedTest, bootstrap_band, bootstrap_ci, paired_test
-from amps.text import count
+from amps.text import count, group_labels
 from schemas.study import StudyFileError, parse_study
 from services.recorder.store import STORE_NAME, Store, StoreError
 
@@ -541,11 +541,16 @@ def robot_results(runs: list[RunData]) -> list[RobotResult]:
             m = summarise_robot(robot, condition, episodes, labels_given(labels.get(robot, [])))
             measured.append((run, robot, episodes, m, requests.get(robot, [])))
     everyone_normalised = all(m.auc is not None for _, _, _, m, _ in measured)
+    rows_of: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for run, robot, _, m, _ in measured:
+        rows_of[run.name].append({"robot": robot, "condition": m.condition})
+    label_of = {name: group_labels(rows) for name, rows in rows_of.items()}
     results = []
     for run, robot, episodes, m, reqs in measured:
         returns = [e.return_ for e in episodes]
         curve = normalised_curve(episodes) if everyone_normalised else None
-        group = f"{m.condition} ({names[run.name]})" if names[run.name] else m.condition
+        label = label_of[run.name][robot]  # the condition, or two groups of it apart
+        group = f"{label} ({names[run.name]})" if names[run.name] else label
         results.append(
             RobotResult(
                 run=run.name,

@@ -42,7 +42,7 @@ from amps.measures import (
     summarise_condition,
     summarise_robot,
 )
-from amps.text import count
+from amps.text import count, group_labels
 from schemas.keys import segment
 from schemas.messages import (
     EpisodeSummary,
@@ -367,29 +367,6 @@ def write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None
 def label_rows(collector: Collector) -> list[dict[str, Any]]:
     labels = sorted(collector.labels.values(), key=lambda lab: lab.sent_at)
     return [lab.model_dump(include=set(LABEL_FIELDS)) for lab in labels]
-
-
-def group_labels(rows: list[dict[str, Any]]) -> dict[str, str]:
-    """Each robot's group in tables and plots: its condition; where the study has two groups
-    of one condition (robots PREFIX-i of two prefixes: e.g. robots that start late), the
-    condition and the group's prefix (but for the group the condition names), so that the
-    groups stay apart."""
-    prefixes: dict[str, set[str]] = defaultdict(set)
-    of_robot: dict[str, tuple[str, str | None]] = {}
-    for row in rows:
-        robot, condition = str(row["robot"]), str(row["condition"])
-        head, _, tail = robot.rpartition("-")
-        prefix = head if head and tail.isdigit() else None
-        of_robot[robot] = (condition, prefix)
-        if prefix is not None:
-            prefixes[condition].add(prefix)
-
-    def label(condition: str, prefix: str | None) -> str:
-        apart = prefix is not None and len(prefixes[condition]) > 1
-        default = prefix == condition.replace("_", "-")  # the group named by its condition
-        return f"{condition} · {prefix}" if apart and not default else condition
-
-    return {robot: label(*of) for robot, of in of_robot.items()}
 
 
 def condition_table(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:

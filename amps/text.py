@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections import defaultdict
+from typing import Any
+
 from rich.box import SIMPLE_HEAD, Box
 from rich.console import Console
 from rich.measure import Measurement
@@ -11,6 +14,29 @@ from rich.table import Table
 def count(n: int, noun: str) -> str:
     """'1 robot', '2 robots', '0 robots': a number and its noun, in the singular for one."""
     return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def group_labels(rows: list[dict[str, Any]]) -> dict[str, str]:
+    """Each robot's group in tables and plots: its condition; where the study has two groups
+    of one condition (robots PREFIX-i of two prefixes: e.g. robots that start late), the
+    condition and the group's prefix (but for the group the condition names), so that the
+    groups stay apart."""
+    prefixes: dict[str, set[str]] = defaultdict(set)
+    of_robot: dict[str, tuple[str, str | None]] = {}
+    for row in rows:
+        robot, condition = str(row["robot"]), str(row["condition"])
+        head, _, tail = robot.rpartition("-")
+        prefix = head if head and tail.isdigit() else None
+        of_robot[robot] = (condition, prefix)
+        if prefix is not None:
+            prefixes[condition].add(prefix)
+
+    def label(condition: str, prefix: str | None) -> str:
+        apart = prefix is not None and len(prefixes[condition]) > 1
+        default = prefix == condition.replace("_", "-")  # the group named by its condition
+        return f"{condition} · {prefix}" if apart and not default else condition
+
+    return {robot: label(*of) for robot, of in of_robot.items()}
 
 
 def fitting_tables(

@@ -731,7 +731,12 @@ class StudySpec(Strict):
         ids = [run.robot for run in self.robot_runs()]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
-            raise ValueError(f"robot ids repeat: {', '.join(dupes)}; give the groups an id")
+            prefixes = [g.id or g.condition.replace("_", "-") for g in self.robots]
+            twice = [f"robots.{i}" for i, p in enumerate(prefixes) if prefixes.count(p) > 1]
+            which = f" ({' and '.join(twice)} name their robots alike)" if twice else ""
+            raise ValueError(
+                f"robot ids repeat: {', '.join(dupes)}{which}: give one of the groups an id"
+            )
         self._check_late_starts(late)
         return self
 

@@ -20,7 +20,6 @@ from amps.results import (
     condition_table,
     episode_rows,
     episodes_to_path,
-    group_labels,
     normalised_return,
     on_path,
     plot_learning_curves,
@@ -28,7 +27,7 @@ from amps.results import (
     summary_rows,
     write_csv,
 )
-from amps.text import count
+from amps.text import count, group_labels
 from schemas.messages import EpisodeSummary, TeacherPolicy
 
 # A line of 4 states, 2 actions (0 = left, 1 = right); the teacher approves "right" in states

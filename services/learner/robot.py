@@ -465,6 +465,11 @@ class Robot:
         if not self.uses_model:
             return
         assert self.ports.model is not None
+        log.info(
+            "robot %s: starts late, once its team has sent %d value snapshots",
+            self.name,
+            self.snapshots,
+        )
         self.ports.model.send_values(
             ValueSnapshot(
                 robot=self.name,
