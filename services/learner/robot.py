@@ -447,16 +447,18 @@ class Robot:
         self.snapshots += 1
         if self.snapshots % 10 == 0:
             self.ports.model.send_features(self.feature_table())
-        self.ports.model.send_values(
-            ValueSnapshot(
-                robot=self.name,
-                seq=self.snapshots,
-                total_steps=self.clock,
-                values=self.agent.values().tolist(),
-                known_states=sorted(self.known),
-            )
-        )
+        self.ports.model.send_values(self.value_snapshot())
         self.refresh_belief()
+
+    def value_snapshot(self) -> ValueSnapshot:
+        """The robot's values now, as its snapshot number `snapshots`."""
+        return ValueSnapshot(
+            robot=self.name,
+            seq=self.snapshots,
+            total_steps=self.clock,
+            values=self.agent.values().tolist(),
+            known_states=sorted(self.known),
+        )
 
     def wait_for_team(self) -> None:
         """A late start: send the snapshot the robot starts at, and wait for the model's
@@ -470,15 +472,7 @@ class Robot:
             self.name,
             self.snapshots,
         )
-        self.ports.model.send_values(
-            ValueSnapshot(
-                robot=self.name,
-                seq=self.snapshots,
-                total_steps=self.clock,
-                values=self.agent.values().tolist(),
-                known_states=[],
-            )
-        )
+        self.ports.model.send_values(self.value_snapshot())  # it knows no state yet
         self.refresh_belief()
 
     def refresh_belief(self) -> None:
