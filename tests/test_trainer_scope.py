@@ -539,17 +539,28 @@ def test_ctrl_c_stops_a_team_at_its_next_wait() -> None:
 
 def stopped_at_next_wait() -> None:
     spec = parse_study_text(study("scope-d", episodes=300))
+    first = spec.robot_runs()[0]
+    engine = Engine(spec, lambda _key, _msg: None)
+    team = engine.teams[first.robot]
     episodes: list[EpisodeSummary] = []
+    after_stop: list[EpisodeSummary] = []
 
     def on_episode(summary: EpisodeSummary) -> None:
         episodes.append(summary)
+        if team.stopping:
+            after_stop.append(summary)
         if len(episodes) == 5:
-            _thread.interrupt_main()  # Ctrl-C, in the main thread, which waits for the team
+            # Ctrl-C, in the main thread, which waits for the team; it sees it within the
+            # engine's join step, however many episodes the robots run until then
+            _thread.interrupt_main()
 
-    engine = Engine(spec, lambda _key, _msg: None)
     with pytest.raises(KeyboardInterrupt):
-        engine.run_robot(spec.robot_runs()[0], on_episode)
-    assert len(episodes) < 50, "the robots stopped at their next wait"
+        engine.run_robot(first, on_episode)
+    assert team.stopping
+    assert len(episodes) < 3 * spec.study.episodes, "the team ran to its end"
+    # once told to stop, each robot stops at its next wait for predictions: no episode more
+    # than the one it may be finishing
+    assert len(after_stop) <= len(team.robots), "the robots stopped at their next wait"
 
 
 @pytest.mark.zenoh
