@@ -237,7 +237,7 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
     out.print(f"{args.study}: valid; {count(len(runs), 'robot')}:")
     for run in runs:
         episodes = count(run.episodes, "episode")
-        late = run.start_after_snapshots * run.learner.values_every
+        late = run.start_after_actions
         start = f"; starts once each teammate took {count(late, 'action')}" if late else ""
         out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes}{start})")
     return 0

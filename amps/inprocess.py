@@ -133,7 +133,8 @@ class LocalTeam:
         return next(iter(self.pools.values()))
 
     def fleet(self, robot: str) -> int:
-        """`robot`'s fleet clock: its actions plus its waits for the teacher."""
+        """`robot`'s fleet clock: its start (a late robot's), its actions and its waits for
+        the teacher."""
         clock = self.clocks.get(robot)
         start = self.starts.get(robot, 0)
         return start + (clock() if clock is not None else 0) + self.waited[robot]
@@ -302,7 +303,7 @@ class LocalModel:
     def send_values(self, snapshot: ValueSnapshot) -> None:
         self.values = np.asarray(snapshot.values, dtype=np.float64)
         self.values_seq = snapshot.seq
-        self.known = sorted(set(snapshot.known_states))
+        self.known = snapshot.known_states  # the robot's own: sorted, each once
         if self.team is not None:
             self.team.pools[self.robot].at_snapshot(self.robot, snapshot.seq)
         if self.fleet is not None:
@@ -498,9 +499,7 @@ class Engine:
         if teacher is not None and teacher.answer_actions is not None:
             runs = [run for run in spec.robot_runs() if run.teacher is not None]
             fleet = [run.robot for run in runs]
-            starts = {
-                run.robot: run.start_after_snapshots * run.learner.values_every for run in runs
-            }
+            starts = {run.robot: run.start_after_actions for run in runs}
             if fleet:
                 team = LocalTeam(fleet, pools, teacher, starts)
                 self.teams.update(dict.fromkeys(fleet, team))

@@ -479,6 +479,11 @@ class RobotRun(Strict):
     value snapshots count from this one, and it takes its first action once every other robot
     of its team has sent this many snapshots or is done (services/trainer/shared.py)."""
 
+    @property
+    def start_after_actions(self) -> int:
+        """A late start in the robot's actions: its snapshots' worth (0: it starts at once)."""
+        return self.start_after_snapshots * self.learner.values_every
+
 
 # -- what each service runs with --------------------------------------------------------------
 # `amps run` writes a service's part of the study into the run folder as JSON (one of these, or
@@ -858,18 +863,11 @@ class StudySpec(Strict):
                         else None,
                         trainer=self.trainer.name if uses_model(group.condition) else None,
                         repeatable=self.repeatable,
-                        start_after_snapshots=self._late_snapshots(group, learner),
+                        # a late start, rounded up to a whole value snapshot
+                        start_after_snapshots=-(-group.start_after_actions // learner.values_every),
                     )
                 )
         return runs
-
-    def _late_snapshots(self, group: RobotGroup, learner: LearnerParams) -> int:
-        """The value snapshot a robot of `group` starts at: its late start, rounded up to a
-        whole snapshot; 0 where it shares neither a model nor a teacher's limited time."""
-        limited = self.teacher is not None and self.teacher.answer_actions is not None
-        if not uses_model(group.condition) or (self.trainer.scope != "teacher" and not limited):
-            return 0
-        return -(-group.start_after_actions // learner.values_every)
 
 
 def format_validation_error(exc: ValidationError, source: str) -> str:
