@@ -42,6 +42,7 @@ from schemas.messages import (
     FeedbackPredictions,
     FeedbackQuery,
     ModelReport,
+    RobotClock,
     RobotStatus,
     TeacherPolicy,
     ValueSnapshot,
@@ -385,9 +386,13 @@ class LocalTeacher:
     def present(self) -> bool:
         return True
 
+    def tick(self, clock: RobotClock) -> None:
+        pass  # the team reads each robot's clock itself
+
     def send_query(self, query: FeedbackQuery) -> None:
         self.record(self.keys.query(query.robot), query)
         team, shared = self.team, self.shared
+        label = None
         if team is not None and shared is not None:
             granted = self.granted
             if granted is not None and query.request_id == granted.item_id:
@@ -405,9 +410,12 @@ class LocalTeacher:
                     )
                 )
                 if item.outcome == "expired":
-                    self.deliver(self.unanswered(query))
-                    return
-        self.deliver(desk.answer(self.spec, lambda: self.teacher, query))
+                    label = self.unanswered(query)
+        if label is None:
+            label = desk.answer(self.spec, lambda: self.teacher, query)
+        if team is not None:  # the time the robot goes on (as the oracle service says it)
+            label = label.model_copy(update={"fleet_time": team.fleet(query.robot)})
+        self.deliver(label)
 
     def unanswered(self, query: FeedbackQuery) -> FeedbackLabel:
         """No answer: the query expired in the teacher's queue."""
@@ -428,7 +436,9 @@ class LocalTeacher:
             self.model.on_label(label)
         self.inbox.on_label(label)
 
-    def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
+    def request_attention(
+        self, request: AttentionRequest, wait_s: float
+    ) -> AttentionGrant | AttentionRelease:
         self.record(self.keys.attention_request(request.robot), request)
         decision = desk.decide(self.spec, request)
         team = self.team
@@ -452,11 +462,13 @@ class LocalTeacher:
                     by=self.spec.name,
                     reason="expired",
                 )
+        if team is not None:  # the time the robot goes on (as the oracle service says it)
+            decision = decision.model_copy(update={"fleet_time": team.fleet(request.robot)})
         if isinstance(decision, AttentionGrant):
             self.record(self.keys.grant(self.spec.name, request.robot), decision)
-            return True
-        self.record(self.keys.attention_release(request.robot), decision)
-        return False
+        else:
+            self.record(self.keys.attention_release(request.robot), decision)
+        return decision
 
     def release(self, release: AttentionRelease) -> None:
         self.record(self.keys.attention_release(release.robot), release)
@@ -516,11 +528,10 @@ class Engine:
     def fleet_records(self) -> list[FleetRecord]:
         """What each teacher of limited time did (for fleet.csv and requests.csv)."""
         return [
-            FleetRecord(
+            FleetRecord.of(
                 shared.spec.name,
                 list(team.robots),
-                list(shared.log),
-                shared.busy,
+                shared,
                 max((team.fleet(robot) for robot in team.robots), default=0),
             )
             for team, shared in self.shared_teachers()

@@ -67,6 +67,8 @@ from schemas import DecodeError, decode, roles
 from schemas.messages import (
     EpisodeSummary,
     FeedbackLabel,
+    FleetLog,
+    FleetLogRequest,
     Message,
     ReceiptRequest,
     RobotStatus,
@@ -81,7 +83,7 @@ if TYPE_CHECKING:
     from amps.hosts import HostPlan
 from services.bus import Bus, RemoteError, RequestTimeout, ZenohOptions, free_tcp_endpoint
 from services.bus.config import CLIENT_CONNECT_TIMEOUT_MS, CLIENT_RETRY
-from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES
+from services.oracle.fleet import FleetRecord
 from services.recorder.store import STORE_NAME, Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -333,6 +335,8 @@ class Launcher:
         """The endpoint the study listens on, on one machine (`--listen`); None: a free
         loopback port."""
         self.collector = Collector()
+        self.fleet_records: list[FleetRecord] = []
+        """What a teacher of limited time did (its log, asked for at the end): fleet.csv."""
 
     def service_argv(self, role_name: str, name: str, run_dir: Path) -> list[str]:
         """The command line of one service of the study, less its Zenoh flags: its part of the
@@ -381,8 +385,6 @@ class Launcher:
 
     def run(self, host: HostPlan | None = None) -> RunResult:
         """Run the whole study here, or with `host`, this host's share of a study across hosts."""
-        if self.spec.teacher is not None and self.spec.teacher.answer_actions is not None:
-            raise StudyFailed(LIMITED_TIME_OVER_PROCESSES)
         run_dir = self.prepare_run_dir()
         procs = ProcessGroup(run_dir / "logs")
         share: Share | None = None
@@ -414,6 +416,7 @@ class Launcher:
             return RunResult(run_dir, [], [], interrupted, collected=False)
         self.console.print("writing the results…")
         summary, table = self._write(run_dir, partial=interrupted)
+        write_fleet(run_dir, self.fleet_records, summary)  # a teacher's limited time
         return RunResult(run_dir, summary, table, interrupted)
 
     def _local_share(self, run_dir: Path) -> Share:
@@ -562,6 +565,7 @@ class Launcher:
                 self._serve_until_stopped(procs, self._study_over(total, bus), notices)
             if bus is not None:
                 self._fetch_policies(bus, names)
+                self._fetch_fleet(bus)
         else:
             # without the results here, there is no progress to show but this host's own
             quiet = Console(file=io.StringIO()) if bus is None else None
@@ -582,6 +586,7 @@ class Launcher:
                 )
             if bus is not None and not external:  # (one that serves a policy: the store)
                 self._fetch_policies(bus, names)
+                self._fetch_fleet(bus)
 
     def _watch_outside(
         self, bus: Bus, watching: contextlib.ExitStack
@@ -930,6 +935,20 @@ class Launcher:
                 )
             except (RemoteError, RequestTimeout) as exc:
                 log.warning("no teacher policy for %s: %s", robot, exc)
+
+    def _fetch_fleet(self, bus: Bus) -> None:
+        """A teacher of limited time: what it did (its queue's log), for fleet.csv."""
+        teacher = self.spec.teacher
+        if teacher is None or teacher.answer_actions is None:
+            return
+        try:
+            log_msg = bus.request(
+                bus.keys.fleet_log(teacher.name), FleetLogRequest(), FleetLog, timeout=10.0
+            )
+        except (RemoteError, RequestTimeout) as exc:
+            self.console.print(f"[yellow]no log from the teacher {teacher.name}: {exc}[/]")
+            return
+        self.fleet_records = [FleetRecord.from_message(log_msg)]
 
     def _policies_from_store(self, run_dir: Path) -> None:
         """Teacher policies the recorder stored (it asks for each robot's as the robot is done)

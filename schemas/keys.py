@@ -99,6 +99,10 @@ class Keys:
     def values(self, robot: str = "*") -> str:
         return self.robot(robot, "values")
 
+    def robot_clock(self, robot: str = "*") -> str:
+        """A robot's fleet clock, for a teacher of limited time."""
+        return self.robot(robot, "clock")
+
     # -- trainer (feedback model) -----------------------------------------------------------
     def trainer(self, trainer: str, topic: str) -> str:
         return f"{self.root}/trainer/{trainer}/{topic}"
@@ -129,6 +133,14 @@ class Keys:
     def teacher_policy(self, teacher: str = "*", robot: str = "*") -> str:
         return self.teacher(teacher, f"policy/{robot}")
 
+    def fleet_progress(self, teacher: str = "*") -> str:
+        """A teacher of limited time: how far each robot of its fleet has got."""
+        return self.teacher(teacher, "fleet/progress")
+
+    def fleet_log(self, teacher: str = "*") -> str:
+        """Where a teacher of limited time answers FleetLogRequests (queryable)."""
+        return self.teacher(teacher, "fleet/log")
+
     # -- collectors of results (the launcher, the recorder) -----------------------------------
     def receipt(self, collector: str = "*", robot: str = "*") -> str:
         """Where a collector answers ReceiptRequests (queryable)."""
@@ -157,12 +169,14 @@ def homes(keys: Keys) -> dict[str, str]:
         "robot.labels.taken": keys.taken_labels(ROBOT),
         "robot.features": keys.features(ROBOT),
         "robot.values": keys.values(ROBOT),
+        "robot.clock": keys.robot_clock(ROBOT),
         "feedback.query": keys.query(ROBOT),
         "feedback.label": keys.label(TEACHER, ROBOT),
         "attention.request": keys.attention_request(ROBOT),
         "attention.grant": keys.grant(TEACHER, ROBOT),
         "attention.release": keys.attention_release(ROBOT),
         "teacher.status": keys.teacher_status(TEACHER),
+        "teacher.fleet": keys.fleet_progress(TEACHER),
         "teacher.distractor": keys.teacher(TEACHER, "distractor"),
         "teacher.policy": keys.teacher_policy(TEACHER, ROBOT),
         "trainer.predictions": keys.predictions(TRAINER, ROBOT),

@@ -329,6 +329,24 @@ class RobotStatus(Message):
     """Why it failed, or other news."""
 
 
+class RobotClock(Message):
+    """With a teacher of limited time (`teacher.answer_actions`): how far the robot's fleet
+    clock has got. Published every few actions, before each value snapshot and at the end, so
+    that the oracle knows which robots can still ask before a time (protocol 1.7)."""
+
+    type: Literal["robot.clock"] = "robot.clock"
+    """Type tag: always "robot.clock"."""
+    robot: RobotId
+    """The robot."""
+    fleet_time: int = Field(ge=0)
+    """The fleet's clock for this robot: its start, its actions and its waits for the teacher.
+    It asks nothing before this time."""
+    total_steps: int = Field(ge=0)
+    """The robot's own clock (its actions)."""
+    done: bool = False
+    """The robot has finished: it asks nothing more."""
+
+
 # ------------------------------------------------------------------------------------------
 # Teaching: queries, labels, attention.
 # ------------------------------------------------------------------------------------------
@@ -362,6 +380,9 @@ class FeedbackQuery(Message):
     recalled: bool = False
     """The robot is not in this state now: it asks about a step it took earlier (what led to a
     failure; protocol 1.4) or about another state (1.5), and does not take the action."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time (`teacher.answer_actions`): the fleet's clock when the robot
+    asked (its start, its actions and its waits for the teacher); null otherwise (protocol 1.7)."""
 
 
 FeedbackValue = Literal[1, -1]
@@ -393,6 +414,9 @@ class FeedbackLabel(Message):
     many of its actions after the query (the oracle's simulated delay; 0 for a person)."""
     attending: bool = True
     """False when the teacher was away and did not see the query (then label is null)."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time: the fleet's clock when the robot has the answer (it waited
+    for the teacher until then, and goes on from it); null otherwise (protocol 1.7)."""
 
 
 class LabelsRequest(Message):
@@ -491,6 +515,9 @@ class AttentionRequest(Message):
     """How long the robot will wait for a grant before it gives up and goes on learning."""
     condition: str = ""
     """The robot's learning condition (an oracle's attention schedule may apply to some)."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time: the fleet's clock when the robot asked; null otherwise
+    (protocol 1.7)."""
 
 
 class AttentionGrant(Message):
@@ -504,6 +531,9 @@ class AttentionGrant(Message):
     """The robot granted."""
     teacher: str
     """The teacher attending."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time: the fleet's clock when the teacher attends (the robot
+    waited until then); null otherwise (protocol 1.7)."""
 
 
 ReleaseReason = Literal["done", "expired", "skipped", "cancelled", "away"]
@@ -523,6 +553,10 @@ class AttentionRelease(Message):
     """Who ended it: the robot's id or the teacher's name."""
     reason: ReleaseReason
     """done, expired, skipped, cancelled or away."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time: the fleet's clock at the end (a robot's release), or
+    when the robot goes on without the teacher (an expired or refused request); null otherwise
+    (protocol 1.7)."""
 
 
 class TeacherStatus(Message):
@@ -538,6 +572,74 @@ class TeacherStatus(Message):
     """The robot being served, if any."""
     queue_length: int = Field(default=0, ge=0)
     """Requests and queries waiting for this teacher."""
+
+
+class FleetProgress(Message):
+    """A teacher of limited time: per robot of its fleet, the earliest fleet time at which the
+    robot can next receive a label, and how many labels it has been given, so that one model
+    per teacher takes a robot's labels by the fleet's clock (protocol 1.7)."""
+
+    type: Literal["teacher.fleet"] = "teacher.fleet"
+    """Type tag: always "teacher.fleet"."""
+    teacher: str
+    """The teacher."""
+    robots: list[str]
+    """The robots of its fleet."""
+    progress: list[int | None]
+    """Per robot, the earliest fleet time it can next receive a label; null when it is done."""
+    labels: list[int]
+    """Per robot, the labels (answers with a label) the teacher has given it so far."""
+
+
+class FleetLogRequest(Message):
+    """Asks a teacher of limited time for what it did (its queue's log) at a study's end."""
+
+    type: Literal["teacher.fleet.request"] = "teacher.fleet.request"
+    """Type tag: always "teacher.fleet.request"."""
+
+
+class FleetItem(BaseModel):
+    """One request or plain query a teacher of limited time queued."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, use_attribute_docstrings=True)
+
+    robot: str
+    """The robot that made it."""
+    kind: Literal["request", "query"]
+    """An attention request, or a plain query (one outside a request)."""
+    arrival: int
+    """The fleet time it was made."""
+    confidence: float
+    """The asking robot's model's confidence (a plain query: 0)."""
+    order: int
+    """The robot's place in the study."""
+    item_id: str
+    """The request's or query's id."""
+    outcome: Literal["queued", "granted", "expired"]
+    """What became of it."""
+    decided: int | None = None
+    """The fleet time it was granted, or expired."""
+    answers: int = 0
+    """Answers the teacher gave in it."""
+    ended: int | None = None
+    """The fleet time the teacher was done with it (granted)."""
+
+
+class FleetLog(Message):
+    """A teacher of limited time's log: every item it queued, in the order made, and its time."""
+
+    type: Literal["teacher.fleet.log"] = "teacher.fleet.log"
+    """Type tag: always "teacher.fleet.log"."""
+    teacher: str
+    """The teacher."""
+    robots: list[str]
+    """The robots that shared it."""
+    items: list[FleetItem]
+    """Every request and plain query it queued."""
+    teacher_actions: int = Field(ge=0)
+    """Fleet actions it spent serving."""
+    fleet_actions: int = Field(ge=0)
+    """The fleet clock's end: the latest robot's."""
 
 
 class TeacherPolicyRequest(Message):
@@ -634,6 +736,9 @@ class ValueSnapshot(Message):
     """v_s for every state id."""
     known_states: list[int]
     """The states the robot knows: visited so far, or all where the states can be listed."""
+    fleet_time: int | None = Field(default=None, ge=0)
+    """With a teacher of limited time: the fleet's clock when the snapshot was taken; null
+    otherwise (protocol 1.7)."""
 
 
 class FeedbackPredictions(Message):
@@ -746,6 +851,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     StepEvent,
     EpisodeSummary,
     RobotStatus,
+    RobotClock,
     FeedbackQuery,
     FeedbackLabel,
     LabelsRequest,
@@ -757,6 +863,9 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     AttentionGrant,
     AttentionRelease,
     TeacherStatus,
+    FleetProgress,
+    FleetLogRequest,
+    FleetLog,
     TeacherPolicyRequest,
     TeacherPolicy,
     DistractorAnswer,

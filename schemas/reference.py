@@ -46,6 +46,13 @@ WHERE: dict[str, tuple[str, str]] = {
     "teacher.distractor": (KEYS.teacher(TEACHER, "distractor"), "teacher console publishes"),
     "robot.features": (KEYS.features(ROBOT), "learner publishes (once, at the start)"),
     "robot.values": (KEYS.values(ROBOT), "learner publishes (every few steps)"),
+    "robot.clock": (
+        KEYS.robot_clock(ROBOT),
+        "learner publishes (a teacher of limited time: every few steps)",
+    ),
+    "teacher.fleet": (KEYS.fleet_progress(TEACHER), "oracle publishes (a teacher of limited time)"),
+    "teacher.fleet.request": (KEYS.fleet_log(TEACHER), "launcher → oracle (query, at the end)"),
+    "teacher.fleet.log": (KEYS.fleet_log(TEACHER), "oracle → launcher (reply)"),
     "trainer.predictions": (KEYS.predictions("TRAINER", ROBOT), "trainer publishes"),
     "trainer.report": (KEYS.model_report("TRAINER", ROBOT), "trainer publishes"),
     "collector.receipt.request": (

@@ -350,7 +350,7 @@ class TeacherSpec(Strict):
     comes when summoned, unless their condition is listed here too."""
 
     answer_actions: int | None = Field(default=None, ge=0)
-    """A teacher's limited time (oracle, `--engine inprocess`): None (the default) gives each
+    """A teacher's limited time (oracle; either engine): None (the default) gives each
     robot the oracle's full attention in its own time, answering at once. A number makes the
     oracle ONE teacher shared by all its robots: it serves one request (or plain query) at a
     time, from a queue, each answer taking it this many actions of the fleet's time, during
@@ -439,7 +439,7 @@ class RobotGroup(Strict):
     "teacher"`): this group's robots start once every other robot of their team has taken this
     many actions (rounded up to a whole value snapshot, `values_every` actions) or is done,
     from all the teacher taught the team until then; with a teacher of limited time
-    (`teacher.answer_actions`, in one process), at that time of the fleet's clock, whatever the
+    (`teacher.answer_actions`), at that time of the fleet's clock, whatever the
     scope. Only for conditions that use the model, in a team with a robot that is not late and
     one `values_every`; refused where the robots share nothing (scope "robot" and a teacher
     whose time is not limited: a robot's results then do not depend on when it starts)."""
@@ -478,6 +478,10 @@ class RobotRun(Strict):
     """A late start (`RobotGroup.start_after_actions`, with one model per teacher): the robot's
     value snapshots count from this one, and it takes its first action once every other robot
     of its team has sent this many snapshots or is done (services/trainer/shared.py)."""
+    fleet_clock: bool = False
+    """Its teacher's time is limited (`teacher.answer_actions`): the robot keeps the fleet's
+    clock (its start, its actions, its waits for the teacher), stamps its queries, requests and
+    snapshots with it and publishes it every few actions (services/oracle/fleet.py)."""
 
     @property
     def start_after_actions(self) -> int:
@@ -511,6 +515,17 @@ class SimRun(Strict):
         return check_id(value, "study id")
 
 
+class FleetMember(Strict):
+    """A robot that shares a teacher of limited time."""
+
+    robot: str
+    """The robot's id."""
+    start: int = Field(default=0, ge=0)
+    """The fleet time it starts at (a late start's actions; 0: at once)."""
+    sharers: int = Field(default=1, ge=1)
+    """How many robots learn from a label it is given (its model's team; 1: its own)."""
+
+
 class TeacherRun(Strict):
     """Everything the oracle service needs."""
 
@@ -520,6 +535,10 @@ class TeacherRun(Strict):
     """The teacher."""
     seed: int = field_default(StudyMeta, "seed")
     """The seed of the labels' randomness: the study's."""
+    fleet: list[FleetMember] = Field(default_factory=list)
+    """With `teacher.answer_actions`: the robots that share the teacher, in the study's order
+    (the order breaks ties). The oracle waits for each of them to pass a time before it decides
+    whom it serves then."""
 
     @field_validator("study")
     @classmethod
@@ -550,6 +569,10 @@ class TrainerRun(Strict):
     synchronised: bool = False
     """With teams: each robot's model takes the other robots' labels by their snapshots, and
     waits for them (the study is repeatable: an oracle teaches)."""
+    fleet: bool = False
+    """With synchronised teams and a teacher of limited time (`teacher.answer_actions`): the
+    robots' snapshots and labels are placed by the fleet's clock, and a view waits for the
+    teacher's word (`FleetProgress`) that every other robot of its team has got so far."""
 
     @field_validator("study")
     @classmethod
@@ -796,7 +819,22 @@ class StudySpec(Strict):
     def teacher_run(self) -> TeacherRun:
         """What the oracle service runs with (the study has a teacher)."""
         assert self.teacher is not None
-        return TeacherRun(study=self.study.id, teacher=self.teacher, seed=self.study.seed)
+        fleet: list[FleetMember] = []
+        if self.teacher.answer_actions is not None:
+            teams = self.trainer_teams() if self.trainer.scope == "teacher" else []
+            sharers = {robot: len(team) for team in teams for robot in team}
+            fleet = [
+                FleetMember(
+                    robot=run.robot,
+                    start=run.start_after_actions,
+                    sharers=sharers.get(run.robot, 1),
+                )
+                for run in self.robot_runs()
+                if run.teacher is not None
+            ]
+        return TeacherRun(
+            study=self.study.id, teacher=self.teacher, seed=self.study.seed, fleet=fleet
+        )
 
     def trainer_run(self) -> TrainerRun:
         """What the trainer service runs with: its threshold is the learner's."""
@@ -810,6 +848,7 @@ class StudySpec(Strict):
             teacher=teacher,
             teams=self.trainer_teams() if shared else [],
             synchronised=shared and self.repeatable,
+            fleet=shared and self.teacher is not None and self.teacher.answer_actions is not None,
         )
 
     def trainer_teams(self) -> list[list[str]]:
@@ -865,6 +904,9 @@ class StudySpec(Strict):
                         repeatable=self.repeatable,
                         # a late start, rounded up to a whole value snapshot
                         start_after_snapshots=-(-group.start_after_actions // learner.values_every),
+                        fleet_clock=self.teacher is not None
+                        and self.teacher.answer_actions is not None
+                        and uses_teacher(group.condition),
                     )
                 )
         return runs

@@ -2,23 +2,34 @@
 serving one at a time from a queue by an allocation policy, in the fleet's action clock
 (services/oracle/fleet.py, amps/inprocess.py's LocalTeam): the queue's rules, the policies,
 the settings' checks, a study that repeats exactly on a quiet and a loaded machine, a robot
-alone that learns as with today's teacher, the fleet measures and the refusal over processes."""
+alone that learns as with today's teacher, the fleet measures, and over the bus the oracle's
+desk (`FleetDesk`) and the same study as in one process."""
 
 from __future__ import annotations
 
 import csv
 import hashlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from amps.inprocess import Engine
-from amps.launcher import StudyFailed, run_study_file
+from amps.launcher import run_study_file
 from amps.measures import measure_fleet
-from schemas.study import StudySpec, TeacherSpec, parse_study
-from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES, Item, SharedTeacher
-from tests.test_engines import busy_cores
+from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
+    FeedbackLabel,
+    FeedbackQuery,
+    RobotClock,
+)
+from schemas.study import FleetMember, StudySpec, TeacherSpec, parse_study
+from services.oracle.fleet import FleetDesk, FleetRecord, Item, SharedTeacher
+from tests.helpers import amps, own_study_id, processes_with
+from tests.test_engines import busy_cores, per_robot
 
 
 def item(robot: str, arrival: int, confidence: float = 0.5, order: int = 0) -> Item:
@@ -172,7 +183,7 @@ def test_the_fleet_measures() -> None:
     assert measure_fleet(log, 50, 200, [0.9, None]).auc_mean is None, "every robot or none"
 
 
-def test_a_run_writes_the_fleet_measures_and_processes_refuse(tmp_path: Path) -> None:
+def test_a_run_writes_the_fleet_measures(tmp_path: Path) -> None:
     path = tmp_path / "busy.toml"
     path.write_text(
         "[study]\nid = 'teacher-time-run'\nepisodes = 4\n[env]\nid = 'amps/CautiousGrid-v0'\n"
@@ -188,9 +199,167 @@ def test_a_run_writes_the_fleet_measures_and_processes_refuse(tmp_path: Path) ->
     assert fleet["robots"] == "2" and int(fleet["requests"]) == len(requests) > 0
     assert 0.0 <= float(fleet["idle_share"]) <= 1.0
     assert sum(int(r["answers"]) for r in requests) == int(fleet["labels"])
-    with pytest.raises(StudyFailed, match="--engine inprocess"):
-        run_study_file(path, tmp_path / "runs", engine="processes", progress=False)
-    assert "--engine inprocess" in LIMITED_TIME_OVER_PROCESSES
+
+
+def test_each_robot_keeps_the_fleets_clock_as_the_team_does() -> None:
+    """A robot's own fleet clock, taken from the times the teacher's answers, grants and
+    releases carry (what it keeps over the bus), is the in-process team's."""
+    spec = study(10, robots=3, episodes=6, expire_actions=20)
+    _, engine = episodes(spec)
+    [(team, _)] = engine.shared_teachers()
+    assert {r: team.finished[r].fleet_time for r in team.robots} == {
+        r: team.fleet(r) for r in team.robots
+    }
+    assert all(team.waited[r] > 0 for r in team.robots), "each robot waited for the teacher"
+
+
+# -- over the bus: the oracle's desk ---------------------------------------------------------
+
+
+def desk(answer: int = 5, expire: int = 20) -> FleetDesk:
+    spec = TeacherSpec(answer_actions=answer, expire_actions=expire)
+    members = [FleetMember(robot="a"), FleetMember(robot="b", start=30)]
+
+    def label(query: FeedbackQuery) -> FeedbackLabel:
+        return FeedbackLabel(
+            query_id=query.query_id,
+            robot=query.robot,
+            teacher=spec.name,
+            state=query.state,
+            action=query.action,
+            label=1,
+        )
+
+    return FleetDesk(spec, members, label)
+
+
+def query(robot: str, at: int, request_id: str | None = None) -> FeedbackQuery:
+    return FeedbackQuery(
+        robot=robot,
+        episode=0,
+        step=0,
+        total_steps=at,
+        state=1,
+        action=0,
+        request_id=request_id,
+        fleet_time=at,
+    )
+
+
+def request(robot: str, at: int) -> AttentionRequest:
+    return AttentionRequest(
+        robot=robot, n_states=1, confidence=0.2, total_steps=at, wait_s=1.0, fleet_time=at
+    )
+
+
+def test_the_desk_decides_once_every_robot_has_said_it_is_past_that_time() -> None:
+    d = desk()
+    d.clock["b"] = 0  # b as if it started with a
+    assert d.on_request(request("a", 10)) == [], "b may still ask before 10"
+    assert d.progress().progress == [10, 0], "a waits at 10; b has said nothing"
+    assert d.on_clock(RobotClock(robot="b", fleet_time=10, total_steps=10)) == [], "b may at 10"
+    [grant] = d.on_clock(RobotClock(robot="b", fleet_time=11, total_steps=11))
+    assert isinstance(grant, AttentionGrant) and (grant.robot, grant.fleet_time) == ("a", 10)
+    assert d.on_request(request("a", 10)) == [], "the request sent again: a is being served"
+
+
+def test_the_desk_serves_a_request_its_answers_and_the_next_at_the_release() -> None:
+    d = desk()
+    d.on_clock(RobotClock(robot="b", fleet_time=31, total_steps=1))
+    [grant] = d.on_request(request("a", 10))
+    assert isinstance(grant, AttentionGrant) and grant.fleet_time == 10
+    q = query("b", 32)
+    assert d.on_query(q) == [], "the teacher is in a's request"
+    [label] = d.on_query(query("a", 11, request_id=grant.request_id))
+    assert isinstance(label, FeedbackLabel) and label.fleet_time == 16, "one answer: 5 actions"
+    assert d.on_query(q) == [], "b's query, sent again while it waits, is not queued twice"
+    assert d.progress().progress == [16, 32] and d.progress().labels == [1, 0]
+    release = AttentionRelease(
+        request_id=grant.request_id, robot="a", by="a", reason="done", fleet_time=40
+    )
+    assert d.on_release(release) == [], "a, at 40, may still ask at 40"
+    [answered] = d.on_clock(RobotClock(robot="a", fleet_time=41, total_steps=41))
+    assert isinstance(answered, FeedbackLabel) and answered.query_id == q.query_id
+    assert answered.fleet_time == 45, "b's query granted at a's release (40), answered by 45"
+    assert d.on_query(q) == [answered], "asked again once answered: the same answer"
+    record = d.record()
+    assert [(i.robot, i.kind, i.decided, i.ended) for i in record.items] == [
+        ("a", "request", 10, 40),
+        ("b", "query", 40, 45),
+    ]
+    assert FleetRecord.from_message(record.message()) == record
+
+
+def test_the_desk_expires_what_waits_too_long_and_refuses_strangers() -> None:
+    d = desk(expire=20)
+    d.on_clock(RobotClock(robot="b", fleet_time=31, total_steps=1))
+    [grant] = d.on_request(request("a", 10))
+    assert d.on_request(request("b", 35)) == []
+    [expired] = d.on_clock(RobotClock(robot="a", fleet_time=60, total_steps=50))
+    assert isinstance(expired, AttentionRelease) and expired.reason == "expired"
+    assert (expired.robot, expired.fleet_time) == ("b", 55)
+    assert (
+        d.on_release(
+            AttentionRelease(
+                request_id=grant.request_id, robot="a", by="a", reason="done", fleet_time=61
+            )
+        )
+        == []
+    )
+    d.on_clock(RobotClock(robot="a", fleet_time=70, total_steps=60, done=True))
+    assert d.progress().progress[0] is None, "a is done"
+    with pytest.raises(ValueError, match="not one of the robots"):
+        d.on_query(query("stranger", 5))
+
+
+# -- over the bus: the same study -----------------------------------------------------------
+
+
+@pytest.fixture
+def study_id() -> Iterator[str]:
+    yield from own_study_id("busy")
+
+
+@pytest.mark.e2e
+def test_over_processes_a_busy_teacher_gives_the_same_study(tmp_path: Path, study_id: str) -> None:
+    """In one process, over the bus, and over the bus on a loaded machine: the same episodes,
+    labels and teacher's log, with one model for the teacher, a robot that starts late and an
+    AMPS robot in the teacher's queue."""
+    path = tmp_path / "busy.toml"
+    path.write_text(
+        f"[study]\nid = '{study_id}'\nepisodes = 6\n[env]\nid = 'amps/CautiousGrid-v0'\n"
+        "[teacher]\npolicy = 'cautious'\nanswer_actions = 5\nexpire_actions = 20\n"
+        "allocation = 'value'\n[learner]\nvalues_every = 10\n[trainer]\nscope = 'teacher'\n"
+        "[[robots]]\ncondition = 'active_amps'\ncount = 2\n"
+        "[[robots]]\ncondition = 'amps'\n"
+        "[[robots]]\ncondition = 'active_amps'\nid = 'late'\nstart_after_actions = 45\n",
+        encoding="utf-8",
+    )
+
+    def run(name: str, *flags: str) -> Path:
+        runs = tmp_path / name
+        result = amps("run", str(path), "--runs", str(runs), "--no-progress", *flags, timeout=600)
+        assert result.returncode == 0, result.stdout + result.stderr
+        [run_dir] = [p for p in runs.glob("*/*") if p.is_dir()]
+        return run_dir
+
+    inprocess = run("inprocess", "--engine", "inprocess")
+    processes = run("processes")
+    with busy_cores():
+        loaded = run("loaded")
+    assert not processes_with(study_id), "the launcher left processes behind"
+    files = ("episodes.csv", "labels.csv", "requests.csv")
+    expected = {name: per_robot(inprocess / name) for name in files}
+    fleet = (inprocess / "fleet.csv").read_text()
+    assert len(expected["episodes.csv"]) == 4
+    assert {row["outcome"] for rows in expected["requests.csv"].values() for row in rows} == {
+        "granted",
+        "expired",
+    }, "the teacher is the bottleneck"
+    for other in (processes, loaded):
+        for name in files:
+            assert per_robot(other / name) == expected[name], (other, name)
+        assert (other / "fleet.csv").read_text() == fleet, other
 
 
 def test_a_sweeps_fleet_summary_is_over_its_fleets(tmp_path: Path) -> None:
@@ -218,3 +387,33 @@ def test_a_sweeps_fleet_summary_is_over_its_fleets(tmp_path: Path) -> None:
     assert busy["auc_mean_mean"] == pytest.approx(0.9) and busy["auc_min_mean"] == 0.85
     assert busy["expired_share_mean"] == 0.5 and busy["wait_mean_mean"] == 10.0
     assert alone["fleet_labels_mean"] == 50.0 and alone["wait_mean_mean"] == ""
+
+
+def test_the_trainer_waits_for_the_teachers_word_and_every_label_it_gave() -> None:
+    """One model per teacher of limited time: robot a's view after its snapshot at fleet time
+    50 waits until the teacher says b can next receive a label at 50 or later, and until the
+    trainer has every label the teacher said it gave b."""
+    from schemas.messages import FleetProgress
+    from schemas.study import TrainerSpec
+    from services.trainer.service import Trainer
+
+    trainer = Trainer(None, TrainerSpec(scope="teacher"), 0.9, "oracle", [["a", "b"]], True, True)  # type: ignore[arg-type]
+    [pool] = trainer.pools
+
+    def said(b_progress: int | None, b_labels: int) -> bool:
+        trainer.on_fleet(
+            FleetProgress(
+                teacher="oracle", robots=["a", "b"], progress=[50, b_progress], labels=[0, b_labels]
+            ),
+            "",
+        )
+        return trainer._fleet_ready("a", pool, 50)
+
+    assert not trainer._fleet_ready("a", pool, 50), "the teacher has said nothing of b"
+    assert not said(49, 0), "b can still be given a label before 50"
+    assert said(50, 0)
+    assert not said(60, 1), "b was given a label this trainer does not have"
+    trainer.fleet_received["b"] = 1
+    assert said(60, 1) and said(None, 1), "b done: all its labels are in"
+    pool.finish("b")
+    assert trainer._fleet_ready("a", pool, 10**6)

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 import numpy as np
 
 from schemas.messages import (
+    AttentionGrant,
     AttentionRelease,
     AttentionRequest,
     EnvDescription,
@@ -47,6 +48,7 @@ from schemas.messages import (
     FeedbackPredictions,
     FeedbackQuery,
     ReleaseReason,
+    RobotClock,
     ValueSnapshot,
 )
 from schemas.study import RobotRun
@@ -60,6 +62,10 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 REPEATABLE_WAIT_S = 120.0
+CLOCK_EVERY = 10
+"""A teacher of limited time: the robot tells it its fleet clock every this many actions (and
+before each value snapshot), so that the teacher can decide whom it serves at a time once
+every robot has passed it."""
 """Repeatable mode: the longest a robot waits for a label, a grant or the model's predictions."""
 RECENT_IDS = 2_000
 """Label and query ids a learner remembers: a label comes twice only within seconds (sent
@@ -102,13 +108,19 @@ class TeacherPort(Protocol):
     def send_query(self, query: FeedbackQuery) -> None:
         """Send a query; its label arrives in the robot's inbox."""
 
-    def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
-        """Ask for the teacher's attention; whether it was granted within `wait_s`."""
+    def request_attention(
+        self, request: AttentionRequest, wait_s: float
+    ) -> AttentionGrant | AttentionRelease | None:
+        """Ask for the teacher's attention: its grant, or the release that refused it, within
+        `wait_s` (None: neither came)."""
 
     def release(self, release: AttentionRelease) -> None: ...
 
     def present(self) -> bool:
         """Whether the teacher says it is present."""
+
+    def tick(self, clock: RobotClock) -> None:
+        """Say how far the robot's fleet clock has got (a teacher of limited time)."""
 
 
 class ModelPort(Protocol):
@@ -334,6 +346,9 @@ class Robot:
         """How often each (state, action) was taken in this episode."""
         self.snapshots = spec.start_after_snapshots
         """Value snapshots sent, counted from the team's snapshot a late robot starts at."""
+        self.fleet_base: int | None = spec.start_after_actions if spec.fleet_clock else None
+        """A teacher of limited time: the fleet's clock less the robot's (its start and its
+        waits for the teacher, as the teacher's answers, grants and releases say)."""
         self.attending = True
         self.stats = EpisodeStats()
         self.resumed_since: float | None = None
@@ -447,6 +462,7 @@ class Robot:
         self.snapshots += 1
         if self.snapshots % 10 == 0:
             self.ports.model.send_features(self.feature_table())
+        self.tell_clock()  # the teacher must know it when the robot waits for its team
         self.ports.model.send_values(self.value_snapshot())
         self.refresh_belief()
 
@@ -458,7 +474,27 @@ class Robot:
             total_steps=self.clock,
             values=self.agent.values().tolist(),
             known_states=sorted(self.known),
+            fleet_time=self.fleet_time,
         )
+
+    # -- a teacher of limited time: the fleet's clock ----------------------------------------
+    @property
+    def fleet_time(self) -> int | None:
+        """The fleet's clock (a teacher of limited time; else None)."""
+        return None if self.fleet_base is None else self.fleet_base + self.clock
+
+    def resume(self, fleet_time: int | None) -> None:
+        """The robot goes on at `fleet_time` of the fleet's clock (it waited until then)."""
+        if self.fleet_base is not None and fleet_time is not None:
+            self.fleet_base = max(self.fleet_base, fleet_time - self.clock)
+
+    def tell_clock(self, done: bool = False) -> None:
+        """Tell the teacher how far the fleet's clock has got for this robot."""
+        at = self.fleet_time
+        if at is not None and self.ports.teacher is not None:
+            self.ports.teacher.tick(
+                RobotClock(robot=self.name, fleet_time=at, total_steps=self.clock, done=done)
+            )
 
     def wait_for_team(self) -> None:
         """A late start: send the snapshot the robot starts at, and wait for the model's
@@ -472,6 +508,7 @@ class Robot:
             self.name,
             self.snapshots,
         )
+        self.tell_clock()
         self.ports.model.send_values(self.value_snapshot())  # it knows no state yet
         self.refresh_belief()
 
@@ -551,6 +588,7 @@ class Robot:
             request_id=request_id,
             condition=self.condition_name,
             recalled=recalled,
+            fleet_time=self.fleet_time,
         )
         self.inbox.query_clock[query.query_id] = self.clock
         self.teacher.send_query(query)
@@ -578,6 +616,7 @@ class Robot:
                 log.debug("robot %s: no label for query %s", self.name, query.query_id)
         else:
             self.attending = label.attending
+            self.resume(label.fleet_time)
         return label
 
     def apply_labels(self) -> None:
@@ -641,17 +680,26 @@ class Robot:
             total_steps=self.clock,
             wait_s=self.params.attention_wait_s,
             condition=self.condition_name,
+            fleet_time=self.fleet_time,
         )
         self.stats.requests += 1
         self.since_request = 0
         wait_s = max(self.params.attention_wait_s, self.wait_s)
-        if self.teacher.request_attention(request, wait_s):
-            return request.request_id
-        return None
+        decision = self.teacher.request_attention(request, wait_s)
+        if decision is None:
+            return None
+        self.resume(decision.fleet_time)
+        return request.request_id if isinstance(decision, AttentionGrant) else None
 
     def release(self, request_id: str, reason: ReleaseReason) -> None:
         self.teacher.release(
-            AttentionRelease(request_id=request_id, robot=self.name, by=self.name, reason=reason)
+            AttentionRelease(
+                request_id=request_id,
+                robot=self.name,
+                by=self.name,
+                reason=reason,
+                fleet_time=self.fleet_time,
+            )
         )
 
     # -- acting -----------------------------------------------------------------------------
@@ -669,6 +717,8 @@ class Robot:
         self.known.add(state)
         self.clock += 1
         self.since_request += 1
+        if self.fleet_base is not None and self.clock % CLOCK_EVERY == 0:
+            self.tell_clock()
         self.stats.ret += out.reward
         self.stats.hazards += int(out.hazard)
         if self.ports.events is not None:
@@ -745,6 +795,7 @@ class Robot:
             # the model has every label before the robot is done: a model shared with other
             # robots (trainer scope teacher) gives them this robot's labels once it is done
             self.refresh_belief()
+        self.tell_clock(done=True)
         if self.store is not None:
             self.store.close()
         return self.agent
@@ -782,6 +833,7 @@ class Robot:
                 extra={
                     "saved_at": time.time(),
                     "labels_received": self.inbox.received,
+                    "fleet_base": self.fleet_base,
                     "model_delta": [
                         [int(s), int(a), float(self.model_delta[s, a])]
                         for s, a in zip(*self.model_delta.nonzero(), strict=True)
@@ -820,6 +872,8 @@ class Robot:
             self.threshold.t = ckpt.t
             self.inbox.seen = RecentIds(ckpt.labels_seen)
             self.inbox.received = int(ckpt.extra.get("labels_received", 0))
+            if self.fleet_base is not None:
+                self.fleet_base = int(ckpt.extra.get("fleet_base") or self.fleet_base)
             for s, a, d in ckpt.extra.get("model_delta", []):
                 self.model_delta[int(s), int(a)] = float(d)
             self.condition.restore_state(ckpt.extra.get("condition", {}))

@@ -38,6 +38,7 @@ from schemas.messages import (
     LabelsRequest,
     Receipt,
     ReceiptRequest,
+    RobotClock,
     RobotStatus,
     StepEvent,
     TakenLabels,
@@ -256,7 +257,9 @@ class BusTeacher:
         self._last_query = query.query_id
         self.bus.publish(self.bus.keys.query(self.spec.robot), query)
 
-    def request_attention(self, request: AttentionRequest, wait_s: float) -> bool:
+    def request_attention(
+        self, request: AttentionRequest, wait_s: float
+    ) -> AttentionGrant | AttentionRelease | None:
         while not self.grants.empty():
             self.grants.get_nowait()
         key = self.bus.keys.attention_request(self.spec.robot)
@@ -271,21 +274,27 @@ class BusTeacher:
                 continue
             if answer.request_id != request.request_id:
                 continue
-            if isinstance(answer, AttentionGrant):
-                return True
-            log.debug(
-                "robot %s: request %s ended: %s", request.robot, answer.request_id, answer.reason
-            )
-            return False
+            if isinstance(answer, AttentionRelease):
+                log.debug(
+                    "robot %s: request %s ended: %s",
+                    request.robot,
+                    answer.request_id,
+                    answer.reason,
+                )
+            return answer
         self.release(
             AttentionRelease(
                 request_id=request.request_id,
                 robot=request.robot,
                 by=request.robot,
                 reason="expired",
+                fleet_time=request.fleet_time,
             )
         )
-        return False
+        return None
+
+    def tick(self, clock: RobotClock) -> None:
+        self.bus.publish(self.bus.keys.robot_clock(self.spec.robot), clock)
 
     def release(self, release: AttentionRelease) -> None:
         self.bus.publish(self.bus.keys.attention_release(self.spec.robot), release)

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     with Bus(ZenohOptions.from_args(args), spec.study, bus_role("teacher"), teacher.name) as bus:
         log.info("oracle %s (%s) teaching study %s", teacher.name, teacher.policy, spec.study)
         try:
-            run(bus, teacher, seed=spec.seed)
+            run(bus, teacher, seed=spec.seed, fleet=spec.fleet)
         except KeyboardInterrupt:
             log.info("oracle stopping")
     return 0

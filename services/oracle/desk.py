@@ -6,7 +6,7 @@ labels either way. Time is each robot's own clock (its actions): whether the tea
 query or a request depends on that clock and the teacher's schedule, not on the wall clock or on
 other robots. Each robot has the oracle's full attention in its own time (a request is granted
 at once when the teacher attends at that robot's clock). With `answer_actions` the oracle is
-one teacher whose time the robots share: `fleet.py`, in process only.
+one teacher whose time the robots share: `fleet.py` (`SharedTeacher`; over the bus, `FleetDesk`).
 """
 
 from __future__ import annotations

@@ -16,23 +16,35 @@ that waits falls into step again at the time it is served.
   one answer. An item still queued `expire_actions` after it was made expires: its robot goes on
   without the teacher (a request: asks again later).
 
-The in-process engine (`amps/inprocess.py`, `LocalTeam`) holds the robots at those points; the
-oracle service refuses the setting (robots over the bus do not tell the oracle their waits).
+The in-process engine (`amps/inprocess.py`, `LocalTeam`) holds the robots at those points.
+Over the bus (`FleetDesk`, in the oracle service) each robot keeps its own fleet clock: it
+stamps its queries, requests, releases and value snapshots with it, publishes it every few
+actions (`RobotClock`), and takes the time it goes on from the teacher's answer, grant or
+release. The oracle knows each robot's clock only as far as the robot has said, a lower bound:
+so it decides later than the in-process engine, but the same.
 """
 
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
-from schemas.study import TeacherSpec
-
-LIMITED_TIME_OVER_PROCESSES = (
-    "teacher.answer_actions (a teacher's limited time) runs in one process only: use "
-    "--engine inprocess (over the bus the robots do not tell the oracle their waits)"
+from schemas.messages import (
+    AttentionGrant,
+    AttentionRelease,
+    AttentionRequest,
+    FeedbackLabel,
+    FeedbackQuery,
+    FleetItem,
+    FleetLog,
+    FleetProgress,
+    Message,
+    RobotClock,
 )
-"""Why the oracle service, and `amps run --engine processes`, refuse a teacher of limited time."""
+from schemas.study import FleetMember, TeacherSpec
 
 Outcome = Literal["queued", "granted", "expired"]
 INFINITE = math.inf
@@ -181,3 +193,234 @@ class FleetRecord:
     items: list[Item]
     teacher_actions: int
     fleet_actions: int
+
+    @classmethod
+    def of(
+        cls, teacher: str, robots: list[str], shared: SharedTeacher, fleet_actions: int
+    ) -> FleetRecord:
+        """The record of `shared`, its items by the time they were made (then the robots'
+        order): the order in which they reached the teacher is the engine's, not the study's."""
+        items = sorted(shared.log, key=lambda item: (item.arrival, item.order))
+        return cls(teacher, robots, items, shared.busy, fleet_actions)
+
+    def message(self) -> FleetLog:
+        return FleetLog(
+            teacher=self.teacher,
+            robots=self.robots,
+            items=[FleetItem(**vars(item)) for item in self.items],
+            teacher_actions=self.teacher_actions,
+            fleet_actions=self.fleet_actions,
+        )
+
+    @classmethod
+    def from_message(cls, log: FleetLog) -> FleetRecord:
+        items = [Item(**item.model_dump()) for item in log.items]
+        return cls(log.teacher, list(log.robots), items, log.teacher_actions, log.fleet_actions)
+
+
+Answer = Callable[[FeedbackQuery], FeedbackLabel]
+"""The oracle's label for a query (desk.answer with the robot's labeller)."""
+
+
+class FleetDesk:
+    """A teacher of limited time over the bus: the queue (`SharedTeacher`), fed by the robots'
+    messages in the order they arrive, deciding only what no message still on its way can
+    change. Pure: each `on_*` returns the messages to publish (labels, grants, releases)."""
+
+    def __init__(self, spec: TeacherSpec, members: list[FleetMember], answer: Answer) -> None:
+        self.spec, self.answer = spec, answer
+        self.robots = [member.robot for member in members]
+        self.shared = SharedTeacher(spec, sharers={m.robot: m.sharers for m in members})
+        self.order = {robot: i for i, robot in enumerate(self.robots)}
+        self.clock: dict[str, int] = {m.robot: m.start for m in members}
+        """Each robot's fleet clock as far as it has said (or been told): a lower bound."""
+        self.done: set[str] = set()
+        self.queued: dict[str, tuple[Item, FeedbackQuery | None]] = {}
+        """Robots waiting in the queue: their item, and a plain query's query."""
+        self.labels: dict[str, int] = dict.fromkeys(self.robots, 0)
+        """Labels (answers with a label) given to each robot."""
+        self.decided: OrderedDict[str, Message] = OrderedDict()
+        """The last decisions by request or query id: one asked again gets the same."""
+
+    @property
+    def answer_actions(self) -> int:
+        return self.shared.answer_actions
+
+    def _member(self, robot: str) -> None:
+        if robot not in self.clock:
+            raise ValueError(f"robot {robot!r} is not one of the robots that share this teacher")
+
+    def _seen(self, robot: str, fleet_time: int | None) -> None:
+        if fleet_time is not None and robot in self.clock:
+            self.clock[robot] = max(self.clock[robot], fleet_time)
+
+    def _remember(self, item_id: str, message: Message) -> None:
+        self.decided[item_id] = message
+        if len(self.decided) > 4_096:
+            self.decided.popitem(last=False)
+
+    def _label(self, query: FeedbackQuery, at: int) -> FeedbackLabel:
+        label = self.answer(query).model_copy(update={"fleet_time": at})
+        self.labels[query.robot] = self.labels.get(query.robot, 0) + (label.label is not None)
+        self._remember(query.query_id, label)
+        return label
+
+    def on_clock(self, clock: RobotClock) -> list[Message]:
+        self._seen(clock.robot, clock.fleet_time)
+        if clock.done and clock.robot in self.clock:
+            self.done.add(clock.robot)
+        return self.settle()
+
+    def on_done(self, robot: str) -> list[Message]:
+        """The robot finished (or failed): it asks nothing more."""
+        if robot in self.clock:
+            self.done.add(robot)
+        return self.settle()
+
+    def on_query(self, query: FeedbackQuery) -> list[Message]:
+        robot, at = query.robot, query.fleet_time
+        self._member(robot)
+        again = self.decided.get(query.query_id)
+        if again is not None:
+            return [again]
+        item = self.queued.get(robot)
+        if item is not None and item[0].item_id == query.query_id:
+            return []  # asked again while it waits
+        at = self.clock.get(robot, 0) if at is None else at
+        self._seen(robot, at)
+        serving = self.shared.serving
+        if serving is not None and query.request_id == serving.item_id:
+            self.shared.answered(serving)
+            done = at + self.answer_actions
+            self.clock[robot] = max(self.clock[robot], done)
+            return [self._label(query, done)]
+        if self.spec.attending(query.total_steps, query.condition):
+            queued = Item(robot, "query", at, 0.0, self.order[robot], query.query_id)
+            self.shared.arrive(queued)
+            self.queued[robot] = (queued, query)
+            return self.settle()
+        return [self._label(query, at)]
+
+    def on_request(self, request: AttentionRequest) -> list[Message]:
+        robot, at = request.robot, request.fleet_time
+        self._member(robot)
+        again = self.decided.get(request.request_id)
+        if again is not None:
+            return [again]
+        item = self.queued.get(robot)
+        serving = self.shared.serving
+        if (item is not None and item[0].item_id == request.request_id) or (
+            serving is not None and serving.item_id == request.request_id
+        ):
+            return []
+        at = self.clock.get(robot, 0) if at is None else at
+        self._seen(robot, at)
+        if not self.spec.attending(request.total_steps, request.condition):
+            away = AttentionRelease(
+                request_id=request.request_id,
+                robot=robot,
+                by=self.spec.name,
+                reason="away",
+                fleet_time=at,
+            )
+            self._remember(request.request_id, away)
+            return [away]
+        queued = Item(
+            robot, "request", at, request.confidence, self.order[robot], request.request_id
+        )
+        self.shared.arrive(queued)
+        self.queued[robot] = (queued, None)
+        return self.settle()
+
+    def on_release(self, release: AttentionRelease) -> list[Message]:
+        """The robot is done with its granted request."""
+        serving = self.shared.serving
+        self._seen(release.robot, release.fleet_time)
+        if serving is not None and release.request_id == serving.item_id:
+            end = release.fleet_time
+            self.shared.end(serving, self.clock[serving.robot] if end is None else end)
+        return self.settle()
+
+    def serving_clock(self) -> int | None:
+        serving = self.shared.serving
+        return None if serving is None else self.clock[serving.robot]
+
+    def settle(self) -> list[Message]:
+        """Every decision that can be made now, as the messages that tell the robots."""
+        out: list[Message] = []
+        while True:
+            others = [
+                self.clock[r] for r in self.robots if r not in self.done and r not in self.queued
+            ]
+            decided = self.shared.settle(min(others, default=INFINITE), self.serving_clock())
+            if not decided:
+                return out
+            for item in decided:
+                out.append(self._tell(item))
+
+    def _tell(self, item: Item) -> Message:
+        """The message that tells `item`'s robot what became of it; the robot goes on then."""
+        _, query = self.queued.pop(item.robot)
+        assert item.decided is not None
+        robot, name = item.robot, self.spec.name
+        message: Message
+        if item.kind == "request":
+            self.clock[robot] = max(self.clock[robot], item.decided)
+            if item.outcome == "granted":
+                message = AttentionGrant(
+                    request_id=item.item_id, robot=robot, teacher=name, fleet_time=item.decided
+                )
+            else:
+                message = AttentionRelease(
+                    request_id=item.item_id,
+                    robot=robot,
+                    by=name,
+                    reason="expired",
+                    fleet_time=item.decided,
+                )
+            self._remember(item.item_id, message)
+            return message
+        assert query is not None
+        if item.outcome == "granted":
+            done = item.decided + self.answer_actions
+            self.clock[robot] = max(self.clock[robot], done)
+            return self._label(query, done)
+        self.clock[robot] = max(self.clock[robot], item.decided)
+        unanswered = FeedbackLabel(
+            query_id=query.query_id,
+            robot=robot,
+            teacher=name,
+            state=query.state,
+            action=query.action,
+            label=None,
+            delay_actions=self.spec.delay_actions,
+            attending=False,
+            fleet_time=item.decided,
+        )
+        self._remember(query.query_id, unanswered)
+        return unanswered
+
+    def progress(self) -> FleetProgress:
+        """How far each robot has got: the earliest fleet time it can next receive a label."""
+        serving = self.serving_clock()
+        progress: list[int | None] = []
+        for robot in self.robots:
+            queued = self.queued.get(robot)
+            if robot in self.done:
+                progress.append(None)
+            elif queued is not None:
+                bound = self.shared.lower_bound(queued[0], serving)
+                progress.append(int(bound))
+            else:
+                progress.append(self.clock[robot])
+        return FleetProgress(
+            teacher=self.spec.name,
+            robots=self.robots,
+            progress=progress,
+            labels=[self.labels.get(robot, 0) for robot in self.robots],
+        )
+
+    def record(self) -> FleetRecord:
+        return FleetRecord.of(
+            self.spec.name, self.robots, self.shared, max(self.clock.values(), default=0)
+        )

@@ -3,7 +3,10 @@
 It answers the feedback queries of every robot of the study, one at a time, in arrival order.
 For each robot it fetches the environment's true model from the sim once, builds its teacher
 policy (optimal or cautious) and labels with consistency C_T and likelihood L_T. It also serves
-its policy for evaluation (agreement, the teacher's path).
+its policy for evaluation (agreement, the teacher's path). With a teacher of limited time
+(`teacher.answer_actions`) it is one teacher the robots share, in the fleet's clock
+(`FleetDesk`, services/oracle/fleet.py): it listens to the robots' clocks too, publishes how far
+each has got (`FleetProgress`, for one model per teacher) and serves its log at the end.
 """
 
 from __future__ import annotations
@@ -23,17 +26,21 @@ from schemas.messages import (
     EnvModelRequest,
     FeedbackLabel,
     FeedbackQuery,
+    FleetLogRequest,
+    FleetProgress,
     LabelsReply,
     LabelsRequest,
     Message,
+    RobotClock,
+    RobotStatus,
     TeacherPolicyRequest,
     TeacherStatus,
 )
-from schemas.study import TeacherSpec
+from schemas.study import FleetMember, TeacherSpec
 from services.bus import Bus
 from services.oracle import desk
 from services.oracle.desk import RobotPolicy
-from services.oracle.fleet import LIMITED_TIME_OVER_PROCESSES
+from services.oracle.fleet import FleetDesk
 from services.oracle.teacher import OracleTeacher
 
 log = logging.getLogger(__name__)
@@ -46,16 +53,29 @@ ANSWERS_KEPT = 2_000
 STATUS_PERIOD_S = 2.0
 
 
+Incoming = FeedbackQuery | AttentionRequest | AttentionRelease | RobotClock | RobotStatus
+
+
 class Oracle:
     """The teacher's state: a policy and a labelling teacher per robot, and the query queue."""
 
-    def __init__(self, bus: Bus, spec: TeacherSpec, seed: int = 0) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        spec: TeacherSpec,
+        seed: int = 0,
+        fleet: list[FleetMember] | None = None,
+    ) -> None:
         self.bus = bus
         self.spec = spec
         self.seed = seed
-        self.queries: queue.Queue[FeedbackQuery | AttentionRequest | AttentionRelease | None] = (
-            queue.Queue()
-        )
+        self.queries: queue.Queue[Incoming | None] = queue.Queue()
+        self.fleet: FleetDesk | None = None
+        """A teacher of limited time: its queue in the fleet's clock."""
+        if spec.answer_actions is not None:
+            self.fleet = FleetDesk(spec, fleet or [], self.answer)
+        self._progress: FleetProgress | None = None
+        """The last FleetProgress published."""
         self.serving: AttentionRequest | None = None
         self.grants = 0
         self.given: dict[str, deque[tuple[float, bytes]]] = {}
@@ -66,6 +86,8 @@ class Oracle:
         self.answers: OrderedDict[str, FeedbackLabel] = OrderedDict()
         """The last ANSWERS_KEPT answers by query id: a query asked again gets the same label."""
         self._lock = threading.Lock()
+        self._fleet_lock = threading.Lock()
+        """Held while the fleet's queue changes (the worker) or is read (status, log)."""
 
     def policy_for(self, robot: str) -> RobotPolicy:
         """The teacher policy for a robot's environment (cached)."""
@@ -84,9 +106,7 @@ class Oracle:
             self.teachers[robot] = desk.labelling_teacher(policy, self.spec, self.seed, robot)
         return self.teachers[robot]
 
-    def on_message(
-        self, message: FeedbackQuery | AttentionRequest | AttentionRelease, _key: str
-    ) -> None:
+    def on_message(self, message: Incoming, _key: str) -> None:
         self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
@@ -116,6 +136,11 @@ class Oracle:
             query = self.queries.get()
             if query is None:
                 return
+            if self.fleet is not None:
+                self.serve_fleet(query, self.fleet)
+                continue
+            if isinstance(query, RobotClock | RobotStatus):
+                continue
             if isinstance(query, AttentionRequest):
                 self.on_request(query)
                 continue
@@ -142,6 +167,57 @@ class Oracle:
             self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
             self.labels_given += label.label is not None
 
+    def serve_fleet(self, message: Incoming, fleet: FleetDesk) -> None:
+        """A teacher of limited time: the message into its queue, what it decides published,
+        then (once nothing else waits) how far each robot has got."""
+        try:
+            with self._fleet_lock:
+                if isinstance(message, FeedbackQuery):
+                    out = fleet.on_query(message)
+                elif isinstance(message, AttentionRequest):
+                    out = fleet.on_request(message)
+                elif isinstance(message, AttentionRelease):
+                    out = [] if message.by == self.spec.name else fleet.on_release(message)
+                elif isinstance(message, RobotClock):
+                    out = fleet.on_clock(message)
+                elif message.phase in ("done", "failed"):
+                    out = fleet.on_done(message.robot)
+                else:
+                    out = []
+        except Exception as exc:
+            log.error("cannot serve robot %s's %s: %s", message.robot, message.type, exc)
+            return
+        for decided in out:
+            self.publish_decision(decided)
+        if self.queries.empty():
+            with self._fleet_lock:
+                progress = fleet.progress()
+            if self._progress is None or (progress.progress, progress.labels) != (
+                self._progress.progress,
+                self._progress.labels,
+            ):
+                self._progress = progress
+                self.bus.publish(self.bus.keys.fleet_progress(self.spec.name), progress)
+
+    def publish_decision(self, message: Message) -> None:
+        keys, name = self.bus.keys, self.spec.name
+        if isinstance(message, FeedbackLabel):
+            with self._lock:
+                ledger = self.given.setdefault(message.robot, deque(maxlen=LEDGER_PER_ROBOT))
+                ledger.append((message.sent_at, encode(message)))
+            self.labels_given += message.label is not None
+            self.bus.publish(keys.label(name, message.robot), message)
+        elif isinstance(message, AttentionGrant):
+            self.grants += 1
+            self.bus.publish(keys.grant(name, message.robot), message)
+        elif isinstance(message, AttentionRelease):
+            self.bus.publish(keys.attention_release(message.robot), message)
+
+    def fleet_log(self, _req: FleetLogRequest, _key: str) -> Message:
+        assert self.fleet is not None
+        with self._fleet_lock:
+            return self.fleet.record().message()
+
     def describe_policy(self, req: TeacherPolicyRequest, _key: str) -> Message:
         return self.policy_for(req.robot).message(req.robot, self.spec.name)
 
@@ -152,23 +228,41 @@ class Oracle:
         return LabelsReply(robot=req.robot, teacher=self.spec.name, labels=labels)
 
     def status(self) -> TeacherStatus:
-        serving = self.serving
+        serving_robot = self.serving.robot if self.serving else None
+        if self.fleet is not None:
+            with self._fleet_lock:
+                serving = self.fleet.shared.serving
+                serving_robot = serving.robot if serving is not None else None
         return TeacherStatus(
             teacher=self.spec.name,
             present=True,
-            serving=serving.robot if serving else None,
+            serving=serving_robot,
             queue_length=self.queries.qsize(),
         )
 
 
-def run(bus: Bus, spec: TeacherSpec, seed: int = 0, stop: threading.Event | None = None) -> Oracle:
-    """Serve as the study's oracle until `stop` is set (or forever)."""
-    if spec.answer_actions is not None:
-        raise ValueError(LIMITED_TIME_OVER_PROCESSES)
-    oracle = Oracle(bus, spec, seed)
+def run(
+    bus: Bus,
+    spec: TeacherSpec,
+    seed: int = 0,
+    stop: threading.Event | None = None,
+    fleet: list[FleetMember] | None = None,
+) -> Oracle:
+    """Serve as the study's oracle until `stop` is set (or forever); with a teacher of limited
+    time, for the robots of `fleet`."""
+    if spec.answer_actions is not None and not fleet:
+        raise ValueError(
+            "teacher.answer_actions (a teacher of limited time) needs the robots that share "
+            "it: run the oracle with the TeacherRun that `amps run` writes (--spec)"
+        )
+    oracle = Oracle(bus, spec, seed, fleet)
     bus.subscribe(bus.keys.query("*"), FeedbackQuery, oracle.on_message)
     bus.subscribe(bus.keys.attention_request("*"), AttentionRequest, oracle.on_message)
     bus.subscribe(bus.keys.attention_release("*"), AttentionRelease, oracle.on_message)
+    if oracle.fleet is not None:
+        bus.subscribe(bus.keys.robot_clock("*"), RobotClock, oracle.on_message)
+        bus.subscribe(bus.keys.robot_status("*"), RobotStatus, oracle.on_message)
+        bus.serve(bus.keys.fleet_log(spec.name), FleetLogRequest, oracle.fleet_log)
     bus.serve(bus.keys.teacher_policy(spec.name, "*"), TeacherPolicyRequest, oracle.describe_policy)
     bus.serve(bus.keys.labels_given(spec.name, "*"), LabelsRequest, oracle.labels_since)
     worker = threading.Thread(target=oracle.serve_queries, name="oracle-queries", daemon=True)

@@ -150,6 +150,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 teacher=job.teacher,
                 teams=job.teams,
                 synchronised=job.synchronised,
+                fleet=job.fleet,
             )
     except KeyboardInterrupt:
         log.info("trainer stopped")

@@ -38,6 +38,7 @@ from schemas.messages import (
     FeatureTable,
     FeedbackLabel,
     FeedbackPredictions,
+    FleetProgress,
     LabelsReply,
     LabelsRequest,
     ModelReport,
@@ -117,6 +118,8 @@ class RobotModel:
     """With scope teacher: the labels of the robot's team, of which its model is a view."""
     blocked: bool = False
     """Its predictions wait for the other robots of its team to reach its snapshot (lock)."""
+    snapshot_at: int = 0
+    """A teacher of limited time: the fleet's clock at its latest snapshot (lock)."""
 
     @property
     def n_states(self) -> int:
@@ -138,6 +141,7 @@ class Trainer:
         teacher: str | None,
         teams: list[list[str]] | None = None,
         synchronised: bool = False,
+        fleet: bool = False,
     ) -> None:
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], not {threshold}")
@@ -151,6 +155,13 @@ class Trainer:
         """With scope teacher: robot → its team in the study's roster."""
         self.pools = [TeacherPool(tuple(team), synchronised) for team in teams or []]
         """With scope teacher: the roster's team pools."""
+        self.fleet = fleet and synchronised
+        """A teacher of limited time: the pools' clock is the fleet's (TrainerRun.fleet)."""
+        self.fleet_progress: dict[str, tuple[int | None, int]] = {}
+        """A teacher of limited time: per robot, the earliest fleet time it can next receive a
+        label (None: done) and the labels it had been given, as the teacher last said (lock)."""
+        self.fleet_received: dict[str, int] = {}
+        """A teacher of limited time: per robot, the labels of it this trainer has (lock)."""
         self.tables: dict[str, TeacherPool] = {}
         """With scope teacher: the pool of the robots with each feature table (a robot in no
         team joins the one of its table: a roster's as a guest, or one of its own)."""
@@ -246,6 +257,7 @@ class Trainer:
                 entry.values = np.asarray(snapshot.values, dtype=np.float64)
                 entry.values_seq = snapshot.seq
                 entry.known_states = sorted(set(snapshot.known_states))
+                entry.snapshot_at = snapshot.fleet_time or 0
                 self._dirty.add(robot)
                 if entry.pool is not None:
                     entry.pool.at_snapshot(robot, snapshot.seq)
@@ -292,6 +304,10 @@ class Trainer:
                 learnt = Label(label.state, label.action, value, label.label)
                 if entry.pool is None:
                     entry.new_labels.append(learnt)
+                elif self.fleet:  # placed by the fleet's clock; the team may wait for it
+                    entry.pool.add(robot, learnt, label.fleet_time or 0)
+                    self.fleet_received[robot] = self.fleet_received.get(robot, 0) + 1
+                    self._unblock(entry.pool)
                 else:
                     entry.pool.add(robot, learnt)
                     pool = entry.pool  # the views that take it at once
@@ -319,6 +335,36 @@ class Trainer:
                 pool.finish(robot)
                 self._unblock(pool)
                 self._changed.notify()
+
+    def on_fleet(self, progress: FleetProgress, _key: str) -> None:
+        """A teacher of limited time says how far each robot of its fleet has got."""
+        with self._changed:
+            for robot, at, labels in zip(
+                progress.robots, progress.progress, progress.labels, strict=False
+            ):
+                self.fleet_progress[robot] = (at, labels)
+            for pool in self.pools:
+                self._unblock(pool)
+            self._changed.notify()
+
+    def _fleet_ready(self, robot: str, pool: TeacherPool, at: int) -> bool:
+        """Whether `robot`'s view after its snapshot at fleet time `at` can be made: every
+        other robot of its team is done, or can next receive a label at `at` or later, and
+        this trainer has every label it had been given (lock)."""
+        if not pool.synchronised_view(robot):
+            return True
+        for other in pool.members:
+            if other == robot or other in pool.done:
+                continue
+            said = self.fleet_progress.get(other)
+            if said is None:
+                return False
+            progress, labels = said
+            if self.fleet_received.get(other, 0) < labels:
+                return False
+            if progress is not None and progress < at:
+                return False
+        return True
 
     def _roster_pool(self, robot: str) -> TeacherPool | None:
         team = self.team_of.get(robot)
@@ -360,6 +406,9 @@ class Trainer:
         ]
         if self.spec.scope == "teacher":
             subscribers.append(bus.subscribe(keys.robot_status("*"), RobotStatus, self.on_status))
+        if self.fleet:
+            teacher = keys.fleet_progress(self.teacher or "*")
+            subscribers.append(bus.subscribe(teacher, FleetProgress, self.on_fleet))
         return subscribers
 
     # -- worker -------------------------------------------------------------------------------
@@ -408,8 +457,12 @@ class Trainer:
             if entry.pool is None:
                 labels, entry.new_labels = entry.new_labels, []
             else:
-                snapshot = max(values_seq, 0)
-                entry.blocked = not entry.pool.ready(robot, snapshot)
+                if self.fleet:
+                    snapshot = entry.snapshot_at
+                    entry.blocked = not self._fleet_ready(robot, entry.pool, snapshot)
+                else:
+                    snapshot = max(values_seq, 0)
+                    entry.blocked = not entry.pool.ready(robot, snapshot)
                 if entry.blocked:
                     return
                 labels = entry.pool.take(robot, snapshot)
@@ -543,11 +596,12 @@ def run(
     stop: threading.Event | None = None,
     teams: list[list[str]] | None = None,
     synchronised: bool = False,
+    fleet: bool = False,
 ) -> Trainer:
     """Train and publish the feedback models of the study's robots until `stop` is set (or
     forever); the worker is joined on the way out, also on KeyboardInterrupt. With scope
-    teacher, `teams` and `synchronised` are the TrainerRun's."""
-    trainer = Trainer(bus, spec, threshold, teacher, teams, synchronised)
+    teacher, `teams`, `synchronised` and `fleet` are the TrainerRun's."""
+    trainer = Trainer(bus, spec, threshold, teacher, teams, synchronised, fleet)
     subscribers = trainer.subscribe()
     trainer.start()
     stop = stop or threading.Event()
