@@ -11,7 +11,7 @@ import random
 import time
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.version import PROTOCOL_VERSION
 
@@ -589,6 +589,12 @@ class FleetProgress(Message):
     """Per robot, the earliest fleet time it can next receive a label; null when it is done."""
     labels: list[int]
     """Per robot, the labels (answers with a label) the teacher has given it so far."""
+
+    @model_validator(mode="after")
+    def _one_entry_per_robot(self) -> FleetProgress:
+        if not len(self.robots) == len(self.progress) == len(self.labels):
+            raise ValueError("robots, progress and labels must have one entry per robot")
+        return self
 
 
 class FleetLogRequest(Message):

@@ -74,8 +74,11 @@ def test_a_plain_query_holds_the_teacher_for_one_answer() -> None:
     t.arrive(Item("a", "query", 3, 0.0, 0, "q"))
     t.arrive(item("b", 4, order=1))
     decided = t.settle(earliest_other=50, clock_of_serving=None)
-    assert [(i.robot, i.decided, i.ended) for i in decided] == [("a", 3, 10), ("b", 10, None)]
+    assert [(i.robot, i.decided, i.ended) for i in decided] == [("a", 3, 10)], "one at a time"
     assert t.labels == {"a": 1} and t.busy == 7
+    assert t.settle(earliest_other=10, clock_of_serving=None) == [], "a, answered, may ask at 10"
+    decided = t.settle(earliest_other=11, clock_of_serving=None)
+    assert [(i.robot, i.decided, i.ended) for i in decided] == [("b", 10, None)]
 
 
 @pytest.mark.parametrize(
@@ -312,6 +315,68 @@ def test_the_desk_expires_what_waits_too_long_and_refuses_strangers() -> None:
         d.on_query(query("stranger", 5))
 
 
+@pytest.mark.parametrize(
+    "order",
+    [
+        ["b@20", "a?10", "b!30", "a?16"],
+        ["b@20", "b!30", "a?10", "a?16"],
+        ["a?10", "b@20", "b!30", "a?16"],
+        ["a?10", "b@20", "a?16", "b!30"],
+    ],
+)
+def test_what_the_desk_decides_does_not_depend_on_the_order_messages_reach_it(
+    order: list[str],
+) -> None:
+    """b says it is at 20 and asks at 30; a asks at 10 and, once answered (at 15), at 16: in
+    whatever order the robots' messages reach the oracle (each robot's own in order), a's
+    second query is served before b's request, since a could ask before 30."""
+    d = desk()
+    d.clock["b"] = 0
+    messages = {
+        "b@20": lambda: d.on_clock(RobotClock(robot="b", fleet_time=20, total_steps=20)),
+        "b!30": lambda: d.on_request(request("b", 30)),
+        "a?10": lambda: d.on_query(query("a", 10)),
+        "a?16": lambda: d.on_query(query("a", 16)),
+    }
+    for name in order:
+        messages[name]()
+    d.on_clock(RobotClock(robot="a", fleet_time=31, total_steps=31))
+    assert [(i.robot, i.kind, i.arrival, i.decided) for i in d.record().items] == [
+        ("a", "query", 10, 10),
+        ("a", "query", 16, 16),
+        ("b", "request", 30, 30),
+    ]
+
+
+def test_a_robot_that_gave_up_waiting_leaves_no_item_behind() -> None:
+    """A robot that stopped waiting for its request (it waited longer than a repeatable run
+    waits) releases it, or asks anew: the old item expires there, and the teacher never
+    serves it."""
+    d = desk()
+    d.clock["b"] = 0
+    first = request("a", 10)
+    assert d.on_request(first) == []
+    [gone] = d.on_release(
+        AttentionRelease(
+            request_id=first.request_id, robot="a", by="a", reason="expired", fleet_time=10
+        )
+    )
+    assert isinstance(gone, AttentionRelease) and gone.request_id == first.request_id
+    assert d.shared.queue == [] and "a" not in d.queued
+    q = query("a", 12)
+    assert d.on_query(q) == []
+    [dropped] = d.on_query(query("a", 14))  # a gave up on its query at 12 too
+    assert isinstance(dropped, FeedbackLabel) and dropped.query_id == q.query_id
+    assert dropped.label is None and len(d.shared.queue) == 1
+    [served] = d.on_clock(RobotClock(robot="b", fleet_time=15, total_steps=15))
+    assert isinstance(served, FeedbackLabel) and served.label == 1
+    assert [(i.arrival, i.outcome) for i in d.record().items] == [
+        (10, "expired"),
+        (12, "expired"),
+        (14, "granted"),
+    ]
+
+
 # -- over the bus: the same study -----------------------------------------------------------
 
 
@@ -320,19 +385,32 @@ def study_id() -> Iterator[str]:
     yield from own_study_id("busy")
 
 
+BUSY_STUDIES = {
+    # one model for the teacher, an AMPS robot in the teacher's queue, a robot that starts late
+    "team": "answer_actions = 5\nexpire_actions = 20\nallocation = 'value'\n"
+    "[learner]\nvalues_every = 10\n[trainer]\nscope = 'teacher'\n"
+    "[[robots]]\ncondition = 'active_amps'\ncount = 2\n[[robots]]\ncondition = 'amps'\n"
+    "[[robots]]\ncondition = 'active_amps'\nid = 'late'\nstart_after_actions = 45\n",
+    # a model per robot, and a policy-shaping robot's plain queries queued among the requests
+    "robots": "answer_actions = 12\nexpire_actions = 15\nallocation = 'least_confident'\n"
+    "[learner]\nvalues_every = 10\n[trainer]\nscope = 'robot'\n"
+    "[[robots]]\ncondition = 'active_amps'\ncount = 3\n[[robots]]\ncondition = 'random_requests'\n"
+    "[[robots]]\ncondition = 'policy_shaping'\n"
+    "[[robots]]\ncondition = 'active_amps'\nid = 'late'\nstart_after_actions = 75\n",
+}
+
+
 @pytest.mark.e2e
-def test_over_processes_a_busy_teacher_gives_the_same_study(tmp_path: Path, study_id: str) -> None:
+@pytest.mark.parametrize("kind", sorted(BUSY_STUDIES))
+def test_over_processes_a_busy_teacher_gives_the_same_study(
+    tmp_path: Path, study_id: str, kind: str
+) -> None:
     """In one process, over the bus, and over the bus on a loaded machine: the same episodes,
-    labels and teacher's log, with one model for the teacher, a robot that starts late and an
-    AMPS robot in the teacher's queue."""
+    labels and teacher's log."""
     path = tmp_path / "busy.toml"
     path.write_text(
-        f"[study]\nid = '{study_id}'\nepisodes = 6\n[env]\nid = 'amps/CautiousGrid-v0'\n"
-        "[teacher]\npolicy = 'cautious'\nanswer_actions = 5\nexpire_actions = 20\n"
-        "allocation = 'value'\n[learner]\nvalues_every = 10\n[trainer]\nscope = 'teacher'\n"
-        "[[robots]]\ncondition = 'active_amps'\ncount = 2\n"
-        "[[robots]]\ncondition = 'amps'\n"
-        "[[robots]]\ncondition = 'active_amps'\nid = 'late'\nstart_after_actions = 45\n",
+        f"[study]\nid = '{study_id}'\nepisodes = {6 if kind == 'team' else 4}\nseed = 7\n"
+        "[env]\nid = 'amps/CautiousGrid-v0'\n[teacher]\npolicy = 'cautious'\n" + BUSY_STUDIES[kind],
         encoding="utf-8",
     )
 
@@ -351,7 +429,7 @@ def test_over_processes_a_busy_teacher_gives_the_same_study(tmp_path: Path, stud
     files = ("episodes.csv", "labels.csv", "requests.csv")
     expected = {name: per_robot(inprocess / name) for name in files}
     fleet = (inprocess / "fleet.csv").read_text()
-    assert len(expected["episodes.csv"]) == 4
+    assert len(expected["episodes.csv"]) == (4 if kind == "team" else 6)
     assert {row["outcome"] for rows in expected["requests.csv"].values() for row in rows} == {
         "granted",
         "expired",

@@ -126,65 +126,69 @@ class Condition:
             robot.apply_labels()
             return None if label is None else label.label
 
-        for at, action in recall[: robot.params.n_states]:
-            put(at, action, recalled=True)
-        asked = 0  # the request's n questions about where the robot is follow
-        asked_here = 0
-        while here and asked < robot.params.n_states:
-            # The robot asks about the action it is about to take (or the one its model is
-            # least sure of); an action the teacher disapproves of is not carried out: the
-            # robot acts by its rule instead, with the new label counted (until_approved: asks
-            # about that choice too, in the same state, while questions are left).
-            if ask_about == "least_confident":
-                action = robot.belief.least_confident_action(state)
-            elif disapproved_here:
-                action = self.next_to_ask(state, disapproved_here)
-            elif first is not None:
-                action, first = first, None
-            else:
-                action = self.choose(state)
-            noops = self.does_nothing(state)
-            if action in noops and len(disapproved_here | noops) < robot.env.n_actions:
-                disapproved_here |= noops  # as if disapproved: asked about last, not taken
-                action = self.next_to_ask(state, disapproved_here)
-            skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
-            if skip and robot.confidence(state, action) >= c:
-                asked += 1
+        try:
+            for at, action in recall[: robot.params.n_states]:
+                put(at, action, recalled=True)
+            asked = 0  # the request's n questions about where the robot is follow
+            asked_here = 0
+            while here and asked < robot.params.n_states:
+                # The robot asks about the action it is about to take (or the one its model is
+                # least sure of); an action the teacher disapproves of is not carried out: the
+                # robot acts by its rule instead, with the new label counted (until_approved: asks
+                # about that choice too, in the same state, while questions are left).
+                if ask_about == "least_confident":
+                    action = robot.belief.least_confident_action(state)
+                elif disapproved_here:
+                    action = self.next_to_ask(state, disapproved_here)
+                elif first is not None:
+                    action, first = first, None
+                else:
+                    action = self.choose(state)
+                noops = self.does_nothing(state)
+                if action in noops and len(disapproved_here | noops) < robot.env.n_actions:
+                    disapproved_here |= noops  # as if disapproved: asked about last, not taken
+                    action = self.next_to_ask(state, disapproved_here)
+                skip = asked > 0 and (skip_confident or robot.params.block_questions == "unsure")
+                if skip and robot.confidence(state, action) >= c:
+                    asked += 1
+                    out = robot.take(episode, state, action, query=False, request_id=request_id)
+                    state = out.state
+                    if out.terminated or out.truncated:
+                        break
+                    continue
+                judged_before = robot.judged.item(state, action)
+                label = put(state, action)
+                asked_here += 1
+                # request_follows = net: where the teacher's earlier labels outweigh this one (it is
+                # counted, and Δ's sign disagrees with it), the robot acts on the net judgement
+                overruled = (
+                    follows_net
+                    and label is not None
+                    and robot.judged.item(state, action) > judged_before
+                    and (label > 0) != (robot.agent.delta.item(state, action) > 0)
+                )
+                disapproved = label == -1 and not overruled
+                if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
+                    disapproved_here.add(action)
+                    if len(disapproved_here) < robot.env.n_actions:
+                        continue
+                refused = (label == -1) != overruled  # not carried out: the rule acts instead
+                disapproved_here.clear()
+                if refused:
+                    action = self.choose(state)
                 out = robot.take(episode, state, action, query=False, request_id=request_id)
                 state = out.state
                 if out.terminated or out.truncated:
                     break
-                continue
-            judged_before = robot.judged.item(state, action)
-            label = put(state, action)
-            asked_here += 1
-            # request_follows = net: where the teacher's earlier labels outweigh this one (it is
-            # counted, and Δ's sign disagrees with it), the robot acts on the net judgement
-            overruled = (
-                follows_net
-                and label is not None
-                and robot.judged.item(state, action) > judged_before
-                and (label > 0) != (robot.agent.delta.item(state, action) > 0)
-            )
-            disapproved = label == -1 and not overruled
-            if disapproved and ask_about == "until_approved" and asked < robot.params.n_states:
-                disapproved_here.add(action)
-                if len(disapproved_here) < robot.env.n_actions:
-                    continue
-            refused = (label == -1) != overruled  # not carried out: the rule acts instead
-            disapproved_here.clear()
-            if refused:
-                action = self.choose(state)
-            out = robot.take(episode, state, action, query=False, request_id=request_id)
-            state = out.state
-            if out.terminated or out.truncated:
-                break
-        if robot.params.ask_elsewhere != "never" and self.uses_model:
-            for _ in range(robot.params.n_states - asked_here):
-                pair = self.elsewhere_question(state)
-                if pair is None:
-                    break
-                put(*pair, recalled=True)
+            if robot.params.ask_elsewhere != "never" and self.uses_model:
+                for _ in range(robot.params.n_states - asked_here):
+                    pair = self.elsewhere_question(state)
+                    if pair is None:
+                        break
+                    put(*pair, recalled=True)
+        except BaseException:  # a lost environment (or Ctrl-C) ends the request too
+            robot.release(request_id, "cancelled")
+            raise
         robot.release(request_id, "done")
         share_right = right / answered if answered else 1.0
         robot.threshold.after_request(share_right)

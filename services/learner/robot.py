@@ -62,11 +62,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 REPEATABLE_WAIT_S = 120.0
+"""Repeatable mode: the longest a robot waits for a label, a grant or the model's predictions."""
 CLOCK_EVERY = 10
 """A teacher of limited time: the robot tells it its fleet clock every this many actions (and
 before each value snapshot), so that the teacher can decide whom it serves at a time once
 every robot has passed it."""
-"""Repeatable mode: the longest a robot waits for a label, a grant or the model's predictions."""
 RECENT_IDS = 2_000
 """Label and query ids a learner remembers: a label comes twice only within seconds (sent
 again after a lost router, or given again to a restarted robot since its last checkpoint)."""
@@ -717,8 +717,9 @@ class Robot:
         self.known.add(state)
         self.clock += 1
         self.since_request += 1
-        if self.fleet_base is not None and self.clock % CLOCK_EVERY == 0:
-            self.tell_clock()
+        snapshot_due = self.uses_model and self.clock % self.params.values_every == 0
+        if self.fleet_base is not None and self.clock % CLOCK_EVERY == 0 and not snapshot_due:
+            self.tell_clock()  # (a snapshot tells it itself)
         self.stats.ret += out.reward
         self.stats.hazards += int(out.hazard)
         if self.ports.events is not None:
@@ -729,7 +730,7 @@ class Robot:
         self.stats.steps += 1
         if self.params.pace_s > 0:
             time.sleep(self.params.pace_s)
-        if self.uses_model and self.clock % self.params.values_every == 0:
+        if snapshot_due:
             self.publish_values()
         return out
 

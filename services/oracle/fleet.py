@@ -21,7 +21,8 @@ Over the bus (`FleetDesk`, in the oracle service) each robot keeps its own fleet
 stamps its queries, requests, releases and value snapshots with it, publishes it every few
 actions (`RobotClock`), and takes the time it goes on from the teacher's answer, grant or
 release. The oracle knows each robot's clock only as far as the robot has said, a lower bound:
-so it decides later than the in-process engine, but the same.
+so it decides later in wall time than the in-process engine, but the same, whatever order the
+robots' messages reach it in (a robot's own messages keep their order).
 """
 
 from __future__ import annotations
@@ -128,7 +129,9 @@ class SharedTeacher:
         `earliest_other`: the smallest fleet clock of the robots that are not waiting in the
         queue and not done (they may still queue an item made at that time or later; infinite
         if none). `clock_of_serving`: the fleet clock of the robot whose request the teacher is
-        in (None when free): it releases it at that time or later."""
+        in (None when free): it releases it at that time or later. At most one item is granted
+        a call: its robot then goes on, and may ask before the next item's time, so the caller
+        calls again with that robot's new clock among the others."""
         decided: list[Item] = []
         expire = self.spec.expire_actions
         while self.queue:
@@ -161,8 +164,7 @@ class SharedTeacher:
                 self.answered(chosen)
                 self.end(chosen, at + self.answer_actions)
             decided.append(chosen)
-            if self.serving is not None:
-                break
+            break  # its robot goes on from here: it may ask before the next item's time
         return decided
 
     def _expire(self, item: Item) -> None:
@@ -237,8 +239,9 @@ class FleetDesk:
         self.done: set[str] = set()
         self.queued: dict[str, tuple[Item, FeedbackQuery | None]] = {}
         """Robots waiting in the queue: their item, and a plain query's query."""
-        self.labels: dict[str, int] = dict.fromkeys(self.robots, 0)
-        """Labels (answers with a label) given to each robot."""
+        self.labelled: dict[str, int] = dict.fromkeys(self.robots, 0)
+        """Labels given to each robot (answers with a label; `SharedTeacher.labels` counts
+        every answer)."""
         self.decided: OrderedDict[str, Message] = OrderedDict()
         """The last decisions by request or query id: one asked again gets the same."""
 
@@ -261,7 +264,7 @@ class FleetDesk:
 
     def _label(self, query: FeedbackQuery, at: int) -> FeedbackLabel:
         label = self.answer(query).model_copy(update={"fleet_time": at})
-        self.labels[query.robot] = self.labels.get(query.robot, 0) + (label.label is not None)
+        self.labelled[query.robot] = self.labelled.get(query.robot, 0) + (label.label is not None)
         self._remember(query.query_id, label)
         return label
 
@@ -290,15 +293,17 @@ class FleetDesk:
         self._seen(robot, at)
         serving = self.shared.serving
         if serving is not None and query.request_id == serving.item_id:
-            self.shared.answered(serving)
             done = at + self.answer_actions
+            label = self._label(query, done)
+            self.shared.answered(serving)
             self.clock[robot] = max(self.clock[robot], done)
-            return [self._label(query, done)]
+            return [label]
         if self.spec.attending(query.total_steps, query.condition):
+            out = self._abandon(robot, at)
             queued = Item(robot, "query", at, 0.0, self.order[robot], query.query_id)
             self.shared.arrive(queued)
             self.queued[robot] = (queued, query)
-            return self.settle()
+            return out + self.settle()
         return [self._label(query, at)]
 
     def on_request(self, request: AttentionRequest) -> list[Message]:
@@ -325,20 +330,37 @@ class FleetDesk:
             )
             self._remember(request.request_id, away)
             return [away]
+        out = self._abandon(robot, at)
         queued = Item(
             robot, "request", at, request.confidence, self.order[robot], request.request_id
         )
         self.shared.arrive(queued)
         self.queued[robot] = (queued, None)
-        return self.settle()
+        return out + self.settle()
+
+    def _abandon(self, robot: str, at: int) -> list[Message]:
+        """A robot that asks anew while its last item still waits has given up waiting for it
+        (it waited longer than a repeatable run waits): that item expires where it asks now."""
+        waiting = self.queued.get(robot)
+        if waiting is None:
+            return []
+        item = waiting[0]
+        self.shared.queue.remove(item)
+        item.outcome, item.decided = "expired", max(item.arrival, at)
+        return [self._tell(item)]
 
     def on_release(self, release: AttentionRelease) -> list[Message]:
-        """The robot is done with its granted request."""
+        """The robot is done with its granted request, or gave up waiting for one."""
         serving = self.shared.serving
         self._seen(release.robot, release.fleet_time)
         if serving is not None and release.request_id == serving.item_id:
             end = release.fleet_time
             self.shared.end(serving, self.clock[serving.robot] if end is None else end)
+            return self.settle()
+        waiting = self.queued.get(release.robot)
+        if waiting is not None and waiting[0].item_id == release.request_id:
+            at = self.clock[release.robot] if release.fleet_time is None else release.fleet_time
+            return self._abandon(release.robot, at) + self.settle()
         return self.settle()
 
     def serving_clock(self) -> int | None:
@@ -360,8 +382,8 @@ class FleetDesk:
 
     def _tell(self, item: Item) -> Message:
         """The message that tells `item`'s robot what became of it; the robot goes on then."""
-        _, query = self.queued.pop(item.robot)
-        assert item.decided is not None
+        queued, query = self.queued.pop(item.robot)
+        assert queued is item and item.decided is not None
         robot, name = item.robot, self.spec.name
         message: Message
         if item.kind == "request":
@@ -417,7 +439,7 @@ class FleetDesk:
             teacher=self.spec.name,
             robots=self.robots,
             progress=progress,
-            labels=[self.labels.get(robot, 0) for robot in self.robots],
+            labels=[self.labelled.get(robot, 0) for robot in self.robots],
         )
 
     def record(self) -> FleetRecord:

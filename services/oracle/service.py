@@ -51,6 +51,8 @@ since its last checkpoint, a restarted trainer for all): the last ones, so memor
 ANSWERS_KEPT = 2_000
 """Answers remembered by query id, for queries asked again."""
 STATUS_PERIOD_S = 2.0
+LOG_WAIT_S = 10.0
+"""A teacher of limited time: the longest its log waits for the messages that came before."""
 
 
 Incoming = FeedbackQuery | AttentionRequest | AttentionRelease | RobotClock | RobotStatus
@@ -88,6 +90,8 @@ class Oracle:
         self._lock = threading.Lock()
         self._fleet_lock = threading.Lock()
         """Held while the fleet's queue changes (the worker) or is read (status, log)."""
+        self._told: OrderedDict[int, Message] = OrderedDict()
+        """The last decisions published (a teacher of limited time), to count each once."""
 
     def policy_for(self, robot: str) -> RobotPolicy:
         """The teacher policy for a robot's environment (cached)."""
@@ -137,7 +141,10 @@ class Oracle:
             if query is None:
                 return
             if self.fleet is not None:
-                self.serve_fleet(query, self.fleet)
+                try:
+                    self.serve_fleet(query, self.fleet)
+                finally:
+                    self.queries.task_done()  # the teacher's log waits for what came before
                 continue
             if isinstance(query, RobotClock | RobotStatus):
                 continue
@@ -171,6 +178,8 @@ class Oracle:
         """A teacher of limited time: the message into its queue, what it decides published,
         then (once nothing else waits) how far each robot has got."""
         try:
+            if isinstance(message, FeedbackQuery | AttentionRequest):
+                self.teacher_for(message.robot)  # the policy fetched before the queue changes
             with self._fleet_lock:
                 if isinstance(message, FeedbackQuery):
                     out = fleet.on_query(message)
@@ -184,37 +193,54 @@ class Oracle:
                     out = fleet.on_done(message.robot)
                 else:
                     out = []
-        except Exception as exc:
+        except Exception as exc:  # it asks again: nothing of it is in the queue
             log.error("cannot serve robot %s's %s: %s", message.robot, message.type, exc)
             return
         for decided in out:
             self.publish_decision(decided)
         if self.queries.empty():
-            with self._fleet_lock:
-                progress = fleet.progress()
-            if self._progress is None or (progress.progress, progress.labels) != (
-                self._progress.progress,
-                self._progress.labels,
-            ):
-                self._progress = progress
-                self.bus.publish(self.bus.keys.fleet_progress(self.spec.name), progress)
+            self.publish_progress(fleet, changed_only=True)
+
+    def publish_progress(self, fleet: FleetDesk, changed_only: bool = False) -> None:
+        """How far each robot of the fleet has got (for one model per teacher): on a change,
+        and again with the status, for a trainer that missed it (one started anew)."""
+        with self._fleet_lock:
+            progress, last = fleet.progress(), self._progress
+            said = (progress.progress, progress.labels)
+            if changed_only and last is not None and said == (last.progress, last.labels):
+                return
+            self._progress = progress
+        self.bus.publish(self.bus.keys.fleet_progress(self.spec.name), progress)
 
     def publish_decision(self, message: Message) -> None:
+        """Tell a robot what the teacher decided: a decision sent again (its robot asked
+        again) is counted once."""
         keys, name = self.bus.keys, self.spec.name
+        again = self._told.get(id(message)) is message
+        self._told[id(message)] = message
+        if len(self._told) > ANSWERS_KEPT:
+            self._told.popitem(last=False)
         if isinstance(message, FeedbackLabel):
-            with self._lock:
-                ledger = self.given.setdefault(message.robot, deque(maxlen=LEDGER_PER_ROBOT))
-                ledger.append((message.sent_at, encode(message)))
-            self.labels_given += message.label is not None
+            if not again:
+                with self._lock:
+                    ledger = self.given.setdefault(message.robot, deque(maxlen=LEDGER_PER_ROBOT))
+                    ledger.append((message.sent_at, encode(message)))
+                self.labels_given += message.label is not None
             self.bus.publish(keys.label(name, message.robot), message)
         elif isinstance(message, AttentionGrant):
-            self.grants += 1
+            self.grants += not again
             self.bus.publish(keys.grant(name, message.robot), message)
         elif isinstance(message, AttentionRelease):
             self.bus.publish(keys.attention_release(message.robot), message)
 
     def fleet_log(self, _req: FleetLogRequest, _key: str) -> Message:
+        """The teacher's log, once what had come in before the request is served (the
+        robots' last clocks: the fleet's time), or after LOG_WAIT_S."""
         assert self.fleet is not None
+        deadline = time.monotonic() + LOG_WAIT_S
+        with self.queries.all_tasks_done:
+            while self.queries.unfinished_tasks and (left := deadline - time.monotonic()) > 0:
+                self.queries.all_tasks_done.wait(left)
         with self._fleet_lock:
             return self.fleet.record().message()
 
@@ -271,6 +297,8 @@ def run(
     try:
         while not stop.wait(STATUS_PERIOD_S):
             bus.publish(bus.keys.teacher_status(spec.name), oracle.status())
+            if oracle.fleet is not None:
+                oracle.publish_progress(oracle.fleet)
     finally:
         oracle.queries.put(None)
         worker.join(timeout=2.0)

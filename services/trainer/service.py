@@ -252,12 +252,14 @@ class Trainer:
                 )
             elif any(not 0 <= s < entry.n_states for s in snapshot.known_states):
                 reason = f"known_states of robot {robot} outside 0..{entry.n_states - 1}"
+            elif self.fleet and entry.pool is not None and snapshot.fleet_time is None:
+                reason = f"a snapshot of robot {robot} without the fleet's clock (fleet_time)"
             else:
                 reason = ""
                 entry.values = np.asarray(snapshot.values, dtype=np.float64)
                 entry.values_seq = snapshot.seq
                 entry.known_states = sorted(set(snapshot.known_states))
-                entry.snapshot_at = snapshot.fleet_time or 0
+                entry.snapshot_at = snapshot.fleet_time or 0  # (required with a fleet)
                 self._dirty.add(robot)
                 if entry.pool is not None:
                     entry.pool.at_snapshot(robot, snapshot.seq)
@@ -296,6 +298,8 @@ class Trainer:
                 reason = f"state {label.state} outside robot {robot}'s 0..{entry.n_states - 1}"
             elif label.action >= entry.n_actions:
                 reason = f"action {label.action} outside robot {robot}'s 0..{entry.n_actions - 1}"
+            elif self.fleet and entry.pool is not None and label.fleet_time is None:
+                reason = f"a label for robot {robot} without the fleet's clock (fleet_time)"
             else:
                 entry.label_ids.add(label.label_id)
                 if label.label is None:
@@ -305,7 +309,7 @@ class Trainer:
                 if entry.pool is None:
                     entry.new_labels.append(learnt)
                 elif self.fleet:  # placed by the fleet's clock; the team may wait for it
-                    entry.pool.add(robot, learnt, label.fleet_time or 0)
+                    entry.pool.add(robot, learnt, label.fleet_time or 0)  # (required)
                     self.fleet_received[robot] = self.fleet_received.get(robot, 0) + 1
                     self._unblock(entry.pool)
                 else:
@@ -340,7 +344,7 @@ class Trainer:
         """A teacher of limited time says how far each robot of its fleet has got."""
         with self._changed:
             for robot, at, labels in zip(
-                progress.robots, progress.progress, progress.labels, strict=False
+                progress.robots, progress.progress, progress.labels, strict=True
             ):
                 self.fleet_progress[robot] = (at, labels)
             for pool in self.pools:

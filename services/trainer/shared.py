@@ -75,7 +75,8 @@ class TeacherPool:
         """A label `robot` received, in its current interval; or, with `at`, at that time of
         another clock, whose views are then taken at that clock's times (`take`): the fleet's
         action clock of a teacher with limited time, where robots wait for the teacher
-        (amps/inprocess.py's `LocalTeam` says when a view is ready)."""
+        (amps/inprocess.py's `LocalTeam` says when a view is ready; over the bus, the trainer
+        service's `_fleet_ready`, from the teacher's `FleetProgress`)."""
         interval = self.snapshots.get(robot, 0) if at is None else at
         self.given.setdefault(robot, []).append((interval, label))
 
