@@ -240,6 +240,16 @@ def _check(args: argparse.Namespace, _rest: list[str]) -> int:
         late = run.start_after_actions
         start = f"; starts once each teammate took {count(late, 'action')}" if late else ""
         out.print(f"  {run.robot:<24} {run.condition:<16} {run.env.id} ({episodes}{start})")
+    teacher = spec.teacher
+    if teacher is not None and teacher.answer_actions is not None:
+        shared = sum(run.teacher is not None for run in runs)
+        out.print(
+            f"teacher {teacher.name}: one teacher for {count(shared, 'robot')}, each answer "
+            f"taking {count(teacher.answer_actions, 'action')} of the fleet's time; its queue "
+            f"served by {teacher.allocation}, an item expiring after "
+            f"{count(teacher.expire_actions, 'action')}",
+            highlight=False,
+        )
     return 0
 
 

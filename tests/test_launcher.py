@@ -212,6 +212,24 @@ def test_check_says_when_a_late_robot_starts(
     assert "(2 episodes; starts once each teammate took 50 actions)" in out  # 2 snapshots of 25
 
 
+def test_check_says_how_a_teacher_of_limited_time_serves(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "busy.toml"
+    path.write_text(
+        '[study]\nid = "busy"\nepisodes = 2\n[teacher]\nanswer_actions = 1\n'
+        'allocation = "value"\n[[robots]]\ncondition = "active_amps"\ncount = 3\n'
+        '[[robots]]\ncondition = "q_learning"\n',
+        encoding="utf-8",
+    )
+    assert cli.main(["check", str(path)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert (
+        "teacher oracle: one teacher for 3 robots, each answer taking 1 action of the fleet's "
+        "time; its queue served by value, an item expiring after 30 actions"
+    ) in out
+
+
 def test_a_service_stopped_before_it_handles_the_stop_itself_ends_quietly(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
