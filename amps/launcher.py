@@ -404,6 +404,8 @@ class Launcher:
         except KeyboardInterrupt:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
+            if share is not None:
+                self._keep_what_ran(procs, share)
         except ServiceDied as exc:
             _stop_recorder_last(procs, share.bus if share else None)
             self._write(run_dir, partial=True)
@@ -924,17 +926,34 @@ class Launcher:
         done, n = left[robot]
         return f" · slowest: {robot} {done}/{n}"
 
-    def _fetch_policies(self, bus: Bus, robots: list[str]) -> None:
+    def _fetch_policies(self, bus: Bus, robots: list[str], timeout: float = 10.0) -> None:
         if self.spec.teacher is None:
             return
         for robot in robots:
             key = bus.keys.teacher_policy(self.spec.teacher.name, robot)
             try:
                 self.collector.policies[robot] = bus.request(
-                    key, TeacherPolicyRequest(robot=robot), TeacherPolicy, timeout=10.0
+                    key, TeacherPolicyRequest(robot=robot), TeacherPolicy, timeout=timeout
                 )
             except (RemoteError, RequestTimeout) as exc:
                 log.warning("no teacher policy for %s: %s", robot, exc)
+                if isinstance(exc, RequestTimeout) and timeout < 10.0:
+                    return  # the oracle is gone: the others' would time out too
+
+    def _keep_what_ran(self, procs: ProcessGroup, share: Share) -> None:
+        """Ctrl-C over processes: stop the robots first, then ask the oracle for what only it
+        holds (each robot's teacher policy, by which its AUC is measured; a teacher of limited
+        time's log), before the other services stop, as the in-process engine keeps them."""
+        bus, teacher = share.bus, self.spec.teacher
+        if bus is None or not share.collects_results or teacher is None:
+            return
+        if teacher.kind != "oracle":
+            return
+        robots = {s.process for s in share.plan if s.role == "robot"}
+        procs.stop_all(names=robots & set(procs.children))
+        missing = [r.robot for r in share.robots if r.robot not in self.collector.policies]
+        self._fetch_policies(bus, missing, timeout=3.0)
+        self._fetch_fleet(bus)
 
     def _fetch_fleet(self, bus: Bus) -> None:
         """A teacher of limited time: what it did (its queue's log), for fleet.csv."""
@@ -1060,6 +1079,8 @@ def print_table(console: Console, result: RunResult) -> None:
         "labels.csv",
         "learning_curve.png",
         "normalised_return.png",
+        "fleet.csv",
+        "requests.csv",
         STORE_NAME,
     ):
         path = result.run_dir / name

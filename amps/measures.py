@@ -528,7 +528,7 @@ def measure_fleet(
         robots=len(aucs),
         requests=len(items),
         granted=len(waits),
-        expired=len(items) - len(waits),
+        expired=sum(_get(i, "outcome") == "expired" for i in items),
         wait_mean=float(np.mean(waits)) if waits else None,
         wait_median=float(np.median(waits)) if waits else None,
         wait_max=max(waits) if waits else None,

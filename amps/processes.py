@@ -130,9 +130,14 @@ class ProcessGroup:
                 child.process.wait(timeout=timeout)
         child.log_file.close()
 
-    def stop_all(self, timeout: float = 5.0) -> None:
-        """SIGTERM every child still running, then SIGKILL what has not exited in `timeout`."""
-        running = [c for c in self.children.values() if c.returncode() is None]
+    def stop_all(self, timeout: float = 5.0, names: set[str] | None = None) -> None:
+        """SIGTERM every child still running (of `names`, when given), then SIGKILL what has
+        not exited in `timeout`."""
+        running = [
+            c
+            for name, c in self.children.items()
+            if c.returncode() is None and (names is None or name in names)
+        ]
         for child in running:
             with contextlib.suppress(ProcessLookupError):
                 child.process.send_signal(signal.SIGTERM)
@@ -144,5 +149,6 @@ class ProcessGroup:
                 with contextlib.suppress(ProcessLookupError):
                     child.process.kill()
                 child.process.wait(timeout=timeout)
-        for child in self.children.values():
-            child.log_file.close()
+        for name, child in self.children.items():
+            if names is None or name in names:
+                child.log_file.close()

@@ -1834,7 +1834,7 @@ def headline_blocks(conditions: list[dict[str, Any]]) -> list[Block]:
 def more_blocks(conditions: list[dict[str, Any]]) -> list[Block]:
     """The other measures per condition, mean ± std across robots."""
     header = ["condition", "episodes", "mean return", "to path", "queries", "requests"]
-    header += ["agreement", "acting: path", "acting: agr.", "wait (s)"]
+    header += ["agreement", "acting: path", "acting: agr.", "wall-clock wait (s)"]
     rows = [
         [
             row["condition"],
@@ -2055,10 +2055,10 @@ def teacher_blocks(teachers: list[dict[str, Any]], figures: Figures) -> list[Blo
         blocks.append(
             (
                 "p",
-                "An oracle answers at once and, in a repeatable study, its time is counted in "
-                "the robots' actions, not the clock's: time attending, waited for and free "
-                "does not apply to it, and is not shown. Its effort is the labels it gave and "
-                "the attention requests it granted:",
+                "An oracle's time is counted in the robots' actions, not the clock's: "
+                "wall-clock time attending, waited for and free says nothing of it, and is "
+                "not shown. Its effort is the labels it gave and the attention requests it "
+                "granted:",
             )
         )
         header = ["oracle", "runs", "labels", "no answer", "requests granted"]
@@ -2100,11 +2100,14 @@ def fleet_blocks(numbers: Numbers, figures: Figures) -> list[Block]:
             f"{count(len(fleets), 'fleet')} (a teacher of limited time, `[teacher] "
             "answer_actions`, and the robots that shared it; from each run's fleet.csv and "
             "requests.csv): the oracle answered in the fleet's time, one robot at a time, each "
-            "answer taking it `answer_actions` actions of the fleet's clock, so its time here "
-            'does apply (docs/measures.md, "A teacher\'s limited time").',
+            "answer taking it `answer_actions` actions of the fleet's clock; its time is "
+            "measured on that clock. Idle share: the share of the fleet's time the teacher "
+            "was not answering, most of it once the robots had stopped asking (the fleet "
+            "clock figure shows when)"
+            ' (docs/measures.md, "A teacher\'s limited time").',
         ),
     ]
-    header = ["fleets of", "fleets", "robots", "fleet AUC" + (" (×ref)" if ref else "")]
+    header = ["point or run", "fleets", "robots", "fleet AUC" + (" (×ref)" if ref else "")]
     header += ["worst robot's AUC", "labels" + (" (×ref)" if ref else ""), "teacher busy"]
     header += ["idle share", "wait (mean)", "requests", "expired", "AUC per label"]
     header += ["AUC per 1,000 teacher actions"]
@@ -2183,7 +2186,7 @@ def fleet_blocks(numbers: Numbers, figures: Figures) -> list[Block]:
                     f"(alone {worst['alone_auc']:.3f})",
                 ]
             )
-        header = ["fleets of", "robots", "AUC kept (mean)", "lowest kept"]
+        header = ["point or run", "robots", "AUC kept (mean)", "lowest kept"]
         header += ["robots keeping ≥ 90%", "worst robot"]
         blocks.append(("table", (header, rows)))
         blocks.append(
@@ -2468,7 +2471,7 @@ def timeline_blocks(runs: list[RunData], figures: Figures) -> list[Block]:
             "p",
             "Wall-clock time, as the store received the messages. A study run in process "
             "(`--engine inprocess`, a sweep's default) runs its robots one after another, and "
-            "an oracle answers at once.",
+            "an oracle's time is the robots' actions, not the clock's.",
         )
     )
     return blocks

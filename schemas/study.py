@@ -377,7 +377,16 @@ class TeacherSpec(Strict):
                 "teacher.allocation chooses among queued requests: it needs teacher.answer_actions"
             )
         if self.answer_actions is not None and self.kind != "oracle":
-            raise ValueError("teacher.answer_actions is the oracle's: a person's time is their own")
+            raise ValueError(
+                "teacher.answer_actions is the oracle's (kind = \"oracle\"): a person's or an "
+                "outside program's time is its own"
+            )
+        expire_default = type(self).model_fields["expire_actions"].default
+        if self.answer_actions is None and self.expire_actions != expire_default:
+            raise ValueError(
+                "teacher.expire_actions is how long a request waits in the queue of a teacher "
+                "of limited time: it needs teacher.answer_actions"
+            )
         return self
 
     def attending(self, robot_clock: int, condition: str = "") -> bool:

@@ -692,3 +692,44 @@ def test_progress_goes_on_in_lines_when_the_output_is_not_a_terminal(
     assert lines, text.getvalue()[-2000:]
     assert lines[-1].startswith(f"{study_id}: ")
     assert "labels" in lines[-1]
+
+
+def test_ctrl_c_keeps_each_robots_auc_and_the_busy_teachers_log(
+    tmp_path: Path, study_id: str
+) -> None:
+    """Interrupted over processes, a study keeps what the oracle alone holds, as in one
+    process: every robot's teacher policy (its AUC, finished or not) and a teacher of limited
+    time's log (fleet.csv, requests.csv)."""
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f'[study]\nid = "{study_id}"\nepisodes = 100000\n[env]\nid = "amps/CautiousGrid-v0"\n'
+        '[teacher]\npolicy = "cautious"\nanswer_actions = 5\n'
+        '[[robots]]\ncondition = "active_amps"\ncount = 2\n',
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+
+    def episodes_stored() -> int:
+        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
+        try:
+            with Store.open_readonly(stores[0], check=False) as store:
+                return len(store.rows("SELECT 1 FROM episodes LIMIT 4"))
+        except Exception:  # not there yet
+            return 0
+
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and episodes_stored() < 4:
+            time.sleep(0.2)
+        assert episodes_stored() >= 4, "the robots stored no episodes in 120 s"
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 130, out
+    [run_dir] = list((runs / study_id).iterdir())
+    with (run_dir / "summary.csv").open() as f:
+        summary = list(csv.DictReader(f))
+    assert len(summary) == 2 and all(row["auc"] != "" for row in summary), summary
+    with (run_dir / "fleet.csv").open() as f:
+        [fleet] = list(csv.DictReader(f))
+    assert int(fleet["requests"]) > 0 and (run_dir / "requests.csv").exists()
+    assert not processes_with(study_id)

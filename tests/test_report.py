@@ -151,7 +151,7 @@ def test_report_of_a_recorded_study_matches_its_store(
         assert data_uri(run_dir / "figures" / f"{png}.png") in page  # embedded, not linked
     # The oracle's time does not apply: no figure of it, its labels and grants instead.
     assert not (run_dir / "figures" / "teacher_time.png").exists()
-    assert "does not apply" in (run_dir / "report.md").read_text()
+    assert "says nothing of it" in (run_dir / "report.md").read_text()
 
     with Store.open_readonly(run_dir / "store.sqlite") as store:
         for r in report.robots:
@@ -428,7 +428,7 @@ def test_a_sweeps_report_is_titled_by_its_sweep_and_shows_its_figures(
     assert pngs and all(f.with_suffix(".pdf").stat().st_size > 1000 for f in pngs)
     # An oracle taught: the teacher's time does not apply, and no figure of zeros is drawn.
     assert not (swept / "figures" / "teacher_time.png").exists()
-    assert "does not apply to it" in text
+    assert "says nothing of it" in text
     # The Q-learning robots had no label nor request: no empty timeline of their run.
     assert "No timeline of 1 run with no label and no request" in text
 

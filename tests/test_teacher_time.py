@@ -106,9 +106,14 @@ def test_the_settings_are_checked() -> None:
         TeacherSpec(allocation="value")
     with pytest.raises(ValueError, match="oracle's"):
         TeacherSpec(kind="human", answer_actions=5)
+    with pytest.raises(ValueError, match="outside program's"):
+        TeacherSpec(kind="external", answer_actions=5)
+    with pytest.raises(ValueError, match=r"expire_actions .* needs teacher\.answer_actions"):
+        TeacherSpec(expire_actions=10)
     with pytest.raises(ValueError):
         TeacherSpec(answer_actions=-1)
     assert TeacherSpec().answer_actions is None, "None keeps today's teacher"
+    assert TeacherSpec.model_validate(TeacherSpec().model_dump()) == TeacherSpec()
 
 
 # -- studies -----------------------------------------------------------------------------------
