@@ -1197,6 +1197,10 @@ def read_summaries(paths: list[Path]) -> list[dict[str, str]]:
     return rows
 
 
+MAX_NAMED_DOTS = 20
+"""A fronts panel names each dot by its point when it has at most this many."""
+
+
 def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:
     """The effort-vs-AUC plane per base study: each point of the sweep at its mean labels and
     mean AUC (bars: std over seeds), and per condition the Pareto front of its points (no other
@@ -1228,6 +1232,12 @@ def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:
             err = [float(e["auc_std"] or 0) for e in sel]
             colour = colours(ci % 10)
             handles[condition] = ax.errorbar(x, y, yerr=err, fmt="o", color=colour, alpha=0.8)
+            if len(xs) <= MAX_NAMED_DOTS:  # each dot named by its point (its settings aside)
+                for e, xi, yi in zip(sel, x, y, strict=True):
+                    name = str(e.get("label") or e["point"]).split(" ", 1)[0]
+                    ax.annotate(
+                        name, (xi, yi), xytext=(3, 3), textcoords="offset points", fontsize=6
+                    )
             front = pareto_front(list(zip(x, y, strict=True)))
             if len(front) > 1:
                 ax.plot([x[i] for i in front], [y[i] for i in front], "-", color=colour)
