@@ -28,7 +28,7 @@ from schemas.messages import (
 )
 from schemas.study import FleetMember, StudySpec, TeacherSpec, parse_study
 from services.oracle.fleet import FleetDesk, FleetRecord, Item, SharedTeacher
-from tests.helpers import amps, own_study_id, processes_with
+from tests.helpers import own_study_id, processes_with, run_folder_of
 from tests.test_engines import busy_cores, per_robot
 
 
@@ -420,11 +420,7 @@ def test_over_processes_a_busy_teacher_gives_the_same_study(
     )
 
     def run(name: str, *flags: str) -> Path:
-        runs = tmp_path / name
-        result = amps("run", str(path), "--runs", str(runs), "--no-progress", *flags, timeout=600)
-        assert result.returncode == 0, result.stdout + result.stderr
-        [run_dir] = [p for p in runs.glob("*/*") if p.is_dir()]
-        return run_dir
+        return run_folder_of(path, tmp_path / name, *flags)
 
     inprocess = run("inprocess", "--engine", "inprocess")
     processes = run("processes")

@@ -29,7 +29,7 @@ from services.trainer.model import Label
 from services.trainer.service import Trainer
 from services.trainer.shared import TeacherPool
 from tests.conftest import BusFactory
-from tests.helpers import WAIT_S, amps, own_study_id, processes_with
+from tests.helpers import WAIT_S, own_study_id, processes_with, run_folder_of
 from tests.test_engines import busy_cores, per_robot
 from tests.test_trainer_service import (
     APPROVED,
@@ -490,11 +490,7 @@ def test_both_engines_give_the_same_shared_model_study(tmp_path: Path, study_id:
     path.write_text(study(study_id, late=45), encoding="utf-8")  # one robot starts late
 
     def run(name: str, *flags: str) -> Path:
-        runs = tmp_path / name
-        result = amps("run", str(path), "--runs", str(runs), "--no-progress", *flags, timeout=600)
-        assert result.returncode == 0, result.stdout + result.stderr
-        [run_dir] = [p for p in runs.glob("*/*") if p.is_dir()]
-        return run_dir
+        return run_folder_of(path, tmp_path / name, *flags)
 
     inprocess = run("inprocess", "--engine", "inprocess")
     processes = run("processes")

@@ -280,15 +280,25 @@ class FleetDesk:
             self.done.add(robot)
         return self.settle()
 
-    def on_query(self, query: FeedbackQuery) -> list[Message]:
-        robot, at = query.robot, query.fleet_time
+    def _asked_again(self, robot: str, item_id: str) -> list[Message] | None:
+        """A query or request sent again (its robot waited long): what was decided of it,
+        nothing while it waits or is served; None when it is new."""
         self._member(robot)
-        again = self.decided.get(query.query_id)
+        again = self.decided.get(item_id)
         if again is not None:
             return [again]
-        item = self.queued.get(robot)
-        if item is not None and item[0].item_id == query.query_id:
-            return []  # asked again while it waits
+        waiting, serving = self.queued.get(robot), self.shared.serving
+        if (waiting is not None and waiting[0].item_id == item_id) or (
+            serving is not None and serving.item_id == item_id
+        ):
+            return []
+        return None
+
+    def on_query(self, query: FeedbackQuery) -> list[Message]:
+        robot, at = query.robot, query.fleet_time
+        again = self._asked_again(robot, query.query_id)
+        if again is not None:
+            return again
         at = self.clock.get(robot, 0) if at is None else at
         self._seen(robot, at)
         serving = self.shared.serving
@@ -308,16 +318,9 @@ class FleetDesk:
 
     def on_request(self, request: AttentionRequest) -> list[Message]:
         robot, at = request.robot, request.fleet_time
-        self._member(robot)
-        again = self.decided.get(request.request_id)
+        again = self._asked_again(robot, request.request_id)
         if again is not None:
-            return [again]
-        item = self.queued.get(robot)
-        serving = self.shared.serving
-        if (item is not None and item[0].item_id == request.request_id) or (
-            serving is not None and serving.item_id == request.request_id
-        ):
-            return []
+            return again
         at = self.clock.get(robot, 0) if at is None else at
         self._seen(robot, at)
         if not self.spec.attending(request.total_steps, request.condition):
