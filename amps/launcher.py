@@ -714,7 +714,7 @@ class Launcher:
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
-            TextColumn("episodes"),
+            TextColumn("episodes · {task.fields[labels]} labels"),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
             console=self.console,
@@ -724,15 +724,17 @@ class Launcher:
 
         def on_episode(summary: EpisodeSummary) -> None:
             self.collector.on_episode(summary, "")
-            progress.advance(task_id)
+            progress.update(task_id, advance=1, labels=self.collector.labels_given())
             lines.say(self._progress_line(total))
 
         try:
             with progress:
-                task_id = progress.add_task(f"{spec.study.id} (in process)", total=total)
+                task_id = progress.add_task(f"{spec.study.id} (in process)", total=total, labels=0)
                 lines.say(self._progress_line(total))
                 for run in runs:
-                    progress.update(task_id, description=f"{spec.study.id}: {run.robot}")
+                    team = engine.teams.get(run.robot)  # a team runs its robots together
+                    who = run.robot if team is None else f"{count(len(team.robots), 'robot')}"
+                    progress.update(task_id, description=f"{spec.study.id}: {who}")
                     engine.run_robot(run, on_episode)
         except KeyboardInterrupt:
             interrupted = True
