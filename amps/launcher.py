@@ -405,7 +405,8 @@ class Launcher:
             interrupted = True
             self.console.print("[yellow]interrupted: stopping the study's processes[/]")
             if share is not None:
-                self._keep_what_ran(procs, share)
+                with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C: write at once
+                    self._keep_what_ran(procs, share)
         except ServiceDied as exc:
             _stop_recorder_last(procs, share.bus if share else None)
             self._write(run_dir, partial=True)
@@ -928,9 +929,11 @@ class Launcher:
         done, n = left[robot]
         return f" · slowest: {robot} {done}/{n}"
 
-    def _fetch_policies(self, bus: Bus, robots: list[str], timeout: float = 10.0) -> None:
+    def _fetch_policies(self, bus: Bus, robots: list[str], timeout: float = 10.0) -> bool:
+        """Each robot's teacher policy from the oracle; False when a request timed out with a
+        `timeout` shorter than the default (the oracle is gone: the others are not asked)."""
         if self.spec.teacher is None:
-            return
+            return True
         for robot in robots:
             key = bus.keys.teacher_policy(self.spec.teacher.name, robot)
             try:
@@ -940,31 +943,39 @@ class Launcher:
             except (RemoteError, RequestTimeout) as exc:
                 log.warning("no teacher policy for %s: %s", robot, exc)
                 if isinstance(exc, RequestTimeout) and timeout < 10.0:
-                    return  # the oracle is gone: the others' would time out too
+                    return False
+        return True
 
     def _keep_what_ran(self, procs: ProcessGroup, share: Share) -> None:
-        """Ctrl-C over processes: stop the robots first, then ask the oracle for what only it
-        holds (each robot's teacher policy, by which its AUC is measured; a teacher of limited
-        time's log), before the other services stop, as the in-process engine keeps them."""
+        """Ctrl-C over processes: ask the oracle for what only it holds (each robot's teacher
+        policy, by which its AUC is measured; a teacher of limited time's log, once the robots
+        have stopped) before the other services stop, as the in-process engine keeps them."""
         bus, teacher = share.bus, self.spec.teacher
         if bus is None or not share.collects_results or teacher is None:
             return
         if teacher.kind != "oracle":
             return
+        self.console.print(
+            "[yellow]asking the oracle for what it holds, then stopping the robots (Ctrl-C "
+            "again to skip)[/]"
+        )
+        # the policies while the sim still has each robot's environment, the log once the
+        # robots have stopped (their last clocks in it)
+        missing = [r.robot for r in share.robots if r.robot not in self.collector.policies]
+        answering = self._fetch_policies(bus, missing, timeout=3.0)
         robots = {s.process for s in share.plan if s.role == "robot"}
         procs.stop_all(names=robots & set(procs.children))
-        missing = [r.robot for r in share.robots if r.robot not in self.collector.policies]
-        self._fetch_policies(bus, missing, timeout=3.0)
-        self._fetch_fleet(bus)
+        if answering:
+            self._fetch_fleet(bus, timeout=7.0)
 
-    def _fetch_fleet(self, bus: Bus) -> None:
+    def _fetch_fleet(self, bus: Bus, timeout: float = 10.0) -> None:
         """A teacher of limited time: what it did (its queue's log), for fleet.csv."""
         teacher = self.spec.teacher
         if teacher is None or teacher.answer_actions is None:
             return
         try:
             log_msg = bus.request(
-                bus.keys.fleet_log(teacher.name), FleetLogRequest(), FleetLog, timeout=10.0
+                bus.keys.fleet_log(teacher.name), FleetLogRequest(), FleetLog, timeout=timeout
             )
         except (RemoteError, RequestTimeout) as exc:
             self.console.print(f"[yellow]no log from the teacher {teacher.name}: {exc}[/]")

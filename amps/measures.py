@@ -489,7 +489,8 @@ class FleetMeasures:
     """Attention requests and plain queries queued for the teacher."""
     granted: int
     expired: int
-    """Queued items the teacher never served: expired (or still queued at the end)."""
+    """Queued items the teacher never served: expired (an interrupted study's items still
+    queued at its end are neither granted nor expired)."""
     wait_mean: float | None
     """Mean actions from a granted item's request to its grant."""
     wait_median: float | None

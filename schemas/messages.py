@@ -577,7 +577,8 @@ class TeacherStatus(Message):
 class FleetProgress(Message):
     """A teacher of limited time: per robot of its fleet, the earliest fleet time at which the
     robot can next receive a label, and how many labels it has been given, so that one model
-    per teacher takes a robot's labels by the fleet's clock (protocol 1.7)."""
+    per teacher takes a robot's labels by the fleet's clock. Published on each change and again
+    with the teacher's status (every 2 s), for a trainer that missed it (protocol 1.7)."""
 
     type: Literal["teacher.fleet"] = "teacher.fleet"
     """Type tag: always "teacher.fleet"."""

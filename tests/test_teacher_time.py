@@ -189,6 +189,9 @@ def test_the_fleet_measures() -> None:
     assert m.auc_per_label == pytest.approx(0.16)
     assert m.auc_per_kaction == pytest.approx(16.0)
     assert measure_fleet(log, 50, 200, [0.9, None]).auc_mean is None, "every robot or none"
+    interrupted = [*log, {"outcome": "queued", "arrival": 70, "decided": None, "answers": 0}]
+    m = measure_fleet(interrupted, teacher_actions=50, fleet_actions=200, aucs=[0.9, 0.7])
+    assert (m.requests, m.granted, m.expired) == (4, 2, 1), "still queued: neither"
 
 
 def test_a_run_writes_the_fleet_measures(tmp_path: Path) -> None:
@@ -298,6 +301,15 @@ def test_the_desk_serves_a_request_its_answers_and_the_next_at_the_release() -> 
     assert FleetRecord.from_message(record.message()) == record
 
 
+def test_a_release_sent_before_the_grant_came_does_not_end_it_before_it_began() -> None:
+    t = teacher()
+    first = item("a", 10)
+    t.arrive(first)
+    t.settle(earliest_other=50, clock_of_serving=None)
+    t.end(first, 5)  # the robot gave up at 5 (its request's time) as the grant at 10 came
+    assert (first.ended, t.busy) == (10, 0)
+
+
 def test_the_desk_expires_what_waits_too_long_and_refuses_strangers() -> None:
     d = desk(expire=20)
     d.on_clock(RobotClock(robot="b", fleet_time=31, total_steps=1))
@@ -375,6 +387,14 @@ def test_a_robot_that_gave_up_waiting_leaves_no_item_behind() -> None:
     assert dropped.label is None and len(d.shared.queue) == 1
     [served] = d.on_clock(RobotClock(robot="b", fleet_time=15, total_steps=15))
     assert isinstance(served, FeedbackLabel) and served.label == 1
+    # given up while the teacher is away: a query at a robot clock the schedule says away
+    away = desk()
+    away.spec = TeacherSpec(answer_actions=5, present_actions=20, away_actions=20)
+    away.clock["b"] = 0
+    assert away.on_query(query("a", 10)) == []
+    [gone_too, unseen] = away.on_query(query("a", 25))
+    assert isinstance(gone_too, FeedbackLabel) and gone_too.label is None
+    assert unseen.fleet_time == 25 and not away.queued, "no item left behind"
     assert [(i.arrival, i.outcome) for i in d.record().items] == [
         (10, "expired"),
         (12, "expired"),

@@ -179,6 +179,7 @@ class SharedTeacher:
     def end(self, item: Item, at: int) -> None:
         """The teacher is done with granted `item` at fleet time `at`."""
         assert item.decided is not None
+        at = max(at, item.decided)  # a release sent before the grant came (the robot gave up)
         item.ended = at
         self.busy += at - item.decided
         self.free_since = max(self.free_since, at)
@@ -220,6 +221,9 @@ class FleetRecord:
         return cls(log.teacher, list(log.robots), items, log.teacher_actions, log.fleet_actions)
 
 
+DECISIONS_KEPT = 4_096
+"""The last decisions a teacher of limited time remembers, for a query or request sent again."""
+
 Answer = Callable[[FeedbackQuery], FeedbackLabel]
 """The oracle's label for a query (desk.answer with the robot's labeller)."""
 
@@ -259,7 +263,7 @@ class FleetDesk:
 
     def _remember(self, item_id: str, message: Message) -> None:
         self.decided[item_id] = message
-        if len(self.decided) > 4_096:
+        if len(self.decided) > DECISIONS_KEPT:
             self.decided.popitem(last=False)
 
     def _label(self, query: FeedbackQuery, at: int) -> FeedbackLabel:
@@ -314,7 +318,7 @@ class FleetDesk:
             self.shared.arrive(queued)
             self.queued[robot] = (queued, query)
             return out + self.settle()
-        return [self._label(query, at)]
+        return [*self._abandon(robot, at), self._label(query, at)]
 
     def on_request(self, request: AttentionRequest) -> list[Message]:
         robot, at = request.robot, request.fleet_time
@@ -332,7 +336,7 @@ class FleetDesk:
                 fleet_time=at,
             )
             self._remember(request.request_id, away)
-            return [away]
+            return [*self._abandon(robot, at), away]
         out = self._abandon(robot, at)
         queued = Item(
             robot, "request", at, request.confidence, self.order[robot], request.request_id

@@ -24,6 +24,7 @@ from schemas.messages import (
     AttentionRequest,
     EnvModel,
     EnvModelRequest,
+    ErrorReply,
     FeedbackLabel,
     FeedbackQuery,
     FleetLogRequest,
@@ -37,10 +38,10 @@ from schemas.messages import (
     TeacherStatus,
 )
 from schemas.study import FleetMember, TeacherSpec
-from services.bus import Bus
+from services.bus import Bus, RemoteError, RequestTimeout
 from services.oracle import desk
 from services.oracle.desk import RobotPolicy
-from services.oracle.fleet import FleetDesk
+from services.oracle.fleet import DECISIONS_KEPT, FleetDesk
 from services.oracle.teacher import OracleTeacher
 
 log = logging.getLogger(__name__)
@@ -51,8 +52,9 @@ since its last checkpoint, a restarted trainer for all): the last ones, so memor
 ANSWERS_KEPT = 2_000
 """Answers remembered by query id, for queries asked again."""
 STATUS_PERIOD_S = 2.0
-LOG_WAIT_S = 10.0
-"""A teacher of limited time: the longest its log waits for the messages that came before."""
+LOG_WAIT_S = 5.0
+"""A teacher of limited time: the longest its log waits for the messages that came before
+(well within the 10 s the launcher waits for it)."""
 
 
 Incoming = FeedbackQuery | AttentionRequest | AttentionRelease | RobotClock | RobotStatus
@@ -209,8 +211,8 @@ class Oracle:
             said = (progress.progress, progress.labels)
             if changed_only and last is not None and said == (last.progress, last.labels):
                 return
-            self._progress = progress
-        self.bus.publish(self.bus.keys.fleet_progress(self.spec.name), progress)
+            self._progress = progress  # published under the lock: never an older after a newer
+            self.bus.publish(self.bus.keys.fleet_progress(self.spec.name), progress)
 
     def publish_decision(self, message: Message) -> None:
         """Tell a robot what the teacher decided: a decision sent again (its robot asked
@@ -218,7 +220,7 @@ class Oracle:
         keys, name = self.bus.keys, self.spec.name
         again = self._told.get(id(message)) is message
         self._told[id(message)] = message
-        if len(self._told) > ANSWERS_KEPT:
+        if len(self._told) > DECISIONS_KEPT:
             self._told.popitem(last=False)
         if isinstance(message, FeedbackLabel):
             if not again:
@@ -245,7 +247,11 @@ class Oracle:
             return self.fleet.record().message()
 
     def describe_policy(self, req: TeacherPolicyRequest, _key: str) -> Message:
-        return self.policy_for(req.robot).message(req.robot, self.spec.name)
+        try:
+            return self.policy_for(req.robot).message(req.robot, self.spec.name)
+        except (RemoteError, RequestTimeout) as exc:  # the sim no longer has its environment
+            log.info("no teacher policy for robot %s: %s", req.robot, exc)
+            return ErrorReply(code="unknown_robot", message=f"no teacher policy: {exc}")
 
     def labels_since(self, req: LabelsRequest, _key: str) -> Message:
         with self._lock:
