@@ -198,10 +198,13 @@ class Oracle:
         except Exception as exc:  # it asks again: nothing of it is in the queue
             log.error("cannot serve robot %s's %s: %s", message.robot, message.type, exc)
             return
-        for decided in out:
-            self.publish_decision(decided)
-        if self.queries.empty():
-            self.publish_progress(fleet, changed_only=True)
+        try:  # the worker goes on whatever a publication does (the session closing, say)
+            for decided in out:
+                self.publish_decision(decided)
+            if self.queries.empty():
+                self.publish_progress(fleet, changed_only=True)
+        except Exception as exc:
+            log.error("cannot tell robot %s what the teacher decided: %s", message.robot, exc)
 
     def publish_progress(self, fleet: FleetDesk, changed_only: bool = False) -> None:
         """How far each robot of the fleet has got (for one model per teacher): on a change,
