@@ -762,3 +762,28 @@ def test_spare_questions_fill_a_request_without_moving_the_robot() -> None:
     assert remote, "no spare question was asked"
     decision_states = bare_robot(spec).env.decision_states
     assert decision_states is not None and {q.state for q in remote} <= set(decision_states)
+
+
+def test_a_request_ended_by_a_lost_environment_is_released(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The environment lost in the middle of a request (or Ctrl-C) ends it: the robot releases
+    it ("cancelled"), so a teacher it shares with other robots is not held for ever."""
+    from services.learner.robot import EnvLost
+
+    robot = bare_robot(study("active_amps", n_states=2, ask_elsewhere="never"))
+    active = condition_class("active_amps")(robot)
+    released: list[tuple[str, str]] = []
+
+    def lost(*_: object, **__: object) -> Transition:
+        raise EnvLost("the sim went away")
+
+    def answered(state: int, action: int, *_: object) -> FeedbackLabel:
+        return FeedbackLabel(robot=robot.name, teacher="t", state=state, action=action, label=1)
+
+    monkeypatch.setattr(robot, "request_attention", lambda _confidence: "r")
+    monkeypatch.setattr(robot, "release", lambda request, why: released.append((request, why)))
+    monkeypatch.setattr(robot, "ask", answered)
+    monkeypatch.setattr(robot, "take", lost)
+    state = robot.ports.env.reset(0)
+    with pytest.raises(EnvLost):
+        active.attention_block(0, state, 0.0, first=1)
+    assert released == [("r", "cancelled")]

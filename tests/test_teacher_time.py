@@ -516,3 +516,40 @@ def test_the_trainer_waits_for_the_teachers_word_and_every_label_it_gave() -> No
     assert said(60, 1) and said(None, 1), "b done: all its labels are in"
     pool.finish("b")
     assert trainer._fleet_ready("a", pool, 10**6)
+
+
+def test_in_a_fleet_the_trainer_refuses_what_the_fleets_clock_does_not_place() -> None:
+    """A snapshot or a label without the fleet's clock cannot be placed on it: refused with
+    the reason (a robot of an older protocol, or one that does not keep the clock)."""
+    from schemas import Keys
+    from schemas.messages import FeatureTable, ValueSnapshot
+    from schemas.study import TrainerSpec
+    from services.trainer.service import Trainer
+
+    class Rejections:
+        def __init__(self) -> None:
+            self.reasons: list[str] = []
+
+        def reject(self, _key: str, reason: str) -> None:
+            self.reasons.append(reason)
+
+    bus, keys = Rejections(), Keys("fleet-stamps")
+    trainer = Trainer(bus, TrainerSpec(scope="teacher"), 0.9, "oracle", [["a", "b"]], True, True)  # type: ignore[arg-type]
+    table = FeatureTable(robot="a", n_actions=2, feature_names=["x"], features=[[0.0], [1.0]])
+    trainer.on_features(table, keys.features("a"))
+
+    def snapshot(at: int | None) -> ValueSnapshot:
+        return ValueSnapshot(
+            robot="a", seq=1, total_steps=10, values=[0.0, 0.0], known_states=[0], fleet_time=at
+        )
+
+    def label(at: int | None) -> FeedbackLabel:
+        return FeedbackLabel(robot="a", teacher="oracle", state=0, action=1, label=1, fleet_time=at)
+
+    trainer.on_values(snapshot(None), keys.values("a"))
+    trainer.on_label(label(None), keys.label("oracle", "a"))
+    assert len(bus.reasons) == 2 and all("fleet's clock" in r for r in bus.reasons)
+    trainer.on_values(snapshot(12), keys.values("a"))
+    trainer.on_label(label(15), keys.label("oracle", "a"))
+    assert len(bus.reasons) == 2 and trainer.fleet_received == {"a": 1}
+    assert trainer.robots["a"].snapshot_at == 12
