@@ -103,14 +103,6 @@ def cmdline(pid: int) -> bytes:
         return b""
 
 
-def run_folder_of(study: Path, runs: Path, *flags: str) -> Path:
-    """`amps run STUDY --runs RUNS --no-progress FLAGS`, which must succeed; its run folder."""
-    result = amps("run", str(study), "--runs", str(runs), "--no-progress", *flags, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    [run_dir] = [p for p in runs.glob("*/*") if p.is_dir()]
-    return run_dir
-
-
 def processes_with(marker: str) -> list[int]:
     """Pids of processes whose command line mentions `marker` (a test's unique study id)."""
     pids = []

@@ -88,16 +88,25 @@ def busy_cores(n: int = 2, seconds: int = 300) -> Iterator[None]:
             loop.wait()
 
 
+def run_three_ways(
+    tmp_path: Path, study: Path, study_id: str, *flags: str
+) -> tuple[Path, Path, Path]:
+    """The study in process, over processes, and over processes while two busy loops hold
+    both cores: the three run folders (no process of the study left behind)."""
+    inprocess = run(tmp_path, study, "inprocess", "--engine", "inprocess", *flags)
+    processes = run(tmp_path, study, "processes", *flags)
+    with busy_cores():
+        loaded = run(tmp_path, study, "loaded", *flags)
+    assert not processes_with(study_id), "the launcher left processes behind"
+    return inprocess, processes, loaded
+
+
 def test_both_engines_and_a_loaded_machine_give_the_same_study(
     tmp_path: Path, study_id: str
 ) -> None:
     study = tmp_path / "study.toml"
     study.write_text(study_text(study_id, 40), encoding="utf-8")
-    inprocess = run(tmp_path, study, "inprocess", "--engine", "inprocess")
-    processes = run(tmp_path, study, "processes")
-    with busy_cores():
-        loaded = run(tmp_path, study, "loaded")
-    assert not processes_with(study_id), "the launcher left processes behind"
+    inprocess, processes, loaded = run_three_ways(tmp_path, study, study_id)
     expected = per_robot(inprocess / "episodes.csv")
     assert set(expected) == {f"{name.replace('_', '-')}-0" for name in REGISTRY}, (
         "one robot per condition"

@@ -28,8 +28,8 @@ from schemas.messages import (
 )
 from schemas.study import FleetMember, StudySpec, TeacherSpec, parse_study
 from services.oracle.fleet import FleetDesk, FleetRecord, Item, SharedTeacher
-from tests.helpers import own_study_id, processes_with, run_folder_of
-from tests.test_engines import busy_cores, per_robot
+from tests.helpers import own_study_id
+from tests.test_engines import busy_cores, per_robot, run_three_ways
 
 
 def item(robot: str, arrival: int, confidence: float = 0.5, order: int = 0) -> Item:
@@ -439,14 +439,7 @@ def test_over_processes_a_busy_teacher_gives_the_same_study(
         encoding="utf-8",
     )
 
-    def run(name: str, *flags: str) -> Path:
-        return run_folder_of(path, tmp_path / name, *flags)
-
-    inprocess = run("inprocess", "--engine", "inprocess")
-    processes = run("processes")
-    with busy_cores():
-        loaded = run("loaded")
-    assert not processes_with(study_id), "the launcher left processes behind"
+    inprocess, processes, loaded = run_three_ways(tmp_path, path, study_id, "--no-progress")
     files = ("episodes.csv", "labels.csv", "requests.csv")
     expected = {name: per_robot(inprocess / name) for name in files}
     fleet = (inprocess / "fleet.csv").read_text()

@@ -29,8 +29,8 @@ from services.trainer.model import Label
 from services.trainer.service import Trainer
 from services.trainer.shared import TeacherPool
 from tests.conftest import BusFactory
-from tests.helpers import WAIT_S, own_study_id, processes_with, run_folder_of
-from tests.test_engines import busy_cores, per_robot
+from tests.helpers import WAIT_S, own_study_id
+from tests.test_engines import per_robot, run_three_ways
 from tests.test_trainer_service import (
     APPROVED,
     LABELLED,
@@ -489,14 +489,7 @@ def test_both_engines_give_the_same_shared_model_study(tmp_path: Path, study_id:
     path = tmp_path / "study.toml"
     path.write_text(study(study_id, late=45), encoding="utf-8")  # one robot starts late
 
-    def run(name: str, *flags: str) -> Path:
-        return run_folder_of(path, tmp_path / name, *flags)
-
-    inprocess = run("inprocess", "--engine", "inprocess")
-    processes = run("processes")
-    with busy_cores():
-        loaded = run("loaded")
-    assert not processes_with(study_id), "the launcher left processes behind"
+    inprocess, processes, loaded = run_three_ways(tmp_path, path, study_id, "--no-progress")
     expected = per_robot(inprocess / "episodes.csv")
     labels = per_robot(inprocess / "labels.csv")
     assert len(expected) == 5 and all(len(rows) == 15 for rows in expected.values())

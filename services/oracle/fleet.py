@@ -284,27 +284,30 @@ class FleetDesk:
             self.done.add(robot)
         return self.settle()
 
-    def _asked_again(self, robot: str, item_id: str) -> list[Message] | None:
-        """A query or request sent again (its robot waited long): what was decided of it,
-        nothing while it waits or is served; None when it is new."""
+    def _arrival(
+        self, robot: str, item_id: str, fleet_time: int | None
+    ) -> tuple[list[Message] | None, int]:
+        """A query or request coming in: for one sent again (its robot waited long), what was
+        decided of it, nothing while it waits or is served (None when it is new); and the fleet
+        time it was made at (the robot's clock as last said, if it does not say), noted."""
         self._member(robot)
+        at = self.clock[robot] if fleet_time is None else fleet_time
         again = self.decided.get(item_id)
         if again is not None:
-            return [again]
+            return [again], at
         waiting, serving = self.queued.get(robot), self.shared.serving
         if (waiting is not None and waiting[0].item_id == item_id) or (
             serving is not None and serving.item_id == item_id
         ):
-            return []
-        return None
+            return [], at
+        self._seen(robot, at)
+        return None, at
 
     def on_query(self, query: FeedbackQuery) -> list[Message]:
-        robot, at = query.robot, query.fleet_time
-        again = self._asked_again(robot, query.query_id)
+        robot = query.robot
+        again, at = self._arrival(robot, query.query_id, query.fleet_time)
         if again is not None:
             return again
-        at = self.clock.get(robot, 0) if at is None else at
-        self._seen(robot, at)
         serving = self.shared.serving
         if serving is not None and query.request_id == serving.item_id:
             done = at + self.answer_actions
@@ -321,12 +324,10 @@ class FleetDesk:
         return [*self._abandon(robot, at), self._label(query, at)]
 
     def on_request(self, request: AttentionRequest) -> list[Message]:
-        robot, at = request.robot, request.fleet_time
-        again = self._asked_again(robot, request.request_id)
+        robot = request.robot
+        again, at = self._arrival(robot, request.request_id, request.fleet_time)
         if again is not None:
             return again
-        at = self.clock.get(robot, 0) if at is None else at
-        self._seen(robot, at)
         if not self.spec.attending(request.total_steps, request.condition):
             away = AttentionRelease(
                 request_id=request.request_id,
