@@ -42,6 +42,7 @@ bench: setup  ## print the benchmark figures
 	$(BIN)/python -m bench.bench_learner
 	$(BIN)/python -m bench.bench_active
 	$(BIN)/python -m bench.bench_feedback_model
+	$(BIN)/python -m bench.bench_phi_reach
 	$(BIN)/python -m bench.bench_trainer
 	$(BIN)/python -m bench.bench_recorder
 	$(BIN)/python -m bench.bench_console
