@@ -26,6 +26,7 @@ import argparse
 import csv
 import json
 import math
+import statistics
 import textwrap
 import tomllib
 from collections import defaultdict
@@ -311,6 +312,25 @@ class Recommendation:
     reason: str = ""
     """Why there is no choice (when there is none)."""
 
+    def promised_std(self, measure: str) -> float | None:
+        """The spread the choice promises for `measure` (auc or labels): `promised_std` over
+        the candidates."""
+        return None if self.choice is None else promised_std(self.choice, self.candidates, measure)
+
+
+def promised_std(choice: SweepPoint, candidates: list[SweepPoint], measure: str) -> float | None:
+    """The std a choice promises for `measure` (auc or labels): the larger of its own std over
+    its seeds and the median of the candidates' (the condition's points on the study). A std
+    from ten seeds is itself uncertain by about a quarter, and the best of several noisy points
+    is also often one whose spread came out low; the settings of one condition on one task
+    spread alike, so the median of theirs is the steadier figure. None without the point's
+    own std."""
+    own: float | None = getattr(choice, f"{measure}_std")
+    stds = [std for p in candidates if (std := getattr(p, f"{measure}_std")) is not None]
+    if own is None or not stds:
+        return own
+    return max(own, statistics.median(stds))
+
 
 def default_condition(data: SweepData, studies: list[str]) -> str:
     """active_amps when the sweep ran it on one of these studies, else ALL."""
@@ -423,6 +443,13 @@ class RerunPlan:
     seeds: list[int]
     source: Path
     """The point's folder in the sweep folder."""
+    promised: dict[str, float | None] = field(default_factory=dict)
+    """The std the choice promises, per measure (auc, labels: `promised_std`); a measure
+    missing here: the point's own."""
+
+    def promised_std(self, measure: str) -> float | None:
+        own: float | None = getattr(self.choice, f"{measure}_std")
+        return self.promised.get(measure, own)
 
     @property
     def robots(self) -> int:
@@ -484,7 +511,8 @@ def plan_rerun(data: SweepData, rec: Recommendation, seeds: list[int]) -> RerunP
         ) from None
     if base != rec.study or not isinstance(resolved.get("study"), dict):
         raise RecommendError(f"{folder} is not the folder of a point on {rec.study}")
-    return RerunPlan(rec.study, choice, label, params, resolved, seeds, folder)
+    promised = {measure: rec.promised_std(measure) for measure in ("auc", "labels")}
+    return RerunPlan(rec.study, choice, label, params, resolved, seeds, folder, promised)
 
 
 def rerun_id(study: str) -> str:
@@ -556,10 +584,11 @@ class Rerun:
     interrupted: bool = False
 
     def within(self, measure: str) -> bool | None:
-        """Whether the rerun's mean of `measure` (auc or labels) lies within one std (the
-        sweep's, over its seeds) of the promised mean; None when either is missing."""
+        """Whether the rerun's mean of `measure` (auc or labels) lies within one promised std
+        (`promised_std`) of the promised mean; None when either is missing."""
         p = self.plan.choice
-        mean, std = (p.auc_mean, p.auc_std) if measure == "auc" else (p.labels_mean, p.labels_std)
+        mean = p.auc_mean if measure == "auc" else p.labels_mean
+        std = self.plan.promised_std(measure)
         got = self.auc if measure == "auc" else self.labels
         if got is None or std is None:
             return None
@@ -608,7 +637,7 @@ def write_reruns_csv(path: Path, reruns: list[Rerun]) -> None:
     """One row per rerun: the promise and the rerun's mean ± std, and whether each lands."""
     fields = ["study", "point", "condition", "promised_runs", "rerun_seeds", "rerun_runs"]
     for measure in ("auc", "labels"):
-        fields += [f"{measure}_promised_mean", f"{measure}_promised_std"]
+        fields += [f"{measure}_promised_mean", f"{measure}_promised_std", f"{measure}_point_std"]
         fields += [f"{measure}_rerun_mean", f"{measure}_rerun_std", f"{measure}_within_std"]
     fields += ["lands", "problem"]
     with path.open("w", encoding="utf-8", newline="") as f:
@@ -626,13 +655,15 @@ def write_reruns_csv(path: Path, reruns: list[Rerun]) -> None:
                 "lands": r.lands,
                 "problem": r.problem,
             }
-            for measure, promised, got in (
-                ("auc", (p.auc_mean, p.auc_std), r.auc),
-                ("labels", (p.labels_mean, p.labels_std), r.labels),
+            for measure, mean, own, got in (
+                ("auc", p.auc_mean, p.auc_std, r.auc),
+                ("labels", p.labels_mean, p.labels_std, r.labels),
             ):
                 within = r.within(measure)
-                row[f"{measure}_promised_mean"] = promised[0]
-                row[f"{measure}_promised_std"] = "" if promised[1] is None else promised[1]
+                std = r.plan.promised_std(measure)
+                row[f"{measure}_promised_mean"] = mean
+                row[f"{measure}_promised_std"] = "" if std is None else std
+                row[f"{measure}_point_std"] = "" if own is None else own
                 row[f"{measure}_rerun_mean"] = "" if got is None else got[0]
                 row[f"{measure}_rerun_std"] = "" if got is None else got[1]
                 row[f"{measure}_within_std"] = "" if within is None else within
@@ -702,6 +733,15 @@ def print_recommendations(
                 f"{_pm(p.labels_mean, p.labels_std, '.1f')} per robot (mean ± std{seeds})",
                 highlight=False,
             )
+            auc_std, labels_std = rec.promised_std("auc"), rec.promised_std("labels")
+            if (auc_std, labels_std) != (p.auc_std, p.labels_std):
+                console.print(
+                    f"  promised: AUC {_pm(p.auc_mean, auc_std, '.4f')}, labels "
+                    f"{_pm(p.labels_mean, labels_std, '.1f')} (each std no smaller than the median "
+                    f"std of the {count(len(rec.candidates), 'point')} here: a std from few "
+                    "seeds is itself uncertain)",
+                    highlight=False,
+                )
             spread = seed_spread(p, budget)
             if spread:
                 console.print(f"  {spread}", style="dim", highlight=False)
@@ -713,14 +753,18 @@ def _within_text(value: bool | None) -> str:
 
 
 def print_reruns(console: Console, reruns: list[Rerun]) -> None:
-    """Per rerun: the promise (the sweep's mean ± std) beside the rerun's, the difference, and
-    whether each lands within one std of the promise; then one line for all."""
+    """Per rerun: the promise (the sweep's mean ± the promised std) beside the rerun's, the
+    difference, and whether each lands within one promised std; then one line for all."""
     for r in reruns:
         p = r.plan.choice
         verdict = (
             f"[red]{escape(r.problem)}[/]"
             if r.problem
-            else ("lands within one std" if r.lands else "[red]misses: not within one std[/]")
+            else (
+                "lands within one promised std"
+                if r.lands
+                else "[red]misses: not within one promised std[/]"
+            )
         )
         console.print(
             f"[bold]rerun[/] of {escape(p.point)} on {escape(r.plan.study)}, "
@@ -738,10 +782,11 @@ def print_reruns(console: Console, reruns: list[Rerun]) -> None:
             ("within 1 std", "center"),
         ):
             table.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
-        for measure, name, fmt, mean, std, got in (
-            ("auc", "AUC", ".4f", p.auc_mean, p.auc_std, r.auc),
-            ("labels", "labels per robot", ".1f", p.labels_mean, p.labels_std, r.labels),
+        for measure, name, fmt, mean, got in (
+            ("auc", "AUC", ".4f", p.auc_mean, r.auc),
+            ("labels", "labels per robot", ".1f", p.labels_mean, r.labels),
         ):
+            std = r.plan.promised_std(measure)
             table.add_row(
                 name,
                 _pm(mean, std, fmt),
@@ -980,7 +1025,8 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         "--rerun",
         action="store_true",
         help="rerun each recommendation on fresh seeds: does its mean AUC and mean labels per "
-        "robot lie within one std (the sweep's, over its seeds) of the promised means?",
+        "robot lie within one promised std of the promised means? (The promised std: the "
+        "point's own over its seeds, or the median of the points' stds when larger.)",
     )
     rerun.add_argument(
         "--seeds",

@@ -216,6 +216,8 @@ def test_amps_recommend_prints_the_front_and_choice_and_draws_them(
     assert "recommended for grid (at most 600 mean labels per robot): c present_actions=25" in text
     assert "settings: teacher.present_actions = 25" in text
     assert "AUC 0.9000 ± 0.0100, labels 300.0 ± 15.0 per robot (mean ± std over 3 seeds)" in text
+    # the median of the four amps points' stds (0.05, 0.02, 0.01, 0.01; 10, 20, 15, 30)
+    assert "promised: AUC 0.9000 ± 0.0150, labels 300.0 ± 17.5" in text
     assert "0 of the 3 used more than 600 labels" in text
     assert out.stat().st_size > 1000
 

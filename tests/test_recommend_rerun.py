@@ -161,6 +161,19 @@ def test_a_rerun_lands_when_both_means_are_within_one_std_of_the_promise() -> No
     assert unknown.within("auc") is None and not unknown.lands
 
 
+def test_a_rerun_is_judged_by_the_promised_std_where_the_points_spread_more() -> None:
+    point = SweepPoint("grid", "p", "amps", 0.90, 100.0, auc_std=0.02, labels_std=10.0, runs=10)
+    wide = SweepPoint("grid", "q", "amps", 0.80, 50.0, auc_std=0.05, labels_std=4.0, runs=10)
+    wider = SweepPoint("grid", "r", "amps", 0.70, 20.0, auc_std=0.04, labels_std=2.0, runs=10)
+    rec = Recommendation("grid", "G-v0", "amps", [point, wide, wider], [point], point)
+    assert rec.promised_std("auc") == 0.04  # the median of 0.02, 0.05, 0.04: wider than its own
+    assert rec.promised_std("labels") == 10.0  # its own: wider than the median (4.0)
+    plan = RerunPlan("grid", point, "p", {}, {}, [10], Path("."), {"auc": 0.04, "labels": 10.0})
+    rerun = Rerun(plan, Path("."), runs=1, auc=(0.87, 0.01), labels=(105.0, 3.0))
+    assert rerun.lands  # 0.03 off: outside its own std (0.02), within the promised one
+    assert not Rerun(plan, Path("."), runs=1, auc=(0.85, 0.0), labels=(100.0, 0.0)).lands
+
+
 def test_the_exit_code_says_the_worst(folder: Path) -> None:
     rec = _recommendation(folder)
     none = Recommendation("cliff", "", "active_amps", [], [], None)
@@ -276,7 +289,7 @@ set = { "teacher.consistency" = 0.8 }
         writer.writerows(rows)
     missed = amps(*args, "--seeds", "2", "--first-seed", "0", "--rerun-out", str(tmp_path / "r0"))
     assert missed.returncode == EXIT_MISSED, missed.stdout + missed.stderr
-    assert "misses: not within one std" in missed.stdout
+    assert "misses: not within one promised std" in missed.stdout
     assert "1 of the 1 reruns do not land within one std" in missed.stdout
     assert [m.stat().st_mtime_ns for m in sorted(markers)] == stamps
 
