@@ -733,3 +733,77 @@ def test_ctrl_c_keeps_each_robots_auc_and_the_busy_teachers_log(
         [fleet] = list(csv.DictReader(f))
     assert int(fleet["requests"]) > 0 and (run_dir / "requests.csv").exists()
     assert not processes_with(study_id)
+
+
+def test_a_teacher_of_limited_time_across_three_hosts_gives_the_in_process_study(
+    tmp_path: Path, study_id: str, tcp_port: int
+) -> None:
+    """A teacher of limited time (one model for it) across three hosts on loopback, TLS and
+    access control on: the lab runs the router, the oracle, the trainer and the recorder, one
+    robot host the sim and two robots, the other a third. Its episodes, labels, fleet.csv and
+    requests.csv are those of the same study in one process."""
+    body = f"""
+[study]
+id = "{study_id}"
+episodes = 40
+[env]
+id = "amps/CautiousGrid-v0"
+[teacher]
+policy = "cautious"
+answer_actions = 30
+expire_actions = 30
+[trainer]
+scope = "teacher"
+[[robots]]
+condition = "active_amps"
+count = 3
+"""
+    hosts = f"""
+[hosts.lab]
+address = "127.0.0.1"
+router = true
+router_port = {tcp_port}
+services = ["teacher", "trainer", "recorder"]
+[hosts.robot-a]
+address = "127.0.0.1"
+services = ["sim"]
+robots = ["active-amps-0", "active-amps-1"]
+[hosts.robot-b]
+address = "127.0.0.1"
+robots = ["active-amps-2"]
+"""
+    across, alone = tmp_path / "across.toml", tmp_path / "alone.toml"
+    across.write_text(body + hosts, encoding="utf-8")
+    alone.write_text(body, encoding="utf-8")
+    security = tmp_path / "security"
+    init = amps("security", "init", str(across), "--out", str(security))
+    assert init.returncode == 0, init.stdout + init.stderr
+
+    def host(name: str) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
+        folder = str(security / "hosts" / name)
+        runs = str(tmp_path / f"runs-{name}")
+        return running_amps(
+            "run", str(across), "--host", name, "--runs", runs, "--security", folder
+        )
+
+    with host("lab") as lab, host("robot-a") as robot_a, host("robot-b") as robot_b:
+        for proc in (robot_a, robot_b, lab):
+            out, _ = proc.communicate(timeout=240)
+            assert proc.returncode == 0, out
+    local = amps("run", str(alone), "--engine", "inprocess", "--runs", str(tmp_path / "runs"))
+    assert local.returncode == 0, local.stdout + local.stderr
+    [far] = list((tmp_path / "runs-lab" / study_id).iterdir())
+    [near] = list((tmp_path / "runs" / study_id).iterdir())
+    for name in ("fleet.csv", "requests.csv"):
+        assert (far / name).read_text() == (near / name).read_text(), name
+
+    timing = ("wall_time_s", "label_id", "query_id", "sent_at")  # ids and clocks differ
+
+    def rows(folder: Path, name: str) -> list[dict[str, str]]:
+        with (folder / name).open() as f:
+            found = [{k: v for k, v in r.items() if k not in timing} for r in csv.DictReader(f)]
+        return sorted(found, key=lambda r: tuple(r.values()))
+
+    for name in ("episodes.csv", "summary.csv", "labels.csv"):
+        assert rows(far, name) == rows(near, name), name
+    assert len(rows(far, "episodes.csv")) == 120
