@@ -572,6 +572,10 @@ class TeacherStatus(Message):
     """The robot being served, if any."""
     queue_length: int = Field(default=0, ge=0)
     """Requests and queries waiting for this teacher."""
+    robots_done: list[RobotId] = Field(default_factory=list)
+    """The robots that have said they are done (an oracle's: every robot of the study it has
+    heard so), so that a trainer started anew mid-study knows which robots of a team no longer
+    hold the others back, though it never heard them say it (protocol 1.8)."""
 
 
 class FleetProgress(Message):

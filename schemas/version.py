@@ -1,6 +1,6 @@
 """The protocol version every message carries on the wire."""
 
-PROTOCOL_VERSION = "1.7"
+PROTOCOL_VERSION = "1.8"
 """Major.minor. Peers with the same major version understand each other; a minor bump only adds
 optional fields."""
 

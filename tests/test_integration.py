@@ -15,7 +15,10 @@ from schemas.messages import (
     FeedbackQuery,
     Receipt,
     ReceiptRequest,
+    RejectedPayload,
+    RobotStatus,
     TakenLabels,
+    TeacherStatus,
 )
 from schemas.study import EnvSpec, LearnerParams, RobotRun, TeacherSpec
 from services.bus import Bus
@@ -350,3 +353,32 @@ def test_a_robot_waiting_for_an_answer_is_not_stalled_by_a_sim_that_forgot_it(
     assert done, "the robot did not finish its episode"
     assert time.monotonic() - started < REPEATABLE_WAIT_S / 2
     assert spec.robot in simulator.slots
+
+
+def test_the_oracles_status_names_the_robots_that_said_they_are_done(study) -> None:  # type: ignore[no-untyped-def]
+    """What a trainer started anew mid-study learns which robots are done from: the oracle's
+    status. A status sent on another robot's key is refused, with its reason."""
+    make_bus, _, _ = study
+    stop, thread = start_oracle(make_bus, TeacherSpec())
+    watcher = make_bus("recorder", "watcher")
+    statuses: list[TeacherStatus] = []
+    errors: list[RejectedPayload] = []
+    watcher.subscribe(
+        watcher.keys.teacher_status("oracle"), TeacherStatus, lambda m, _k: statuses.append(m)
+    )
+    watcher.subscribe(watcher.keys.errors("*"), RejectedPayload, lambda m, _k: errors.append(m))
+    robots = make_bus("learner", "ps-0")
+    try:
+        wait_subscribed(robots, robots.keys.robot_status("ps-0"))
+        for robot_id, key_robot, phase in (
+            ("ps-0", "ps-0", "done"),
+            ("ps-1", "ps-1", "running"),
+            ("ps-2", "ps-9", "done"),  # on another robot's key: refused
+        ):
+            status = RobotStatus(robot=robot_id, phase=phase, episodes_done=1, episodes_total=1)
+            robots.publish(robots.keys.robot_status(key_robot), status)
+        assert wait_for(lambda: any(s.robots_done == ["ps-0"] for s in statuses), timeout=WAIT_S)
+        assert wait_for(lambda: any("ps-9" in e.reason for e in errors)), errors
+    finally:
+        stop.set()
+        thread.join(5)

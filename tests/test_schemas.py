@@ -251,7 +251,7 @@ def test_another_major_version_is_a_clear_error() -> None:
 
 def test_a_newer_minor_version_with_extra_fields_is_understood() -> None:
     raw = json.loads(encode(EnvStepRequest(robot="r0", action=1)))
-    raw.update(protocol="1.7", something_new=42)
+    raw.update(protocol="1.9", something_new=42)
     assert decode(json.dumps(raw).encode(), EnvStepRequest).action == 1
 
 

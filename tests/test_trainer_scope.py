@@ -22,6 +22,7 @@ from schemas.messages import (
     FeedbackLabel,
     FeedbackPredictions,
     RobotStatus,
+    TeacherStatus,
     ValueSnapshot,
 )
 from schemas.study import StudyFileError, StudySpec, TrainerSpec, parse_study
@@ -286,6 +287,27 @@ def test_a_synchronised_team_waits_for_each_other(make_bus: BusFactory) -> None:
         assert trainer.robots["guest"].pool is trainer.robots["r0"].pool
         r0.send_values(3)
         r0.predictions.wait_for(values_seq_is(3))
+
+
+@pytest.mark.zenoh
+def test_a_trainer_started_anew_learns_from_the_teacher_which_robots_are_done(
+    make_bus: BusFactory,
+) -> None:
+    """A trainer started anew mid-study never heard r1 say it was done (r1's process has
+    ended, and with it its feature table's repeats); the teacher's status says so, and r0 no
+    longer waits for r1's snapshots."""
+    r0 = FakeLearner(make_bus("learner", "r0"), "r0")
+    teacher = make_bus("teacher", "oracle")
+    with running_trainer(make_bus, teams=[["r0", "r1"]], synchronised=True) as trainer:
+        r0.send_features()
+        r0.send_values(1)
+        wait_until(
+            lambda: trainer.robots["r0"].blocked, "r0 waits for r1, of whom it knows nothing"
+        )
+        status = TeacherStatus(teacher="oracle", present=True, robots_done=["r1", "stranger"])
+        teacher.publish(teacher.keys.teacher_status("oracle"), status)
+        r0.predictions.wait_for(values_seq_is(1))
+        assert "r1" in trainer.pools[0].done and not trainer.robots["r0"].blocked
 
 
 # -- studies -----------------------------------------------------------------------------------

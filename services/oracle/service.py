@@ -18,6 +18,7 @@ import time
 from collections import OrderedDict, deque
 
 from schemas import decode, encode
+from schemas.keys import segment
 from schemas.messages import (
     AttentionGrant,
     AttentionRelease,
@@ -94,6 +95,10 @@ class Oracle:
         """Held while the fleet's queue changes (the worker) or is read (status, log)."""
         self._told: OrderedDict[int, Message] = OrderedDict()
         """The last decisions published (a teacher of limited time), to count each once."""
+        self.robots_done: set[str] = set()
+        """The robots that said they are done (`_done_lock`): its status says so, for a
+        trainer started anew."""
+        self._done_lock = threading.Lock()
 
     def policy_for(self, robot: str) -> RobotPolicy:
         """The teacher policy for a robot's environment (cached)."""
@@ -112,7 +117,16 @@ class Oracle:
             self.teachers[robot] = desk.labelling_teacher(policy, self.spec, self.seed, robot)
         return self.teachers[robot]
 
-    def on_message(self, message: Incoming, _key: str) -> None:
+    def on_message(self, message: Incoming, key: str) -> None:
+        if isinstance(message, RobotStatus):
+            if segment(key, -2) != message.robot:
+                self.bus.reject(key, f"status of robot {message.robot!r} sent on {key}")
+                return
+            if message.phase == "done":
+                with self._done_lock:
+                    self.robots_done.add(message.robot)
+            if self.fleet is None:
+                return
         self.queries.put(message)
 
     def answer(self, query: FeedbackQuery) -> FeedbackLabel:
@@ -263,6 +277,8 @@ class Oracle:
         return LabelsReply(robot=req.robot, teacher=self.spec.name, labels=labels)
 
     def status(self) -> TeacherStatus:
+        with self._done_lock:
+            done = sorted(self.robots_done)
         serving_robot = self.serving.robot if self.serving else None
         if self.fleet is not None:
             with self._fleet_lock:
@@ -273,6 +289,7 @@ class Oracle:
             present=True,
             serving=serving_robot,
             queue_length=self.queries.qsize(),
+            robots_done=done,
         )
 
 
@@ -294,9 +311,9 @@ def run(
     bus.subscribe(bus.keys.query("*"), FeedbackQuery, oracle.on_message)
     bus.subscribe(bus.keys.attention_request("*"), AttentionRequest, oracle.on_message)
     bus.subscribe(bus.keys.attention_release("*"), AttentionRelease, oracle.on_message)
+    bus.subscribe(bus.keys.robot_status("*"), RobotStatus, oracle.on_message)
     if oracle.fleet is not None:
         bus.subscribe(bus.keys.robot_clock("*"), RobotClock, oracle.on_message)
-        bus.subscribe(bus.keys.robot_status("*"), RobotStatus, oracle.on_message)
         bus.serve(bus.keys.fleet_log(spec.name), FleetLogRequest, oracle.fleet_log)
     bus.serve(bus.keys.teacher_policy(spec.name, "*"), TeacherPolicyRequest, oracle.describe_policy)
     bus.serve(bus.keys.labels_given(spec.name, "*"), LabelsRequest, oracle.labels_since)

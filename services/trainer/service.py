@@ -45,6 +45,7 @@ from schemas.messages import (
     RobotStatus,
     TeacherPolicy,
     TeacherPolicyRequest,
+    TeacherStatus,
     ValueSnapshot,
 )
 from schemas.study import TrainerRun, TrainerSpec, field_default
@@ -340,6 +341,19 @@ class Trainer:
                 self._unblock(pool)
                 self._changed.notify()
 
+    def on_teacher_status(self, status: TeacherStatus, _key: str) -> None:
+        """The robots the teacher heard say they are done: a trainer started anew mid-study
+        never heard them say it, and their team would wait for them for ever."""
+        if not status.robots_done:
+            return
+        with self._changed:
+            for robot in status.robots_done:
+                pool = self._roster_pool(robot)
+                if pool is not None and robot not in pool.done:
+                    pool.finish(robot)
+                    self._unblock(pool)
+            self._changed.notify()
+
     def on_fleet(self, progress: FleetProgress, _key: str) -> None:
         """A teacher of limited time says how far each robot of its fleet has got."""
         with self._changed:
@@ -410,6 +424,8 @@ class Trainer:
         ]
         if self.spec.scope == "teacher":
             subscribers.append(bus.subscribe(keys.robot_status("*"), RobotStatus, self.on_status))
+            teacher = keys.teacher_status(self.teacher or "*")
+            subscribers.append(bus.subscribe(teacher, TeacherStatus, self.on_teacher_status))
         if self.fleet:
             teacher = keys.fleet_progress(self.teacher or "*")
             subscribers.append(bus.subscribe(teacher, FleetProgress, self.on_fleet))
