@@ -9,9 +9,11 @@ the points no other point beats (no more labels and no lower AUC, one of them st
 - `--labels N`: the highest mean AUC among the points whose mean labels are at most N (a tie:
   the fewer labels);
 - `--auc X`: the fewest mean labels among the points whose mean AUC is at least X (a tie: the
-  higher AUC).
+  higher AUC);
+- `--teacher-share S`: the highest mean AUC among the points whose teacher of limited time was
+  busy at most S of the fleet's time (1 − `fleet_idle_share`), on the front against that share.
 
-Either way the point chosen is on the front. It prints the front and the choice per study, with
+Whichever the budget, the point chosen is on its front. It prints the front and the choice per study, with
 the spread over seeds from `results.csv` when the folder has one, and draws the fronts with the
 choice marked (`recommend.png` in the sweep folder, or `--out`). Exit code 0 with a choice for
 every study, 1 when some study has no point that meets the budget (a one-line reason each), 2 on
@@ -94,6 +96,14 @@ class SweepPoint:
     """(AUC, labels) of each of its robot runs, from results.csv (empty without it)."""
     run_dirs: tuple[str, ...] = ()
     """Its robot runs' run folders, relative to the sweep folder (results.csv's run_dir)."""
+    teacher_share: float | None = None
+    """With a teacher of limited time (`[teacher] answer_actions`): the share of the fleet's
+    time its teacher was busy, mean over its runs (1 − sweep_summary.csv's fleet_idle_share);
+    None without one (an instant teacher's time is not measured)."""
+
+    def effort(self, axis: str) -> float | None:
+        """What the point costs the teacher on `axis`: labels per robot, or teacher_share."""
+        return self.labels_mean if axis == "labels" else self.teacher_share
 
 
 @dataclass
@@ -185,7 +195,11 @@ def read_sweep(folder: Path) -> SweepData:
     if lacking:
         raise RecommendError(f"{summary} has no column {', '.join(lacking)}")
     params = [
-        c for c in header if c not in NOT_PARAMS and not c.endswith(("_mean", "_std", "_ratio"))
+        c
+        for c in header
+        if c not in NOT_PARAMS
+        and not c.endswith(("_mean", "_std", "_ratio"))
+        and not c.startswith("fleet_")  # a teacher of limited time's measures
     ]
     results = _read_runs(folder / RESULTS)
     points: list[SweepPoint] = []
@@ -197,6 +211,7 @@ def read_sweep(folder: Path) -> SweepData:
             skipped.append((row["study"], row["point"]))
             continue
         runs = _number(row, "runs", where)
+        idle = _number(row, "fleet_idle_share", where) if "fleet_idle_share" in row else None
         points.append(
             SweepPoint(
                 study=row["study"],
@@ -213,6 +228,7 @@ def read_sweep(folder: Path) -> SweepData:
                 run_dirs=tuple(
                     dict.fromkeys(results.run_dirs.get((row["study"], row["point"]), ()))
                 ),
+                teacher_share=None if idle is None else round(1.0 - idle, 6),
             )
         )
     return SweepData(
@@ -234,39 +250,64 @@ def read_sweep(folder: Path) -> SweepData:
 
 @dataclass(frozen=True)
 class Budget:
-    """At most `labels` mean labels per robot, or at least `auc` mean AUC: exactly one."""
+    """At most `labels` mean labels per robot, at least `auc` mean AUC, or at most a share
+    `teacher_share` of the fleet's time with its teacher busy: exactly one."""
 
     labels: float | None = None
     auc: float | None = None
+    teacher_share: float | None = None
 
     def __post_init__(self) -> None:
-        if (self.labels is None) == (self.auc is None):
-            raise RecommendError("give exactly one budget: --labels N or --auc X")
+        given = [b for b in (self.labels, self.auc, self.teacher_share) if b is not None]
+        if len(given) != 1:
+            raise RecommendError(
+                "give exactly one budget: --labels N, --auc X or --teacher-share S"
+            )
+
+    @property
+    def axis(self) -> str:
+        """The teacher's effort the budget weighs: labels (a labels or an AUC budget), or
+        teacher_share."""
+        return "labels" if self.teacher_share is None else "teacher_share"
 
     def meets(self, point: SweepPoint) -> bool:
+        if self.teacher_share is not None:
+            share = point.teacher_share
+            return share is not None and share <= self.teacher_share + 1e-9
         return self.allows(point.auc_mean, point.labels_mean)
 
     def allows(self, auc: float, labels: float) -> bool:
+        """Whether a run's AUC and labels meet a labels or an AUC budget (always, for a
+        teacher-share budget: a run's share is its fleet's)."""
         if self.labels is not None:
             return labels <= self.labels
-        assert self.auc is not None
-        return auc >= self.auc
+        if self.auc is not None:
+            return auc >= self.auc
+        return True
 
     def describe(self) -> str:
         if self.labels is not None:
             return f"at most {_g(self.labels)} mean labels per robot"
-        return f"mean AUC at least {_g(self.auc)}"
+        if self.auc is not None:
+            return f"mean AUC at least {_g(self.auc)}"
+        return f"the teacher busy at most {_share(self.teacher_share)} of the fleet's time"
 
 
 def _g(value: float | None) -> str:
     return "n/a" if value is None else f"{value:g}"
 
 
-def front(points: list[SweepPoint]) -> list[SweepPoint]:
-    """The points on the effort-vs-AUC Pareto front (no other point has labels no higher and AUC
-    no lower, one of them strictly), by labels."""
-    indices = pareto_front([(p.labels_mean, p.auc_mean) for p in points])
-    return [points[i] for i in indices]
+def _share(value: float | None) -> str:
+    return "n/a" if value is None else f"{100 * value:.1f}%"
+
+
+def front(points: list[SweepPoint], axis: str = "labels") -> list[SweepPoint]:
+    """The points on the effort-vs-AUC Pareto front (no other point has an effort no higher and
+    AUC no lower, one of them strictly), by effort: labels, or teacher_share (points without
+    one left out)."""
+    known = [p for p in points if p.effort(axis) is not None]
+    indices = pareto_front([(float(p.effort(axis) or 0.0), p.auc_mean) for p in known])
+    return [known[i] for i in indices]
 
 
 def choose(points: list[SweepPoint], budget: Budget) -> SweepPoint | None:
@@ -278,6 +319,8 @@ def choose(points: list[SweepPoint], budget: Budget) -> SweepPoint | None:
         return None
     if budget.labels is not None:
         return min(meeting, key=lambda p: (-p.auc_mean, p.labels_mean))
+    if budget.teacher_share is not None:
+        return min(meeting, key=lambda p: (-p.auc_mean, p.teacher_share or 0.0))
     return min(meeting, key=lambda p: (p.labels_mean, -p.auc_mean))
 
 
@@ -291,6 +334,18 @@ def why_none(points: list[SweepPoint], budget: Budget, condition: str) -> str:
         return (
             f"no point uses at most {_g(budget.labels)} labels per robot; the fewest is "
             f"{best.labels_mean:.1f} ({best.point})"
+        )
+    if budget.teacher_share is not None:
+        timed = [p for p in points if p.teacher_share is not None]
+        if not timed:
+            return (
+                "no point here had a teacher of limited time ([teacher] answer_actions), so "
+                "none measures the teacher's time; give --labels or --auc"
+            )
+        least = min(timed, key=lambda p: (p.teacher_share or 0.0, -p.auc_mean))
+        return (
+            f"no point keeps the teacher busy at most {_share(budget.teacher_share)} of the "
+            f"time; the least is {_share(least.teacher_share)} ({least.point})"
         )
     best = max(points, key=lambda p: (p.auc_mean, -p.labels_mean))
     return (
@@ -320,16 +375,23 @@ class Recommendation:
 
 def promised_std(choice: SweepPoint, candidates: list[SweepPoint], measure: str) -> float | None:
     """The std a choice promises for `measure` (auc or labels): the larger of its own std over
-    its seeds and the median of the candidates' (the condition's points on the study). A std
-    from ten seeds is itself uncertain by about a quarter, and the best of several noisy points
-    is also often one whose spread came out low; the settings of one condition on one task
-    spread alike, so the median of theirs is the steadier figure. None without the point's
-    own std."""
+    its seeds and the candidates' (the condition's points on the study) typical one, the median
+    of their AUC stds, or for labels the median of their stds relative to their means, times
+    the choice's mean (a count's spread grows with the count). A std from ten seeds is itself
+    uncertain by about a quarter; the settings of one condition on one task spread alike, so
+    the median of theirs is the steadier figure. None without the point's own std."""
     own: float | None = getattr(choice, f"{measure}_std")
-    stds = [std for p in candidates if (std := getattr(p, f"{measure}_std")) is not None]
-    if own is None or not stds:
-        return own
-    return max(own, statistics.median(stds))
+    if own is None:
+        return None
+    if measure == "auc":
+        typical = [p.auc_std for p in candidates if p.auc_std is not None]
+        return max(own, statistics.median(typical)) if typical else own
+    relative = [
+        p.labels_std / p.labels_mean
+        for p in candidates
+        if p.labels_std is not None and p.labels_mean > 0
+    ]
+    return max(own, statistics.median(relative) * choice.labels_mean) if relative else own
 
 
 def default_condition(data: SweepData, studies: list[str]) -> str:
@@ -364,7 +426,7 @@ def recommend(
                 env=next((p.env for p in here if p.env), ""),
                 condition=condition,
                 candidates=candidates,
-                front=front(candidates),
+                front=front(candidates, budget.axis),
                 choice=choice,
                 reason="" if choice else why_none(candidates, budget, condition),
             )
@@ -379,16 +441,19 @@ def seed_spread(point: SweepPoint, budget: Budget) -> str:
         return ""
     aucs = [a for a, _ in point.seeds]
     labels = [n for _, n in point.seeds]
+    spread = (
+        f"over its {len(point.seeds)} seeds: AUC {min(aucs):.4f} to {max(aucs):.4f}, labels "
+        f"{min(labels):.0f} to {max(labels):.0f}"
+    )
+    if budget.teacher_share is not None:  # a seed's share is its fleet's: not per seed
+        return spread
     missing = sum(1 for a, n in point.seeds if not budget.allows(a, n))
     miss = (
         f"used more than {_g(budget.labels)} labels"
         if budget.labels is not None
         else f"had an AUC below {_g(budget.auc)}"
     )
-    return (
-        f"over its {len(point.seeds)} seeds: AUC {min(aucs):.4f} to {max(aucs):.4f}, labels "
-        f"{min(labels):.0f} to {max(labels):.0f}; {missing} of the {len(point.seeds)} {miss}"
-    )
+    return f"{spread}; {missing} of the {len(point.seeds)} {miss}"
 
 
 def settings_text(point: SweepPoint) -> str:
@@ -698,18 +763,23 @@ def print_recommendations(
             table.add_column("runs", justify="right", no_wrap=True)
             table.add_column("AUC", justify="right", no_wrap=True)
             table.add_column("labels", justify="right", no_wrap=True)
+            timed = budget.axis == "teacher_share"
+            if timed:
+                table.add_column("teacher busy", justify="right", no_wrap=True)
             table.add_column("budget", justify="center", no_wrap=True)
             for p in rec.front:
                 chosen = p is rec.choice
-                table.add_row(
+                cells = [
                     "▶" if chosen else "",
                     escape(p.point),
                     "" if p.runs is None else str(p.runs),
                     _pm(p.auc_mean, p.auc_std, ".4f"),
                     _pm(p.labels_mean, p.labels_std, ".1f"),
-                    "meets" if budget.meets(p) else "-",
-                    style="bold green" if chosen else None,
-                )
+                ]
+                if timed:
+                    cells.append(_share(p.teacher_share))
+                cells.append("meets" if budget.meets(p) else "-")
+                table.add_row(*cells, style="bold green" if chosen else None)
             console.print(table)
         if rec.choice is None:
             console.print(
@@ -737,9 +807,15 @@ def print_recommendations(
             if (auc_std, labels_std) != (p.auc_std, p.labels_std):
                 console.print(
                     f"  promised: AUC {_pm(p.auc_mean, auc_std, '.4f')}, labels "
-                    f"{_pm(p.labels_mean, labels_std, '.1f')} (each std no smaller than the median "
-                    f"std of the {count(len(rec.candidates), 'point')} here: a std from few "
-                    "seeds is itself uncertain)",
+                    f"{_pm(p.labels_mean, labels_std, '.1f')} (stds no smaller than those "
+                    f"typical of the {count(len(rec.candidates), 'point')} here, by their "
+                    "medians: a std from few seeds is itself uncertain)",
+                    highlight=False,
+                )
+            if p.teacher_share is not None:
+                console.print(
+                    f"  its teacher busy {_share(p.teacher_share)} of the fleet's time (mean "
+                    "over its fleets)",
                     highlight=False,
                 )
             spread = seed_spread(p, budget)
@@ -837,22 +913,32 @@ def plot_recommendations(
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.8 * rows), dpi=110, squeeze=False)
     colour = plt.get_cmap("tab10")(0)
     handles: dict[str, Any] = {}
+    axis = budget.axis
+
+    def x(p: SweepPoint) -> float:
+        return float(p.effort(axis) or 0.0)
+
     for ax, rec in zip(axes.flat, recommendations, strict=False):
         ids = {id(p) for p in rec.candidates}
-        others = [p for p in data.points if p.study == rec.study and id(p) not in ids]
-        shown = rec.candidates + others
+        others = [
+            p
+            for p in data.points
+            if p.study == rec.study and id(p) not in ids and p.effort(axis) is not None
+        ]
+        candidates = [p for p in rec.candidates if p.effort(axis) is not None]
+        shown = candidates + others
         if others:
             ax.scatter(
-                [p.labels_mean for p in others],
+                [x(p) for p in others],
                 [p.auc_mean for p in others],
                 color="lightgrey",
                 label="other points",
             )
-        if rec.candidates:
+        if candidates:
             ax.errorbar(
-                [p.labels_mean for p in rec.candidates],
-                [p.auc_mean for p in rec.candidates],
-                yerr=[p.auc_std or 0.0 for p in rec.candidates],
+                [x(p) for p in candidates],
+                [p.auc_mean for p in candidates],
+                yerr=[p.auc_std or 0.0 for p in candidates],
                 fmt="o",
                 color=colour,
                 alpha=0.8,
@@ -860,20 +946,23 @@ def plot_recommendations(
             )
         if len(rec.front) > 1:
             ax.plot(
-                [p.labels_mean for p in rec.front],
+                [x(p) for p in rec.front],
                 [p.auc_mean for p in rec.front],
                 "-",
                 color=colour,
                 label="Pareto front",
             )
+        line = {"color": "tab:red", "linestyle": "--", "linewidth": 1, "label": "budget"}
         if budget.labels is not None:
-            ax.axvline(budget.labels, color="tab:red", linestyle="--", linewidth=1, label="budget")
+            ax.axvline(budget.labels, **line)
+        elif budget.teacher_share is not None:
+            ax.axvline(budget.teacher_share, **line)
         else:
-            ax.axhline(budget.auc, color="tab:red", linestyle="--", linewidth=1, label="budget")
+            ax.axhline(budget.auc, **line)
         if rec.choice is not None:
             c = rec.choice
             ax.scatter(
-                [c.labels_mean],
+                [x(c)],
                 [c.auc_mean],
                 s=260,
                 marker="*",
@@ -883,7 +972,12 @@ def plot_recommendations(
                 label="recommended",
             )
         rerun = next((r for r in reruns or [] if r.plan.study == rec.study), None)
-        if rerun is not None and rerun.auc is not None and rerun.labels is not None:
+        if (
+            rerun is not None
+            and rerun.auc is not None
+            and rerun.labels is not None
+            and axis == "labels"
+        ):
             ax.errorbar(
                 [rerun.labels[0]],
                 [rerun.auc[0]],
@@ -896,13 +990,16 @@ def plot_recommendations(
                 zorder=6,
                 label="rerun (mean ± std)",
             )
-        xs = [p.labels_mean for p in shown] or [1.0]
-        wide = max(xs) > 20 * max(min(xs), 1.0)
+        xs = [x(p) for p in shown] or [1.0]
+        wide = axis == "labels" and max(xs) > 20 * max(min(xs), 1.0)
         if wide:
             ax.set_xscale("symlog", linthresh=10)
         chosen = f"recommended: {rec.choice.point}" if rec.choice else "none meets the budget"
         ax.set_title(f"{rec.study}\n{textwrap.fill(chosen, 52)}", fontsize="small")
-        ax.set_xlabel("teacher's labels per robot (mean" + (", symlog)" if wide else ")"))
+        if axis == "labels":
+            ax.set_xlabel("teacher's labels per robot (mean" + (", symlog)" if wide else ")"))
+        else:
+            ax.set_xlabel("share of the fleet's time its teacher was busy")
         ax.set_ylabel("AUC (mean ± std)")
         ax.grid(alpha=0.3)
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
@@ -945,6 +1042,16 @@ def _auc_budget(text: str) -> float:
     return value
 
 
+def _share_budget(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0 <= value <= 1):
+        raise argparse.ArgumentTypeError(f"must be a share from 0 to 1, not {text}")
+    return value
+
+
 def _count(low: int, high: int | None = None) -> Any:
     """An argparse type: a whole number from `low` (to `high`)."""
 
@@ -970,7 +1077,9 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         "Recommend a setting for a budget from a finished sweep: per base study, the Pareto "
         "front of mean AUC against mean teacher labels per robot over the points of one "
         "condition (from the folder's sweep_summary.csv), and the point that does best within "
-        "--labels N or reaches --auc X with the fewest labels, with its swept settings and its "
+        "--labels N or reaches --auc X with the fewest labels (or, with --teacher-share S, the "
+        "front against the share of the fleet's time a teacher of limited time was busy, and the "
+        "best point within S), with its swept settings and its "
         "spread over seeds (results.csv). Draws the fronts with the choice marked. With "
         "--rerun, runs each study's choice again on fresh seeds and says whether its mean AUC "
         "and labels land within one std of the promise. Exit code 1 when some study has no "
@@ -997,6 +1106,14 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="X",
         help="AUC to reach (mean over seeds): the fewest mean labels among the points whose "
         "mean AUC is at least X",
+    )
+    budget.add_argument(
+        "--teacher-share",
+        type=_share_budget,
+        metavar="S",
+        help="share of the teacher's time (0 to 1; points with a teacher of limited time, "
+        "[teacher] answer_actions): the highest mean AUC among the points whose teacher was "
+        "busy at most S of the fleet's time",
     )
     parser.add_argument(
         "--study",
@@ -1103,7 +1220,7 @@ def recommend_main(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
     try:
-        budget = Budget(labels=args.labels, auc=args.auc)
+        budget = Budget(labels=args.labels, auc=args.auc, teacher_share=args.teacher_share)
         data = read_sweep(args.folder)
         seeds, rerun_dir, parallel = _rerun_settings(args, data)
         recommendations = recommend(data, budget, args.study, args.condition)

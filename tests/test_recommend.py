@@ -216,8 +216,9 @@ def test_amps_recommend_prints_the_front_and_choice_and_draws_them(
     assert "recommended for grid (at most 600 mean labels per robot): c present_actions=25" in text
     assert "settings: teacher.present_actions = 25" in text
     assert "AUC 0.9000 ± 0.0100, labels 300.0 ± 15.0 per robot (mean ± std over 3 seeds)" in text
-    # the median of the four amps points' stds (0.05, 0.02, 0.01, 0.01; 10, 20, 15, 30)
-    assert "promised: AUC 0.9000 ± 0.0150, labels 300.0 ± 17.5" in text
+    # the median of the four amps points' AUC stds (0.05, 0.02, 0.01, 0.01); labels: its own 15
+    # (the median relative std, 0.045, times 300 is less)
+    assert "promised: AUC 0.9000 ± 0.0150, labels 300.0 ± 15.0" in text
     assert "0 of the 3 used more than 600 labels" in text
     assert out.stat().st_size > 1000
 
@@ -260,7 +261,7 @@ def test_amps_recommend_missing_folder_or_summary_exit_2(
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
-        ([], "one of the arguments --labels --auc is required"),
+        ([], "one of the arguments --labels --auc --teacher-share is required"),
         (["--labels", "5", "--auc", "0.9"], "not allowed with argument"),
         (["--labels", "-1"], "must be 0 or more"),
         (["--auc", "nan"], "must be a finite number"),
@@ -273,3 +274,72 @@ def test_amps_recommend_wants_exactly_one_budget(
         main(["recommend", str(sweep), *argv])
     assert exit_info.value.code == 2
     assert expected in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------
+# A budget of the teacher's time (a teacher of limited time's sweeps).
+# ------------------------------------------------------------------------------------------
+
+FLEET_HEADER = (
+    "study,env,point,condition,teacher.allocation,runs,auc_mean,auc_std,auc_ratio,"
+    "labels_mean,labels_std,labels_ratio,fleet_requests,fleet_idle_share\n"
+)
+FLEET_ROWS = [
+    "grid,G-v0,instant,active_amps,,10,0.997,0.002,,32,5,,,",
+    "grid,G-v0,arrival allocation=arrival,active_amps,arrival,10,0.985,0.005,,13,2,,600,0.29",
+    "grid,G-v0,value allocation=value,active_amps,value,10,0.988,0.005,,9,1.5,,629,0.38",
+    "grid,G-v0,slow allocation=arrival,active_amps,arrival,10,0.986,0.004,,12,2,,300,0.12",
+]
+
+
+@pytest.fixture
+def fleet_sweep(tmp_path: Path) -> Path:
+    folder = tmp_path / "fleet-sweep"
+    folder.mkdir()
+    text = FLEET_HEADER + "\n".join(FLEET_ROWS) + "\n"
+    (folder / "sweep_summary.csv").write_text(text, encoding="utf-8")
+    return folder
+
+
+def test_a_fleets_teacher_share_is_read_and_its_measures_are_no_settings(fleet_sweep: Path) -> None:
+    data = read_sweep(fleet_sweep)
+    assert data.param_columns == ["teacher.allocation"]
+    shares = {p.point.split()[0]: p.teacher_share for p in data.points}
+    assert shares == {"instant": None, "arrival": 0.71, "value": 0.62, "slow": 0.88}
+
+
+def test_a_teacher_share_budget_picks_the_best_point_its_teacher_has_time_for(
+    fleet_sweep: Path,
+) -> None:
+    data = read_sweep(fleet_sweep)
+    [rec] = recommend(data, Budget(teacher_share=0.75))
+    assert rec.choice is not None and rec.choice.point.startswith("value")  # 0.988 at 62%
+    assert _names(rec.front) == ["value"]  # by share: value is the least busy and the best
+    [tight] = recommend(data, Budget(teacher_share=0.5))
+    assert tight.choice is None and "the least is 62.0% (value" in tight.reason
+    [wide] = recommend(data, Budget(teacher_share=1.0))
+    assert wide.choice is not None and wide.choice.point.startswith("value")
+    with pytest.raises(RecommendError, match="exactly one budget"):
+        Budget(labels=10, teacher_share=0.5)
+
+
+def test_a_teacher_share_budget_needs_a_teacher_of_limited_time(sweep: Path) -> None:
+    [rec] = recommend(read_sweep(sweep), Budget(teacher_share=0.5), study="grid")
+    assert rec.choice is None and "no point here had a teacher of limited time" in rec.reason
+
+
+def test_amps_recommend_by_the_teachers_time_prints_its_share(
+    fleet_sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "share.png"
+    assert main(["recommend", str(fleet_sweep), "--teacher-share", "0.75", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "teacher busy" in text and "62.0%" in text
+    assert "the teacher busy at most 75.0% of the fleet's time" in text
+    assert "its teacher busy 62.0% of the fleet's time" in text
+    assert "fleet_requests" not in text  # a measure, not a setting
+    assert out.stat().st_size > 1000
+    with pytest.raises(SystemExit) as bad:
+        main(["recommend", str(fleet_sweep), "--teacher-share", "2"])
+    assert bad.value.code == 2
+    assert "must be a share from 0 to 1, not 2" in capsys.readouterr().err
