@@ -13,11 +13,11 @@ the points no other point beats (no more labels and no lower AUC, one of them st
 - `--teacher-share S`: the highest mean AUC among the points whose teacher of limited time was
   busy at most S of the fleet's time (1 − `fleet_idle_share`), on the front against that share.
 
-Whichever the budget, the point chosen is on its front. It prints the front and the choice per study, with
-the spread over seeds from `results.csv` when the folder has one, and draws the fronts with the
-choice marked (`recommend.png` in the sweep folder, or `--out`). Exit code 0 with a choice for
-every study, 1 when some study has no point that meets the budget (a one-line reason each), 2 on
-bad input. docs/recommend.md has an example.
+Whichever the budget, the point chosen is on its front. It prints the front and the choice per
+study, with the spread over seeds from `results.csv` when the folder has one, and draws the
+fronts with the choice marked (`recommend.png` in the sweep folder, or `--out`). Exit code 0
+with a choice for every study, 1 when some study has no point that meets the budget (a one-line
+reason each), 2 on bad input. docs/recommend.md has an example.
 
 The top of this module is pure (reading, the front, the choice); printing and drawing follow.
 """
