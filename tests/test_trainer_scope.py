@@ -19,9 +19,13 @@ import pytest
 from amps.inprocess import Engine
 from schemas.messages import (
     EpisodeSummary,
+    ErrorReply,
     FeedbackLabel,
     FeedbackPredictions,
+    LabelsReply,
+    LabelsRequest,
     RobotStatus,
+    TeacherPolicyRequest,
     TeacherStatus,
     ValueSnapshot,
 )
@@ -168,10 +172,11 @@ def running_trainer(
     spec: TrainerSpec = SHARED,
     teams: list[list[str]] | None = None,
     synchronised: bool = False,
+    teacher: str | None = None,
 ) -> Iterator[Trainer]:
     """The trainer on its own session, its worker running; stopped on the way out."""
     bus = make_bus("trainer", "trainer")
-    trainer = Trainer(bus, spec, 0.8, None, teams, synchronised)
+    trainer = Trainer(bus, spec, 0.8, teacher, teams, synchronised)
     subscribers = trainer.subscribe()
     trainer.start()
     try:
@@ -294,11 +299,26 @@ def test_a_trainer_started_anew_learns_from_the_teacher_which_robots_are_done(
     make_bus: BusFactory,
 ) -> None:
     """A trainer started anew mid-study never heard r1 say it was done (r1's process has
-    ended, and with it its feature table's repeats); the teacher's status says so, and r0 no
-    longer waits for r1's snapshots."""
+    ended, and with it its feature table's repeats); the teacher's status says so, so r0 no
+    longer waits for r1's snapshots, and the labels the teacher gave r1 come into the team's
+    model: the per-teacher model keeps them across the trainer's own restart."""
     r0 = FakeLearner(make_bus("learner", "r0"), "r0")
     teacher = make_bus("teacher", "oracle")
-    with running_trainer(make_bus, teams=[["r0", "r1"]], synchronised=True) as trainer:
+    asked: list[str] = []
+
+    def given(request: LabelsRequest, _key: str) -> LabelsReply:
+        asked.append(request.robot)
+        labels = rule_labels("r1") if request.robot == "r1" else []
+        return LabelsReply(robot=request.robot, teacher="oracle", labels=labels)
+
+    teacher.serve(teacher.keys.labels_given("oracle", "*"), LabelsRequest, given)
+    teacher.serve(
+        teacher.keys.teacher_policy("oracle", "*"),
+        TeacherPolicyRequest,
+        lambda _r, _k: ErrorReply(code="unknown_robot", message="not in this test"),
+    )
+    team = [["r0", "r1"]]
+    with running_trainer(make_bus, teams=team, synchronised=True, teacher="oracle") as trainer:
         r0.send_features()
         r0.send_values(1)
         wait_until(
@@ -306,8 +326,15 @@ def test_a_trainer_started_anew_learns_from_the_teacher_which_robots_are_done(
         )
         status = TeacherStatus(teacher="oracle", present=True, robots_done=["r1", "stranger"])
         teacher.publish(teacher.keys.teacher_status("oracle"), status)
-        r0.predictions.wait_for(values_seq_is(1))
-        assert "r1" in trainer.pools[0].done and not trainer.robots["r0"].blocked
+        after = r0.predictions.wait_for(lambda m: m.values_seq == 1 and learnt(m))
+        assert after.labels_used == 0, "r1's labels, none of r0's own"
+        assert "r1" in trainer.pools[0].done and "r1" in trainer.gone_caught
+        assert asked.count("r1") == 1 and "stranger" not in asked  # no team of it here
+        teacher.publish(teacher.keys.teacher_status("oracle"), status)  # said again: once
+        r0.send_values(2)
+        r0.predictions.wait_for(values_seq_is(2))
+        assert asked.count("r1") == 1
+        assert len(trainer.pools[0].given["r1"]) == len(rule_labels("r1"))
 
 
 # -- studies -----------------------------------------------------------------------------------

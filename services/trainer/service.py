@@ -175,6 +175,12 @@ class Trainer:
         self.first_seq = time.time_ns() // 1_000_000
         """Predictions are numbered from the start time in ms, so that a restarted trainer's
         are newer than its predecessor's to a learner that keeps the highest seq."""
+        self.gone: set[str] = set()
+        """Team members the teacher says are done that this trainer never saw (it started
+        anew after they ended): their labels are to be asked of the teacher (lock)."""
+        self._gone_next_try = 0.0
+        self.gone_caught: set[str] = set()
+        """Those of `gone` whose labels are in their pool (lock)."""
         self._dirty: set[str] = set()
         self._changed = threading.Condition()
         self._stop = threading.Event()
@@ -222,6 +228,7 @@ class Trainer:
                 entry.pool = self._pool_of(robot, features, table.n_actions)
                 entry.pool.join(robot)
             self.robots[robot] = entry
+            self.gone.discard(robot)
             self._dirty.add(robot)
             waiting = [item for item in self.waiting if item[0].robot == robot]
             self.waiting = deque(item for item in self.waiting if item[0].robot != robot)
@@ -351,6 +358,8 @@ class Trainer:
                 pool = self._roster_pool(robot)
                 if pool is not None and robot not in pool.done:
                     pool.finish(robot)
+                    if robot not in self.robots and not pool.given.get(robot):
+                        self.gone.add(robot)
                     self._unblock(pool)
             self._changed.notify()
 
@@ -465,6 +474,7 @@ class Trainer:
                     log.exception("robot %s: fit or prediction failed", robot)
             if self.teacher is not None and not self._stop.is_set():
                 self._fetch_policies()
+                self._catch_up_gone()
 
     def refresh(self, robot: str) -> None:
         """Refit on new labels (if any), predict over all states, publish (worker only)."""
@@ -579,10 +589,63 @@ class Trainer:
                 with self._changed:
                     self._dirty.add(entry.robot)
 
+    def _catch_up_gone(self) -> None:
+        """The labels the teacher gave team members that ended before this trainer started
+        (`gone`), into their team's pool, so the per-teacher model keeps what they were taught
+        across the trainer's own restart (worker). Each label takes the value its state has for
+        a robot of the team that is here (the robot it was given to has gone, and its values
+        with it)."""
+        assert self.teacher is not None
+        now = time.monotonic()
+        with self._changed:
+            if not self.gone or now < self._gone_next_try:
+                return
+            todo = sorted(self.gone)
+        for robot in todo:
+            with self._changed:
+                pool = self._roster_pool(robot)
+                here = next((e for e in self.robots.values() if pool and e.pool is pool), None)
+            if pool is None or here is None:
+                continue  # no robot of its team here yet: later
+            key = self.bus.keys.labels_given(self.teacher, robot)
+            try:
+                reply = self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
+            except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
+                log.info(
+                    "robot %s (done): no labels from teacher %s (%s)", robot, self.teacher, exc
+                )
+                self._gone_next_try = time.monotonic() + POLICY_RETRY_S[0]
+                return
+            with self._changed:
+                if robot not in self.gone:  # it came back (its feature table): not gone
+                    continue
+                self.gone.discard(robot)
+                self.gone_caught.add(robot)
+                taken = 0
+                for label in reply.labels:
+                    if label.robot != robot or label.label is None:
+                        continue
+                    if not (
+                        0 <= label.state < here.n_states and 0 <= label.action < here.n_actions
+                    ):
+                        continue
+                    value = float(here.values[label.state])
+                    learnt = Label(label.state, label.action, value, label.label)
+                    pool.add(robot, learnt, (label.fleet_time or 0) if self.fleet else None)
+                    taken += 1
+                self._dirty.update(r for r in pool.robots if r in self.robots)
+                self._changed.notify()
+            log.info(
+                "robot %s (done before this trainer started): %d labels taken in", robot, taken
+            )
+
     def _catch_up_labels(self, robot: str) -> None:
         """Learn from the labels the teacher gave before this trainer started (a restarted
         trainer does not start from nothing); each label id is counted once (worker)."""
         assert self.teacher is not None
+        with self._changed:
+            if robot in self.gone_caught:  # taken in while it was thought gone
+                return
         key = self.bus.keys.labels_given(self.teacher, robot)
         try:
             reply = self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
