@@ -807,3 +807,62 @@ robots = ["active-amps-2"]
     for name in ("episodes.csv", "summary.csv", "labels.csv"):
         assert rows(far, name) == rows(near, name), name
     assert len(rows(far, "episodes.csv")) == 120
+
+
+def test_a_trainer_killed_after_a_teammate_ended_keeps_the_team_going(
+    tmp_path: Path, study_id: str
+) -> None:
+    """One model for the teacher, two robots: the short one ends after 5 episodes; then the
+    trainer is killed and started again. It never heard the short robot say it was done; the
+    oracle's status says so, so the long robot does not wait for the short one's snapshots (it
+    would wait 120 s, then go on unrepeatable), and the short one's labels come back into the
+    team's model from the teacher."""
+    path = tmp_path / "study.toml"
+    path.write_text(
+        f"""
+[study]
+id = "{study_id}"
+episodes = 400
+[env]
+id = "amps/CautiousGrid-v0"
+[teacher]
+policy = "cautious"
+[trainer]
+scope = "teacher"
+[[robots]]
+id = "short"
+condition = "active_amps"
+episodes = 5
+[[robots]]
+id = "long"
+condition = "active_amps"
+""",
+        encoding="utf-8",
+    )
+    runs = tmp_path / "runs"
+
+    def short_done() -> bool:
+        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
+        try:
+            with Store.open_readonly(stores[0], check=False) as store:
+                statuses = store.rows(
+                    "SELECT payload FROM messages WHERE type = 'robot.status' AND robot = ?",
+                    ("short-0",),
+                )
+            return any('"done"' in row["payload"] for row in statuses)
+        except Exception:  # not there yet
+            return False
+
+    with running_amps("run", str(path), "--runs", str(runs)) as proc:
+        wait_until(lambda: short_done() or proc.poll() is not None, "the short robot done")
+        pid = pid_of(study_id, "services.trainer")
+        assert pid is not None and proc.poll() is None, "the study ended before the kill"
+        os.kill(pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, out
+    assert "was killed: restarted it" in out, out
+    [run_dir] = list((runs / study_id).iterdir())
+    trainer_log = (run_dir / "logs" / "trainer.log").read_text(errors="replace")
+    assert "(done before this trainer started)" in trainer_log, trainer_log[-3000:]
+    long_log = (run_dir / "logs" / "learner-long-0.log").read_text(errors="replace")
+    assert "did not come within" not in long_log, long_log[-3000:]
