@@ -822,7 +822,7 @@ def test_a_trainer_killed_after_a_teammate_ended_keeps_the_team_going(
         f"""
 [study]
 id = "{study_id}"
-episodes = 400
+episodes = 800
 [env]
 id = "amps/CautiousGrid-v0"
 [teacher]
