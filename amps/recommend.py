@@ -60,6 +60,7 @@ NOT_PARAMS = {
     "label",
     "condition",
     "runs",
+    "robots",
     "episodes_to_teacher_path",
     "reached_teacher_path",
     "acting_episodes_to_path",
@@ -206,6 +207,8 @@ def read_sweep(folder: Path) -> SweepData:
     skipped: list[tuple[str, str]] = []
     for n, row in enumerate(rows, start=2):
         where = f"{summary}, line {n}"
+        if row.get("robots") == "late":  # a late point's late robots: part of a point, not one
+            continue
         auc, labels = _number(row, "auc_mean", where), _number(row, "labels_mean", where)
         if auc is None or labels is None:
             skipped.append((row["study"], row["point"]))

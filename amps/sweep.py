@@ -938,8 +938,14 @@ SUMMARY_MEASURES = ["auc", "labels", "final_agreement", "attention_requests", "m
 SUMMARY_MEASURES += ["hazards", "final_return", "final_acting_agreement"]
 
 
+LATE_ROBOTS = "late"
+"""sweep_summary.csv's `robots` of the row of a point's robots that started late; its other
+robots' row says ON_TIME (both blank for a point without late robots)."""
+ON_TIME = "on time"
+
+
 def summary_fields(sweep: Sweep) -> list[str]:
-    fields = ["study", "env", "point", "condition", *sweep.param_columns, "runs"]
+    fields = ["study", "env", "point", "condition", *sweep.param_columns, "runs", "robots"]
     for measure in SUMMARY_MEASURES:
         fields += [f"{measure}_mean", f"{measure}_std"]
         if measure in ("auc", "labels"):
@@ -997,22 +1003,31 @@ def _numbers(rows: list[dict[str, Any]], measure: str) -> list[float] | None:
 
 def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per point (base study and point title): mean and std of each measure over its
-    robots, and the ratio of mean AUC and mean labels to the reference point's."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    for row in rows:
-        groups[(row["study"], row["point"])].append(row)
+    robots, and the ratio of mean AUC and mean labels to the reference point's. A point with
+    robots that start late has two rows, its robots on time and its late ones (`robots`:
+    ON_TIME, LATE_ROBOTS), since the late start is what the point measures."""
     by_key = {(p.base, p.title): p for p in sweep.points}
+    late = {
+        key: {run.robot for run in p.spec.robot_runs() if run.start_after_snapshots > 0}
+        for key, p in by_key.items()
+    }
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        key = (row["study"], row["point"])
+        part = "" if not late[key] else LATE_ROBOTS if row["robot"] in late[key] else ON_TIME
+        groups[(*key, part)].append(row)
     table: list[dict[str, Any]] = []
-    for key, robots in groups.items():
-        point = by_key[key]
+    for (study, title, part), robots in groups.items():
+        point = by_key[(study, title)]
         entry: dict[str, Any] = {
             "study": point.base,
             "env": point.spec.env.id,
-            "point": point.title,
-            "label": point.label,
+            "point": point.title if part != LATE_ROBOTS else f"{point.title} · late robots",
+            "label": point.label if part != LATE_ROBOTS else f"{point.label} (late)",
             "condition": point.condition,
             **{k: _fmt_value(v) for k, v in point.params.items()},
             "runs": len(robots),
+            "robots": part,
         }
         for measure in SUMMARY_MEASURES:
             values = _numbers(robots, measure)
@@ -1235,6 +1250,7 @@ def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:
             if len(xs) <= MAX_NAMED_DOTS:  # each dot named by its point (its settings aside)
                 for e, xi, yi in zip(sel, x, y, strict=True):
                     name = str(e.get("label") or e["point"]).split(" ", 1)[0]
+                    name += " (late)" if e.get("robots") == LATE_ROBOTS else ""
                     ax.annotate(
                         name, (xi, yi), xytext=(3, 3), textcoords="offset points", fontsize=6
                     )

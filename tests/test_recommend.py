@@ -343,3 +343,18 @@ def test_amps_recommend_by_the_teachers_time_prints_its_share(
         main(["recommend", str(fleet_sweep), "--teacher-share", "2"])
     assert bad.value.code == 2
     assert "must be a share from 0 to 1, not 2" in capsys.readouterr().err
+
+
+def test_a_late_points_late_robots_are_no_point_of_their_own(tmp_path: Path) -> None:
+    folder = tmp_path / "late-sweep"
+    folder.mkdir()
+    (folder / "sweep_summary.csv").write_text(
+        "study,env,point,condition,runs,robots,auc_mean,auc_std,labels_mean,labels_std\n"
+        "grid,G-v0,together,active_amps,10,,0.99,0.01,30,5\n"
+        "grid,G-v0,late,active_amps,9,on time,0.99,0.01,28,5\n"
+        "grid,G-v0,late · late robots,active_amps,1,late,1.0,0.0,2,0\n",
+        encoding="utf-8",
+    )
+    data = read_sweep(folder)
+    assert [p.point for p in data.points] == ["together", "late"]
+    assert "robots" not in data.param_columns and not data.skipped

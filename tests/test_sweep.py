@@ -141,6 +141,37 @@ late = { robots = 1, start_after_actions = 60 }
         load_sweep(path)
 
 
+def test_a_late_points_summary_keeps_its_late_robots_apart(tmp_path: Path) -> None:
+    body = """
+[sweep]
+id = "late"
+study = "base.toml"
+seeds = 3
+set = { "trainer.scope" = "teacher" }
+[[sweep.points]]
+condition = "active_amps"
+name = "together"
+[[sweep.points]]
+condition = "active_amps"
+name = "late"
+late = { robots = 1, start_after_actions = 60 }
+"""
+    sweep = load_sweep(write_sweep(tmp_path, body))
+
+    def row(point: str, robot: str, labels: int) -> dict[str, object]:
+        return {"study": "base", "point": point, "robot": robot, "auc": 0.9, "labels": labels}
+
+    rows = [row("together", f"active-amps-{i}", 30) for i in range(3)]
+    rows += [row("late", "active-amps-0", 30), row("late", "active-amps-1", 40)]
+    rows += [row("late", "late-0", 2)]
+    table = {(e["point"], e["robots"]): e for e in summarise(sweep, rows)}
+    assert set(table) == {("together", ""), ("late", "on time"), ("late · late robots", "late")}
+    assert table[("late", "on time")]["labels_mean"] == 35.0
+    assert table[("late", "on time")]["runs"] == 2
+    late = table[("late · late robots", "late")]
+    assert (late["labels_mean"], late["runs"], late["label"]) == (2.0, 1, "late (late)")
+
+
 def test_summary_ratios_against_the_reference(tmp_path: Path) -> None:
     path = write_sweep(
         tmp_path,
