@@ -165,14 +165,16 @@ def _read_runs(path: Path) -> _Runs:
     for n, row in enumerate(rows, start=2):
         where = f"{path}, line {n}"
         key = (row.get("study", ""), row.get("point", ""))
+        seed = _number(row, "seed", where)
+        if seed is not None:
+            runs.seeds.add(int(seed))
+        if row.get("robots") == "late":  # a late point's late robots: not its promise
+            continue
         auc, labels = _number(row, "auc", where), _number(row, "labels", where)
         if auc is not None and labels is not None:
             runs.values[key].append((auc, labels))
         if row.get("run_dir"):
             runs.run_dirs[key].append(row["run_dir"])
-        seed = _number(row, "seed", where)
-        if seed is not None:
-            runs.seeds.add(int(seed))
     return runs
 
 
@@ -316,7 +318,8 @@ def front(points: list[SweepPoint], axis: str = "labels") -> list[SweepPoint]:
 def choose(points: list[SweepPoint], budget: Budget) -> SweepPoint | None:
     """The point the budget recommends, None if none meets it: with --labels the highest AUC
     within the labels (a tie: fewer labels), with --auc the fewest labels reaching the AUC (a
-    tie: higher AUC). Either is on the front; a full tie goes to the earlier row."""
+    tie: higher AUC), with --teacher-share the highest AUC within the teacher's share (a tie:
+    the less busy). Each is on its front; a full tie goes to the earlier row."""
     meeting = [p for p in points if budget.meets(p)]
     if not meeting:
         return None
@@ -477,7 +480,7 @@ RERUN_CSV = "rerun.csv"
 EXIT_NO_CHOICE = 1
 EXIT_BAD_INPUT = 2
 EXIT_MISSED = 3
-"""--rerun: some rerun's mean AUC or mean labels lies outside one std of the promise."""
+"""--rerun: some rerun's mean AUC or mean labels lies outside one promised std of the promise."""
 EXIT_RERUN_FAILED = 4
 """--rerun: some rerun's seeds failed to run, so it has no numbers to judge (or too few)."""
 EXIT_INTERRUPTED = 130
@@ -681,7 +684,7 @@ def run_rerun(plan: RerunPlan, sweep_file: Path, out: Path, parallel: int, progr
         raise RecommendError(f"cannot rerun {plan.choice.point} on {plan.study}: {exc}") from None
     result = run_sweep(sweep, out, parallel, stderr_console(), progress=progress)
     rerun = Rerun(plan, out, interrupted=result.interrupted)
-    rows = [e for e in result.table if e["study"] == plan.study]
+    rows = [e for e in result.table if e["study"] == plan.study and e.get("robots") != "late"]
     if rows:
         row = rows[0]
         rerun.runs = int(row["runs"])
@@ -877,14 +880,15 @@ def print_reruns(console: Console, reruns: list[Rerun]) -> None:
     landed = [r for r in reruns if r.lands]
     if len(landed) == len(reruns):
         console.print(
-            f"every rerun ({len(reruns)}) lands within one std of the AUC and labels promised",
+            f"every rerun ({len(reruns)}) lands within one promised std of the AUC and labels "
+            "promised",
             highlight=False,
         )
     else:
         missed = [r.plan.study for r in reruns if not r.lands]
         console.print(
-            f"[red]{len(missed)} of the {len(reruns)} reruns do not land within one std of the "
-            f"promise:[/] {escape(', '.join(missed))}",
+            f"[red]{len(missed)} of the {len(reruns)} reruns do not land within one promised "
+            f"std of the promise:[/] {escape(', '.join(missed))}",
             highlight=False,
             soft_wrap=True,
         )
@@ -1085,9 +1089,9 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         "best point within S), with its swept settings and its "
         "spread over seeds (results.csv). Draws the fronts with the choice marked. With "
         "--rerun, runs each study's choice again on fresh seeds and says whether its mean AUC "
-        "and labels land within one std of the promise. Exit code 1 when some study has no "
-        "point that meets the budget, 2 on bad input, 3 when a rerun does not land, 4 when a "
-        "rerun's seeds failed, 130 when stopped. docs/recommend.md."
+        "and labels land within one promised std of the promise. Exit code 1 when some study "
+        "has no point that meets the budget, 2 on bad input, 3 when a rerun does not land, 4 "
+        "when a rerun's seeds failed, 130 when stopped. docs/recommend.md."
     )
     parser.add_argument(
         "folder",
@@ -1146,7 +1150,9 @@ def add_recommend_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="rerun each recommendation on fresh seeds: does its mean AUC and mean labels per "
         "robot lie within one promised std of the promised means? (The promised std: the "
-        "point's own over its seeds, or the median of the points' stds when larger.)",
+        "point's own over its seeds, or, when larger, the points' typical one: the median of "
+        "their AUC stds, and for labels the median of their stds relative to their means, "
+        "times the point's mean.)",
     )
     rerun.add_argument(
         "--seeds",
@@ -1213,8 +1219,8 @@ def _exit_code(recommendations: list[Recommendation], reruns: list[Rerun]) -> in
 
 def recommend_main(args: argparse.Namespace) -> int:
     """`amps recommend`: 0 with a choice for every study (and, with --rerun, every rerun within
-    one std of its promise), 1 when some study has none, 2 on bad input (one line on stderr),
-    3 when a rerun misses, 4 when a rerun's seeds failed, 130 when stopped."""
+    one promised std of its promise), 1 when some study has none, 2 on bad input (one line on
+    stderr), 3 when a rerun misses, 4 when a rerun's seeds failed, 130 when stopped."""
     out = stdout_console()
     err = Console(stderr=True)
 

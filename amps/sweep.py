@@ -931,6 +931,7 @@ def result_fields(sweep: Sweep) -> list[str]:
         *MEASURES,
         "episodes",
         "run_dir",
+        "robots",
     ]
 
 
@@ -975,6 +976,7 @@ def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[d
         if outcome is None or outcome.status not in ("done", "cached") or not outcome.run_dir:
             continue
         seeds = point.seeds()
+        late = late_robots(point)
         with (outcome.run_dir / "summary.csv").open(encoding="utf-8", newline="") as f:
             for robot in csv.DictReader(f):
                 row: dict[str, Any] = {
@@ -987,10 +989,20 @@ def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[d
                     "seed": seeds.get(robot["robot"], ""),
                     "episodes": _cell(robot.get("episodes", "")),
                     "run_dir": str(outcome.run_dir.relative_to(out)),
+                    "robots": ""
+                    if not late
+                    else LATE_ROBOTS
+                    if robot["robot"] in late
+                    else ON_TIME,
                 }
                 row.update({m: _cell(robot.get(m, "")) for m in MEASURES})
                 rows.append(row)
     return rows
+
+
+def late_robots(point: Point) -> set[str]:
+    """The point's robots that start late (`start_after_snapshots`)."""
+    return {run.robot for run in point.spec.robot_runs() if run.start_after_snapshots > 0}
 
 
 def _numbers(rows: list[dict[str, Any]], measure: str) -> list[float] | None:
@@ -1007,10 +1019,7 @@ def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     robots that start late has two rows, its robots on time and its late ones (`robots`:
     ON_TIME, LATE_ROBOTS), since the late start is what the point measures."""
     by_key = {(p.base, p.title): p for p in sweep.points}
-    late = {
-        key: {run.robot for run in p.spec.robot_runs() if run.start_after_snapshots > 0}
-        for key, p in by_key.items()
-    }
+    late = {key: late_robots(p) for key, p in by_key.items()}
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         key = (row["study"], row["point"])
@@ -1061,6 +1070,8 @@ def _reference_row(
             other["label"],
             other["condition"],
         ):
+            continue
+        if other.get("robots") == LATE_ROBOTS:  # part of a point: its robots on time stand for it
             continue
         shared = [p for p in params if p in entry and p in other]
         if all(entry[p] == other[p] for p in shared):
@@ -1254,7 +1265,9 @@ def plot_fronts(table: list[dict[str, Any]], path: Path, title: str) -> bool:
                     ax.annotate(
                         name, (xi, yi), xytext=(3, 3), textcoords="offset points", fontsize=6
                     )
-            front = pareto_front(list(zip(x, y, strict=True)))
+            # a late point's late robots are part of a point, not a setting on the front
+            whole = [i for i, e in enumerate(sel) if e.get("robots") != LATE_ROBOTS]
+            front = [whole[i] for i in pareto_front([(x[i], y[i]) for i in whole])]
             if len(front) > 1:
                 ax.plot([x[i] for i in front], [y[i] for i in front], "-", color=colour)
         wide = max(xs) > 20 * max(min(xs), 1.0)

@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [name for name in classifiers if name not in CLASSIFIER_NAMES]
     if unknown or args.seeds < 1 or min(counts) < 1:
         parser.error(f"unknown classifier {unknown}, or --seeds / --labels below 1")
+    if not 0 < args.c <= 1 or not 0.5 <= args.consistency <= 1:
+        parser.error("--c must lie in (0, 1] and --consistency in [0.5, 1]")
     for task in tasks:
         started = time.perf_counter()
         probe = Probe(task)

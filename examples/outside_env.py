@@ -46,7 +46,7 @@ from typing import Any
 
 import zenoh
 
-PROTOCOL = "1.7"
+PROTOCOL = "1.8"
 """The protocol version this environment was written from (docs/protocol.md)."""
 ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Study and robot ids (docs/protocol.md, Keys)."""

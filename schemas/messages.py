@@ -573,9 +573,10 @@ class TeacherStatus(Message):
     queue_length: int = Field(default=0, ge=0)
     """Requests and queries waiting for this teacher."""
     robots_done: list[RobotId] = Field(default_factory=list)
-    """The robots that have said they are done (an oracle's: every robot of the study it has
-    heard so), so that a trainer started anew mid-study knows which robots of a team no longer
-    hold the others back, though it never heard them say it (protocol 1.8)."""
+    """The robots that have said they are done or failed, and not started again since (an
+    oracle's: every robot of the study it heard so), so that a trainer started anew mid-study
+    knows which robots of a team no longer hold the others back, though it never heard them
+    say it (protocol 1.8)."""
 
 
 class FleetProgress(Message):

@@ -28,7 +28,14 @@ def test_the_bench_prints_a_row_per_classifier_and_count(
 
 @pytest.mark.parametrize(
     "bad",
-    [["--tasks", "chess"], ["--labels", "ten"], ["--classifiers", "forest"], ["--seeds", "0"]],
+    [
+        ["--tasks", "chess"],
+        ["--labels", "ten"],
+        ["--classifiers", "forest"],
+        ["--seeds", "0"],
+        ["--c", "1.5"],
+        ["--consistency", "0.2"],
+    ],
 )
 def test_bad_input_is_refused_with_a_message(
     bad: list[str], capsys: pytest.CaptureFixture[str]

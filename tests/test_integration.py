@@ -370,15 +370,18 @@ def test_the_oracles_status_names_the_robots_that_said_they_are_done(study) -> N
     robots = make_bus("learner", "ps-0")
     try:
         wait_subscribed(robots, robots.keys.robot_status("ps-0"))
-        for robot_id, key_robot, phase in (
-            ("ps-0", "ps-0", "done"),
-            ("ps-1", "ps-1", "running"),
-            ("ps-2", "ps-9", "done"),  # on another robot's key: refused
-        ):
+        for robot_id, phase in (("ps-0", "done"), ("ps-1", "running")):
             status = RobotStatus(robot=robot_id, phase=phase, episodes_done=1, episodes_total=1)
-            robots.publish(robots.keys.robot_status(key_robot), status)
+            robots.publish(robots.keys.robot_status(robot_id), status)
         assert wait_for(lambda: any(s.robots_done == ["ps-0"] for s in statuses), timeout=WAIT_S)
-        assert wait_for(lambda: any("ps-9" in e.reason for e in errors)), errors
+        # on another robot's key: refused (sent again until the refusal is heard, bounded)
+        wrong = RobotStatus(robot="ps-2", phase="done", episodes_done=1, episodes_total=1)
+        for _ in range(int(WAIT_S / 0.5)):
+            robots.publish(robots.keys.robot_status("ps-9"), wrong)
+            if wait_for(lambda: any("ps-9" in e.reason for e in errors), timeout=0.5):
+                break
+        assert any("ps-9" in e.reason for e in errors), errors
+        assert all("ps-2" not in s.robots_done for s in statuses)
     finally:
         stop.set()
         thread.join(5)

@@ -290,7 +290,7 @@ set = { "teacher.consistency" = 0.8 }
     missed = amps(*args, "--seeds", "2", "--first-seed", "0", "--rerun-out", str(tmp_path / "r0"))
     assert missed.returncode == EXIT_MISSED, missed.stdout + missed.stderr
     assert "misses: not within one promised std" in missed.stdout
-    assert "1 of the 1 reruns do not land within one std" in missed.stdout
+    assert "1 of the 1 reruns do not land within one promised" in missed.stdout
     assert [m.stat().st_mtime_ns for m in sorted(markers)] == stamps
 
     # By default, fresh seeds: past the sweep's, each a robot of one study as in the sweep.

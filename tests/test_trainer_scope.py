@@ -34,7 +34,7 @@ from services.trainer.model import Label
 from services.trainer.service import Trainer
 from services.trainer.shared import TeacherPool
 from tests.conftest import BusFactory
-from tests.helpers import WAIT_S, own_study_id
+from tests.helpers import WAIT_S, own_study_id, wait_subscribed
 from tests.test_engines import per_robot, run_three_ways
 from tests.test_trainer_service import (
     APPROVED,
@@ -317,19 +317,27 @@ def test_a_trainer_started_anew_learns_from_the_teacher_which_robots_are_done(
         TeacherPolicyRequest,
         lambda _r, _k: ErrorReply(code="unknown_robot", message="not in this test"),
     )
-    team = [["r0", "r1"]]
+    team = [["r0", "r1", "r2"]]
+    r2 = make_bus("learner", "r2")
     with running_trainer(make_bus, teams=team, synchronised=True, teacher="oracle") as trainer:
         r0.send_features()
+        # r2 says itself that it is done, before this trainer ever had its feature table
+        ended = RobotStatus(robot="r2", phase="done", episodes_done=1, episodes_total=1)
+        wait_subscribed(r2, r2.keys.robot_status("r2"))
+        r2.publish(r2.keys.robot_status("r2"), ended)
+        wait_until(lambda: "r2" in trainer.gone_caught, "r2's labels asked of the teacher")
         r0.send_values(1)
         wait_until(
             lambda: trainer.robots["r0"].blocked, "r0 waits for r1, of whom it knows nothing"
         )
         status = TeacherStatus(teacher="oracle", present=True, robots_done=["r1", "stranger"])
+        wait_subscribed(teacher, teacher.keys.teacher_status("oracle"))
         teacher.publish(teacher.keys.teacher_status("oracle"), status)
         after = r0.predictions.wait_for(lambda m: m.values_seq == 1 and learnt(m))
         assert after.labels_used == 0, "r1's labels, none of r0's own"
         assert "r1" in trainer.pools[0].done and "r1" in trainer.gone_caught
         assert asked.count("r1") == 1 and "stranger" not in asked  # no team of it here
+        assert asked.count("r2") == 1
         teacher.publish(teacher.keys.teacher_status("oracle"), status)  # said again: once
         r0.send_values(2)
         r0.predictions.wait_for(values_seq_is(2))

@@ -96,8 +96,8 @@ class Oracle:
         self._told: OrderedDict[int, Message] = OrderedDict()
         """The last decisions published (a teacher of limited time), to count each once."""
         self.robots_done: set[str] = set()
-        """The robots that said they are done (`_done_lock`): its status says so, for a
-        trainer started anew."""
+        """The robots that said they are done or failed, and have not started again since
+        (`_done_lock`): its status says so, for a trainer started anew."""
         self._done_lock = threading.Lock()
 
     def policy_for(self, robot: str) -> RobotPolicy:
@@ -122,9 +122,11 @@ class Oracle:
             if segment(key, -2) != message.robot:
                 self.bus.reject(key, f"status of robot {message.robot!r} sent on {key}")
                 return
-            if message.phase == "done":
-                with self._done_lock:
+            with self._done_lock:
+                if message.phase in ("done", "failed"):
                     self.robots_done.add(message.robot)
+                else:  # started again (a failed robot restarted)
+                    self.robots_done.discard(message.robot)
             if self.fleet is None:
                 return
         self.queries.put(message)

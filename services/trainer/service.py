@@ -179,6 +179,7 @@ class Trainer:
         """Team members the teacher says are done that this trainer never saw (it started
         anew after they ended): their labels are to be asked of the teacher (lock)."""
         self._gone_next_try = 0.0
+        self._gone_wait_s = POLICY_RETRY_S[0]
         self.gone_caught: set[str] = set()
         """Those of `gone` whose labels are in their pool (lock)."""
         self._dirty: set[str] = set()
@@ -344,8 +345,7 @@ class Trainer:
             entry = self.robots.get(robot)
             pool = entry.pool if entry is not None else self._roster_pool(robot)
             if pool is not None:
-                pool.finish(robot)
-                self._unblock(pool)
+                self._finish(robot, pool)
                 self._changed.notify()
 
     def on_teacher_status(self, status: TeacherStatus, _key: str) -> None:
@@ -357,11 +357,17 @@ class Trainer:
             for robot in status.robots_done:
                 pool = self._roster_pool(robot)
                 if pool is not None and robot not in pool.done:
-                    pool.finish(robot)
-                    if robot not in self.robots and not pool.given.get(robot):
-                        self.gone.add(robot)
-                    self._unblock(pool)
+                    self._finish(robot, pool)
             self._changed.notify()
+
+    def _finish(self, robot: str, pool: TeacherPool) -> None:
+        """`robot` is done (lock): it holds its team back no more, and if this trainer never
+        saw it (it started anew after the robot ended), its labels are to be asked of the
+        teacher (`gone`)."""
+        pool.finish(robot)
+        if robot not in self.robots and not pool.given.get(robot):
+            self.gone.add(robot)
+        self._unblock(pool)
 
     def on_fleet(self, progress: FleetProgress, _key: str) -> None:
         """A teacher of limited time says how far each robot of its fleet has got."""
@@ -614,8 +620,10 @@ class Trainer:
                 log.info(
                     "robot %s (done): no labels from teacher %s (%s)", robot, self.teacher, exc
                 )
-                self._gone_next_try = time.monotonic() + POLICY_RETRY_S[0]
+                self._gone_next_try = time.monotonic() + self._gone_wait_s
+                self._gone_wait_s = min(2 * self._gone_wait_s, POLICY_RETRY_S[1])
                 return
+            self._gone_wait_s = POLICY_RETRY_S[0]
             with self._changed:
                 if robot not in self.gone:  # it came back (its feature table): not gone
                     continue
