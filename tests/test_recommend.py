@@ -355,6 +355,14 @@ def test_a_late_points_late_robots_are_no_point_of_their_own(tmp_path: Path) -> 
         "grid,G-v0,late · late robots,active_amps,1,late,1.0,0.0,2,0\n",
         encoding="utf-8",
     )
+    (folder / "results.csv").write_text(
+        "study,env,point,condition,robot,seed,auc,labels,run_dir,robots\n"
+        "grid,G-v0,late,active_amps,active-amps-0,0,0.99,28,points/x/1,on time\n"
+        "grid,G-v0,late,active_amps,late-0,1,1.0,2,points/x/1,late\n",
+        encoding="utf-8",
+    )
     data = read_sweep(folder)
     assert [p.point for p in data.points] == ["together", "late"]
     assert "robots" not in data.param_columns and not data.skipped
+    assert data.points[1].seeds == ((0.99, 28),)  # its promise: its robots on time
+    assert data.used_seeds == {0, 1}  # a fresh rerun starts past the late robot's seed too
