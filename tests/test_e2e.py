@@ -694,6 +694,16 @@ def test_progress_goes_on_in_lines_when_the_output_is_not_a_terminal(
     assert "labels" in lines[-1]
 
 
+def stored(runs: Path, study_id: str, sql: str) -> list[dict[str, Any]]:
+    """The rows `sql` finds in a running study's store; none while it is not there yet."""
+    stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
+    try:
+        with Store.open_readonly(stores[0], check=False) as store:
+            return store.rows(sql)
+    except Exception:  # not there yet
+        return []
+
+
 def test_ctrl_c_keeps_each_robots_auc_and_the_busy_teachers_log(
     tmp_path: Path, study_id: str
 ) -> None:
@@ -710,12 +720,7 @@ def test_ctrl_c_keeps_each_robots_auc_and_the_busy_teachers_log(
     runs = tmp_path / "runs"
 
     def episodes_stored() -> int:
-        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
-        try:
-            with Store.open_readonly(stores[0], check=False) as store:
-                return len(store.rows("SELECT 1 FROM episodes LIMIT 4"))
-        except Exception:  # not there yet
-            return 0
+        return len(stored(runs, study_id, "SELECT 1 FROM episodes LIMIT 4"))
 
     with running_amps("run", str(path), "--runs", str(runs)) as proc:
         deadline = time.monotonic() + 120
@@ -842,16 +847,8 @@ condition = "active_amps"
     runs = tmp_path / "runs"
 
     def short_done() -> bool:
-        stores = list(runs.glob(f"{study_id}/*/store.sqlite"))
-        try:
-            with Store.open_readonly(stores[0], check=False) as store:
-                statuses = store.rows(
-                    "SELECT payload FROM messages WHERE type = 'robot.status' AND robot = ?",
-                    ("short-0",),
-                )
-            return any('"done"' in row["payload"] for row in statuses)
-        except Exception:  # not there yet
-            return False
+        sql = "SELECT payload FROM messages WHERE type = 'robot.status' AND robot = 'short-0'"
+        return any('"done"' in row["payload"] for row in stored(runs, study_id, sql))
 
     with running_amps("run", str(path), "--runs", str(runs)) as proc:
         wait_until(lambda: short_done() or proc.poll() is not None, "the short robot done")
