@@ -421,6 +421,15 @@ def recommend(
         )
     studies = [study] if study is not None else data.studies
     condition = condition or default_condition(data, studies)
+    if budget.teacher_share is not None and not any(
+        p.teacher_share is not None and p.study in studies and condition in (ALL, p.condition)
+        for p in data.points
+    ):
+        raise RecommendError(
+            "--teacher-share needs points with a teacher of limited time ([teacher] "
+            "answer_actions), whose sweep_summary.csv has fleet_idle_share; none here has: give "
+            "--labels or --auc"
+        )
     recommendations = []
     for name in studies:
         here = [p for p in data.points if p.study == name]
@@ -761,6 +770,13 @@ def print_recommendations(
             f"{rec.study}{env} · {over} · Pareto front, {len(rec.front)} of "
             f"{count(len(rec.candidates), 'point')}"
         )
+        if budget.axis == "teacher_share":
+            timed = sum(p.teacher_share is not None for p in rec.candidates)
+            title = (
+                f"{rec.study}{env} · {over} · Pareto front against the teacher's time, "
+                f"{len(rec.front)} of the {count(timed, 'point')} with a teacher of limited "
+                f"time ({len(rec.candidates) - timed} without, left out)"
+            )
         console.print(f"[bold]{escape(title)}[/]", highlight=False, soft_wrap=True)
         if rec.front:
             table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
@@ -820,8 +836,7 @@ def print_recommendations(
                 )
             if p.teacher_share is not None:
                 console.print(
-                    f"  its teacher busy {_share(p.teacher_share)} of the fleet's time (mean "
-                    "over its fleets)",
+                    f"  its teacher busy {_share(p.teacher_share)} of the fleet's time",
                     highlight=False,
                 )
             spread = seed_spread(p, budget)

@@ -1,5 +1,6 @@
-"""How far the feedback model φ's knowledge carries on the project's tasks: out of sample, per
-classifier, against the oracle.
+"""How far the feedback model φ's knowledge carries on the tasks, measured against the oracle.
+
+Out of sample, per classifier.
 
 Run: ``.venv/bin/python -m bench.bench_phi_reach [--tasks taxi,grid] [--labels 25,75,200,600]``.
 Per task, per classifier and per label count N: N labels of an oracle right with probability
@@ -11,7 +12,7 @@ pair, against the teacher's approved actions:
 - **acc**: accuracy of p > 0.5, beside **base**, the accuracy of calling every pair bad;
 - **ECE**: expected calibration error of p (10 bins);
 - **sure**: the share of pairs with κ ≥ c (where Active AMPS would not ask), and **acc|sure**,
-  p's accuracy there (the confidence's calibration where it matters);
+  p's accuracy there (the confidence's calibration where it matters; nan where no pair is sure);
 - **greedy**: the share of states whose most likely approved action (argmax p) the teacher
   approves: how often φ alone would act as the teacher does.
 
@@ -120,7 +121,14 @@ def mean_reach(reaches: list[Reach]) -> Reach:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=(__doc__ or "").splitlines()[0],
+        epilog="Columns: acc, p > 0.5 right; base, calling every pair bad right; ECE; sure, "
+        "the share of pairs with κ ≥ c; acc|sure, acc there (nan: none sure); greedy, the "
+        "share of states whose likeliest approved action the teacher approves. "
+        "docs/feedback-model.md has a table.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--tasks", default=",".join(TASKS), help=f"of {', '.join(TASKS)}")
     parser.add_argument("--labels", default="25,75,200,600", help="label counts N, comma-separated")
     parser.add_argument(
@@ -128,9 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         default="knn,bagging,logistic,svm",
         help=f"of {', '.join(CLASSIFIER_NAMES)} (gp is slow: ~1 s a fit)",
     )
-    parser.add_argument("--seeds", type=int, default=5, help="draws of the labels per cell (5)")
-    parser.add_argument("--c", type=float, default=0.9, help="confidence threshold c (0.9)")
-    parser.add_argument("--consistency", type=float, default=0.9, help="C_T of the oracle (0.9)")
+    parser.add_argument("--seeds", type=int, default=5, help="draws of the labels per cell")
+    parser.add_argument("--c", type=float, default=0.9, help="confidence threshold c")
+    parser.add_argument("--consistency", type=float, default=0.9, help="C_T of the oracle")
     args = parser.parse_args(argv)
     try:
         tasks = [TASKS[name] for name in args.tasks.split(",")]
@@ -139,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"bad --tasks or --labels: {exc}")
     classifiers = args.classifiers.split(",")
     unknown = [name for name in classifiers if name not in CLASSIFIER_NAMES]
-    if unknown or args.seeds < 1 or min(counts) < 1:
-        parser.error(f"unknown classifier {unknown}, or --seeds / --labels below 1")
+    if unknown:
+        parser.error(f"unknown classifier {', '.join(unknown)}: of {', '.join(CLASSIFIER_NAMES)}")
+    if args.seeds < 1 or min(counts) < 1:
+        parser.error("--seeds and every --labels count must be 1 or more")
     if not 0 < args.c <= 1 or not 0.5 <= args.consistency <= 1:
         parser.error("--c must lie in (0, 1] and --consistency in [0.5, 1]")
     for task in tasks:

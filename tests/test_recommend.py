@@ -323,9 +323,13 @@ def test_a_teacher_share_budget_picks_the_best_point_its_teacher_has_time_for(
         Budget(labels=10, teacher_share=0.5)
 
 
-def test_a_teacher_share_budget_needs_a_teacher_of_limited_time(sweep: Path) -> None:
-    [rec] = recommend(read_sweep(sweep), Budget(teacher_share=0.5), study="grid")
-    assert rec.choice is None and "no point here had a teacher of limited time" in rec.reason
+def test_a_teacher_share_budget_needs_a_teacher_of_limited_time(
+    sweep: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(RecommendError, match="needs points with a teacher of limited time"):
+        recommend(read_sweep(sweep), Budget(teacher_share=0.5), study="grid")
+    assert main(["recommend", str(sweep), "--teacher-share", "0.5"]) == 2
+    assert "give --labels or --auc" in capsys.readouterr().err
 
 
 def test_amps_recommend_by_the_teachers_time_prints_its_share(
@@ -335,6 +339,7 @@ def test_amps_recommend_by_the_teachers_time_prints_its_share(
     assert main(["recommend", str(fleet_sweep), "--teacher-share", "0.75", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "teacher busy" in text and "62.0%" in text
+    assert "1 of the 3 points with a teacher of limited time (1 without, left out)" in text
     assert "the teacher busy at most 75.0% of the fleet's time" in text
     assert "its teacher busy 62.0% of the fleet's time" in text
     assert "fleet_requests" not in text  # a measure, not a setting
