@@ -483,6 +483,8 @@ def settings_text(point: SweepPoint) -> str:
 # ------------------------------------------------------------------------------------------
 
 DEFAULT_RERUN_SEEDS = 10
+FEW_RERUN_SEEDS = 5
+"""Reruns on fewer seeds than this are warned of: their verdict says little."""
 RERUN_FOLDER = "rerun"
 """The reruns' folder in the sweep folder (default of --rerun-out)."""
 RERUN_CSV = "rerun.csv"
@@ -1265,11 +1267,19 @@ def recommend_main(args: argparse.Namespace) -> int:
         reused = sorted(set(seeds) & data.used_seeds)
         out.print(
             f"rerunning {count(len(plans), 'recommendation')} on "
-            f"{count(len(seeds), 'seed')} ({seed_range(seeds)}), {parallel} at a time, in "
-            f"{escape(str(rerun_dir))}",
+            f"{count(len(seeds), 'seed')} ({seed_range(seeds)}), up to {parallel} studies at "
+            f"a time, in {escape(str(rerun_dir))}",
             highlight=False,
             soft_wrap=True,
         )
+        if len(seeds) < FEW_RERUN_SEEDS:
+            out.print(
+                f"[yellow]warning:[/] a verdict from {count(len(seeds), 'seed')} says little: "
+                f"a mean over so few spreads far more than the promise's (--seeds "
+                f"{DEFAULT_RERUN_SEEDS}, the default, weighs ten against the sweep's)",
+                highlight=False,
+                soft_wrap=True,
+            )
         if reused:
             out.print(
                 f"[yellow]warning:[/] the sweep used {count(len(reused), 'of these seed')} "

@@ -268,6 +268,7 @@ set = { "teacher.consistency" = 0.8 }
     same = amps(*args, "--seeds", "2", "--first-seed", "0", "--rerun-out", str(tmp_path / "r0"))
     assert same.returncode == 0, same.stdout + same.stderr
     assert "the sweep used 2 of these seeds (0 to 1): not fresh" in same.stdout
+    assert "a verdict from 2 seeds says little" in same.stdout
     assert "rerun of shaping_c8 consistency=0.8 on base, 2 seeds (0 to 1): lands" in same.stdout
     (row,) = _csv(tmp_path / "r0" / "rerun.csv")
     assert row["auc_rerun_mean"] == row["auc_promised_mean"]
