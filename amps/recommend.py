@@ -121,6 +121,8 @@ class SweepData:
     """The seeds of every robot run of the sweep (results.csv's seed column)."""
     has_results: bool = False
     """Whether the folder has a results.csv."""
+    unmarked_late: bool = False
+    """results.csv has late robots and no `robots` column (`_Runs.unmarked_late`)."""
 
 
 def _number(row: dict[str, str], column: str, where: str) -> float | None:
@@ -153,6 +155,9 @@ class _Runs:
     )
     run_dirs: dict[tuple[str, str], list[str]] = field(default_factory=lambda: defaultdict(list))
     seeds: set[int] = field(default_factory=set)
+    unmarked_late: bool = False
+    """It has late robots (ids late-N) but no `robots` column to tell them (written before
+    there was one): they are counted in their point's spread."""
 
 
 def _read_runs(path: Path) -> _Runs:
@@ -161,7 +166,10 @@ def _read_runs(path: Path) -> _Runs:
     runs = _Runs()
     if not path.is_file():
         return runs
-    _, rows = _read_csv(path)
+    header, rows = _read_csv(path)
+    runs.unmarked_late = "robots" not in header and any(
+        str(row.get("robot", "")).startswith("late-") for row in rows
+    )
     for n, row in enumerate(rows, start=2):
         where = f"{path}, line {n}"
         key = (row.get("study", ""), row.get("point", ""))
@@ -245,6 +253,7 @@ def read_sweep(folder: Path) -> SweepData:
         param_columns=params,
         used_seeds=frozenset(results.seeds),
         has_results=(folder / RESULTS).is_file(),
+        unmarked_late=results.unmarked_late,
     )
 
 
@@ -1254,6 +1263,15 @@ def recommend_main(args: argparse.Namespace) -> int:
     except RecommendError as exc:
         return error(str(exc))
     print_recommendations(out, recommendations, budget)
+    if data.unmarked_late:
+        out.print(
+            f"[yellow]warning:[/] {escape(str(data.folder / RESULTS))} was written before it "
+            "said which robots started late: their runs are in their points' spread over "
+            "seeds. `amps sweep` on the same sweep file and folder writes it again (nothing is "
+            "run again).",
+            highlight=False,
+            soft_wrap=True,
+        )
     shown = {r.study for r in recommendations}
     skipped = [f"{study} · {point}" for study, point in data.skipped if study in shown]
     if skipped:

@@ -371,3 +371,25 @@ def test_a_late_points_late_robots_are_no_point_of_their_own(tmp_path: Path) -> 
     assert "robots" not in data.param_columns and not data.skipped
     assert data.points[1].seeds == ((0.99, 28),)  # its promise: its robots on time
     assert data.used_seeds == {0, 1}  # a fresh rerun starts past the late robot's seed too
+
+
+def test_a_results_csv_older_than_its_robots_column_is_warned_of(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "old-late-sweep"
+    folder.mkdir()
+    (folder / "sweep_summary.csv").write_text(
+        "study,env,point,condition,runs,auc_mean,auc_std,labels_mean,labels_std\n"
+        "grid,G-v0,late,active_amps,2,0.99,0.01,15,13\n",
+        encoding="utf-8",
+    )
+    (folder / "results.csv").write_text(
+        "study,env,point,condition,robot,seed,auc,labels,run_dir\n"
+        "grid,G-v0,late,active_amps,active-amps-0,0,0.99,28,points/x/1\n"
+        "grid,G-v0,late,active_amps,late-0,1,1.0,2,points/x/1\n",
+        encoding="utf-8",
+    )
+    assert read_sweep(folder).unmarked_late
+    out = tmp_path / "old.png"
+    assert main(["recommend", str(folder), "--labels", "50", "--out", str(out)]) == 0
+    assert "was written before it said which robots started late" in capsys.readouterr().out
