@@ -929,9 +929,11 @@ class Launcher:
         done, n = left[robot]
         return f" · slowest: {robot} {done}/{n}"
 
-    def _fetch_policies(self, bus: Bus, robots: list[str], timeout: float = 10.0) -> bool:
-        """Each robot's teacher policy from the oracle; False when a request timed out with a
-        `timeout` shorter than the default (the oracle is gone: the others are not asked)."""
+    def _fetch_policies(
+        self, bus: Bus, robots: list[str], timeout: float = 10.0, stop_if_silent: bool = False
+    ) -> bool:
+        """Each robot's teacher policy from the oracle; with `stop_if_silent`, False at the
+        first request that times out (the oracle is gone: the others are not asked)."""
         if self.spec.teacher is None:
             return True
         for robot in robots:
@@ -942,7 +944,7 @@ class Launcher:
                 )
             except (RemoteError, RequestTimeout) as exc:
                 log.warning("no teacher policy for %s: %s", robot, exc)
-                if isinstance(exc, RequestTimeout) and timeout < 10.0:
+                if stop_if_silent and isinstance(exc, RequestTimeout):
                     return False
         return True
 
@@ -962,7 +964,7 @@ class Launcher:
         # the policies while the sim still has each robot's environment, the log once the
         # robots have stopped (their last clocks in it)
         missing = [r.robot for r in share.robots if r.robot not in self.collector.policies]
-        answering = self._fetch_policies(bus, missing, timeout=3.0)
+        answering = self._fetch_policies(bus, missing, timeout=3.0, stop_if_silent=True)
         robots = {s.process for s in share.plan if s.role == "robot"}
         procs.stop_all(names=robots & set(procs.children))
         if answering:

@@ -43,6 +43,7 @@ from rich.table import Table
 
 from amps.measures import pareto_front
 from amps.progress import stdout_console
+from amps.sweep import LATE_ROBOTS
 from amps.text import count
 
 SUMMARY = "sweep_summary.csv"
@@ -176,7 +177,7 @@ def _read_runs(path: Path) -> _Runs:
         seed = _number(row, "seed", where)
         if seed is not None:
             runs.seeds.add(int(seed))
-        if row.get("robots") == "late":  # a late point's late robots: not its promise
+        if row.get("robots") == LATE_ROBOTS:  # a late point's late robots: not its promise
             continue
         auc, labels = _number(row, "auc", where), _number(row, "labels", where)
         if auc is not None and labels is not None:
@@ -217,7 +218,7 @@ def read_sweep(folder: Path) -> SweepData:
     skipped: list[tuple[str, str]] = []
     for n, row in enumerate(rows, start=2):
         where = f"{summary}, line {n}"
-        if row.get("robots") == "late":  # a late point's late robots: part of a point, not one
+        if row.get("robots") == LATE_ROBOTS:  # a late point's late robots: part of a point, not one
             continue
         auc, labels = _number(row, "auc_mean", where), _number(row, "labels_mean", where)
         if auc is None or labels is None:
@@ -704,7 +705,7 @@ def run_rerun(plan: RerunPlan, sweep_file: Path, out: Path, parallel: int, progr
         raise RecommendError(f"cannot rerun {plan.choice.point} on {plan.study}: {exc}") from None
     result = run_sweep(sweep, out, parallel, stderr_console(), progress=progress)
     rerun = Rerun(plan, out, interrupted=result.interrupted)
-    rows = [e for e in result.table if e["study"] == plan.study and e.get("robots") != "late"]
+    rows = [e for e in result.table if e["study"] == plan.study and e.get("robots") != LATE_ROBOTS]
     if rows:
         row = rows[0]
         rerun.runs = int(row["runs"])

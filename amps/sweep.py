@@ -989,11 +989,7 @@ def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[d
                     "seed": seeds.get(robot["robot"], ""),
                     "episodes": _cell(robot.get("episodes", "")),
                     "run_dir": str(outcome.run_dir.relative_to(out)),
-                    "robots": ""
-                    if not late
-                    else LATE_ROBOTS
-                    if robot["robot"] in late
-                    else ON_TIME,
+                    "robots": robots_part(late, robot["robot"]),
                 }
                 row.update({m: _cell(robot.get(m, "")) for m in MEASURES})
                 rows.append(row)
@@ -1003,6 +999,14 @@ def result_rows(sweep: Sweep, outcomes: dict[str, Outcome], out: Path) -> list[d
 def late_robots(point: Point) -> set[str]:
     """The point's robots that start late (`start_after_snapshots`)."""
     return {run.robot for run in point.spec.robot_runs() if run.start_after_snapshots > 0}
+
+
+def robots_part(late: set[str], robot: str) -> str:
+    """Which of its point's robots `robot` is, given the point's `late` ones: LATE_ROBOTS,
+    ON_TIME, or '' for a point without late robots."""
+    if not late:
+        return ""
+    return LATE_ROBOTS if robot in late else ON_TIME
 
 
 def _numbers(rows: list[dict[str, Any]], measure: str) -> list[float] | None:
@@ -1023,8 +1027,7 @@ def summarise(sweep: Sweep, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         key = (row["study"], row["point"])
-        part = "" if not late[key] else LATE_ROBOTS if row["robot"] in late[key] else ON_TIME
-        groups[(*key, part)].append(row)
+        groups[(*key, robots_part(late[key], str(row.get("robot", ""))))].append(row)
     table: list[dict[str, Any]] = []
     for (study, title, part), robots in groups.items():
         point = by_key[(study, title)]

@@ -152,6 +152,13 @@ class Oracle:
         if self.serving is not None and self.serving.request_id == release.request_id:
             self.serving = None
 
+    def _keep(self, label: FeedbackLabel) -> None:
+        """A label given: into its robot's ledger (for those who ask what was given), counted."""
+        with self._lock:
+            ledger = self.given.setdefault(label.robot, deque(maxlen=LEDGER_PER_ROBOT))
+            ledger.append((label.sent_at, encode(label)))
+        self.labels_given += label.label is not None
+
     def serve_queries(self) -> None:
         """Answer queries one at a time, in arrival order, until a None arrives."""
         while True:
@@ -186,11 +193,8 @@ class Oracle:
                 self.answers.popitem(last=False)
             if self.spec.delay_s > 0 and label.attending:
                 time.sleep(self.spec.delay_s)
-            with self._lock:
-                ledger = self.given.setdefault(query.robot, deque(maxlen=LEDGER_PER_ROBOT))
-                ledger.append((label.sent_at, encode(label)))
+            self._keep(label)
             self.bus.publish(self.bus.keys.label(self.spec.name, query.robot), label)
-            self.labels_given += label.label is not None
 
     def serve_fleet(self, message: Incoming, fleet: FleetDesk) -> None:
         """A teacher of limited time: the message into its queue, what it decides published,
@@ -243,10 +247,7 @@ class Oracle:
             self._told.popitem(last=False)
         if isinstance(message, FeedbackLabel):
             if not again:
-                with self._lock:
-                    ledger = self.given.setdefault(message.robot, deque(maxlen=LEDGER_PER_ROBOT))
-                    ledger.append((message.sent_at, encode(message)))
-                self.labels_given += message.label is not None
+                self._keep(message)
             self.bus.publish(keys.label(name, message.robot), message)
         elif isinstance(message, AttentionGrant):
             self.grants += not again

@@ -613,13 +613,8 @@ class Trainer:
                 here = next((e for e in self.robots.values() if pool and e.pool is pool), None)
             if pool is None or here is None:
                 continue  # no robot of its team here yet: later
-            key = self.bus.keys.labels_given(self.teacher, robot)
-            try:
-                reply = self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
-            except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
-                log.info(
-                    "robot %s (done): no labels from teacher %s (%s)", robot, self.teacher, exc
-                )
+            reply = self._labels_given(robot)
+            if reply is None:
                 self._gone_next_try = time.monotonic() + self._gone_wait_s
                 self._gone_wait_s = min(2 * self._gone_wait_s, POLICY_RETRY_S[1])
                 return
@@ -654,17 +649,24 @@ class Trainer:
         with self._changed:
             if robot in self.gone_caught:  # taken in while it was thought gone
                 return
-        key = self.bus.keys.labels_given(self.teacher, robot)
-        try:
-            reply = self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
-        except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
-            log.info("robot %s: no earlier labels from teacher %s (%s)", robot, self.teacher, exc)
+        reply = self._labels_given(robot)
+        if reply is None:
             return
         label_key = self.bus.keys.label(self.teacher, robot)
         for label in reply.labels:
             self.on_label(label, label_key)
         if reply.labels:
             log.info("robot %s: %d earlier labels taken in", robot, len(reply.labels))
+
+    def _labels_given(self, robot: str) -> LabelsReply | None:
+        """Every label the teacher says it gave `robot`; None when it does not answer (worker)."""
+        assert self.teacher is not None
+        key = self.bus.keys.labels_given(self.teacher, robot)
+        try:
+            return self.bus.request(key, LabelsRequest(robot=robot, since=0.0), LabelsReply)
+        except (RemoteError, RequestTimeout, DecodeError, zenoh.ZError) as exc:
+            log.info("robot %s: no earlier labels from teacher %s (%s)", robot, self.teacher, exc)
+            return None
 
     @staticmethod
     def _check_policy(entry: RobotModel, policy: TeacherPolicy) -> str:
